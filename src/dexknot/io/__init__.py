@@ -1,0 +1,1 @@
+"""Recording and dataset formats: reading, validation, atomic writing."""

@@ -1,0 +1,70 @@
+"""What every stage entry script shares: params loading, logging, clean failure.
+
+A stage script in ``stages/`` is a few lines::
+
+    from dexknot.pipeline import run_stage
+    run_stage("ingest", ingest_stage)
+
+where ``ingest_stage(params, run)`` does the work with the validated params and
+the stage's MLflow run. Errors the user can fix (bad params, bad recordings)
+end the process with exit code 1 and one readable message, not a traceback.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import sys
+import zlib
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from dexknot.config import Params, ParamsError, load_params, to_container
+from dexknot.io.atomic import atomic_write_json
+
+log = logging.getLogger("dexknot")
+
+StageBody = Callable[[Params, Any], dict[str, Any]]
+
+
+class UserFacingError(RuntimeError):
+    """An error about the user's data or setup: shown as one message, exit code 1."""
+
+
+def stage_seed(root_seed: int, stage: str) -> int:
+    """A stage's own seed, derived from the root seed and the stage name (stable across runs)."""
+    return (root_seed * 1_000_003 + zlib.crc32(stage.encode())) % 2**32
+
+
+def configure_logging(level: int = logging.INFO) -> None:
+    logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+                        datefmt="%H:%M:%S", stream=sys.stderr)
+
+
+def run_stage(stage: str, body: StageBody, params_file: str | Path = "params.yaml",
+              sections: tuple[str, ...] | None = None) -> None:
+    """Run one DVC stage: load params, open its MLflow run, call ``body``, write its metrics.
+
+    ``body`` returns the stage's metrics; they are logged to MLflow and written,
+    with the MLflow run id, to the path at ``params.<stage>.metrics``.
+    """
+    from dexknot.ingest import IngestError
+    from dexknot.io.recording import RecordingError
+    from dexknot.tracking import stage_run
+
+    configure_logging()
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    try:
+        params = load_params(params_file)
+        section = getattr(params, stage)
+        logged = {"seed": params.seed, stage: to_container(section)}
+        for name in sections or ():
+            logged[name] = to_container(getattr(params, name))
+        with stage_run(stage, logged, experiment=params.tracking.experiment) as run:
+            metrics = body(params, run)
+            run.log_metrics(metrics)
+            atomic_write_json(section.metrics, {**metrics, **run.metrics_record()})
+    except (ParamsError, RecordingError, IngestError, UserFacingError) as exc:
+        log.error("stage %s failed: %s", stage, exc)
+        sys.exit(1)

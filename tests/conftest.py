@@ -1,0 +1,38 @@
+"""Shared fixtures: small, real recordings written through the project's own writer."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("MLFLOW_DISABLE_TELEMETRY", "true")
+os.environ.setdefault("DVC_NO_ANALYTICS", "1")
+
+import numpy as np
+import pytest
+
+from dexknot.io.recording import Annotations, Intrinsics, RecordingMeta, write_folder_recording
+
+REPO_ROOT = Path(__file__).resolve().parents[1]
+
+
+def make_recording(path: Path, n_frames: int = 4, width: int = 64, height: int = 48, seed: int = 0,
+                   deformation: str = "VC", with_ground_truth: bool = True) -> Path:
+    """A tiny textured RGB-D recording with 10 annotated keypoints."""
+    rng = np.random.default_rng(seed)
+    rgb = rng.integers(0, 256, size=(n_frames, height, width, 3), dtype=np.uint8)
+    depth = rng.integers(400, 1500, size=(n_frames, height, width), dtype=np.uint16)
+    keypoints = np.stack([np.linspace(5, width - 5, 10), np.full(10, height / 2)], axis=1)
+    meta = RecordingMeta(bag_id="bag01", deformation=deformation, fps=10.0,
+                         intrinsics=Intrinsics(fx=60.0, fy=60.0, cx=width / 2, cy=height / 2, width=width,
+                                               height=height),
+                         depth_scale=0.001, camera_to_base=np.eye(4), source="test")
+    truth = {"keypoints_2d": np.repeat(keypoints[None], n_frames, 0).astype(np.float32),
+             "visible": np.ones((n_frames, 10), bool)} if with_ground_truth else None
+    return write_folder_recording(path, meta, rgb, depth, Annotations(keypoints_xy=keypoints), truth)
+
+
+@pytest.fixture
+def recording(tmp_path: Path) -> Path:
+    return make_recording(tmp_path / "recordings" / "bag01_VC_000")

@@ -1,0 +1,94 @@
+"""The folder recording format: round trip and every documented bad-input case."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from dexknot.io.recording import FolderRecording, RecordingError, read_folder_recording
+from tests.conftest import make_recording
+
+
+def test_round_trip_is_exact(recording: Path) -> None:
+    loaded = read_folder_recording(recording)
+    rng = np.random.default_rng(0)
+    expected_rgb = rng.integers(0, 256, size=(4, 48, 64, 3), dtype=np.uint8)
+    assert loaded.rgb.shape == (4, 48, 64, 3)
+    np.testing.assert_array_equal(loaded.rgb, expected_rgb)
+    assert loaded.depth.dtype == np.uint16
+    assert loaded.meta.deformation == "VC"
+    assert loaded.annotations.keypoints_xy.shape == (10, 2)
+    assert set(loaded.ground_truth) == {"keypoints_2d", "visible"}
+
+
+def test_writing_is_byte_identical(tmp_path: Path) -> None:
+    first = make_recording(tmp_path / "a")
+    second = make_recording(tmp_path / "b")
+    files = sorted(p.relative_to(first) for p in first.rglob("*") if p.is_file())
+    assert files
+    for rel in files:
+        assert (first / rel).read_bytes() == (second / rel).read_bytes(), rel
+
+
+def _edit_json(path: Path, **changes) -> None:
+    data = json.loads(path.read_text())
+    for key, value in changes.items():
+        target = data
+        *parents, leaf = key.split(".")
+        for parent in parents:
+            target = target[parent]
+        if value is None:
+            del target[leaf]
+        else:
+            target[leaf] = value
+    path.write_text(json.dumps(data))
+
+
+@pytest.mark.parametrize(("edit", "field", "words"), [
+    (lambda r: (r / "depth" / "000002.png").unlink(), "depth/", "frame-count mismatch"),
+    (lambda r: shutil.rmtree(r / "depth"), "depth/", "no depth frames"),
+    (lambda r: cv2.imwrite(str(r / "depth" / "000001.png"), np.zeros((48, 64), np.uint8)), "depth/000001.png",
+     "uint16"),
+    (lambda r: cv2.imwrite(str(r / "depth" / "000001.png"), np.zeros((40, 64), np.uint16)), "depth/000001.png",
+     "shape"),
+    (lambda r: _edit_json(r / "meta.json", **{"intrinsics.fx": -5}), "meta.json:intrinsics.fx", "positive"),
+    (lambda r: _edit_json(r / "meta.json", intrinsics=None), "meta.json:intrinsics", "missing"),
+    (lambda r: _edit_json(r / "meta.json", deformation="XX"), "meta.json:deformation", "unknown deformation"),
+    (lambda r: _edit_json(r / "annotations.json", keypoints=[[1, 1]] * 9), "annotations.json:keypoints",
+     "expected 10 keypoints"),
+    (lambda r: _edit_json(r / "annotations.json", keypoints=[[1, 1]] * 9 + [[500, 10]]),
+     "annotations.json:keypoints", "outside"),
+    (lambda r: (r / "rgb" / "000003.png").write_bytes((r / "rgb" / "000003.png").read_bytes()[:100]),
+     "rgb/000003.png", "unreadable or truncated"),
+    (lambda r: (r / "meta.json").write_text("{not json"), "meta.json", "not valid JSON"),
+    (lambda r: _edit_json(r / "meta.json", camera_to_base=[[2, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]),
+     "meta.json:camera_to_base", "not a proper rotation"),
+])
+def test_bad_input_names_file_field_and_problem(recording: Path, edit, field: str, words: str) -> None:
+    edit(recording)
+    with pytest.raises(RecordingError) as info:
+        source = FolderRecording(recording)
+        list(source.frames())
+    assert info.value.field == field
+    assert words in info.value.problem
+    assert str(recording) in str(info.value)
+
+
+def test_mp4_colour_is_read_and_truncation_detected(recording: Path) -> None:
+    frames = read_folder_recording(recording).rgb
+    writer = cv2.VideoWriter(str(recording / "rgb.mp4"), cv2.VideoWriter_fourcc(*"mp4v"), 10, (64, 48))
+    for frame in frames:
+        writer.write(cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
+    writer.release()
+    shutil.rmtree(recording / "rgb")
+    assert read_folder_recording(recording).rgb.shape == (4, 48, 64, 3)
+    data = (recording / "rgb.mp4").read_bytes()
+    (recording / "rgb.mp4").write_bytes(data[: len(data) // 3])
+    with pytest.raises(RecordingError) as info:
+        FolderRecording(recording)
+    assert info.value.field == "rgb.mp4"
