@@ -51,7 +51,7 @@ def run_stage(stage: str, body: StageBody, params_file: str | Path = "params.yam
     """
     from dexknot.ingest import IngestError
     from dexknot.io.recording import RecordingError
-    from dexknot.tracking import stage_run
+    from dexknot.tracking import TrackingError, stage_run
 
     configure_logging()
     os.environ.setdefault("MUJOCO_GL", "egl")
@@ -65,6 +65,6 @@ def run_stage(stage: str, body: StageBody, params_file: str | Path = "params.yam
             metrics = body(params, run)
             run.log_metrics(metrics)
             atomic_write_json(section.metrics, {**metrics, **run.metrics_record()})
-    except (ParamsError, RecordingError, IngestError, UserFacingError) as exc:
+    except (ParamsError, RecordingError, IngestError, TrackingError, UserFacingError) as exc:
         log.error("stage %s failed: %s", stage, exc)
         sys.exit(1)

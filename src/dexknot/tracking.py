@@ -72,6 +72,10 @@ DVC_EXPS_PARTS = (".dvc", "tmp", "exps")
 # hanging a stage.
 GIT_TIMEOUT_S = 10.0
 
+# Creating a new MLflow sqlite schema took ~2 s here; waiting much longer
+# means another process died holding the lock or the disk is wedged.
+STORE_LOCK_TIMEOUT_S = 120.0
+
 _SQLITE_PREFIX = "sqlite:///"
 
 
@@ -281,6 +285,32 @@ def _git_commit(cwd: Path) -> str | None:
     return commit if proc.returncode == 0 and commit else None
 
 
+@contextlib.contextmanager
+def _store_init_lock(db_path: str | None) -> Iterator[None]:
+    """Serialise the first use of a sqlite store across processes.
+
+    Parallel queued experiments (``dvc queue start -j 2``) otherwise race in
+    MLflow's schema migrations on a new database (measured: the second one fails
+    with alembic "expected to match one row ... 0 found"). No-op for other stores.
+    """
+    if db_path is None:
+        yield
+        return
+    from filelock import FileLock, Timeout
+
+    lock = FileLock(f"{db_path}.lock")
+    try:
+        lock.acquire(timeout=STORE_LOCK_TIMEOUT_S)
+    except Timeout as exc:
+        raise TrackingError(
+            f"MLflow store {db_path}: lock {lock.lock_file} still held after {STORE_LOCK_TIMEOUT_S:.0f} s"
+        ) from exc
+    try:
+        yield
+    finally:
+        lock.release()
+
+
 def _get_or_create_experiment(client: MlflowClient, name: str, artifact_location: str | None) -> str:
     from mlflow.exceptions import MlflowException
     from mlflow.protos.databricks_pb2 import RESOURCE_ALREADY_EXISTS, ErrorCode
@@ -438,8 +468,12 @@ def stage_run(
     sqlite = _sqlite_path(tracking_uri)
     if sqlite is not None and not Path(sqlite[0]).parent.is_dir():
         raise TrackingError(f"MLflow store {tracking_uri}: directory {Path(sqlite[0]).parent} does not exist")
-    client = MlflowClient(tracking_uri=tracking_uri)
-    experiment_id = _get_or_create_experiment(client, experiment, resolve_artifact_location(tracking_uri, experiment))
+    with _store_init_lock(sqlite[0] if sqlite else None):
+        # MlflowClient creates (and migrates) a sqlite schema in its constructor.
+        client = MlflowClient(tracking_uri=tracking_uri)
+        experiment_id = _get_or_create_experiment(
+            client, experiment, resolve_artifact_location(tracking_uri, experiment)
+        )
 
     workspace = Path(repo_root) if repo_root is not None else Path.cwd()
     own_tags = {TAG_STAGE: stage}
