@@ -1,0 +1,133 @@
+"""Perception speed at 640x480: ms/frame for LK tracking of 10 points (with depth and mask
+checks), bag cloud construction to 4096 points, and classical mask propagation.
+Goals (issue 4): tracking <= 3 ms/frame, cloud <= 25 ms/frame. Writes reports/bench/perception.json.
+
+The knobs below are the proposed params.yaml defaults (track.tracker, track.cloud,
+track.segmentation); the synthetic scene is a textured bag 5 cm above a tilted table.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import cv2  # noqa: E402
+import fpsample  # noqa: E402
+import numpy as np  # noqa: E402
+from common import write_result  # noqa: E402
+
+from dexknot.io.recording import Intrinsics  # noqa: E402
+from dexknot.perception.geometry import build_cloud  # noqa: E402
+from dexknot.perception.point_tracking import LKTrackerParams, LucasKanadeTracker  # noqa: E402
+from dexknot.perception.segmentation import ClassicalSegmenterParams, SegmentationPrompt, classical_segmenter  # noqa: E402
+
+H, W = 480, 640
+N_FRAMES = 60
+SCALE = 0.001
+K = Intrinsics(615.0, 615.0, 319.5, 239.5, W, H)
+LK = LKTrackerParams(
+    win_size=21, max_level=3, max_iterations=30, epsilon=0.01, fb_threshold_px=1.0, patch_radius=7,
+    reanchor_radius=3, reanchor_ncc=0.85, visible_ncc=0.6, recovery_radius=24, recovery_ncc=0.85,
+    depth_jump_m=0.03, depth_window_radius=2, depth_min_valid=3, depth_scale=SCALE, mask_margin_px=3,
+)
+SEG = ClassicalSegmenterParams(
+    depth_scale=SCALE, max_depth_m=2.0, plane_distance_m=0.005, plane_ransac_iterations=200,
+    plane_sample_points=5000, plane_refit_every=10, min_height_m=0.01, colour_bins=(8, 16, 16), colour_smoothing_bins=1.0,
+    colour_prior=1e-4, grabcut_iterations=3,
+    seed_radius_px=6, colour_threshold=0.5, morph_radius_px=2, box_min_inside_fraction=0.6,
+    propagate_margin_px=15, min_area_px=200, seed=0,
+)
+CLOUD = dict(
+    n_points=4096, workspace_min=np.array([-1.0, -1.0, -0.05]), workspace_max=np.array([1.0, 1.0, 1.0]),
+    max_points_before_filter=8192, outlier_method="image", outlier_neighbors=16, outlier_window_radius=1,
+    outlier_std_ratio=2.0, fps_bucket_height=7, min_points=512,
+)
+
+
+def camera_to_base(height_m: float, tilt_deg: float) -> np.ndarray:
+    a = np.deg2rad(tilt_deg)
+    down = np.array([[1.0, 0, 0], [0, -1.0, 0], [0, 0, -1.0]])
+    tilt = np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
+    T = np.eye(4)
+    T[:3, :3] = down @ tilt
+    T[:3, 3] = [0.0, 0.0, height_m]
+    return T
+
+
+def texture(seed: int) -> np.ndarray:
+    noise = np.random.default_rng(seed).random((H, W, 3)).astype(np.float32)
+    img = cv2.GaussianBlur(noise, (0, 0), 1.5)
+    return ((img - img.min()) / (img.max() - img.min()) * 255).astype(np.uint8)
+
+
+def scene(t: int, T: np.ndarray, table_tex: np.ndarray, bag_tex: np.ndarray):
+    """rgb, depth (uint16 mm), bag mask of frame t: the bag slides 2 px/frame."""
+    u, v = np.meshgrid(np.arange(W, dtype=np.float64), np.arange(H, dtype=np.float64))
+    rays = np.stack([(u - K.cx) / K.fx, (v - K.cy) / K.fy, np.ones_like(u)], axis=-1)
+    z = (0.0 - T[2, 3]) / (rays @ T[2, :3])
+    depth = np.rint(z / SCALE).astype(np.int32)
+    mask = np.zeros((H, W), np.uint8)
+    cv2.ellipse(mask, (300 + 2 * t, 240), (160, 110), 10, 0, 360, 1, -1)
+    shifted = np.roll(bag_tex, 2 * t, axis=1)
+    rgb = (0.35 * table_tex + 90).astype(np.uint8)
+    rgb[mask == 1] = np.clip(shifted[mask == 1] * np.array([0.4, 0.2, 0.2]) + [150, 20, 40], 0, 255).astype(np.uint8)
+    depth[mask == 1] -= 50
+    return rgb, depth.astype(np.uint16), mask
+
+
+def stats(ms: list[float]) -> dict[str, float]:
+    a = np.asarray(ms)
+    return {"median_ms": float(np.median(a)), "p90_ms": float(np.percentile(a, 90)), "mean_ms": float(a.mean())}
+
+
+def main() -> None:
+    T = camera_to_base(0.6, 20.0)
+    table_tex, bag_tex = texture(0), texture(1)
+    frames = [scene(t, T, table_tex, bag_tex) for t in range(N_FRAMES)]
+
+    seg = classical_segmenter(SEG, K)
+    kps = np.stack([np.linspace(220, 380, 10), np.full(10, 240.0)], axis=1)
+    masks = [seg.first_frame(frames[0][0], frames[0][1], SegmentationPrompt(points_xy=kps))]
+    seg_ms = []
+    for rgb, depth, _ in frames[1:]:
+        t0 = time.perf_counter()
+        masks.append(seg.propagate(rgb, depth))
+        seg_ms.append((time.perf_counter() - t0) * 1e3)
+    iou = [float((m.astype(bool) & g.astype(bool)).sum() / (m.astype(bool) | g.astype(bool)).sum())
+           for m, (_, _, g) in zip(masks, frames)]
+
+    tracker = LucasKanadeTracker(LK)
+    tracker.init(frames[0][0], kps, frames[0][1], masks[0])
+    track_ms = []
+    for (rgb, depth, _), m in zip(frames[1:], masks[1:]):
+        t0 = time.perf_counter()
+        pts, vis = tracker.step(rgb, depth, m)
+        track_ms.append((time.perf_counter() - t0) * 1e3)
+    gt_last = kps + [2.0 * (N_FRAMES - 1), 0.0]
+    track_err = float(np.linalg.norm(pts - gt_last, axis=1).max())
+
+    cloud_ms, n_masked = [], []
+    rng = np.random.default_rng(0)
+    for _, depth, m in frames:
+        t0 = time.perf_counter()
+        cloud = build_cloud(depth, m, K, SCALE, T, rng=rng, **CLOUD)
+        cloud_ms.append((time.perf_counter() - t0) * 1e3)
+        n_masked.append(cloud.counts["masked"])
+
+    write_result("perception", {
+        "image": [W, H],
+        "frames": N_FRAMES,
+        "tracking_10_points": {**stats(track_ms), "goal_ms": 3.0, "final_max_error_px": track_err,
+                               "visible_share_last": float(vis.mean())},
+        "cloud_4096": {**stats(cloud_ms), "goal_ms": 25.0, "masked_points_median": int(np.median(n_masked)),
+                       "max_points_before_filter": CLOUD["max_points_before_filter"]},
+        "segmentation_propagation": {**stats(seg_ms), "iou_min": float(min(iou))},
+        "versions": {"opencv": cv2.__version__, "fpsample": getattr(fpsample, "__version__", "unknown")},
+    })
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,1 @@
+"""Correspondence data: frame pairs and datasets for the shape-agnostic encoder."""

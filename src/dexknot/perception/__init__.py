@@ -1,0 +1,1 @@
+"""Perception: bag segmentation, online point tracking and RGB-D geometry (stage ``track``)."""

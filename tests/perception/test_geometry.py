@@ -1,0 +1,161 @@
+"""RGB-D geometry on synthetic depth: planes, clouds of exactly n_pc points, keypoint lifting."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from tests.perception.perception_synth import CX, CY, FX, FY, looking_down_camera, render_plane_depth
+
+from dexknot.io.recording import Intrinsics
+from dexknot.perception.geometry import (
+    attach_to_cloud,
+    back_project,
+    build_cloud,
+    farthest_point_sample,
+    lift_keypoints,
+    lookup_depth,
+    transform_points,
+)
+
+K = Intrinsics(fx=FX, fy=FY, cx=CX, cy=CY, width=640, height=480)
+SCALE = 0.001
+CLOUD = dict(
+    n_points=4096,
+    workspace_min=np.array([-1.0, -1.0, -0.05]),
+    workspace_max=np.array([1.0, 1.0, 1.0]),
+    max_points_before_filter=12288,
+    outlier_method="image",
+    outlier_neighbors=16,
+    outlier_window_radius=1,
+    outlier_std_ratio=2.0,
+    fps_bucket_height=7,
+    min_points=512,
+)
+
+
+def test_back_projection_of_a_plane_recovers_the_plane():
+    T = looking_down_camera(0.6, 25.0)
+    depth = render_plane_depth(T, 0.02, SCALE)
+    cam, pix = back_project(depth, K, SCALE)
+    assert len(cam) == np.count_nonzero(depth)
+    base = transform_points(T, cam)
+    # every point lies on z = 0.02 m up to the 1 mm depth quantisation (scaled by the tilt)
+    assert np.abs(base[:, 2] - 0.02).max() < 1.5e-3
+    centroid = base.mean(axis=0)
+    normal = np.linalg.svd(base - centroid, full_matrices=False)[2][2]
+    assert abs(abs(normal[2]) - 1.0) < 1e-4
+    # pixel indices address the depth image
+    v, u = np.divmod(pix, 640)
+    np.testing.assert_allclose(cam[:, 2], depth[v, u] * SCALE)
+
+
+def test_back_projection_honours_mask_and_rejects_bad_input():
+    depth = np.full((480, 640), 500, np.uint16)
+    mask = np.zeros((480, 640), np.uint8)
+    mask[100:110, 200:220] = 1
+    cam, pix = back_project(depth, K, SCALE, mask)
+    assert len(cam) == 200
+    with pytest.raises(ValueError, match="mask"):
+        back_project(depth, K, SCALE, mask[:10])
+    with pytest.raises(ValueError, match="depth_scale"):
+        back_project(depth, K, 0.0)
+    with pytest.raises(ValueError, match="camera_to_base"):
+        transform_points(np.eye(3), cam)
+
+
+def test_cloud_has_exactly_n_pc_points_in_the_workspace():
+    T = looking_down_camera(0.6, 20.0)
+    depth = render_plane_depth(T, 0.0, SCALE)
+    mask = np.zeros_like(depth)
+    mask[100:400, 150:500] = 1
+    cloud = build_cloud(depth, mask, K, SCALE, T, rng=np.random.default_rng(0), **CLOUD)
+    assert cloud.points.shape == (4096, 3) and cloud.points.dtype == np.float32
+    assert cloud.valid and not cloud.resampled and cloud.n_unique == 4096
+    assert len(np.unique(cloud.pixel_index)) == 4096
+    assert np.all(mask.ravel()[cloud.pixel_index] == 1)
+    assert np.abs(cloud.points[:, 2]).max() < 2e-3
+    # FPS spreads points: the sample covers the masked region's extent
+    cam, _ = back_project(depth, K, SCALE, mask)
+    full = transform_points(T, cam)
+    np.testing.assert_allclose(cloud.points[:, :2].min(0), full[:, :2].min(0), atol=0.01)
+    np.testing.assert_allclose(cloud.points[:, :2].max(0), full[:, :2].max(0), atol=0.01)
+    # deterministic
+    again = build_cloud(depth, mask, K, SCALE, T, rng=np.random.default_rng(1), **CLOUD)
+    np.testing.assert_array_equal(cloud.points, again.points)
+
+
+@pytest.mark.parametrize("method", ["image", "open3d"])
+def test_workspace_crop_and_outlier_removal(method):
+    T = looking_down_camera(0.6, 0.0)
+    depth = render_plane_depth(T, 0.0, SCALE)
+    mask = np.zeros_like(depth)
+    mask[100:400, 150:500] = 1
+    noisy = depth.copy()
+    rng = np.random.default_rng(3)
+    rows, cols = rng.integers(100, 400, 40), rng.integers(150, 500, 40)
+    noisy[rows, cols] = 300  # flying pixels 30 cm in front of the table
+    params = dict(CLOUD, max_points_before_filter=200_000, outlier_method=method)
+    cloud = build_cloud(noisy, mask, K, SCALE, T, rng=np.random.default_rng(0), **params)
+    assert cloud.counts["inliers"] <= cloud.counts["cropped"] - 40
+    assert cloud.points[:, 2].max() < 2e-3  # none of the flying pixels survived
+    cropped = build_cloud(
+        depth, mask, K, SCALE, T, rng=np.random.default_rng(0), **dict(CLOUD, workspace_min=np.array([0.0, -1, -1]))
+    )
+    assert cropped.points[:, 0].min() >= 0.0
+    assert cropped.counts["cropped"] < cloud.counts["masked"]
+
+
+def test_small_cloud_is_resampled_with_replacement_and_flagged():
+    T = looking_down_camera(0.6, 0.0)
+    depth = render_plane_depth(T, 0.0, SCALE)
+    mask = np.zeros_like(depth)
+    mask[200:220, 300:330] = 1  # 600 points
+    cloud = build_cloud(depth, mask, K, SCALE, T, rng=np.random.default_rng(0), **CLOUD)
+    assert cloud.points.shape == (4096, 3)
+    # outlier removal may drop a few corner points of the regular grid
+    assert cloud.resampled and cloud.valid and cloud.n_unique == cloud.counts["inliers"]
+    assert 550 <= cloud.n_unique <= 600
+    assert len(np.unique(cloud.pixel_index)) == cloud.n_unique
+    tiny = mask * 0
+    tiny[200:210, 300:310] = 1  # 100 points < min_points
+    small = build_cloud(depth, tiny, K, SCALE, T, rng=np.random.default_rng(0), **CLOUD)
+    assert small.resampled and not small.valid and 0 < small.n_unique <= 100
+    empty = build_cloud(depth, mask * 0, K, SCALE, T, rng=np.random.default_rng(0), **CLOUD)
+    assert not empty.valid and empty.n_unique == 0 and np.all(empty.pixel_index == -1)
+    assert empty.points.shape == (4096, 3)
+
+
+def test_fps_returns_exactly_n_distinct_points():
+    pts = np.random.default_rng(0).random((20000, 3))
+    idx = farthest_point_sample(pts, 4096, 7)
+    assert idx.shape == (4096,) and len(np.unique(idx)) == 4096
+    with pytest.raises(ValueError, match="n_samples"):
+        farthest_point_sample(pts[:10], 4096, 7)
+
+
+def test_depth_lookup_is_a_robust_median_and_flags_holes():
+    depth = np.zeros((480, 640), np.uint16)
+    depth[95:106, 95:106] = 800
+    depth[100, 100] = 0  # hole right at the point
+    depth[99, 101] = 5000  # spike
+    z, ok = lookup_depth(depth, np.array([[100.2, 99.8], [300, 300], [-5, 10]]), SCALE, 2, 3)
+    assert ok.tolist() == [True, False, False]
+    assert z[0] == pytest.approx(0.8)
+    assert np.isnan(z[1])
+
+
+def test_lift_keypoints_and_attach_to_cloud():
+    T = looking_down_camera(0.6, 15.0)
+    depth = render_plane_depth(T, 0.0, SCALE)
+    pts = np.array([[320, 240], [100, 400], [600, 50], [320, 240]], np.float64)
+    visible = np.array([True, True, True, False])
+    kp, ok = lift_keypoints(pts, visible, depth, K, SCALE, T, 2, 3)
+    assert ok.tolist() == [True, True, True, False]
+    assert np.abs(kp[ok, 2]).max() < 2e-3
+    assert np.isnan(kp[3]).all()
+    cloud = np.array([[0.0, 0.0, 0.0], kp[1] + [0.001, 0, 0], [5.0, 5.0, 5.0]])
+    index, dist = attach_to_cloud(kp, ok, cloud, max_distance=0.01)
+    assert index[1] == 1 and dist[1] == pytest.approx(0.001)
+    assert index[3] == -1
+    far = attach_to_cloud(kp, ok, cloud[2:], max_distance=0.01)[0]
+    assert np.all(far == -1)
