@@ -2,6 +2,24 @@
 # in stages/ calling the library in src/dexknot/. Run with `make repro` (or
 # `dvc repro` inside the activated .venv).
 stages:
+  synth:
+    cmd: python stages/synth.py
+    deps:
+      - stages/synth.py
+      - src/dexknot/sim
+      - src/dexknot/io/recording.py
+      - ${synth.catalog}
+    params:
+      - seed
+      - synth
+    outs:
+      - ${synth.out_dir}/recordings
+      - ${synth.out_dir}/synth_summary.json
+      - ${synth.figures_dir}/synth_contact_sheet.png
+      - ${synth.figures_dir}/synth_video.gif
+    metrics:
+      - ${synth.metrics}:
+          cache: false
   ingest:
     cmd: python stages/ingest.py
     deps:

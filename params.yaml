@@ -9,6 +9,7 @@ tracking:
 
 synth:
   catalog: configs/bags.yaml
+  bag_set: correspondence
   bags: []
   deformations: [VC, HC, DC, TF, IF]
   videos_per_bag_deformation: 1
@@ -16,13 +17,105 @@ synth:
   fps: 10.0
   width: 640
   height: 480
+  markers: true
+  marker_radius_scale: 1.6
+  handle_bands: 12
   annotation_noise_px: 0.0
-  max_handle_stretch: 0.1
+  max_handle_stretch: 0.05
   max_retries: 3
   workers: 0
   out_dir: data/raw
   figures_dir: reports/figures
   metrics: reports/metrics/synth.json
+  physics:
+    timestep: 0.002
+    n_segments: 24
+    contact_margin: 0.005
+    rim_clearance: 0.006
+    settle_time: 0.4
+    poisson: 0.3
+    bag_joint: fixed
+    max_velocity: 50.0
+    edge_timeconst: 0.004
+    taut_slack: 0.03
+    grasp_timeconst: 0.01
+    friction: 0.8
+  world:
+    table_height: 0.75
+    table_center: [0.6, 0.0]
+    table_half_size: [0.4, 0.6]
+    table_rgb: [0.55, 0.45, 0.35]
+    bag_position: [0.6, 0.0]
+    bag_position_jitter: 0.03
+    bag_yaw_jitter_deg: 10.0
+    camera_position: [0.1, 0.0, 1.5]
+    camera_lookat: [0.62, 0.0, 0.9]
+    fx: 615.0
+    fy: 615.0
+    znear: 0.05
+    zfar: 4.0
+    visibility_tolerance: 0.012
+  depth_noise:
+    enabled: true
+    baseline: 0.05
+    disparity_noise_px: 0.08
+    subpixel_step_px: 0.125
+    edge_threshold: 0.03
+    edge_dropout: 0.6
+    edge_width_px: 2
+    missing_rate: 0.003
+    min_range: 0.28
+    max_range: 6.0
+  hand:
+    render: true
+    amplitude: 0.035
+    min_frequency: 0.15
+    max_frequency: 0.6
+    n_components: 3
+    ramp_time: 0.5
+    grasp_fraction: [0.35, 0.65]
+    skin_rgb: [0.85, 0.66, 0.55]
+  deformation:
+    VC:
+      section: rope
+      tilt_deg: [-10.0, 10.0]
+      lean_deg: [-8.0, 8.0]
+      twist_deg: [-10.0, 10.0]
+      bulge_rad: [0.2, 0.5]
+      pair_jitter_deg: 5.0
+      lean_same_side: false
+    HC:
+      section: rope
+      tilt_deg: [65.0, 80.0]
+      lean_deg: [-8.0, 8.0]
+      twist_deg: [-10.0, 10.0]
+      bulge_rad: [0.2, 0.5]
+      pair_jitter_deg: 5.0
+      lean_same_side: false
+    DC:
+      section: rope
+      tilt_deg: [35.0, 50.0]
+      lean_deg: [-8.0, 8.0]
+      twist_deg: [-10.0, 10.0]
+      bulge_rad: [0.2, 0.5]
+      pair_jitter_deg: 5.0
+      lean_same_side: false
+    TF:
+      section: ribbon
+      tilt_deg: [-60.0, -40.0]
+      lean_deg: [20.0, 35.0]
+      twist_deg: [50.0, 90.0]
+      bulge_rad: [0.2, 0.5]
+      pair_jitter_deg: 5.0
+      lean_same_side: false
+    IF:
+      section: ribbon
+      tilt_deg: [-55.0, -35.0]
+      lean_deg: [30.0, 50.0]
+      twist_deg: [-10.0, 10.0]
+      bulge_rad: [0.2, 0.5]
+      pair_jitter_deg: 5.0
+      lean_same_side: true
 
 ingest:
   recordings_dir: data/raw/recordings

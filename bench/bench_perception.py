@@ -2,12 +2,13 @@
 checks), bag cloud construction to 4096 points, and classical mask propagation.
 Goals (issue 4): tracking <= 3 ms/frame, cloud <= 25 ms/frame. Writes reports/bench/perception.json.
 
-The knobs below are the proposed params.yaml defaults (track.tracker, track.cloud,
-track.segmentation); the synthetic scene is a textured bag 5 cm above a tilted table.
+The knobs are the params.yaml schema defaults (track.tracker.lk, track.cloud,
+track.segmentation.classical); the synthetic scene is a textured bag 5 cm above a tilted table.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -21,6 +22,7 @@ from common import write_result  # noqa: E402
 
 from dexknot.io.recording import Intrinsics  # noqa: E402
 from dexknot.perception.geometry import build_cloud  # noqa: E402
+from dexknot.perception.params import CloudParams  # noqa: E402
 from dexknot.perception.point_tracking import LKTrackerParams, LucasKanadeTracker  # noqa: E402
 from dexknot.perception.segmentation import ClassicalSegmenterParams, SegmentationPrompt, classical_segmenter  # noqa: E402
 
@@ -28,23 +30,11 @@ H, W = 480, 640
 N_FRAMES = 60
 SCALE = 0.001
 K = Intrinsics(615.0, 615.0, 319.5, 239.5, W, H)
-LK = LKTrackerParams(
-    win_size=21, max_level=3, max_iterations=30, epsilon=0.01, fb_threshold_px=1.0, patch_radius=7,
-    reanchor_radius=3, reanchor_ncc=0.85, visible_ncc=0.6, recovery_radius=24, recovery_ncc=0.85,
-    depth_jump_m=0.03, depth_window_radius=2, depth_min_valid=3, depth_scale=SCALE, mask_margin_px=3,
-)
-SEG = ClassicalSegmenterParams(
-    depth_scale=SCALE, max_depth_m=2.0, plane_distance_m=0.005, plane_ransac_iterations=200,
-    plane_sample_points=5000, plane_refit_every=10, min_height_m=0.01, colour_bins=(8, 16, 16), colour_smoothing_bins=1.0,
-    colour_prior=1e-4, grabcut_iterations=3,
-    seed_radius_px=6, colour_threshold=0.5, morph_radius_px=2, box_min_inside_fraction=0.6,
-    propagate_margin_px=15, min_area_px=200, seed=0,
-)
-CLOUD = dict(
-    n_points=4096, workspace_min=np.array([-1.0, -1.0, -0.05]), workspace_max=np.array([1.0, 1.0, 1.0]),
-    max_points_before_filter=8192, outlier_method="image", outlier_neighbors=16, outlier_window_radius=1,
-    outlier_std_ratio=2.0, fps_bucket_height=7, min_points=512,
-)
+# The shipped params.yaml defaults (schema defaults); only the workspace box is the bench
+# scene's (a table at z = 0 under a camera 0.6 m above it), not the simulated world's.
+LK = LKTrackerParams()
+SEG = ClassicalSegmenterParams()
+CLOUD = dataclasses.replace(CloudParams(), workspace_min=[-1.0, -1.0, -0.05], workspace_max=[1.0, 1.0, 1.0])
 
 
 def camera_to_base(height_m: float, tilt_deg: float) -> np.ndarray:
@@ -88,7 +78,7 @@ def main() -> None:
     table_tex, bag_tex = texture(0), texture(1)
     frames = [scene(t, T, table_tex, bag_tex) for t in range(N_FRAMES)]
 
-    seg = classical_segmenter(SEG, K)
+    seg = classical_segmenter(SEG, K, SCALE)
     kps = np.stack([np.linspace(220, 380, 10), np.full(10, 240.0)], axis=1)
     masks = [seg.first_frame(frames[0][0], frames[0][1], SegmentationPrompt(points_xy=kps))]
     seg_ms = []
@@ -99,7 +89,7 @@ def main() -> None:
     iou = [float((m.astype(bool) & g.astype(bool)).sum() / (m.astype(bool) | g.astype(bool)).sum())
            for m, (_, _, g) in zip(masks, frames)]
 
-    tracker = LucasKanadeTracker(LK)
+    tracker = LucasKanadeTracker(LK, SCALE)
     tracker.init(frames[0][0], kps, frames[0][1], masks[0])
     track_ms = []
     for (rgb, depth, _), m in zip(frames[1:], masks[1:]):
@@ -113,7 +103,7 @@ def main() -> None:
     rng = np.random.default_rng(0)
     for _, depth, m in frames:
         t0 = time.perf_counter()
-        cloud = build_cloud(depth, m, K, SCALE, T, rng=rng, **CLOUD)
+        cloud = build_cloud(depth, m, K, SCALE, T, CLOUD, rng)
         cloud_ms.append((time.perf_counter() - t0) * 1e3)
         n_masked.append(cloud.counts["masked"])
 
@@ -123,7 +113,7 @@ def main() -> None:
         "tracking_10_points": {**stats(track_ms), "goal_ms": 3.0, "final_max_error_px": track_err,
                                "visible_share_last": float(vis.mean())},
         "cloud_4096": {**stats(cloud_ms), "goal_ms": 25.0, "masked_points_median": int(np.median(n_masked)),
-                       "max_points_before_filter": CLOUD["max_points_before_filter"]},
+                       "max_points_before_filter": CLOUD.max_points_before_filter},
         "segmentation_propagation": {**stats(seg_ms), "iou_min": float(min(iou))},
         "versions": {"opencv": cv2.__version__, "fpsample": getattr(fpsample, "__version__", "unknown")},
     })

@@ -75,3 +75,23 @@ def test_empty_or_missing_input_is_a_clear_error(tmp_path: Path) -> None:
     (tmp_path / "empty" / "notes").mkdir()
     with pytest.raises(IngestError, match="no meta.json"):
         discover_recordings(tmp_path / "empty")
+
+
+def test_synthetic_recording_passes_ingest_unchanged(tmp_path: Path) -> None:
+    from dexknot.sim.synth import run_synth
+    from tests.sim.conftest import small_params
+
+    run_synth(small_params(bags=["bag03"], deformations=["TF"], frames_per_video=3), tmp_path / "raw", seed=3,
+              progress=False)
+    recordings = discover_recordings(tmp_path / "raw" / "recordings")
+    report = ingest_recordings(recordings, tmp_path / "store", workers=1, progress=False)
+    assert report.skipped == [] and len(report.ingested) == 1
+    original = read_folder_recording(recordings[0])
+    video = IngestedVideo.open(video_path(tmp_path / "store", report.ingested[0]["video_id"]))
+    np.testing.assert_array_equal(video.rgb[...], original.rgb)
+    np.testing.assert_array_equal(video.depth[...], original.depth)
+    assert video.meta.to_json() == original.meta.to_json()
+    truth = video.ground_truth()
+    assert set(truth) == set(original.ground_truth)
+    for key, array in original.ground_truth.items():
+        np.testing.assert_array_equal(truth[key], array)

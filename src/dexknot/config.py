@@ -11,7 +11,6 @@ allowed.
 from __future__ import annotations
 
 import dataclasses
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -19,20 +18,122 @@ from typing import Any
 from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
+from dexknot.perception.params import CloudParams, KeypointParams, SegmentationParams, TrackerParams
+from dexknot.schema import ParamsError, param, validate
+
+__all__ = ["DEFORMATION_LABELS", "Params", "ParamsError", "load_params", "param", "to_container", "to_yaml",
+           "validate"]
+
 DEFORMATION_LABELS = ("VC", "HC", "DC", "TF", "IF")
 
 
-class ParamsError(ValueError):
-    """A params file (or override) that does not match the schema."""
+_spec = param
 
 
-def _spec(default: Any, *, min: float | None = None, max: float | None = None,
-          choices: tuple | None = None, help: str = "") -> Any:
-    """A dataclass field with its allowed range; ``help`` documents it for ``params show``."""
-    meta = {"min": min, "max": max, "choices": choices, "help": help}
-    if isinstance(default, (list, dict)):
-        return field(default_factory=lambda: type(default)(default), metadata=meta)
-    return field(default=default, metadata=meta)
+@dataclass(frozen=True)
+class SynthFamilyParams:
+    """Ranges of one deformation family (see ``dexknot.sim.deformation``); ``[lo, hi]`` pairs, degrees."""
+
+    section: str = _spec("rope", choices=("rope", "ribbon"), help="rope (circle section) or ribbon (box section)")
+    tilt_deg: list[float] = _spec([0.0, 0.0], min=-90.0, max=90.0,
+                                  help="arch rotation about the pin axis: 0 upright, 90 lying towards the camera")
+    lean_deg: list[float] = _spec([0.0, 0.0], min=-70.0, max=70.0,
+                                  help="sideways shear of the arch; + = inward (or towards +y side draw if lean_same_side)")
+    twist_deg: list[float] = _spec([0.0, 0.0], min=-180.0, max=180.0,
+                                   help="tilt change from the outer to the inner pin (non-planar, twisted handle)")
+    bulge_rad: list[float] = _spec([0.2, 0.5], min=0.0, max=1.2, help="loop wider than the rim gap (0 = half ellipse)")
+    pair_jitter_deg: float = _spec(5.0, min=0.0, max=45.0, help="independent jitter of each handle's angles")
+    lean_same_side: bool = _spec(False, help="both handles lean to the same (random) side, as in IF")
+
+
+@dataclass(frozen=True)
+class SynthDeformationParams:
+    """The five deformation families."""
+
+    VC: SynthFamilyParams = field(default_factory=lambda: SynthFamilyParams(
+        section="rope", tilt_deg=[-10.0, 10.0], lean_deg=[-8.0, 8.0], twist_deg=[-10.0, 10.0]))
+    HC: SynthFamilyParams = field(default_factory=lambda: SynthFamilyParams(
+        section="rope", tilt_deg=[65.0, 80.0], lean_deg=[-8.0, 8.0], twist_deg=[-10.0, 10.0]))
+    DC: SynthFamilyParams = field(default_factory=lambda: SynthFamilyParams(
+        section="rope", tilt_deg=[35.0, 50.0], lean_deg=[-8.0, 8.0], twist_deg=[-10.0, 10.0]))
+    TF: SynthFamilyParams = field(default_factory=lambda: SynthFamilyParams(
+        section="ribbon", tilt_deg=[-60.0, -40.0], lean_deg=[20.0, 35.0], twist_deg=[50.0, 90.0]))
+    IF: SynthFamilyParams = field(default_factory=lambda: SynthFamilyParams(
+        section="ribbon", tilt_deg=[-55.0, -35.0], lean_deg=[30.0, 50.0], twist_deg=[-10.0, 10.0],
+        lean_same_side=True))
+
+
+@dataclass(frozen=True)
+class SynthPhysicsParams:
+    """MuJoCo settings of the bag world."""
+
+    timestep: float = _spec(0.002, min=1e-4, max=0.01, help="physics step (s); 1-D flex needs the discrete integrator")
+    n_segments: int = _spec(24, min=6, max=96, help="segments per handle (multiples of 6 put keypoints on vertices)")
+    contact_margin: float = _spec(0.005, min=0.0, max=0.05, help="flex contact margin (m); 0 lets ropes pass through")
+    rim_clearance: float = _spec(0.006, min=0.0, max=0.05, help="height of the handle pins above the rim (m)")
+    settle_time: float = _spec(0.4, min=0.0, max=5.0, help="simulated time before the first frame (s)")
+    poisson: float = _spec(0.3, min=0.0, max=0.49, help="Poisson ratio of the handle rods")
+    bag_joint: str = _spec("fixed", choices=("fixed", "free"),
+                           help="bag body fixed on the table (fast) or free with mass (about 4x slower)")
+    max_velocity: float = _spec(50.0, min=0.01, help="any dof faster than this (m/s) marks the video unstable (contact chatter reaches ~8)")
+    edge_timeconst: float = _spec(0.004, min=0.002, max=1.0,
+                                  help="solref time constant of the edge-length equality (s); >= 2 timesteps")
+    taut_slack: float = _spec(0.03, min=0.0, max=0.5,
+                              help="hand targets stay this fraction short of pulling the grasped handle taut")
+    grasp_timeconst: float = _spec(0.01, min=0.002, max=1.0, help="solref time constant of the hand grasp (s)")
+    friction: float = _spec(0.8, min=0.0, max=5.0, help="sliding friction of handles and body")
+
+
+@dataclass(frozen=True)
+class SynthWorldParams:
+    """Table, bag placement and head camera; world frame = robot base (x forward, z up)."""
+
+    table_height: float = _spec(0.75, min=0.0, max=2.0, help="table top height (m)")
+    table_center: list[float] = _spec([0.6, 0.0], help="table centre x, y (m)")
+    table_half_size: list[float] = _spec([0.4, 0.6], min=0.05, help="table half extents x, y (m)")
+    table_rgb: list[float] = _spec([0.55, 0.45, 0.35], min=0.0, max=1.0, help="table colour")
+    bag_position: list[float] = _spec([0.6, 0.0], help="bag centre x, y on the table (m)")
+    bag_position_jitter: float = _spec(0.03, min=0.0, max=0.3, help="uniform jitter of the bag position (m)")
+    bag_yaw_jitter_deg: float = _spec(10.0, min=0.0, max=45.0, help="uniform jitter of the bag yaw (deg)")
+    camera_position: list[float] = _spec([0.10, 0.0, 1.50], help="head camera position (m)")
+    camera_lookat: list[float] = _spec([0.62, 0.0, 0.90], help="point the head camera looks at (m)")
+    fx: float = _spec(615.0, min=10.0, help="focal length x (px), D435 colour at 640x480")
+    fy: float = _spec(615.0, min=10.0, help="focal length y (px)")
+    znear: float = _spec(0.05, min=0.001, max=1.0, help="near clip (m)")
+    zfar: float = _spec(4.0, min=0.5, max=50.0, help="far clip (m); background beyond gives depth 0")
+    visibility_tolerance: float = _spec(0.012, min=0.0, max=0.1,
+                                        help="a keypoint is visible if rendered depth is within this of its depth (m)")
+
+
+@dataclass(frozen=True)
+class SynthDepthNoiseParams:
+    """D435-like depth imperfections (stereo disparity model), applied to the written depth only."""
+
+    enabled: bool = _spec(True, help="apply the imperfections (ground truth keeps clean depth)")
+    baseline: float = _spec(0.05, min=0.001, max=1.0, help="stereo baseline (m), D435 = 50 mm")
+    disparity_noise_px: float = _spec(0.08, min=0.0, max=2.0, help="std of disparity noise (px): depth noise grows as z^2")
+    subpixel_step_px: float = _spec(0.125, min=0.0, max=1.0, help="disparity quantisation step (px); 0 = none")
+    edge_threshold: float = _spec(0.03, min=0.001, max=1.0, help="depth jump (m) between neighbours marking an edge")
+    edge_dropout: float = _spec(0.6, min=0.0, max=1.0, help="probability that an edge pixel has no return")
+    edge_width_px: int = _spec(2, min=0, max=10, help="dilation of the edge band (px)")
+    missing_rate: float = _spec(0.003, min=0.0, max=0.5, help="fraction of random isolated holes")
+    min_range: float = _spec(0.28, min=0.0, max=2.0, help="closer than this gives no return (m)")
+    max_range: float = _spec(6.0, min=0.5, max=50.0, help="farther than this gives no return (m)")
+
+
+@dataclass(frozen=True)
+class SynthHandParams:
+    """The person's hands that drag the handles in a manual-deformation video."""
+
+    render: bool = _spec(True, help="render the hands (they occlude, label 4 in the masks)")
+    amplitude: float = _spec(0.035, min=0.0, max=0.2, help="amplitude of each hand's wandering motion (m)")
+    min_frequency: float = _spec(0.15, min=0.01, max=5.0, help="lowest frequency of the motion (Hz)")
+    max_frequency: float = _spec(0.6, min=0.01, max=5.0, help="highest frequency of the motion (Hz)")
+    n_components: int = _spec(3, min=1, max=10, help="sinusoids per axis")
+    ramp_time: float = _spec(0.5, min=0.0, max=10.0, help="motion fades in over this time (s)")
+    grasp_fraction: list[float] = _spec([0.35, 0.65], min=0.0, max=1.0,
+                                        help="grasped vertex drawn in this arc-length range of each handle")
+    skin_rgb: list[float] = _spec([0.85, 0.66, 0.55], min=0.0, max=1.0, help="hand colour")
 
 
 @dataclass(frozen=True)
@@ -40,7 +141,9 @@ class SynthParams:
     """The simulated bag world that writes the default recordings (``synth`` stage)."""
 
     catalog: str = _spec("configs/bags.yaml", help="bag catalog YAML (path relative to the repo root)")
-    bags: list[str] = _spec([], help="correspondence bag ids to record; empty = every correspondence bag in the catalog")
+    bag_set: str = _spec("correspondence", choices=("correspondence", "demonstration", "evaluation"),
+                         help="catalog set the recorded bags come from")
+    bags: list[str] = _spec([], help="bag ids to record; empty = every bag of bag_set")
     deformations: list[str] = _spec(list(DEFORMATION_LABELS), choices=DEFORMATION_LABELS,
                                     help="deformation states to record")
     videos_per_bag_deformation: int = _spec(1, min=1, help="videos per (bag, deformation)")
@@ -48,15 +151,23 @@ class SynthParams:
     fps: float = _spec(10.0, min=0.1, max=90.0, help="video frame rate (Hz)")
     width: int = _spec(640, min=64, max=4096, help="image width (px)")
     height: int = _spec(480, min=48, max=4096, help="image height (px)")
+    markers: bool = _spec(True, help="draw visible markers at the 10 keypoints (correspondence videos)")
+    marker_radius_scale: float = _spec(1.6, min=1.0, max=5.0, help="marker radius / handle half-thickness")
+    handle_bands: int = _spec(12, min=0, max=96, help="printed colour bands along each handle (texture to track)")
     annotation_noise_px: float = _spec(0.0, min=0.0, max=50.0,
                                        help="std of Gaussian noise on first-frame annotations (px)")
-    max_handle_stretch: float = _spec(0.1, min=0.0, max=1.0,
+    max_handle_stretch: float = _spec(0.05, min=0.0, max=1.0,
                                       help="relative handle-length change that marks a video unstable")
     max_retries: int = _spec(3, min=0, help="regenerations with a new sub-seed before an unstable video fails")
     workers: int = _spec(0, min=0, help="parallel processes; 0 = all cores")
     out_dir: str = _spec("data/raw", help="where recordings/ and demos/ are written")
     figures_dir: str = _spec("reports/figures", help="contact sheet and preview GIF")
     metrics: str = _spec("reports/metrics/synth.json", help="DVC metrics file of the stage")
+    physics: SynthPhysicsParams = field(default_factory=SynthPhysicsParams)
+    world: SynthWorldParams = field(default_factory=SynthWorldParams)
+    depth_noise: SynthDepthNoiseParams = field(default_factory=SynthDepthNoiseParams)
+    hand: SynthHandParams = field(default_factory=SynthHandParams)
+    deformation: SynthDeformationParams = field(default_factory=SynthDeformationParams)
 
 
 @dataclass(frozen=True)
@@ -78,6 +189,42 @@ class IngestParams:
 
 
 @dataclass(frozen=True)
+class TrackParams:
+    """Segmentation, keypoint tracking, clouds and 3-D keypoints of every video (``track`` stage).
+
+    Reads the ingested store at ``ingest.out_dir``.
+    """
+
+    segmentation: SegmentationParams = field(default_factory=SegmentationParams)
+    tracker: TrackerParams = field(default_factory=TrackerParams)
+    cloud: CloudParams = field(default_factory=CloudParams)
+    keypoints: KeypointParams = field(default_factory=KeypointParams)
+    min_valid_keypoints: int = _spec(6, min=0, max=10,
+                                     help="a frame is valid with a valid cloud and at least this many labelled keypoints")
+    max_unusable_video_share: float = _spec(0.2, min=0.0, max=1.0,
+                                            help="the stage fails when more than this share of videos is unusable")
+    workers: int = _spec(0, min=0, help="parallel processes; 0 = all cores")
+    compression_level: int = _spec(3, min=1, max=22, help="zstd level of the track store")
+    out_dir: str = _spec("data/tracks", help="track store: videos/<id>.zarr and index.json")
+    report: str = _spec("reports/track.json", help="per-video report (frame counts, warnings)")
+    metrics: str = _spec("reports/metrics/tracking.json", help="DVC metrics: stage stats and tracking quality")
+    figures_dir: str = _spec("reports/figures", help="tracking_error.png (2-D error over time per deformation)")
+
+
+@dataclass(frozen=True)
+class PairsParams:
+    """Frame pairs for the correspondence encoder (``pairs`` stage); reads the store at ``track.out_dir``."""
+
+    p_m: float = _spec(0.001, min=1e-12, max=1.0, help="keep probability of each pair of valid frames (paper: 0.001)")
+    exclude_deformations: list[str] = _spec([], choices=DEFORMATION_LABELS,
+                                            help="videos of these deformations are left out (ablation w/o TF/IF)")
+    min_valid_keypoints: int = _spec(6, min=0, max=10,
+                                     help="a track-valid frame also needs this many labelled keypoints")
+    out_dir: str = _spec("data/pairs", help="pairs.npz (see dexknot.correspondence.pairs_stage)")
+    metrics: str = _spec("reports/metrics/pairs.json", help="DVC metrics: pair count and mix")
+
+
+@dataclass(frozen=True)
 class TrackingParams:
     """MLflow tracking (shared by every stage)."""
 
@@ -92,31 +239,8 @@ class Params:
     tracking: TrackingParams = field(default_factory=TrackingParams)
     synth: SynthParams = field(default_factory=SynthParams)
     ingest: IngestParams = field(default_factory=IngestParams)
-
-
-def _check_value(key: str, value: Any, meta: dict) -> None:
-    values = value if isinstance(value, (list, tuple)) else [value]
-    for item in values:
-        if meta.get("choices") is not None and item not in meta["choices"]:
-            raise ParamsError(f"{key}: {item!r} is not allowed; expected one of {list(meta['choices'])}")
-        if isinstance(item, (int, float)) and not isinstance(item, bool):
-            if isinstance(item, float) and not math.isfinite(item):
-                raise ParamsError(f"{key}: {item!r} is not a finite number")
-            if meta.get("min") is not None and item < meta["min"]:
-                raise ParamsError(f"{key}: {item!r} is below the minimum {meta['min']}")
-            if meta.get("max") is not None and item > meta["max"]:
-                raise ParamsError(f"{key}: {item!r} is above the maximum {meta['max']}")
-
-
-def validate(params: Any, prefix: str = "") -> None:
-    """Check every field's ``min``/``max``/``choices`` recursively; raise :class:`ParamsError`."""
-    for f in dataclasses.fields(params):
-        key = f"{prefix}{f.name}"
-        value = getattr(params, f.name)
-        if dataclasses.is_dataclass(value):
-            validate(value, prefix=f"{key}.")
-        else:
-            _check_value(key, value, dict(f.metadata))
+    track: TrackParams = field(default_factory=TrackParams)
+    pairs: PairsParams = field(default_factory=PairsParams)
 
 
 def load_params(path: str | Path = "params.yaml", overrides: list[str] | None = None) -> Params:

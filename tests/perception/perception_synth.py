@@ -49,3 +49,6 @@ def render_plane_depth(camera_to_base: np.ndarray, plane_z: float, depth_scale: 
         z = (plane_z - t[2]) / dir_z
     z[~np.isfinite(z) | (z <= 0)] = 0
     return np.rint(z / depth_scale).astype(np.uint16)
+
+
+DEPTH_SCALE = 0.001  # metres per depth unit of the synthetic depth images (millimetres, like a D435)

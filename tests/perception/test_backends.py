@@ -2,10 +2,11 @@
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 
 import pytest
-from tests.perception.perception_synth import CX, CY, FX, FY
+from tests.perception.perception_synth import CX, CY, DEPTH_SCALE, FX, FY
 
 from dexknot.io.recording import Intrinsics
 
@@ -19,29 +20,11 @@ from dexknot.perception.backends import (
     make_point_tracker,
     make_segmenter,
 )
+from dexknot.perception.params import SegmentationParams, TrackerParams
 from dexknot.perception.point_tracking import LucasKanadeTracker, PointTracker
 from dexknot.perception.segmentation import ClassicalSegmenter, Segmenter
 
 K = Intrinsics(fx=FX, fy=FY, cx=CX, cy=CY, width=640, height=480)
-
-SEG_KW = dict(
-    device="cpu",
-    sam_checkpoint=None,
-    sam_model_type="vit_b",
-    sam2_checkpoint=None,
-    sam2_config="configs/sam2.1/sam2.1_hiera_s.yaml",
-    cutie_checkpoint=None,
-    cutie_max_internal_size=480,
-)
-TRACK_KW = dict(
-    device="cpu",
-    tapir_checkpoint=None,
-    tapir_resolution=(256, 256),
-    tapir_visibility_threshold=0.5,
-    tapir_query_chunk_size=64,
-    cotracker_checkpoint=None,
-    cotracker_window_len=16,
-)
 
 BUILDERS = {
     "SAM": (lambda ckpt: SamFirstFrame(ckpt, "vit_b", "cpu"), "segment_anything"),
@@ -73,25 +56,27 @@ def test_missing_package_is_named(name, tmp_path):
         build(ckpt)
 
 
-def test_factories_default_to_classical(seg_params, lk_params):
-    seg = make_segmenter("classical", "classical", seg_params, K, **SEG_KW)
+def test_factories_default_to_classical():
+    seg = make_segmenter(SegmentationParams(), K, DEPTH_SCALE)
     assert isinstance(seg, Segmenter) and isinstance(seg.first, ClassicalSegmenter) and seg.first is seg.propagator
-    tracker = make_point_tracker("lk", lk_params, **TRACK_KW)
+    assert seg.first.depth_scale == DEPTH_SCALE
+    tracker = make_point_tracker(TrackerParams(), DEPTH_SCALE)
     assert isinstance(tracker, LucasKanadeTracker) and isinstance(tracker, PointTracker)
 
 
-def test_factories_reject_unknown_names_and_route_to_learned(seg_params, lk_params):
+def test_factories_reject_unknown_names_and_route_to_learned():
+    seg, trk = SegmentationParams(), TrackerParams()
     with pytest.raises(ValueError, match="track.segmentation.first_frame"):
-        make_segmenter("magic", "classical", seg_params, K, **SEG_KW)
+        make_segmenter(dataclasses.replace(seg, first_frame="magic"), K, DEPTH_SCALE)
     with pytest.raises(ValueError, match="track.segmentation.propagation"):
-        make_segmenter("classical", "magic", seg_params, K, **SEG_KW)
+        make_segmenter(dataclasses.replace(seg, propagation="magic"), K, DEPTH_SCALE)
     with pytest.raises(ValueError, match="track.tracker.backend"):
-        make_point_tracker("magic", lk_params, **TRACK_KW)
+        make_point_tracker(dataclasses.replace(trk, backend="magic"), DEPTH_SCALE)
     with pytest.raises(BackendUnavailableError, match="track.segmentation.cutie_checkpoint"):
-        make_segmenter("classical", "cutie", seg_params, K, **SEG_KW)
+        make_segmenter(dataclasses.replace(seg, propagation="cutie"), K, DEPTH_SCALE)
     with pytest.raises(BackendUnavailableError, match="track.segmentation.sam_checkpoint"):
-        make_segmenter("sam", "classical", seg_params, K, **SEG_KW)
-    with pytest.raises(BackendUnavailableError, match="track.tracker.tapir_checkpoint"):
-        make_point_tracker("tapir", lk_params, **TRACK_KW)
-    with pytest.raises(BackendUnavailableError, match="track.tracker.cotracker_checkpoint"):
-        make_point_tracker("cotracker3", lk_params, **TRACK_KW)
+        make_segmenter(dataclasses.replace(seg, first_frame="sam"), K, DEPTH_SCALE)
+    with pytest.raises(BackendUnavailableError, match="track.tracker.tapir.checkpoint"):
+        make_point_tracker(dataclasses.replace(trk, backend="tapir"), DEPTH_SCALE)
+    with pytest.raises(BackendUnavailableError, match="track.tracker.cotracker.checkpoint"):
+        make_point_tracker(dataclasses.replace(trk, backend="cotracker3"), DEPTH_SCALE)

@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 from tests.perception.perception_synth import CX, CY, FX, FY, looking_down_camera, render_plane_depth
 
 from dexknot.io.recording import Intrinsics
+from dexknot.perception.params import CloudParams
 from dexknot.perception.geometry import (
     attach_to_cloud,
     back_project,
@@ -19,17 +22,9 @@ from dexknot.perception.geometry import (
 
 K = Intrinsics(fx=FX, fy=FY, cx=CX, cy=CY, width=640, height=480)
 SCALE = 0.001
-CLOUD = dict(
-    n_points=4096,
-    workspace_min=np.array([-1.0, -1.0, -0.05]),
-    workspace_max=np.array([1.0, 1.0, 1.0]),
-    max_points_before_filter=12288,
-    outlier_method="image",
-    outlier_neighbors=16,
-    outlier_window_radius=1,
-    outlier_std_ratio=2.0,
-    fps_bucket_height=7,
-    min_points=512,
+# The test scenes put the table at z = 0 under a camera 0.6 m above it (not the sim world).
+CLOUD = dataclasses.replace(
+    CloudParams(), workspace_min=[-1.0, -1.0, -0.05], workspace_max=[1.0, 1.0, 1.0], max_points_before_filter=12288
 )
 
 
@@ -68,7 +63,7 @@ def test_cloud_has_exactly_n_pc_points_in_the_workspace():
     depth = render_plane_depth(T, 0.0, SCALE)
     mask = np.zeros_like(depth)
     mask[100:400, 150:500] = 1
-    cloud = build_cloud(depth, mask, K, SCALE, T, rng=np.random.default_rng(0), **CLOUD)
+    cloud = build_cloud(depth, mask, K, SCALE, T, CLOUD, np.random.default_rng(0))
     assert cloud.points.shape == (4096, 3) and cloud.points.dtype == np.float32
     assert cloud.valid and not cloud.resampled and cloud.n_unique == 4096
     assert len(np.unique(cloud.pixel_index)) == 4096
@@ -80,7 +75,7 @@ def test_cloud_has_exactly_n_pc_points_in_the_workspace():
     np.testing.assert_allclose(cloud.points[:, :2].min(0), full[:, :2].min(0), atol=0.01)
     np.testing.assert_allclose(cloud.points[:, :2].max(0), full[:, :2].max(0), atol=0.01)
     # deterministic
-    again = build_cloud(depth, mask, K, SCALE, T, rng=np.random.default_rng(1), **CLOUD)
+    again = build_cloud(depth, mask, K, SCALE, T, CLOUD, np.random.default_rng(1))
     np.testing.assert_array_equal(cloud.points, again.points)
 
 
@@ -94,12 +89,12 @@ def test_workspace_crop_and_outlier_removal(method):
     rng = np.random.default_rng(3)
     rows, cols = rng.integers(100, 400, 40), rng.integers(150, 500, 40)
     noisy[rows, cols] = 300  # flying pixels 30 cm in front of the table
-    params = dict(CLOUD, max_points_before_filter=200_000, outlier_method=method)
-    cloud = build_cloud(noisy, mask, K, SCALE, T, rng=np.random.default_rng(0), **params)
+    params = dataclasses.replace(CLOUD, max_points_before_filter=200_000, outlier_method=method)
+    cloud = build_cloud(noisy, mask, K, SCALE, T, params, np.random.default_rng(0))
     assert cloud.counts["inliers"] <= cloud.counts["cropped"] - 40
     assert cloud.points[:, 2].max() < 2e-3  # none of the flying pixels survived
     cropped = build_cloud(
-        depth, mask, K, SCALE, T, rng=np.random.default_rng(0), **dict(CLOUD, workspace_min=np.array([0.0, -1, -1]))
+        depth, mask, K, SCALE, T, dataclasses.replace(CLOUD, workspace_min=[0.0, -1.0, -1.0]), np.random.default_rng(0)
     )
     assert cropped.points[:, 0].min() >= 0.0
     assert cropped.counts["cropped"] < cloud.counts["masked"]
@@ -110,7 +105,7 @@ def test_small_cloud_is_resampled_with_replacement_and_flagged():
     depth = render_plane_depth(T, 0.0, SCALE)
     mask = np.zeros_like(depth)
     mask[200:220, 300:330] = 1  # 600 points
-    cloud = build_cloud(depth, mask, K, SCALE, T, rng=np.random.default_rng(0), **CLOUD)
+    cloud = build_cloud(depth, mask, K, SCALE, T, CLOUD, np.random.default_rng(0))
     assert cloud.points.shape == (4096, 3)
     # outlier removal may drop a few corner points of the regular grid
     assert cloud.resampled and cloud.valid and cloud.n_unique == cloud.counts["inliers"]
@@ -118,9 +113,9 @@ def test_small_cloud_is_resampled_with_replacement_and_flagged():
     assert len(np.unique(cloud.pixel_index)) == cloud.n_unique
     tiny = mask * 0
     tiny[200:210, 300:310] = 1  # 100 points < min_points
-    small = build_cloud(depth, tiny, K, SCALE, T, rng=np.random.default_rng(0), **CLOUD)
+    small = build_cloud(depth, tiny, K, SCALE, T, CLOUD, np.random.default_rng(0))
     assert small.resampled and not small.valid and 0 < small.n_unique <= 100
-    empty = build_cloud(depth, mask * 0, K, SCALE, T, rng=np.random.default_rng(0), **CLOUD)
+    empty = build_cloud(depth, mask * 0, K, SCALE, T, CLOUD, np.random.default_rng(0))
     assert not empty.valid and empty.n_unique == 0 and np.all(empty.pixel_index == -1)
     assert empty.points.shape == (4096, 3)
 

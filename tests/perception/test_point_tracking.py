@@ -7,7 +7,7 @@ import dataclasses
 import cv2
 import numpy as np
 import pytest
-from tests.perception.perception_synth import textured_image, warp
+from tests.perception.perception_synth import DEPTH_SCALE, textured_image, warp
 
 from dexknot.perception.point_tracking import LKTrackerParams, LucasKanadeTracker, PointTracker, track_video
 
@@ -20,7 +20,7 @@ def _points(seed: int, n: int = 10) -> np.ndarray:
 
 
 def test_lk_is_a_point_tracker(lk_params):
-    assert isinstance(LucasKanadeTracker(lk_params), PointTracker)
+    assert isinstance(LucasKanadeTracker(lk_params, DEPTH_SCALE), PointTracker)
 
 
 def test_known_shift_is_tracked_subpixel(lk_params):
@@ -28,7 +28,7 @@ def test_known_shift_is_tracked_subpixel(lk_params):
     pts = _points(1)
     step = np.array([1.3, 0.7])
     frames = [warp(img, np.array([[1, 0, step[0] * t], [0, 1, step[1] * t]])) for t in range(30)]
-    tracks, visible = track_video(LucasKanadeTracker(lk_params), frames, pts)
+    tracks, visible = track_video(LucasKanadeTracker(lk_params, DEPTH_SCALE), frames, pts)
     gt = pts[None] + step[None, None] * np.arange(30)[:, None, None]
     assert tracks.shape == (30, 10, 2) and visible.shape == (30, 10) and visible.dtype == bool
     err = np.linalg.norm(tracks - gt, axis=2)
@@ -45,7 +45,7 @@ def test_known_affine_motion_is_tracked(lk_params):
         m[:, 2] += [1.3 * t, 0.7 * t]
         frames.append(warp(img, m))
         gts.append(pts @ m[:, :2].T + m[:, 2])
-    tracks, visible = track_video(LucasKanadeTracker(lk_params), frames, pts)
+    tracks, visible = track_video(LucasKanadeTracker(lk_params, DEPTH_SCALE), frames, pts)
     err = np.linalg.norm(tracks - np.array(gts), axis=2)
     assert err.max() < 2.0, err.max()
     assert np.median(err) < 0.6
@@ -69,8 +69,8 @@ def test_reanchoring_removes_drift_that_forward_backward_misses(lk_params):
     frames = [_sliding_object(t, bg, obj) for t in range(40)]
     pts = np.array([[206, 260], [206, 200], [207, 300]], np.float32)
     gt = pts[None] + np.array([1.0, 0.0])[None, None] * np.arange(40)[:, None, None]
-    anchored, _ = track_video(LucasKanadeTracker(lk_params), frames, pts)
-    plain, _ = track_video(LucasKanadeTracker(dataclasses.replace(lk_params, reanchor_ncc=2.0)), frames, pts)
+    anchored, _ = track_video(LucasKanadeTracker(lk_params, DEPTH_SCALE), frames, pts)
+    plain, _ = track_video(LucasKanadeTracker(dataclasses.replace(lk_params, reanchor_ncc=2.0), DEPTH_SCALE), frames, pts)
     err_anchored = np.linalg.norm(anchored - gt, axis=2)
     err_plain = np.linalg.norm(plain - gt, axis=2)
     assert err_plain[-1].min() > 5.0, "the scenario must make plain LK drift"
@@ -93,7 +93,7 @@ def test_replaced_patch_is_flagged_and_point_recovers(lk_params):
             f[v - 20 : v + 21, u - 20 : u + 21] = other[v - 20 : v + 21, u - 20 : u + 21]
         frames.append(f)
         gts.append(gt)
-    tracks, visible = track_video(LucasKanadeTracker(lk_params), frames, pts)
+    tracks, visible = track_video(LucasKanadeTracker(lk_params, DEPTH_SCALE), frames, pts)
     others = np.arange(10) != target
     assert visible[:10].all()
     assert not visible[11:20, target].any(), visible[:, target]
@@ -116,7 +116,7 @@ def test_depth_jump_flags_occlusion(lk_params):
             u, v = np.rint(pts[0]).astype(int)
             d[v - 15 : v + 16, u - 15 : u + 16] = 700
         depths.append(d)
-    _, visible = track_video(LucasKanadeTracker(lk_params), frames, pts, depths=depths)
+    _, visible = track_video(LucasKanadeTracker(lk_params, DEPTH_SCALE), frames, pts, depths=depths)
     assert visible[:3].all()
     assert not visible[3:, 0].any()
     assert visible[:, 1:].all()
@@ -132,14 +132,14 @@ def test_leaving_the_mask_flags_occlusion(lk_params):
             u, v = np.rint(pts[4]).astype(int)
             m[v - 10 : v + 11, u - 10 : u + 11] = 0
         masks.append(m)
-    _, visible = track_video(LucasKanadeTracker(lk_params), [img] * 5, pts, masks=masks)
+    _, visible = track_video(LucasKanadeTracker(lk_params, DEPTH_SCALE), [img] * 5, pts, masks=masks)
     assert visible[:2].all()
     assert not visible[2:, 4].any()
     assert np.delete(visible, 4, axis=1).all()
 
 
 def test_errors_name_the_problem(lk_params):
-    tracker = LucasKanadeTracker(lk_params)
+    tracker = LucasKanadeTracker(lk_params, DEPTH_SCALE)
     with pytest.raises(RuntimeError, match="before init"):
         tracker.step(textured_image(H, W, 0))
     with pytest.raises(ValueError, match="win_size"):
@@ -154,8 +154,8 @@ def test_errors_name_the_problem(lk_params):
 def test_tracker_is_deterministic(lk_params):
     img = textured_image(H, W, 0)
     frames = [warp(img, np.array([[1, 0, 0.9 * t], [0, 1, -0.4 * t]])) for t in range(10)]
-    a = track_video(LucasKanadeTracker(lk_params), frames, _points(3))
-    b = track_video(LucasKanadeTracker(lk_params), frames, _points(3))
+    a = track_video(LucasKanadeTracker(lk_params, DEPTH_SCALE), frames, _points(3))
+    b = track_video(LucasKanadeTracker(lk_params, DEPTH_SCALE), frames, _points(3))
     np.testing.assert_array_equal(a[0], b[0])
     np.testing.assert_array_equal(a[1], b[1])
 

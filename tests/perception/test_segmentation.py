@@ -51,7 +51,7 @@ def iou(a: np.ndarray, b: np.ndarray) -> float:
 
 def test_first_frame_from_keypoints_excludes_table_and_hand(seg_params):
     rgb, depth, gt, kps = scene(0)
-    seg = classical_segmenter(seg_params, K)
+    seg = classical_segmenter(seg_params, K, SCALE)
     assert isinstance(seg, Segmenter)
     mask = seg.first_frame(rgb, depth, SegmentationPrompt(points_xy=kps))
     assert mask.dtype == np.uint8 and mask.shape == gt.shape
@@ -66,13 +66,13 @@ def test_first_frame_from_box(seg_params):
     rgb, depth, gt, _ = scene(0)
     ys, xs = np.nonzero(gt)
     box = (xs.min() - 5, ys.min() - 5, xs.max() + 5, ys.max() + 5)
-    mask = classical_segmenter(seg_params, K).first_frame(rgb, depth, SegmentationPrompt(box=box))
+    mask = classical_segmenter(seg_params, K, SCALE).first_frame(rgb, depth, SegmentationPrompt(box=box))
     assert iou(mask, gt) > 0.9
 
 
 def test_propagation_follows_the_moving_bag(seg_params):
     rgb, depth, _, kps = scene(0)
-    seg = classical_segmenter(seg_params, K)
+    seg = classical_segmenter(seg_params, K, SCALE)
     seg.first_frame(rgb, depth, SegmentationPrompt(points_xy=kps))
     for t in range(1, 15):
         rgb, depth, gt, _ = scene(4 * t)
@@ -82,7 +82,7 @@ def test_propagation_follows_the_moving_bag(seg_params):
 
 def test_propagation_recovers_after_a_jump_beyond_the_band(seg_params):
     rgb, depth, _, kps = scene(0)
-    seg = classical_segmenter(dataclasses.replace(seg_params, propagate_margin_px=3), K)
+    seg = classical_segmenter(dataclasses.replace(seg_params, propagate_margin_px=3), K, SCALE)
     seg.first_frame(rgb, depth, SegmentationPrompt(points_xy=kps))
     rgb, depth, gt, _ = scene(20)  # moved 20 px in one frame; overlaps the widened old mask
     assert iou(seg.propagate(rgb, depth), gt) > 0.9
@@ -95,7 +95,7 @@ def test_errors_name_the_problem(seg_params):
         SegmentationPrompt(box=(10, 10, 5, 20))
     with pytest.raises(ValueError, match="colour_threshold"):
         dataclasses.replace(seg_params, colour_threshold=2.0)
-    seg = classical_segmenter(seg_params, K)
+    seg = classical_segmenter(seg_params, K, SCALE)
     with pytest.raises(RuntimeError, match="before first_frame"):
         seg.propagate(*scene(0)[:2])
     rgb, depth, _, kps = scene(0)

@@ -21,10 +21,16 @@ from typing import Any
 import numpy as np
 
 from dexknot.perception.geometry import PinholeIntrinsics
-from dexknot.perception.point_tracking import LKTrackerParams, LucasKanadeTracker, PointTracker
+from dexknot.perception.params import (
+    FIRST_FRAME_BACKENDS,
+    PROPAGATION_BACKENDS,
+    TRACKER_BACKENDS,
+    SegmentationParams,
+    TrackerParams,
+)
+from dexknot.perception.point_tracking import LucasKanadeTracker, PointTracker
 from dexknot.perception.segmentation import (
     ClassicalSegmenter,
-    ClassicalSegmenterParams,
     FirstFrameSegmenter,
     MaskPropagator,
     Segmenter,
@@ -33,9 +39,6 @@ from dexknot.perception.segmentation import (
 
 log = logging.getLogger(__name__)
 
-FIRST_FRAME_BACKENDS = ("classical", "sam", "sam2")
-PROPAGATION_BACKENDS = ("classical", "cutie")
-TRACKER_BACKENDS = ("lk", "tapir", "cotracker3")
 
 
 class BackendUnavailableError(RuntimeError):
@@ -189,7 +192,7 @@ class TapirOnlineTracker:
     (1 - sigmoid(occlusion)) * (1 - sigmoid(expected_dist)) > ``visibility_threshold``.
 
     Args:
-        checkpoint: causal TAPIR/BootsTAPIR ``.pt`` file (params ``track.tracker.tapir_checkpoint``).
+        checkpoint: causal TAPIR/BootsTAPIR ``.pt`` file (params ``track.tracker.tapir.checkpoint``).
         device: torch device string; resolution: (height, width), multiples of 8.
         visibility_threshold: 0..1; query_chunk_size: points per cost-volume chunk.
     """
@@ -202,7 +205,7 @@ class TapirOnlineTracker:
         visibility_threshold: float,
         query_chunk_size: int,
     ):
-        path = require_checkpoint("TAPIR", "track.tracker.tapir_checkpoint", checkpoint)
+        path = require_checkpoint("TAPIR", "track.tracker.tapir.checkpoint", checkpoint)
         tapir_model = require_package("TAPIR", "tapnet.torch.tapir_model", "pip install 'tapnet[torch]'")
         import torch
 
@@ -280,12 +283,12 @@ class CoTrackerOnlineTracker:
     returns the latest estimate (latency up to ``step - 1`` frames).
 
     Args:
-        checkpoint: CoTracker3 online checkpoint (params ``track.tracker.cotracker_checkpoint``).
+        checkpoint: CoTracker3 online checkpoint (params ``track.tracker.cotracker.checkpoint``).
         device: torch device string; window_len: the checkpoint's window length (16 for v3).
     """
 
     def __init__(self, checkpoint: str | Path | None, device: str, window_len: int):
-        path = require_checkpoint("CoTracker3", "track.tracker.cotracker_checkpoint", checkpoint)
+        path = require_checkpoint("CoTracker3", "track.tracker.cotracker.checkpoint", checkpoint)
         predictor = require_package("CoTracker3", "cotracker.predictor", "pip install git+https://github.com/facebookresearch/co-tracker")
         import torch
 
@@ -330,64 +333,46 @@ class CoTrackerOnlineTracker:
         return self._points.copy(), self._visible.copy()
 
 
-def make_segmenter(
-    first_frame: str,
-    propagation: str,
-    classical: ClassicalSegmenterParams,
-    intrinsics: PinholeIntrinsics,
-    *,
-    device: str,
-    sam_checkpoint: str | None,
-    sam_model_type: str,
-    sam2_checkpoint: str | None,
-    sam2_config: str,
-    cutie_checkpoint: str | None,
-    cutie_max_internal_size: int,
-) -> Segmenter:
-    """A :class:`Segmenter` from back-end names (params ``track.segmentation``).
+def make_segmenter(params: SegmentationParams, intrinsics: PinholeIntrinsics, depth_scale: float) -> Segmenter:
+    """A :class:`Segmenter` from params ``track.segmentation``.
 
-    ``first_frame`` is one of :data:`FIRST_FRAME_BACKENDS`, ``propagation`` one of
-    :data:`PROPAGATION_BACKENDS`; the classical one is built whenever either needs it.
+    ``params.first_frame`` is one of :data:`FIRST_FRAME_BACKENDS`, ``params.propagation`` one
+    of :data:`PROPAGATION_BACKENDS`; the classical one is built whenever either needs it.
+    ``intrinsics`` and ``depth_scale`` (metres per depth unit) come from the recording.
     """
-    if first_frame not in FIRST_FRAME_BACKENDS:
-        raise ValueError(f"track.segmentation.first_frame: expected one of {FIRST_FRAME_BACKENDS}, got {first_frame!r}")
-    if propagation not in PROPAGATION_BACKENDS:
-        raise ValueError(f"track.segmentation.propagation: expected one of {PROPAGATION_BACKENDS}, got {propagation!r}")
-    classical_backend = ClassicalSegmenter(classical, intrinsics)
+    if params.first_frame not in FIRST_FRAME_BACKENDS:
+        raise ValueError(
+            f"track.segmentation.first_frame: expected one of {FIRST_FRAME_BACKENDS}, got {params.first_frame!r}"
+        )
+    if params.propagation not in PROPAGATION_BACKENDS:
+        raise ValueError(
+            f"track.segmentation.propagation: expected one of {PROPAGATION_BACKENDS}, got {params.propagation!r}"
+        )
+    classical_backend = ClassicalSegmenter(params.classical, intrinsics, depth_scale)
     first: FirstFrameSegmenter
-    if first_frame == "sam":
-        first = SamFirstFrame(sam_checkpoint, sam_model_type, device)
-    elif first_frame == "sam2":
-        first = Sam2FirstFrame(sam2_checkpoint, sam2_config, device)
+    if params.first_frame == "sam":
+        first = SamFirstFrame(params.sam_checkpoint, params.sam_model_type, params.device)
+    elif params.first_frame == "sam2":
+        first = Sam2FirstFrame(params.sam2_checkpoint, params.sam2_config, params.device)
     else:
         first = classical_backend
     propagator: MaskPropagator
-    if propagation == "cutie":
-        propagator = CutiePropagator(cutie_checkpoint, device, cutie_max_internal_size)
+    if params.propagation == "cutie":
+        propagator = CutiePropagator(params.cutie_checkpoint, params.device, params.cutie_max_internal_size)
     else:
         propagator = classical_backend
     return Segmenter(first, propagator)
 
 
-def make_point_tracker(
-    backend: str,
-    lk: LKTrackerParams,
-    *,
-    device: str,
-    tapir_checkpoint: str | None,
-    tapir_resolution: tuple[int, int],
-    tapir_visibility_threshold: float,
-    tapir_query_chunk_size: int,
-    cotracker_checkpoint: str | None,
-    cotracker_window_len: int,
-) -> PointTracker:
-    """A :class:`PointTracker` from its name (params ``track.tracker.backend``)."""
-    if backend == "lk":
-        return LucasKanadeTracker(lk)
-    if backend == "tapir":
+def make_point_tracker(params: TrackerParams, depth_scale: float) -> PointTracker:
+    """A :class:`PointTracker` from params ``track.tracker`` (``depth_scale`` from the recording)."""
+    if params.backend == "lk":
+        return LucasKanadeTracker(params.lk, depth_scale)
+    if params.backend == "tapir":
+        t = params.tapir
         return TapirOnlineTracker(
-            tapir_checkpoint, device, tapir_resolution, tapir_visibility_threshold, tapir_query_chunk_size
+            t.checkpoint, params.device, tuple(t.resolution), t.visibility_threshold, t.query_chunk_size
         )
-    if backend == "cotracker3":
-        return CoTrackerOnlineTracker(cotracker_checkpoint, device, cotracker_window_len)
-    raise ValueError(f"track.tracker.backend: expected one of {TRACKER_BACKENDS}, got {backend!r}")
+    if params.backend == "cotracker3":
+        return CoTrackerOnlineTracker(params.cotracker.checkpoint, params.device, params.cotracker.window_len)
+    raise ValueError(f"track.tracker.backend: expected one of {TRACKER_BACKENDS}, got {params.backend!r}")

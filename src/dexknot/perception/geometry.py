@@ -23,6 +23,8 @@ import fpsample
 import numpy as np
 import open3d as o3d
 
+from dexknot.perception.params import OUTLIER_METHODS, CloudParams
+
 log = logging.getLogger(__name__)
 
 
@@ -223,17 +225,7 @@ def build_cloud(
     intrinsics: PinholeIntrinsics,
     depth_scale: float,
     camera_to_base: np.ndarray,
-    *,
-    n_points: int,
-    workspace_min: np.ndarray,
-    workspace_max: np.ndarray,
-    max_points_before_filter: int,
-    outlier_method: str,
-    outlier_neighbors: int,
-    outlier_window_radius: int,
-    outlier_std_ratio: float,
-    fps_bucket_height: int,
-    min_points: int,
+    params: CloudParams,
     rng: np.random.Generator,
 ) -> Cloud:
     """Bag point cloud of exactly ``n_points`` base-frame points from one depth frame.
@@ -255,36 +247,36 @@ def build_cloud(
         depth: (H, W) integer depth image; mask: (H, W) bag mask (non-zero = bag) or None.
         intrinsics, depth_scale: see :func:`back_project`.
         camera_to_base: (4, 4) camera-to-base transform (OpenCV camera convention).
-        n_points: output size n_pc (e.g. 4096).
-        workspace_min, workspace_max: (3,) base-frame box corners, metres.
-        max_points_before_filter: point budget of farthest point sampling (>= n_points).
-        outlier_method: "image" or "open3d" (see above).
-        outlier_neighbors: k of the open3d method; outlier_window_radius: window radius of
-            the image method, px; outlier_std_ratio: the threshold of both, in std devs.
-        fps_bucket_height: KD-tree height for :func:`farthest_point_sample` (3..10 typical).
-        min_points: least number of distinct points for a valid cloud (1..n_points).
+        params: the knobs (params.yaml ``track.cloud``): n_points (n_pc), workspace box
+            (base frame, m), FPS budget, outlier removal, min_points; see :class:`CloudParams`.
         rng: generator used only for the with-replacement fill.
     """
+    n_points = params.n_points
+    max_points_before_filter = params.max_points_before_filter
+    outlier_method = params.outlier_method
     if n_points < 1:
-        raise ValueError(f"n_points: expected >= 1, got {n_points}")
+        raise ValueError(f"track.cloud.n_points: expected >= 1, got {n_points}")
     if max_points_before_filter < n_points:
-        raise ValueError(f"max_points_before_filter: expected >= n_points={n_points}, got {max_points_before_filter}")
-    if not 1 <= min_points <= n_points:
-        raise ValueError(f"min_points: expected 1..{n_points}, got {min_points}")
-    if outlier_method not in ("image", "open3d"):
-        raise ValueError(f"outlier_method: expected 'image' or 'open3d', got {outlier_method!r}")
+        raise ValueError(
+            f"track.cloud.max_points_before_filter: expected >= n_points={n_points}, got {max_points_before_filter}"
+        )
+    if not 1 <= params.min_points <= n_points:
+        raise ValueError(f"track.cloud.min_points: expected 1..{n_points}, got {params.min_points}")
+    if outlier_method not in OUTLIER_METHODS:
+        raise ValueError(f"track.cloud.outlier_method: expected one of {OUTLIER_METHODS}, got {outlier_method!r}")
     counts: dict[str, int] = {}
     cam_pts, pix = back_project(depth, intrinsics, depth_scale, mask)
     counts["masked"] = len(cam_pts)
     base_pts = transform_points(camera_to_base, cam_pts)
-    inside = crop_to_box(base_pts, workspace_min, workspace_max)
+    inside = crop_to_box(base_pts, np.asarray(params.workspace_min), np.asarray(params.workspace_max))
     base_pts, pix = base_pts[inside], pix[inside]
     counts["cropped"] = len(base_pts)
     if outlier_method == "image":
         valid = np.zeros(np.asarray(depth).size, bool)
         valid[pix] = True
         inl = image_statistical_outliers(
-            depth, valid.reshape(np.asarray(depth).shape), intrinsics, depth_scale, outlier_window_radius, outlier_std_ratio
+            depth, valid.reshape(np.asarray(depth).shape), intrinsics, depth_scale, params.outlier_window_radius,
+            params.outlier_std_ratio,
         ).ravel()[pix]
         base_pts, pix = base_pts[inl], pix[inl]
     if len(base_pts) > max_points_before_filter:
@@ -292,7 +284,7 @@ def build_cloud(
         base_pts, pix = base_pts[::stride], pix[::stride]
     counts["thinned"] = len(base_pts)
     if outlier_method == "open3d":
-        kept = remove_statistical_outliers(base_pts, outlier_neighbors, outlier_std_ratio)
+        kept = remove_statistical_outliers(base_pts, params.outlier_neighbors, params.outlier_std_ratio)
         base_pts, pix = base_pts[kept], pix[kept]
     n = len(base_pts)
     counts["inliers"] = n
@@ -307,7 +299,7 @@ def build_cloud(
             counts=counts,
         )
     if n >= n_points:
-        idx = farthest_point_sample(base_pts, n_points, fps_bucket_height)
+        idx = farthest_point_sample(base_pts, n_points, params.fps_bucket_height)
         resampled = False
         n_unique = n_points
     else:
@@ -317,7 +309,7 @@ def build_cloud(
     return Cloud(
         points=base_pts[idx].astype(np.float32),
         pixel_index=pix[idx],
-        valid=n_unique >= min_points,
+        valid=n_unique >= params.min_points,
         resampled=resampled,
         n_unique=n_unique,
         counts=counts,

@@ -26,13 +26,13 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Sequence
-from dataclasses import dataclass
 from typing import Protocol, runtime_checkable
 
 import cv2
 import numpy as np
 
 from dexknot.perception.geometry import lookup_depth
+from dexknot.perception.params import LKTrackerParams
 
 log = logging.getLogger(__name__)
 
@@ -96,69 +96,6 @@ def track_video(
     return tracks, visible
 
 
-@dataclass(frozen=True)
-class LKTrackerParams:
-    """Knobs of :class:`LucasKanadeTracker` (params.yaml ``track.tracker``).
-
-    Attributes:
-        win_size: LK integration window side, pixels (odd, >= 5).
-        max_level: pyramid levels above the base image (0 = no pyramid).
-        max_iterations, epsilon: LK termination criteria (iterations, pixels).
-        fb_threshold_px: largest forward-backward round-trip error accepted, pixels.
-        patch_radius: appearance patch is (2r+1)^2 pixels.
-        reanchor_radius: search radius around the LK estimate for the first-frame patch, px.
-        reanchor_ncc: NCC at or above which the point snaps to the first-frame match (0..1;
-            > 1 disables re-anchoring).
-        visible_ncc: least NCC (first-frame or last confident appearance) for a point
-            without an anchor to stay visible (-1..1).
-        recovery_radius: search radius for an occluded point around its prediction, px.
-        recovery_ncc: NCC at or above which an occluded point becomes visible again.
-        depth_jump_m: largest change of a point's depth per frame since it was last visible, m.
-        depth_window_radius, depth_min_valid: robust depth lookup (see ``lookup_depth``).
-        depth_scale: metres per depth unit of the depth images passed to ``step``.
-        mask_margin_px: a point within this many pixels of the mask counts as on it.
-    """
-
-    win_size: int
-    max_level: int
-    max_iterations: int
-    epsilon: float
-    fb_threshold_px: float
-    patch_radius: int
-    reanchor_radius: int
-    reanchor_ncc: float
-    visible_ncc: float
-    recovery_radius: int
-    recovery_ncc: float
-    depth_jump_m: float
-    depth_window_radius: int
-    depth_min_valid: int
-    depth_scale: float
-    mask_margin_px: int
-
-    def __post_init__(self) -> None:
-        checks = {
-            "win_size": self.win_size >= 5 and self.win_size % 2 == 1,
-            "max_level": self.max_level >= 0,
-            "max_iterations": self.max_iterations >= 1,
-            "epsilon": self.epsilon > 0,
-            "fb_threshold_px": self.fb_threshold_px > 0,
-            "patch_radius": self.patch_radius >= 2,
-            "reanchor_radius": self.reanchor_radius >= 1,
-            "visible_ncc": -1.0 <= self.visible_ncc <= 1.0,
-            "recovery_radius": self.recovery_radius >= self.reanchor_radius,
-            "recovery_ncc": -1.0 <= self.recovery_ncc <= 1.0,
-            "depth_jump_m": self.depth_jump_m > 0,
-            "depth_window_radius": self.depth_window_radius >= 0,
-            "depth_min_valid": self.depth_min_valid >= 1,
-            "depth_scale": self.depth_scale > 0,
-            "mask_margin_px": self.mask_margin_px >= 0,
-        }
-        bad = [k for k, ok in checks.items() if not ok]
-        if bad:
-            raise ValueError(f"track.tracker: invalid value for {', '.join(bad)} (see LKTrackerParams for ranges)")
-
-
 def _to_gray(frame: np.ndarray) -> np.ndarray:
     frame = np.asarray(frame)
     if frame.ndim == 2:
@@ -195,10 +132,18 @@ class LucasKanadeTracker:
 
     See the module docstring for the algorithm; :class:`LKTrackerParams` for the knobs.
     Deterministic (no randomness). State lives between ``init`` and the next ``init``.
+
+    Args:
+        params: the knobs (params.yaml ``track.tracker.lk``).
+        depth_scale: metres per depth unit of the depth images given to ``init``/``step``
+            (from the recording's metadata).
     """
 
-    def __init__(self, params: LKTrackerParams):
+    def __init__(self, params: LKTrackerParams, depth_scale: float):
+        if not depth_scale > 0:
+            raise ValueError(f"depth_scale: expected > 0 metres per depth unit, got {depth_scale}")
         self.params = params
+        self.depth_scale = float(depth_scale)
         self._criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, params.max_iterations, params.epsilon)
         self._prev_gray: np.ndarray | None = None
         self._points = np.zeros((0, 2), np.float32)
@@ -247,7 +192,7 @@ class LucasKanadeTracker:
         if depth is None:
             return np.full(len(pts), np.nan)
         p = self.params
-        z, ok = lookup_depth(depth, pts, p.depth_scale, p.depth_window_radius, p.depth_min_valid)
+        z, ok = lookup_depth(depth, pts, self.depth_scale, p.depth_window_radius, p.depth_min_valid)
         return np.where(ok, z, np.nan)
 
     def _on_mask(self, mask: np.ndarray | None, pts: np.ndarray) -> np.ndarray:

@@ -36,6 +36,7 @@ import open3d as o3d
 from scipy.ndimage import gaussian_filter
 
 from dexknot.perception.geometry import PinholeIntrinsics
+from dexknot.perception.params import ClassicalSegmenterParams
 
 log = logging.getLogger(__name__)
 
@@ -111,79 +112,6 @@ class Segmenter:
         return np.asarray(self.propagator.propagate(rgb, depth), dtype=np.uint8)
 
 
-@dataclass(frozen=True)
-class ClassicalSegmenterParams:
-    """Knobs of :class:`ClassicalSegmenter` (params.yaml ``track.segmentation``).
-
-    Attributes:
-        depth_scale: metres per depth unit.
-        max_depth_m: returns farther than this are ignored (background), metres.
-        plane_distance_m: RANSAC inlier distance of the table plane, metres.
-        plane_ransac_iterations: RANSAC iterations.
-        plane_sample_points: depth points sampled (by stride) for the plane fit.
-        plane_refit_every: refit the plane every this many propagated frames (0 = never).
-        min_height_m: a pixel must be at least this far above the table, metres.
-        colour_bins: Lab histogram bins per channel (L, a, b).
-        colour_smoothing_bins: Gaussian sigma (in bins) smoothing both colour histograms, so
-            a sparse seed generalises to nearby colours (0 = none).
-        colour_prior: pseudo-probability added to every bin of both normalised histograms
-            (> 0; e.g. 1e-4); sets how fast an unseen colour's score leaves 0.5.
-        grabcut_iterations: GrabCut iterations on the first frame (>= 1).
-        seed_radius_px: radius of the colour-seed discs around prompt keypoints, px.
-        colour_threshold: least p(bag | colour) of a bag pixel (0..1).
-        morph_radius_px: radius of the opening/closing structuring element, px (0 = none).
-        box_min_inside_fraction: a component is kept when at least this fraction of it lies
-            inside the prompt box (0..1).
-        propagate_margin_px: a component must come within this many px of the previous mask.
-        min_area_px: a propagated mask smaller than this means the bag is lost (it is still
-            returned, but the previous mask stays the seed for the next frame), px.
-        seed: seed of open3d's RANSAC sampler.
-    """
-
-    depth_scale: float
-    max_depth_m: float
-    plane_distance_m: float
-    plane_ransac_iterations: int
-    plane_sample_points: int
-    plane_refit_every: int
-    min_height_m: float
-    colour_bins: tuple[int, int, int]
-    colour_smoothing_bins: float
-    colour_prior: float
-    grabcut_iterations: int
-    seed_radius_px: int
-    colour_threshold: float
-    morph_radius_px: int
-    box_min_inside_fraction: float
-    propagate_margin_px: int
-    min_area_px: int
-    seed: int
-
-    def __post_init__(self) -> None:
-        checks = {
-            "depth_scale": self.depth_scale > 0,
-            "max_depth_m": self.max_depth_m > 0,
-            "plane_distance_m": self.plane_distance_m > 0,
-            "plane_ransac_iterations": self.plane_ransac_iterations >= 1,
-            "plane_sample_points": self.plane_sample_points >= 3,
-            "plane_refit_every": self.plane_refit_every >= 0,
-            "min_height_m": self.min_height_m >= 0,
-            "colour_bins": len(self.colour_bins) == 3 and all(2 <= b <= 256 for b in self.colour_bins),
-            "colour_smoothing_bins": self.colour_smoothing_bins >= 0,
-            "colour_prior": self.colour_prior > 0,
-            "grabcut_iterations": self.grabcut_iterations >= 1,
-            "seed_radius_px": self.seed_radius_px >= 1,
-            "colour_threshold": 0.0 <= self.colour_threshold <= 1.0,
-            "morph_radius_px": self.morph_radius_px >= 0,
-            "box_min_inside_fraction": 0.0 < self.box_min_inside_fraction <= 1.0,
-            "propagate_margin_px": self.propagate_margin_px >= 1,
-            "min_area_px": self.min_area_px >= 1,
-        }
-        bad = [k for k, ok in checks.items() if not ok]
-        if bad:
-            raise ValueError(f"track.segmentation: invalid value for {', '.join(bad)} (see ClassicalSegmenterParams)")
-
-
 def _check_rgb(rgb: np.ndarray) -> np.ndarray:
     rgb = np.asarray(rgb)
     if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.dtype != np.uint8:
@@ -195,12 +123,16 @@ class ClassicalSegmenter:
     """Depth + colour + connected-components bag segmenter (both first frame and propagation).
 
     Args:
-        params: see :class:`ClassicalSegmenterParams`.
+        params: see :class:`ClassicalSegmenterParams` (params.yaml ``track.segmentation.classical``).
         intrinsics: pinhole intrinsics of the (depth-aligned) colour camera.
+        depth_scale: metres per depth unit of the depth images (from the recording's metadata).
     """
 
-    def __init__(self, params: ClassicalSegmenterParams, intrinsics: PinholeIntrinsics):
+    def __init__(self, params: ClassicalSegmenterParams, intrinsics: PinholeIntrinsics, depth_scale: float):
+        if not depth_scale > 0:
+            raise ValueError(f"depth_scale: expected > 0 metres per depth unit, got {depth_scale}")
         self.params = params
+        self.depth_scale = float(depth_scale)
         self.intrinsics = intrinsics
         self._plane: np.ndarray | None = None
         self._ratio_hist: np.ndarray | None = None
@@ -224,7 +156,7 @@ class ClassicalSegmenter:
         return self._rays
 
     def _metres(self, depth: np.ndarray) -> np.ndarray:
-        z = depth.astype(np.float32) * np.float32(self.params.depth_scale)
+        z = depth.astype(np.float32) * np.float32(self.depth_scale)
         z[z > self.params.max_depth_m] = 0.0
         return z
 
@@ -432,7 +364,7 @@ class ClassicalSegmenter:
         return touched[labels].astype(np.uint8)
 
 
-def classical_segmenter(params: ClassicalSegmenterParams, intrinsics: PinholeIntrinsics) -> Segmenter:
+def classical_segmenter(params: ClassicalSegmenterParams, intrinsics: PinholeIntrinsics, depth_scale: float) -> Segmenter:
     """The default :class:`Segmenter`: classical first frame and classical propagation."""
-    backend = ClassicalSegmenter(params, intrinsics)
+    backend = ClassicalSegmenter(params, intrinsics, depth_scale)
     return Segmenter(backend, backend)

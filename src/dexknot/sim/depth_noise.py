@@ -1,0 +1,65 @@
+"""D435-like depth imperfections on a clean planar depth image.
+
+Model (active stereo): disparity d = f * B / z (px). Noise is added to the disparity
+(Gaussian, ``disparity_noise_px``), which is then quantised to the sub-pixel step of the
+matcher (``subpixel_step_px``), so depth noise and quantisation both grow as z^2, like a
+D435 (about 2 mm at 0.8 m with the defaults). Pixels on depth discontinuities lose their
+return with probability ``edge_dropout`` (stereo occlusion / matching failure at edges),
+a small fraction of random pixels have no return, and returns outside
+[min_range, max_range] are dropped. Output is uint16 in depth units (0 = no return).
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from dexknot.config import SynthDepthNoiseParams
+
+
+def to_depth_units(depth_m: np.ndarray, depth_scale: float) -> np.ndarray:
+    """Metres -> uint16 depth units (rounded), 0 stays 0; values beyond uint16 become 0."""
+    units = np.rint(depth_m / depth_scale)
+    units[(units < 0) | (units > np.iinfo(np.uint16).max) | ~np.isfinite(units)] = 0
+    return units.astype(np.uint16)
+
+
+def apply_depth_noise(depth_m: np.ndarray, focal_px: float, params: SynthDepthNoiseParams,
+                      rng: np.random.Generator) -> np.ndarray:
+    """Apply the imperfections.
+
+    Args:
+        depth_m: (H, W) float planar depth in metres, 0 = no return.
+        focal_px: focal length of the depth camera (px).
+        rng: generator (seeded per frame by the caller, for reproducibility).
+    Returns:
+        (H, W) float32 metres, 0 = no return.
+    """
+    depth = np.asarray(depth_m, dtype=np.float32)
+    valid = depth > 0
+    fb = np.float32(focal_px * params.baseline)
+    disparity = fb / np.where(valid, depth, np.float32(1.0))
+    disparity += np.float32(params.disparity_noise_px) * rng.standard_normal(depth.shape, dtype=np.float32)
+    if params.subpixel_step_px > 0:
+        step = np.float32(params.subpixel_step_px)
+        disparity = np.round(disparity / step) * step
+    ok = valid & (disparity > 0)
+    out = np.zeros_like(depth)
+    np.divide(fb, disparity, out=out, where=ok)
+    # Edges: a large jump to any 4-neighbour marks a discontinuity; a band around it drops out.
+    jump = np.zeros(depth.shape, dtype=np.uint8)
+    dz_x = np.abs(np.diff(depth, axis=1)) > params.edge_threshold
+    dz_y = np.abs(np.diff(depth, axis=0)) > params.edge_threshold
+    jump[:, 1:] |= dz_x
+    jump[:, :-1] |= dz_x
+    jump[1:, :] |= dz_y
+    jump[:-1, :] |= dz_y
+    if params.edge_width_px > 1:
+        size = 2 * (params.edge_width_px - 1) + 1
+        jump = cv2.dilate(jump, np.ones((size, size), np.uint8))
+    uniform = rng.random(depth.shape, dtype=np.float32)
+    # One uniform draw serves both: edge pixels drop below edge_dropout, others below missing_rate.
+    drop = np.where(jump > 0, uniform < params.edge_dropout, uniform < params.missing_rate)
+    out[drop] = 0.0
+    out[(out < params.min_range) | (out > params.max_range)] = 0.0
+    return out

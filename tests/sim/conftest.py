@@ -1,0 +1,42 @@
+"""Shared fixtures of the simulated-world tests: the shipped catalog and one short video per family."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import dexknot.sim  # noqa: F401  (selects MUJOCO_GL=egl before mujoco is imported)
+from dexknot.config import SynthHandParams, SynthParams
+from dexknot.sim.catalog import load_catalog
+from dexknot.sim.manual_video import simulate_video
+
+REPO = Path(__file__).resolve().parents[2]
+CATALOG = REPO / "configs" / "bags.yaml"
+
+
+def small_params(**changes) -> SynthParams:
+    """Default synth params with the shipped catalog (absolute path) and few frames."""
+    base = SynthParams(catalog=str(CATALOG), frames_per_video=4, workers=1)
+    return dataclasses.replace(base, **changes)
+
+
+@pytest.fixture(scope="session")
+def catalog():
+    return load_catalog(CATALOG)
+
+
+@pytest.fixture(scope="session")
+def videos(catalog):
+    """One 4-frame video of bag01 per deformation family, hands not rendered (simulated once per session)."""
+    params = small_params(hand=SynthHandParams(render=False))
+    return {label: simulate_video(catalog.bags["bag01"], label, params, np.random.SeedSequence([7, i]), True)
+            for i, label in enumerate(("VC", "HC", "DC", "TF", "IF"))}
+
+
+@pytest.fixture(scope="session")
+def hand_video(catalog):
+    """A 4-frame HC video of bag06 with rendered hands (occlusions)."""
+    return simulate_video(catalog.bags["bag06"], "HC", small_params(), np.random.SeedSequence([7, 9]), True)

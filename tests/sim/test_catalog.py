@@ -1,0 +1,57 @@
+from pathlib import Path
+
+import pytest
+import yaml
+
+from dexknot.sim.catalog import CatalogError, load_catalog
+
+from .conftest import CATALOG
+
+
+def test_shipped_catalog_sets(catalog):
+    corr = set(catalog.bag_ids("correspondence"))
+    demo = set(catalog.bag_ids("demonstration"))
+    evaluation = set(catalog.bag_ids("evaluation"))
+    assert len(corr) >= 6
+    assert len(demo) == 3 and len(demo & corr) == 2
+    assert len(evaluation) >= 3 and not evaluation & (corr | demo)
+    sizes = {(b.body.width, b.body.height, b.body.depth, b.body.shape) for b in catalog.bags.values()}
+    assert len(sizes) == len(catalog.bags), "bags differ in size and shape"
+
+
+def _write_bad(tmp_path: Path, bag: str, path: tuple[str, ...], value) -> Path:
+    data = yaml.safe_load(CATALOG.read_text())
+    node = data["bags"][bag]
+    for key in path[:-1]:
+        node = node[key]
+    if value is None:
+        del node[path[-1]]
+    else:
+        node[path[-1]] = value
+    out = tmp_path / "bags.yaml"
+    out.write_text(yaml.safe_dump(data))
+    return out
+
+
+@pytest.mark.parametrize("path,value,field", [
+    (("body", "width"), -0.3, "body.width"),
+    (("handle", "length"), 0.05, "handle.length"),
+    (("handle", "rope_radius"), None, "handle.rope_radius"),
+    (("deformations",), ["VC", "XX"], "deformations"),
+    (("colour", "body"), [1.0, 2.0, 0.0], "colour.body"),
+])
+def test_bad_entry_names_file_bag_and_field(tmp_path, path, value, field):
+    bad = _write_bad(tmp_path, "bag03", path, value)
+    with pytest.raises(CatalogError) as info:
+        load_catalog(bad)
+    message = str(info.value)
+    assert str(bad) in message and "bag03" in message and field in message
+
+
+def test_unknown_bag_in_set(tmp_path):
+    data = yaml.safe_load(CATALOG.read_text())
+    data["sets"]["evaluation"].append("bag99")
+    bad = tmp_path / "bags.yaml"
+    bad.write_text(yaml.safe_dump(data))
+    with pytest.raises(CatalogError, match="bag99"):
+        load_catalog(bad)
