@@ -1,0 +1,1 @@
+"""Networks and their training: correspondence encoder, diffusion policy, checkpoints."""

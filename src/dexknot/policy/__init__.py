@@ -1,0 +1,1 @@
+"""Policy-side logic: keypoint identification, normalisation, closed-loop control."""

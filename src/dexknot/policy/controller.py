@@ -1,0 +1,170 @@
+"""Receding-horizon execution of action chunks, the same in simulation and on the robot.
+
+Every ``n_action_steps`` control steps the controller asks the policy for a chunk of
+``H`` actions from the latest observation(s) and executes the next ones from it
+("predict H, execute n, re-plan"). With temporal ensembling (ACT, Zhao et al. 2023)
+the action for step t is instead a weighted mean of every stored chunk that covers t,
+weights ``exp(-k * i)`` with i = 0 for the oldest prediction, so older predictions
+count more and the executed trajectory changes smoothly (ACT queries every step:
+``n_action_steps = 1``).
+
+The controller gets its observation from a provider callable per step (keypoint
+tracker, re-identification, simulator), keeps the last ``n_obs_steps`` of them, and
+times each step (observation + planning + ensembling, not the execution callback,
+which is the simulator's or the robot driver's business); steps over ``budget_s`` are
+logged and reported.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from collections import deque
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+import torch
+
+from dexknot.models.diffusion_policy import DiffusionPolicy
+
+logger = logging.getLogger(__name__)
+
+Observation = Mapping[str, np.ndarray]
+# obs history (each field stacked to (n_obs_steps, ...)) -> chunk (H, action_dim)
+ChunkPolicy = Callable[[dict[str, np.ndarray]], np.ndarray]
+
+
+def ensemble_weights(n: int, k: float) -> np.ndarray:
+    """ACT's normalised weights for ``n`` predictions of one step, oldest first: ``exp(-k i) / sum``."""
+    if n < 1:
+        raise ValueError(f"ensemble_weights: need n >= 1, got {n}")
+    weights = np.exp(-k * np.arange(n, dtype=np.float64))
+    return weights / weights.sum()
+
+
+def policy_chunk_fn(policy: DiffusionPolicy, generator: torch.Generator | None = None,
+                    num_inference_steps: int | None = None, device: str | torch.device = "cpu") -> ChunkPolicy:
+    """Adapt a :class:`DiffusionPolicy` to the controller: unbatched numpy history in, ``(H, A)`` numpy out."""
+
+    def predict(history: dict[str, np.ndarray]) -> np.ndarray:
+        obs = {name: torch.as_tensor(np.asarray(value), device=device)[None] for name, value in history.items()}
+        chunk = policy.predict_action_chunk(obs, generator=generator, num_inference_steps=num_inference_steps)
+        return chunk[0].cpu().numpy()
+
+    return predict
+
+
+@dataclass
+class ControllerReport:
+    """Timing of the steps since the last reset (seconds)."""
+
+    step_times: list[float] = field(default_factory=list)
+    plan_steps: list[int] = field(default_factory=list)
+    over_budget_steps: list[int] = field(default_factory=list)
+    budget_s: float = 0.1
+
+    @property
+    def n_policy_calls(self) -> int:
+        return len(self.plan_steps)
+
+    def summary(self) -> dict[str, Any]:
+        times = np.asarray(self.step_times) if self.step_times else np.zeros(1)
+        return {"steps": len(self.step_times), "policy_calls": self.n_policy_calls, "budget_s": self.budget_s,
+                "over_budget": len(self.over_budget_steps), "over_budget_steps": list(self.over_budget_steps),
+                "step_s_median": float(np.median(times)), "step_s_p95": float(np.percentile(times, 95)),
+                "step_s_max": float(times.max())}
+
+
+class RecedingHorizonController:
+    """Closed-loop executor of a chunking policy.
+
+    Args:
+        policy: history dict (each field ``(n_obs_steps, ...)``) -> chunk ``(H, action_dim)``;
+            see :func:`policy_chunk_fn`.
+        observe: called once per step with the step index; returns the observation dict
+            (``state`` plus the policy's observation field, unbatched).
+        horizon: H, actions per chunk.
+        n_action_steps: steps between re-plans (1 <= n <= H).
+        n_obs_steps: observations the policy sees; at the start the first one is repeated.
+        temporal_ensemble: average overlapping chunks (ACT) instead of executing the latest.
+        ensemble_k: ACT's k in ``exp(-k i)``.
+        budget_s: per-step time budget (default 100 ms = 10 Hz control).
+        clock: time source (seconds), replaceable for tests.
+    """
+
+    def __init__(self, policy: ChunkPolicy, observe: Callable[[int], Observation], horizon: int = 16,
+                 n_action_steps: int = 8, n_obs_steps: int = 1, temporal_ensemble: bool = False,
+                 ensemble_k: float = 0.01, budget_s: float = 0.1,
+                 clock: Callable[[], float] = time.perf_counter) -> None:
+        if not 1 <= n_action_steps <= horizon:
+            raise ValueError(f"controller: n_action_steps must be in 1..horizon ({horizon}), got {n_action_steps}")
+        if n_obs_steps < 1:
+            raise ValueError(f"controller: n_obs_steps must be >= 1, got {n_obs_steps}")
+        if budget_s <= 0:
+            raise ValueError(f"controller: budget_s must be > 0, got {budget_s}")
+        self.policy = policy
+        self.observe = observe
+        self.horizon = horizon
+        self.n_action_steps = n_action_steps
+        self.n_obs_steps = n_obs_steps
+        self.temporal_ensemble = temporal_ensemble
+        self.ensemble_k = ensemble_k
+        self.budget_s = budget_s
+        self.clock = clock
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget observations, chunks and timings (start of an episode)."""
+        self.t = 0
+        self._history: deque[Observation] = deque(maxlen=self.n_obs_steps)
+        # (planning step, chunk (H, A)) for every chunk that may still cover a future step
+        self._chunks: deque[tuple[int, np.ndarray]] = deque()
+        self.report = ControllerReport(budget_s=self.budget_s)
+
+    def _stacked_history(self) -> dict[str, np.ndarray]:
+        frames = list(self._history)
+        frames = [frames[0]] * (self.n_obs_steps - len(frames)) + frames
+        return {name: np.stack([np.asarray(frame[name]) for frame in frames]) for name in frames[-1]}
+
+    def _plan(self) -> None:
+        chunk = np.asarray(self.policy(self._stacked_history()))
+        if chunk.ndim != 2 or chunk.shape[0] < self.horizon:
+            raise ValueError(f"controller: policy returned shape {chunk.shape}, expected ({self.horizon}, action_dim)")
+        self._chunks.append((self.t, chunk[: self.horizon]))
+        self.report.plan_steps.append(self.t)
+
+    def _action(self) -> np.ndarray:
+        while self._chunks and self._chunks[0][0] + self.horizon <= self.t:
+            self._chunks.popleft()
+        if not self.temporal_ensemble:
+            start, chunk = self._chunks[-1]
+            return chunk[self.t - start]
+        predictions = np.stack([chunk[self.t - start] for start, chunk in self._chunks])
+        return ensemble_weights(len(predictions), self.ensemble_k) @ predictions
+
+    def step(self) -> np.ndarray:
+        """Observe, re-plan if due, and return the action ``(action_dim,)`` for this step."""
+        start = self.clock()
+        self._history.append(self.observe(self.t))
+        if self.t % self.n_action_steps == 0:
+            self._plan()
+        action = self._action()
+        elapsed = self.clock() - start
+        self.report.step_times.append(elapsed)
+        if elapsed > self.budget_s:
+            self.report.over_budget_steps.append(self.t)
+            logger.warning("control step %d took %.1f ms (budget %.1f ms)", self.t, 1e3 * elapsed,
+                           1e3 * self.budget_s)
+        self.t += 1
+        return action
+
+    def run(self, n_steps: int, execute: Callable[[np.ndarray], Any],
+            should_stop: Callable[[], bool] | None = None) -> ControllerReport:
+        """Run ``n_steps`` steps (or until ``should_stop()``), handing each action to ``execute``."""
+        for _ in range(n_steps):
+            if should_stop is not None and should_stop():
+                break
+            execute(self.step())
+        return self.report
