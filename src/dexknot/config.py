@@ -18,6 +18,7 @@ from typing import Any
 from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
+from dexknot.correspondence.params import EncoderParams
 from dexknot.perception.params import CloudParams, KeypointParams, SegmentationParams, TrackerParams
 from dexknot.schema import ParamsError, param, validate
 
@@ -241,6 +242,7 @@ class Params:
     ingest: IngestParams = field(default_factory=IngestParams)
     track: TrackParams = field(default_factory=TrackParams)
     pairs: PairsParams = field(default_factory=PairsParams)
+    encoder: EncoderParams = field(default_factory=EncoderParams)
 
 
 def load_params(path: str | Path = "params.yaml", overrides: list[str] | None = None) -> Params:

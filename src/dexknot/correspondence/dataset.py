@@ -11,11 +11,16 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 import torch
 from torch.utils.data import Dataset
+
+from dexknot.correspondence.params import AugmentationConfig
+
+__all__ = ["AugmentationConfig", "CorrespondencePair", "PairDataset", "augment_cloud", "synthetic_pairs",
+           "synthetic_sheet"]
 
 
 @dataclass(frozen=True)
@@ -62,32 +67,6 @@ class CorrespondencePair:
             raise ValueError(f"{where}: kp_idx1 has {len(self.kp_idx1)} keypoints, kp_idx2 {len(self.kp_idx2)}")
         if (self.color1 is None) != (self.color2 is None):
             raise ValueError(f"{where}: color1 and color2 must both be given or both be None")
-
-
-@dataclass(frozen=True)
-class AugmentationConfig:
-    """Per-cloud augmentation; lengths in metres."""
-
-    enabled: bool = field(default=True, metadata={"help": "augment at all (off for validation)"})
-    max_rotation_deg: float = field(default=180.0, metadata={
-        "help": "uniform rotation about z within +-this", "min": 0.0, "max": 180.0})
-    scale_min: float = field(default=0.85, metadata={"help": "isotropic scale lower bound", "min": 0.1, "max": 1.0})
-    scale_max: float = field(default=1.15, metadata={"help": "isotropic scale upper bound", "min": 1.0, "max": 10.0})
-    jitter_std: float = field(default=0.002, metadata={"help": "Gaussian jitter per coordinate (m)",
-                                                       "min": 0.0, "max": 0.1})
-    jitter_clip: float = field(default=0.005, metadata={"help": "jitter clipped to +-this (m)", "min": 0.0, "max": 0.5})
-    max_dropout: float = field(default=0.2, metadata={
-        "help": "drop a uniform share in [0, this] of non-keypoint points, refilled by duplicates",
-        "min": 0.0, "max": 0.95})
-
-    def __post_init__(self) -> None:
-        if not 0.0 < self.scale_min <= self.scale_max:
-            raise ValueError(f"AugmentationConfig: need 0 < scale_min <= scale_max, got {self.scale_min}, "
-                             f"{self.scale_max}")
-        if not 0.0 <= self.max_dropout < 1.0:
-            raise ValueError(f"AugmentationConfig.max_dropout: expected in [0, 1), got {self.max_dropout}")
-        if self.jitter_std < 0 or self.jitter_clip < 0 or not 0 <= self.max_rotation_deg <= 180:
-            raise ValueError("AugmentationConfig: jitter_std, jitter_clip must be >= 0 and max_rotation_deg in [0, 180]")
 
 
 def augment_cloud(cloud: np.ndarray, keypoint_idx: np.ndarray, config: AugmentationConfig,

@@ -16,32 +16,16 @@ change neither the value nor the random draws of the valid entries.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
 
 import torch
 from torch import Tensor
 from torch.nn import functional as F
 
+from dexknot.correspondence.params import InfoNCEConfig
+
+__all__ = ["InfoNCEConfig", "info_nce", "keypoint_info_nce", "pair_info_nce", "sample_negatives"]
+
 log = logging.getLogger(__name__)
-
-
-@dataclass(frozen=True)
-class InfoNCEConfig:
-    """Loss knobs; ``exclusion_radius`` is in the units of the clouds given to the loss (metres)."""
-
-    n_negatives: int = field(default=150, metadata={"help": "m, negatives per anchor", "min": 1, "max": 4096})
-    temperature: float = field(default=0.1, metadata={"help": "tau", "min": 1e-3, "max": 10.0})
-    exclusion_radius: float = field(default=0.01, metadata={
-        "help": "points this close to the positive are never negatives (m)", "min": 0.0, "max": 1.0})
-    symmetric: bool = field(default=False, metadata={"help": "average the 1->2 and 2->1 losses"})
-
-    def __post_init__(self) -> None:
-        if self.n_negatives < 1:
-            raise ValueError(f"InfoNCEConfig.n_negatives: expected >= 1, got {self.n_negatives}")
-        if not self.temperature > 0:
-            raise ValueError(f"InfoNCEConfig.temperature: expected > 0, got {self.temperature}")
-        if self.exclusion_radius < 0:
-            raise ValueError(f"InfoNCEConfig.exclusion_radius: expected >= 0, got {self.exclusion_radius}")
 
 
 def info_nce(anchor: Tensor, positive: Tensor, negatives: Tensor, temperature: float) -> Tensor:

@@ -1,0 +1,20 @@
+"""DVC stage `train_encoder`: PointNet++ encoder trained with InfoNCE on the pairs (models/encoder/),
+with the correspondence report (reports/encoder.json, reports/metrics/encoder.json, figures)."""
+
+from dexknot.config import Params
+from dexknot.correspondence.encoder_stage import run_train_encoder
+from dexknot.correspondence.track_pairs import EncoderDataError
+from dexknot.models.pointnet2 import CheckpointError
+from dexknot.perception.track_store import TrackStoreError
+from dexknot.pipeline import UserFacingError, run_stage, stage_seed
+
+
+def train_encoder_stage(params: Params, run) -> dict:
+    try:
+        return run_train_encoder(params, stage_seed(params.seed, "train_encoder"), run)
+    except (EncoderDataError, TrackStoreError, CheckpointError) as exc:
+        raise UserFacingError(str(exc)) from exc
+
+
+if __name__ == "__main__":
+    run_stage("train_encoder", train_encoder_stage, sections=("track", "pairs"), section="encoder")
