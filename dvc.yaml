@@ -36,3 +36,38 @@ stages:
     metrics:
       - ${ingest.metrics}:
           cache: false
+  train_encoder:
+    cmd: python stages/train_encoder.py
+    deps:
+      - stages/train_encoder.py
+      - src/dexknot/correspondence/params.py
+      - src/dexknot/correspondence/dataset.py
+      - src/dexknot/correspondence/infonce.py
+      - src/dexknot/correspondence/track_pairs.py
+      - src/dexknot/correspondence/encoder_stage.py
+      - src/dexknot/models/pointnet2.py
+      - src/dexknot/models/encoder_module.py
+      - src/dexknot/models/train_encoder.py
+      - src/dexknot/models/encoder_bundle.py
+      - src/dexknot/policy/keypoint_identification.py
+      - src/dexknot/evaluation/correspondence_report.py
+      - ${track.out_dir}
+      - ${pairs.out_dir}
+    params:
+      - seed
+      - track.out_dir
+      - pairs.out_dir
+      - pairs.exclude_deformations
+      - encoder
+    outs:
+      - ${encoder.out_dir}
+      - ${encoder.checkpoint_dir}:
+          persist: true
+          cache: false
+      - ${encoder.report}:
+          cache: false
+      - ${encoder.figures_dir}/encoder_feature_field.png
+      - ${encoder.figures_dir}/encoder_identification.png
+    metrics:
+      - ${encoder.metrics}:
+          cache: false

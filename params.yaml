@@ -127,3 +127,59 @@ ingest:
   max_rotation_error: 0.001
   report: reports/ingest.json
   metrics: reports/metrics/ingest.json
+
+# Correspondence encoder (train_encoder stage). Default scale: 1024-point clouds, 3 epochs
+# (minutes on 2 CPU cores); the model keeps the paper's d = 512 and m = 150. Paper scale
+# (GPU): see README, "Paper scale".
+encoder:
+  model:
+    feature_dim: 512
+    n_points: 1024
+    use_color: false
+    sa_npoints: [256, 64, 16, 4]
+    sa_radii: [0.1, 0.2, 0.4, 0.8]
+    sa_nsamples: [32, 32, 32, 32]
+    sa_mlps: [[32, 32, 64], [64, 64, 128], [128, 128, 256], [256, 256, 512]]
+    fp_mlps: [[128, 128, 128], [256, 128], [256, 256], [256, 256]]
+    head_hidden: 256
+    norm: layer
+    normalize_input: true
+    target_radius: 0.5
+  loss:
+    n_negatives: 150
+    temperature: 0.1
+    exclusion_radius: 0.01
+    symmetric: true
+  augmentation:
+    enabled: true
+    max_rotation_deg: 180.0
+    scale_min: 0.85
+    scale_max: 1.15
+    jitter_std: 0.002
+    jitter_clip: 0.005
+    max_dropout: 0.2
+  optim:
+    lr: 0.001
+    weight_decay: 0.01
+    warmup_steps: 0
+    min_lr_ratio: 0.01
+  batch_size: 4
+  max_epochs: 3
+  max_train_pairs: 0
+  early_stopping_patience: 5
+  val_videos_per_deformation: 1
+  exclude_deformations: []
+  reference_video: ''
+  reference_deformation: VC
+  reference_frame: -1
+  similarity_threshold: 0.5
+  report_frames_per_video: 5
+  id_thresholds_cm: [2.0, 5.0]
+  novel_tracks_dir: ''
+  threads: 0
+  accelerator: cpu
+  out_dir: models/encoder
+  checkpoint_dir: data/encoder_checkpoints
+  report: reports/encoder.json
+  figures_dir: reports/figures
+  metrics: reports/metrics/encoder.json

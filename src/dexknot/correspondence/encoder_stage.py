@@ -74,6 +74,9 @@ def run_train_encoder(params: Params, seed: int, run: Any = None, progress: bool
     cfg = params.encoder
     torch.set_num_threads(cfg.threads or torch.get_num_threads())
     start = time.perf_counter()
+    if cfg.model.use_color:
+        raise EncoderDataError(f"encoder.model.use_color=true, but the track store {params.track.out_dir} has no "
+                               "per-point colour; set encoder.model.use_color=false")
     pairs_file = Path(params.pairs.out_dir) / PAIRS_FILE
     if not pairs_file.is_file():
         raise EncoderDataError(f"{pairs_file}: pair list not found (run the pairs stage first: dvc repro pairs)")
