@@ -36,3 +36,41 @@ stages:
     metrics:
       - ${ingest.metrics}:
           cache: false
+  track:
+    cmd: python stages/track.py
+    deps:
+      - stages/track.py
+      - src/dexknot/perception
+      - src/dexknot/evaluation/tracking_metrics.py
+      - src/dexknot/evaluation/tracking_report.py
+      - src/dexknot/io/store.py
+      - ${ingest.out_dir}
+    params:
+      - seed
+      - ingest.out_dir
+      - track
+    outs:
+      - ${track.out_dir}
+      - ${track.report}:
+          cache: false
+      - ${track.figures_dir}/tracking_error.png
+    metrics:
+      - ${track.metrics}:
+          cache: false
+  pairs:
+    cmd: python stages/pairs.py
+    deps:
+      - stages/pairs.py
+      - src/dexknot/correspondence/pairs.py
+      - src/dexknot/correspondence/pairs_stage.py
+      - src/dexknot/perception/track_store.py
+      - ${track.out_dir}
+    params:
+      - seed
+      - track.out_dir
+      - pairs
+    outs:
+      - ${pairs.out_dir}
+    metrics:
+      - ${pairs.metrics}:
+          cache: false

@@ -127,3 +127,91 @@ ingest:
   max_rotation_error: 0.001
   report: reports/ingest.json
   metrics: reports/metrics/ingest.json
+
+track:
+  min_valid_keypoints: 6
+  max_unusable_video_share: 0.2
+  workers: 0
+  compression_level: 3
+  out_dir: data/tracks
+  report: reports/track.json
+  metrics: reports/metrics/tracking.json
+  figures_dir: reports/figures
+  segmentation:
+    first_frame: classical
+    propagation: classical
+    device: cpu
+    sam_checkpoint: ''
+    sam_model_type: vit_b
+    sam2_checkpoint: ''
+    sam2_config: configs/sam2.1/sam2.1_hiera_s.yaml
+    cutie_checkpoint: ''
+    cutie_max_internal_size: 480
+    classical:
+      max_depth_m: 2.0
+      plane_distance_m: 0.005
+      plane_ransac_iterations: 200
+      plane_sample_points: 5000
+      plane_refit_every: 10
+      min_height_m: 0.01
+      colour_bins: [8, 16, 16]
+      colour_smoothing_bins: 1.0
+      colour_prior: 0.0001
+      grabcut_iterations: 3
+      seed_radius_px: 6
+      colour_threshold: 0.5
+      morph_radius_px: 0
+      box_min_inside_fraction: 0.6
+      propagate_margin_px: 15
+      min_area_px: 200
+      seed: 0
+  tracker:
+    backend: lk
+    device: cpu
+    lk:
+      win_size: 11
+      max_level: 3
+      max_iterations: 30
+      epsilon: 0.01
+      fb_threshold_px: 1.0
+      patch_radius: 7
+      reanchor_radius: 3
+      reanchor_ncc: 0.8
+      visible_ncc: 0.4
+      confident_ncc: 0.6
+      recovery_radius: 24
+      recovery_ncc: 0.7
+      depth_jump_m: 0.03
+      depth_window_radius: 2
+      depth_min_valid: 3
+      mask_margin_px: 3
+    tapir:
+      checkpoint: ''
+      resolution: [256, 256]
+      visibility_threshold: 0.5
+      query_chunk_size: 64
+    cotracker:
+      checkpoint: ''
+      window_len: 16
+  cloud:
+    n_points: 4096
+    workspace_min: [0.15, -0.6, 0.74]
+    workspace_max: [1.05, 0.6, 1.5]
+    max_points_before_filter: 8192
+    outlier_method: image
+    outlier_neighbors: 16
+    outlier_window_radius: 1
+    outlier_std_ratio: 2.0
+    fps_bucket_height: 7
+    min_points: 512
+  keypoints:
+    depth_window_radius: 2
+    depth_min_valid: 3
+    max_attach_distance_m: 0.015
+
+pairs:
+  p_m: 0.001
+  exclude_deformations: []
+  min_valid_keypoints: 6
+  out_dir: data/pairs
+  metrics: reports/metrics/pairs.json

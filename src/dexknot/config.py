@@ -201,6 +201,7 @@ class TrackParams:
     keypoints: KeypointParams = field(default_factory=KeypointParams)
     min_valid_keypoints: int = _spec(6, min=0, max=10,
                                      help="a frame is valid with a valid cloud and at least this many labelled keypoints")
+    cloud_colour: bool = _spec(False, help="also store the RGB colour of every cloud point (cloud_rgb)")
     max_unusable_video_share: float = _spec(0.2, min=0.0, max=1.0,
                                             help="the stage fails when more than this share of videos is unusable")
     workers: int = _spec(0, min=0, help="parallel processes; 0 = all cores")
@@ -263,6 +264,8 @@ def load_params(path: str | Path = "params.yaml", overrides: list[str] | None = 
     except OmegaConfBaseException as exc:
         key = getattr(exc, "full_key", None) or "?"
         raise ParamsError(f"{path}: {key}: {exc.msg if hasattr(exc, 'msg') else exc}".splitlines()[0]) from exc
+    except ValueError as exc:  # a dataclass __post_init__ check across several fields
+        raise ParamsError(f"{path}: {exc}".splitlines()[0]) from exc
     except Exception as exc:  # YAML syntax errors come from the yaml parser
         raise ParamsError(f"{path}: cannot parse: {exc}") from exc
     try:

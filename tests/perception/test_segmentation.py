@@ -66,6 +66,9 @@ def test_first_frame_from_box(seg_params):
     rgb, depth, gt, _ = scene(0)
     ys, xs = np.nonzero(gt)
     box = (xs.min() - 5, ys.min() - 5, xs.max() + 5, ys.max() + 5)
+    # This solid bag has no thin parts, so an opening may clean the box's table strip
+    # (the default 0 keeps thin handles, see ClassicalSegmenterParams.morph_radius_px).
+    seg_params = dataclasses.replace(seg_params, morph_radius_px=2)
     mask = classical_segmenter(seg_params, K, SCALE).first_frame(rgb, depth, SegmentationPrompt(box=box))
     assert iou(mask, gt) > 0.9
 

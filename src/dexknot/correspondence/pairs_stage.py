@@ -13,6 +13,10 @@ Output ``<out_dir>/pairs.npz`` (:data:`PAIRS_FILE`), arrays:
   ``video_ids[video_b[r]]`` (frame numbers of the track store = ingested frames);
 - ``n_frames``, ``n_possible`` () int64: N usable frames and M = N (N - 1) / 2 pairs;
 - ``p_m`` () float64 and ``seed`` () int64: how they were drawn.
+
+Beside it, ``<out_dir>/summary.json`` (:data:`SUMMARY_FILE`): the summary of
+:func:`dexknot.correspondence.pairs.summarise_pairs` (count, pairs per bag, cross-bag
+share, deformation mix) plus ``exclude_deformations``; the stage's metrics are the same.
 """
 
 from __future__ import annotations
@@ -25,12 +29,13 @@ from pathlib import Path
 import numpy as np
 
 from dexknot.correspondence.pairs import PairSet, VideoFrames, sample_pairs, summarise_pairs
-from dexknot.io.atomic import atomic_write_bytes
+from dexknot.io.atomic import atomic_write_bytes, atomic_write_json
 from dexknot.perception.track_store import TrackedVideo, read_track_index
 
 log = logging.getLogger(__name__)
 
 PAIRS_FILE = "pairs.npz"
+SUMMARY_FILE = "summary.json"
 
 
 class PairsError(RuntimeError):
@@ -90,9 +95,12 @@ def read_pairs(path: str | Path) -> PairSet:
 
 def run_pairs(tracks_dir: str | Path, out_dir: str | Path, p_m: float, seed: int,
               exclude_deformations: Sequence[str], min_valid_keypoints: int) -> dict:
-    """Sample and write the pairs; returns the summary (:func:`summarise_pairs`)."""
+    """Sample and write the pairs and their summary; returns the summary (:func:`summarise_pairs`)."""
     videos = load_video_frames(tracks_dir, min_valid_keypoints)
     pairs = build_pairs(videos, p_m, seed, exclude_deformations)
-    write_pairs(Path(out_dir) / PAIRS_FILE, pairs, p_m, seed)
-    log.info("wrote %d pairs over %d usable frames to %s", len(pairs), pairs.n_frames, Path(out_dir) / PAIRS_FILE)
-    return summarise_pairs(pairs, videos, p_m)
+    out_dir = Path(out_dir)
+    write_pairs(out_dir / PAIRS_FILE, pairs, p_m, seed)
+    summary = summarise_pairs(pairs, videos, p_m)
+    atomic_write_json(out_dir / SUMMARY_FILE, {**summary, "exclude_deformations": sorted(exclude_deformations)})
+    log.info("wrote %d pairs over %d usable frames to %s", len(pairs), pairs.n_frames, out_dir / PAIRS_FILE)
+    return summary

@@ -33,7 +33,7 @@ def _fail_on(section: str, checks: dict[str, bool], hint: str) -> None:
 class LKTrackerParams:
     """Knobs of :class:`dexknot.perception.point_tracking.LucasKanadeTracker` (``track.tracker.lk``)."""
 
-    win_size: int = param(21, min=5, max=101, help="LK integration window side (px, odd)")
+    win_size: int = param(11, min=5, max=101, help="LK integration window side (px, odd)")
     max_level: int = param(3, min=0, max=8, help="pyramid levels above the base image (0 = no pyramid)")
     max_iterations: int = param(30, min=1, max=1000, help="LK iterations per level")
     epsilon: float = param(0.01, min=1e-6, max=1.0, help="LK convergence threshold (px)")
@@ -42,13 +42,15 @@ class LKTrackerParams:
     patch_radius: int = param(7, min=2, max=50, help="appearance patch is (2r+1)^2 px")
     reanchor_radius: int = param(3, min=1, max=50,
                                  help="search radius for the first-frame patch around the LK estimate (px)")
-    reanchor_ncc: float = param(0.85, min=-1.0, max=2.0,
+    reanchor_ncc: float = param(0.8, min=-1.0, max=2.0,
                                 help="NCC at which the point snaps to the first-frame match (> 1 disables)")
-    visible_ncc: float = param(0.6, min=-1.0, max=1.0,
+    visible_ncc: float = param(0.4, min=-1.0, max=1.0,
                                help="least NCC of an un-anchored point to stay visible")
+    confident_ncc: float = param(0.6, min=-1.0, max=1.0,
+                                 help="least NCC of an un-anchored point for its patch to become the last confident appearance")
     recovery_radius: int = param(24, min=1, max=200,
                                  help="search radius for an occluded point around its prediction (px)")
-    recovery_ncc: float = param(0.85, min=-1.0, max=1.0, help="NCC at which an occluded point becomes visible")
+    recovery_ncc: float = param(0.7, min=-1.0, max=1.0, help="NCC at which an occluded point becomes visible")
     depth_jump_m: float = param(0.03, min=1e-4, max=1.0,
                                 help="largest depth change per frame since last visible (m): larger = occluded")
     depth_window_radius: int = param(2, min=0, max=10, help="robust depth lookup window radius (px)")
@@ -65,6 +67,7 @@ class LKTrackerParams:
             "patch_radius": self.patch_radius >= 2,
             "reanchor_radius": self.reanchor_radius >= 1,
             "visible_ncc": -1.0 <= self.visible_ncc <= 1.0,
+            "confident_ncc": -1.0 <= self.confident_ncc <= 1.0,
             "recovery_radius": self.recovery_radius >= self.reanchor_radius,
             "recovery_ncc": -1.0 <= self.recovery_ncc <= 1.0,
             "depth_jump_m": self.depth_jump_m > 0,
@@ -127,7 +130,8 @@ class ClassicalSegmenterParams:
     grabcut_iterations: int = param(3, min=1, max=50, help="GrabCut iterations on the first frame")
     seed_radius_px: int = param(6, min=1, max=100, help="colour-seed disc radius around prompt keypoints (px)")
     colour_threshold: float = param(0.5, min=0.0, max=1.0, help="least p(bag | colour) of a bag pixel")
-    morph_radius_px: int = param(2, min=0, max=50, help="opening/closing element radius (px; 0 = none)")
+    morph_radius_px: int = param(0, min=0, max=50,
+                                 help="opening/closing element radius (px; 0 = none: an opening erases handles thinner than 2r+1 px)")
     box_min_inside_fraction: float = param(0.6, min=1e-6, max=1.0,
                                            help="a component is kept if this share of it lies in the prompt box")
     propagate_margin_px: int = param(15, min=1, max=500,

@@ -267,7 +267,9 @@ class LucasKanadeTracker:
                 ncc = max(self._ncc(patch, self._ref[i]), self._ncc(patch, self._recent[i]))
                 # Points without texture (no template) cannot be appearance-checked: trust LK.
                 visible[i] = ncc >= p.visible_ncc or self._ref[i] is None
-                confident[i] = visible[i]
+                # A weak match stays visible but must not replace the remembered appearance:
+                # else a static occluder that crept in becomes the template it is checked against.
+                confident[i] = visible[i] and (ncc >= p.confident_ncc or self._ref[i] is None)
             else:
                 pred = np.clip(self._points[i] + motion, [0, 0], [w - 1, h - 1]).astype(np.float32)
                 s_ref, m_ref = self._search(gray, self._ref[i], pred, p.recovery_radius)

@@ -13,6 +13,7 @@ Layout under ``out_dir`` (``data/tracks/`` by default)::
         keypoint_index  (T, 10)        int32   index of the nearest cloud point (the contrastive
                                                label); -1 when invalid or off the cloud
         cloud           (T, n_pc, 3)   float32 metres, base frame; chunks of 1 frame
+        cloud_rgb       (T, n_pc, 3)   uint8   colour of each cloud point; only with track.cloud_colour
         cloud_valid     (T,)           bool    enough distinct points survived filtering
         frame_valid     (T,)           bool    cloud_valid and >= track.min_valid_keypoints labels
         attrs: store_version, video_id, bag_id, deformation, n_frames, n_points, annotation_frame
@@ -51,7 +52,11 @@ ARRAYS: dict[str, tuple[str, tuple[str, ...]]] = {
     "cloud_valid": ("bool", ("t",)),
     "frame_valid": ("bool", ("t",)),
 }
-PER_FRAME_CHUNKED = ("mask", "cloud")
+# Written only when the stage asks for them (track.cloud_colour).
+OPTIONAL_ARRAYS: dict[str, tuple[str, tuple[str, ...]]] = {
+    "cloud_rgb": ("uint8", ("t", "point", "rgb")),
+}
+PER_FRAME_CHUNKED = ("mask", "cloud", "cloud_rgb")
 
 
 class TrackStoreError(ValueError):
@@ -77,7 +82,8 @@ def write_tracked_video(out_dir: str | Path, video_id: str, attrs: Mapping[str, 
     compressors = [ZstdCodec(level=compression_level)]
     with atomic_directory(target) as tmp:
         group = zarr.open_group(tmp, mode="w", zarr_format=3)
-        for name, (dtype, dims) in ARRAYS.items():
+        layout = {**ARRAYS, **{k: v for k, v in OPTIONAL_ARRAYS.items() if k in arrays}}
+        for name, (dtype, dims) in layout.items():
             data = np.asarray(arrays[name])
             if data.dtype != np.dtype(dtype) or data.shape[:1] != (n,) or data.ndim != len(dims):
                 raise TrackStoreError(f"track store {video_id}: {name} is {data.dtype} {data.shape}, expected "
@@ -143,6 +149,8 @@ class TrackedVideo:
 
     def __getitem__(self, name: str) -> zarr.Array:
         """One of the arrays of the module docstring, e.g. ``video["cloud"][t]``."""
-        if name not in ARRAYS:
-            raise KeyError(f"{name!r} is not a track array; expected one of {sorted(ARRAYS)}")
+        if name not in ARRAYS and name not in OPTIONAL_ARRAYS:
+            raise KeyError(f"{name!r} is not a track array; expected one of {sorted({**ARRAYS, **OPTIONAL_ARRAYS})}")
+        if name not in self.group:
+            raise KeyError(f"{self.path}: no {name!r} array (written only with track.cloud_colour: true)")
         return self.group[name]

@@ -104,6 +104,8 @@ def track_ingested_video(video: IngestedVideo, params: Any, seed: int) -> VideoT
         "cloud_valid": np.zeros(n, bool),
         "frame_valid": np.zeros(n, bool),
     }
+    if params.cloud_colour:
+        out["cloud_rgb"] = np.zeros((n, n_pc, 3), np.uint8)
     warnings: list[str] = []
     f0 = int(ann.frame)
     kps = np.asarray(ann.keypoints_xy, dtype=np.float32).reshape(N_KEYPOINTS, 2)
@@ -151,6 +153,9 @@ def track_ingested_video(video: IngestedVideo, params: Any, seed: int) -> VideoT
             out["keypoint_index"][t] = index
             out["cloud"][t] = cloud.points
             out["cloud_valid"][t] = cloud.valid
+            if params.cloud_colour:
+                has_pixel = cloud.pixel_index >= 0
+                out["cloud_rgb"][t][has_pixel] = rgb.reshape(-1, 3)[cloud.pixel_index[has_pixel]]
             out["frame_valid"][t] = cloud.valid and int(np.sum(index >= 0)) >= params.min_valid_keypoints
 
     empty = ~out["mask"].reshape(n, -1).any(axis=1)
