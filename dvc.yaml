@@ -73,6 +73,7 @@ stages:
       - ${pairs.out_dir}
     metrics:
       - ${pairs.metrics}:
+          cache: false
   train_encoder:
     cmd: python stages/train_encoder.py
     deps:

@@ -16,9 +16,11 @@ from tests.pipeline_repo import make_pipeline_repo, run
 
 pytestmark = pytest.mark.slow
 
-# The tiny scale: 2 bags x 2 deformation states x 4 frames, every stage on 2 processes.
+# The tiny scale: 2 bags x 2 deformation states x 4 frames, every stage on 2 processes; every
+# frame pair kept; a small encoder trained for 1 epoch.
 TINY = ["synth.bags=[bag01,bag04]", "synth.deformations=[VC,TF]", "synth.frames_per_video=4", "synth.workers=2",
-        "ingest.workers=2"]
+        "ingest.workers=2", "track.workers=2", "pairs.p_m=1.0", "encoder.max_epochs=1", "encoder.model.n_points=256",
+        "encoder.model.sa_npoints=[64,16,8,4]", "encoder.model.feature_dim=64", "encoder.report_frames_per_video=2"]
 
 
 @pytest.fixture(scope="module")
@@ -49,6 +51,22 @@ def test_repro_writes_every_stage_output(pipeline_repo: Path) -> None:
     assert names == ["ingest"]
     shown = run(pipeline_repo, "dvc", "metrics", "show", "--json").stdout
     assert "videos_ingested" in shown
+
+
+def test_repro_trains_the_encoder_and_reports_identification(pipeline_repo: Path) -> None:
+    from dexknot.models.encoder_bundle import load_bundle
+
+    metrics = json.loads((pipeline_repo / "reports" / "metrics" / "encoder.json").read_text())
+    for group in ("TF", "VC", "all"):
+        for method in ("learned", "geometric"):
+            assert metrics["held_out"][group][method]["mean_error_cm"] >= 0
+    bundle = load_bundle(pipeline_repo / "models" / "encoder")
+    assert bundle.encoder.config.feature_dim == 64 and bundle.reference.keypoint_features.shape == (10, 64)
+    for name in ("encoder_feature_field.png", "encoder_identification.png"):
+        assert (pipeline_repo / "reports" / "figures" / name).stat().st_size > 10_000
+    with sqlite3.connect(pipeline_repo / "mlflow.db") as db:
+        curves = {row[0] for row in db.execute("select key from metrics where run_uuid = ?", (metrics["mlflow_run_id"],))}
+    assert {"train_loss_step", "val_id_error_m", "held_out.all.learned.mean_error_cm"} <= curves
 
 
 def test_forced_rerun_reproduces_identical_outputs(pipeline_repo: Path) -> None:

@@ -89,6 +89,7 @@ def test_bundle_of_another_architecture_fails_naming_the_mismatch(trained):
 
 def test_interrupted_run_resumes_and_changed_params_start_afresh(trained, tmp_path):
     root, params, _ = trained
+    first = {name: (root / "models/encoder" / name).read_bytes() for name in (WEIGHTS_FILE, REFERENCE_FILE, CONFIG_FILE)}
     run_file = root / "ckpt" / RUN_FILE
     state = json.loads(run_file.read_text())
     run_file.write_text(json.dumps({**state, "completed": False}))
@@ -98,6 +99,9 @@ def test_interrupted_run_resumes_and_changed_params_start_afresh(trained, tmp_pa
     assert json.loads(run_file.read_text())["completed"] is True
     fresh = run_train_encoder(params, seed=3, progress=False)
     assert fresh["resumed"] == 0 and fresh["held_out"] == trained[2]["held_out"]
+    # A fresh run with the same params and data writes byte-identical outputs.
+    for name, data in first.items():
+        assert (root / "models/encoder" / name).read_bytes() == data, name
 
 
 def test_no_valid_pair_fails_with_a_clear_message(tmp_path):
@@ -109,9 +113,19 @@ def test_no_valid_pair_fails_with_a_clear_message(tmp_path):
         run_train_encoder(params, seed=0, progress=False)
 
 
-def test_missing_pair_list_and_colour_request_are_refused(tmp_path):
+def test_missing_pair_list_and_missing_colour_are_refused(tmp_path):
     write_track_store(tmp_path / "tracks", bags=("b1", "b2"))
     with pytest.raises(EncoderDataError, match="pairs.npz: pair list not found"):
         run_train_encoder(tiny_params(tmp_path), seed=0, progress=False)
-    with pytest.raises(EncoderDataError, match="use_color=true"):
+    write_pair_list(tmp_path / "tracks", tmp_path / "pairs", p_m=0.3)
+    with pytest.raises(EncoderDataError, match="no cloud_rgb array, but encoder.model.use_color=true"):
         run_train_encoder(tiny_params(tmp_path, "encoder.model.use_color=true"), seed=0, progress=False)
+
+
+def test_colour_input_trains_from_cloud_rgb(tmp_path):
+    write_track_store(tmp_path / "tracks", bags=("b1", "b2"), with_color=True)
+    write_pair_list(tmp_path / "tracks", tmp_path / "pairs", p_m=0.3)
+    params = tiny_params(tmp_path, "encoder.model.use_color=true", "encoder.max_epochs=1")
+    metrics = run_train_encoder(params, seed=0, progress=False)
+    assert metrics["held_out"]["all"]["learned"]["n_keypoints"] > 0
+    assert load_bundle(tmp_path / "models/encoder").encoder.config.use_color

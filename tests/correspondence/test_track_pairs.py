@@ -30,10 +30,13 @@ def test_subsampling_keeps_the_keypoint_points_and_is_seeded():
     rng = np.random.default_rng(0)
     cloud = rng.random((50, 3)).astype(np.float32)
     idx = np.array([3, 40, -1, 7])
-    out, new_idx = subsample_cloud(cloud, idx, 20, np.random.default_rng(1))
+    color = rng.random((50, 3)).astype(np.float32)
+    out, new_idx, out_color = subsample_cloud(cloud, idx, 20, np.random.default_rng(1), color)
     assert out.shape == (20, 3) and new_idx[2] == -1
     np.testing.assert_array_equal(out[new_idx[[0, 1, 3]]], cloud[idx[[0, 1, 3]]])
-    again, _ = subsample_cloud(cloud, idx, 20, np.random.default_rng(1))
+    np.testing.assert_array_equal(out_color[new_idx[[0, 1, 3]]], color[idx[[0, 1, 3]]])
+    again, _, no_color = subsample_cloud(cloud, idx, 20, np.random.default_rng(1))
+    assert no_color is None
     np.testing.assert_array_equal(out, again)
     with pytest.raises(EncoderDataError, match="encoder.model.n_points=60"):
         subsample_cloud(cloud, idx, 60, rng)

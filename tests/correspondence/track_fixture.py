@@ -19,9 +19,10 @@ DEFORMATIONS = ("VC", "TF")
 
 def write_track_store(out_dir: Path, n_points: int = 160, n_frames: int = 6, bags: tuple[str, ...] = ("b1", "b2", "b3"),
                       deformations: tuple[str, ...] = DEFORMATIONS, seed: int = 0,
-                      unlabelled_share: float = 0.1) -> Path:
+                      unlabelled_share: float = 0.1, with_color: bool = False) -> Path:
     """Write ``out_dir`` (index.json + videos/<bag>_<deformation>.zarr); the first frame of each
-    video has all 10 keypoints labelled, the others lose a share ``unlabelled_share`` of them."""
+    video has all 10 keypoints labelled, the others lose a share ``unlabelled_share`` of them.
+    ``with_color`` adds ``cloud_rgb`` (as ``track.cloud_colour: true`` does)."""
     rng = np.random.default_rng(seed)
     entries = []
     for bag in bags:
@@ -48,6 +49,8 @@ def write_track_store(out_dir: Path, n_points: int = 160, n_frames: int = 6, bag
                       "visible": valid, "keypoints_3d": kp3.astype(np.float32), "keypoints_valid": valid,
                       "keypoint_index": index, "cloud": cloud, "cloud_valid": np.ones(n_frames, bool),
                       "frame_valid": np.ones(n_frames, bool)}
+            if with_color:
+                arrays["cloud_rgb"] = rng.integers(0, 256, cloud.shape, dtype=np.uint8)
             write_tracked_video(out_dir, video_id, {"bag_id": bag, "deformation": deformation, "n_points": n_points,
                                                     "annotation_frame": 0}, arrays, compression_level=1)
             entries.append({"video_id": video_id, "bag_id": bag, "deformation": deformation, "n_frames": n_frames,

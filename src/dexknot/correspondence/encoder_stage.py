@@ -74,14 +74,11 @@ def run_train_encoder(params: Params, seed: int, run: Any = None, progress: bool
     cfg = params.encoder
     torch.set_num_threads(cfg.threads or torch.get_num_threads())
     start = time.perf_counter()
-    if cfg.model.use_color:
-        raise EncoderDataError("encoder.model.use_color=true: colour input is not wired from the track store "
-                               f"({params.track.out_dir}) to the encoder yet; set encoder.model.use_color=false")
     pairs_file = Path(params.pairs.out_dir) / PAIRS_FILE
     if not pairs_file.is_file():
         raise EncoderDataError(f"{pairs_file}: pair list not found (run the pairs stage first: dvc repro pairs)")
     pair_set = read_pairs(pairs_file)
-    videos, frames = load_track_frames(params.track.out_dir, cfg.model.n_points, seed)
+    videos, frames = load_track_frames(params.track.out_dir, cfg.model.n_points, seed, with_color=cfg.model.use_color)
     excluded = set(cfg.exclude_deformations) | set(params.pairs.exclude_deformations)
     deformation_of = {v.video_id: v.deformation for v in videos}
     reference_frame = choose_reference(videos, frames, cfg.reference_video, cfg.reference_deformation,
@@ -109,7 +106,8 @@ def run_train_encoder(params: Params, seed: int, run: Any = None, progress: bool
     fit = fit_encoder(cfg, seed, train, val, cfg.checkpoint_dir, logger=logger, progress=progress)
     train_seconds = time.perf_counter() - start
     encoder = fit.encoder
-    reference = ReferenceObservation.from_encoder(encoder, reference_frame.cloud, reference_frame.keypoint_idx)
+    reference = ReferenceObservation.from_encoder(encoder, reference_frame.cloud, reference_frame.keypoint_idx,
+                                                  reference_frame.color)
     split = {"training_videos": usable_train, "held_out_videos": held_out,
              "excluded_deformations": sorted(excluded)}
     save_bundle(cfg.out_dir, encoder, reference, {
@@ -134,7 +132,8 @@ def run_train_encoder(params: Params, seed: int, run: Any = None, progress: bool
                                "n_held_out_videos": len(held_out), "best_epoch": fit.best_epoch,
                                "epochs_run": fit.epochs_run, "resumed": int(fit.resumed)}
     if cfg.novel_tracks_dir:
-        novel_videos, novel = load_track_frames(cfg.novel_tracks_dir, cfg.model.n_points, seed)
+        novel_videos, novel = load_track_frames(cfg.novel_tracks_dir, cfg.model.n_points, seed,
+                                                with_color=cfg.model.use_color)
         novel_frames = _evaluation_frames(novel, [v.video_id for v in novel_videos], cfg.report_frames_per_video)
         report["novel_bags"] = aggregate(evaluate_frames(encoder, reference, novel_frames, cfg.similarity_threshold,
                                                          progress), cfg.id_thresholds_cm)

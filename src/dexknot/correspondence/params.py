@@ -68,7 +68,7 @@ class EncoderModelParams:
     n_points: int = param(4096, min=16, max=1_000_000,
                           help="n_pc, points per cloud fed to the encoder; track clouds are subsampled to it "
                                "(keeping the keypoint points); must be <= track.cloud.n_points")
-    use_color: bool = param(False, help="feed per-point RGB besides xyz (the track store has no colour yet)")
+    use_color: bool = param(False, help="feed per-point RGB besides xyz (needs track.cloud_colour: true)")
     sa_npoints: list[int] = param([1024, 256, 64, 16], min=1, max=65536, help="centres per set-abstraction level")
     sa_radii: list[float] = param([0.1, 0.2, 0.4, 0.8], min=1e-4, max=10.0,
                                   help="ball radius per level (normalised units)")

@@ -28,6 +28,8 @@ from dexknot.perception.track_store import TrackedVideo, read_track_index
 
 log = logging.getLogger(__name__)
 
+RGB_MAX = 255.0  # cloud_rgb is uint8; the encoder takes colours in [0, 1]
+
 
 class EncoderDataError(ValueError):
     """The track store or pair list cannot give the encoder what it needs (message says what to fix)."""
@@ -42,6 +44,7 @@ class TrackFrame:
         cloud: (n_points, 3) float32 metres, base frame.
         keypoint_idx: (10,) int64 index of each keypoint's cloud point; -1 when unlabelled.
         keypoints_3d: (10, 3) float32 metres, the lifted keypoints (NaN when unlabelled).
+        color: (n_points, 3) float32 RGB in [0, 1] of each point, or None (read only when asked).
     """
 
     video_id: str
@@ -51,6 +54,7 @@ class TrackFrame:
     cloud: np.ndarray
     keypoint_idx: np.ndarray
     keypoints_3d: np.ndarray
+    color: np.ndarray | None = None
 
     @property
     def valid(self) -> np.ndarray:
@@ -65,17 +69,17 @@ class VideoInfo:
     deformation: str
 
 
-def subsample_cloud(cloud: np.ndarray, keypoint_idx: np.ndarray, n_points: int,
-                    rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+def subsample_cloud(cloud: np.ndarray, keypoint_idx: np.ndarray, n_points: int, rng: np.random.Generator,
+                    color: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """Keep ``n_points`` of the N points of ``cloud`` (N, 3), every labelled keypoint point among them.
 
     Returns:
-        cloud (n_points, 3), keypoint_idx (K,) remapped (-1 stays -1). The kept points keep
-        their order in the input.
+        cloud (n_points, 3), keypoint_idx (K,) remapped (-1 stays -1), color (n_points, 3) or
+        None. The kept points keep their order in the input.
     """
     n = len(cloud)
     if n == n_points:
-        return cloud, keypoint_idx
+        return cloud, keypoint_idx, color
     if n < n_points:
         raise EncoderDataError(f"a track cloud has {n} points but encoder.model.n_points={n_points}; lower "
                                "encoder.model.n_points or raise track.cloud.n_points")
@@ -85,17 +89,18 @@ def subsample_cloud(cloud: np.ndarray, keypoint_idx: np.ndarray, n_points: int,
     new_index = np.full(n, -1, np.int64)
     new_index[keep] = np.arange(n_points)
     remapped = np.where(keypoint_idx >= 0, new_index[np.maximum(keypoint_idx, 0)], -1)
-    return cloud[keep], remapped.astype(np.int64)
+    return cloud[keep], remapped.astype(np.int64), None if color is None else color[keep]
 
 
 def load_track_frames(tracks_dir: str | Path, n_points: int, seed: int,
-                      frames: Mapping[str, Iterable[int]] | None = None) -> tuple[list[VideoInfo],
-                                                                                 dict[tuple[str, int], TrackFrame]]:
+                      frames: Mapping[str, Iterable[int]] | None = None,
+                      with_color: bool = False) -> tuple[list[VideoInfo], dict[tuple[str, int], TrackFrame]]:
     """The videos of the track store and their usable frames (``frame_valid``).
 
     Args:
         frames: optional {video_id: frame numbers} to read only those (others are skipped);
             a requested frame that is not usable raises :class:`EncoderDataError`.
+        with_color: also read ``cloud_rgb`` (written with ``track.cloud_colour: true``).
     Returns:
         (videos in index order, {(video_id, frame): TrackFrame}).
     """
@@ -118,12 +123,22 @@ def load_track_frames(tracks_dir: str | Path, n_points: int, seed: int,
         kp_index = np.asarray(video["keypoint_index"][...], np.int64)
         kp_3d = np.asarray(video["keypoints_3d"][...], np.float32)
         cloud_array = video["cloud"]
+        color_array = _color_array(video) if with_color else None
         for t in wanted.tolist():
             rng = np.random.default_rng(np.random.SeedSequence([seed, zlib.crc32(video.video_id.encode()), t]))
-            cloud, idx = subsample_cloud(np.asarray(cloud_array[t], np.float32), kp_index[t], n_points, rng)
+            rgb = None if color_array is None else np.asarray(color_array[t], np.float32) / RGB_MAX
+            cloud, idx, rgb = subsample_cloud(np.asarray(cloud_array[t], np.float32), kp_index[t], n_points, rng, rgb)
             loaded[(video.video_id, t)] = TrackFrame(video.video_id, video.bag_id, video.deformation, t, cloud,
-                                                     idx, kp_3d[t])
+                                                     idx, kp_3d[t], rgb)
     return videos, loaded
+
+
+def _color_array(video: TrackedVideo):
+    try:
+        return video["cloud_rgb"]
+    except KeyError:
+        raise EncoderDataError(f"{video.path}: no cloud_rgb array, but encoder.model.use_color=true; set "
+                               "track.cloud_colour: true (and rerun track) or encoder.model.use_color: false") from None
 
 
 def split_videos(videos: Sequence[VideoInfo], per_deformation: int, seed: int,
@@ -217,8 +232,7 @@ def training_pairs(pair_set: PairSet, frames: Mapping[tuple[str, int], TrackFram
         if not (a.valid & b.valid).any():
             n_no_keypoint += 1
             continue
-        pairs.append(CorrespondencePair(a.cloud, np.maximum(a.keypoint_idx, 0), a.valid,
-                                        b.cloud, np.maximum(b.keypoint_idx, 0), b.valid))
+        pairs.append(_pair(a, b))
     if not pairs:
         raise EncoderDataError(f"{pairs_file}: no valid training pair: {len(pair_set)} pairs, {n_cross} touch a "
                                f"held-out or excluded video, {n_no_keypoint} share no labelled keypoint; raise "
@@ -230,8 +244,13 @@ def training_pairs(pair_set: PairSet, frames: Mapping[tuple[str, int], TrackFram
 
 def reference_pairs(reference: TrackFrame, targets: Iterable[TrackFrame]) -> list[CorrespondencePair]:
     """(reference, target) pairs for validation: identify the reference keypoints in each target."""
-    return [CorrespondencePair(reference.cloud, np.maximum(reference.keypoint_idx, 0), reference.valid,
-                               t.cloud, np.maximum(t.keypoint_idx, 0), t.valid) for t in targets]
+    return [_pair(reference, t) for t in targets]
+
+
+def _pair(a: TrackFrame, b: TrackFrame) -> CorrespondencePair:
+    """Unlabelled keypoints get index 0 and valid False (masked out of the loss, not fed as points)."""
+    return CorrespondencePair(a.cloud, np.maximum(a.keypoint_idx, 0), a.valid, b.cloud, np.maximum(b.keypoint_idx, 0),
+                              b.valid, a.color, b.color)
 
 
 def evenly_spaced(frames: Sequence[int], count: int) -> list[int]:

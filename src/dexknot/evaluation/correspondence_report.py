@@ -55,7 +55,7 @@ def evaluate_frames(encoder: PointNet2Encoder, reference: ReferenceObservation, 
 
     results = []
     for frame in tqdm(frames, desc="identify", unit="frame", disable=not progress):
-        learned = identify_keypoints(encoder, reference, frame.cloud, similarity_threshold)
+        learned = identify_keypoints(encoder, reference, frame.cloud, similarity_threshold, frame.color)
         geometric = identify_keypoints_geometric(reference.cloud, reference.keypoint_idx, frame.cloud)
         errors, positions = {}, {}
         for name, found in (("learned", learned), ("geometric", geometric)):
@@ -152,7 +152,7 @@ def plot_report_figures(encoder: PointNet2Encoder, examples: Mapping[str, tuple[
     ident_fig, ident_axes = plt.subplots(1, n, figsize=(3.6 * n, 3.6), squeeze=False)
     for column, name in enumerate(names):
         frame, result = examples[name]
-        colours = _pca_colours(encode_cloud(encoder, frame.cloud))
+        colours = _pca_colours(encode_cloud(encoder, frame.cloud, frame.color))
         for axes in (field_axes, ident_axes):
             axes[0, column].set_title(f"{name}: {frame.video_id} t={frame.frame}", fontsize=8)
         a, b = _side_view(field_axes[0, column], frame.cloud)
