@@ -196,6 +196,9 @@ def test_checkpoint_round_trip(tmp_path):
     path = save_encoder(tmp_path / "encoder.safetensors", enc, metadata={"epochs": 2})
     config, tensors, metadata = read_checkpoint(path)
     assert config == TINY and metadata == {"epochs": 2} and set(tensors) == set(enc.state_dict())
+    # Equal content gives equal bytes (DVC compares outputs by hash).
+    again = save_encoder(tmp_path / "again.safetensors", enc, metadata={"epochs": 2})
+    assert again.read_bytes() == path.read_bytes()
     loaded = load_encoder(path, expected_config=TINY)
     xyz = torch.rand(1, 200, 3)
     with torch.no_grad():

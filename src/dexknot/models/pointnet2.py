@@ -43,6 +43,7 @@ from dexknot.io.atomic import atomic_write_bytes
 log = logging.getLogger(__name__)
 
 CHECKPOINT_FORMAT = "dexknot.pointnet2.v1"
+HEADER_KEY = "dexknot"  # the safetensors metadata entry holding format, config and metadata (JSON)
 
 
 class CheckpointError(ValueError):
@@ -398,8 +399,10 @@ def save_encoder(path: str | Path, encoder: PointNet2Encoder, metadata: dict[str
     """
     path = Path(path)
     tensors = {k: v.detach().cpu().contiguous() for k, v in encoder.state_dict().items()}
-    header = {"format": CHECKPOINT_FORMAT, "config": json.dumps(encoder.config.to_dict(), sort_keys=True),
-              "metadata": json.dumps(metadata or {}, sort_keys=True)}
+    # One metadata entry: safetensors keeps its metadata in a hash map whose order varies
+    # between runs, so several entries would make the file bytes differ for equal content.
+    header = {HEADER_KEY: json.dumps({"format": CHECKPOINT_FORMAT, "config": encoder.config.to_dict(),
+                                      "metadata": metadata or {}}, sort_keys=True)}
     atomic_write_bytes(path, safetensors_save(tensors, metadata=header))
     return path
 
@@ -411,14 +414,16 @@ def read_checkpoint(path: str | Path) -> tuple[PointNet2Config, dict[str, Tensor
         data = path.read_bytes()
         tensors = safetensors_load(data)
         header_len = int.from_bytes(data[:8], "little")
-        header = json.loads(data[8:8 + header_len]).get("__metadata__") or {}
-    except (OSError, SafetensorError, ValueError) as exc:
+        stored = (json.loads(data[8:8 + header_len]).get("__metadata__") or {}).get(HEADER_KEY)
+        header = json.loads(stored) if stored else {}
+    except (OSError, SafetensorError, ValueError, AttributeError) as exc:
         raise CheckpointError(f"{path}: not a readable safetensors checkpoint ({exc})") from exc
-    if header.get("format") != CHECKPOINT_FORMAT:
-        raise CheckpointError(f"{path}: field 'format' is {header.get('format')!r}, expected {CHECKPOINT_FORMAT!r}")
+    if not isinstance(header, dict) or header.get("format") != CHECKPOINT_FORMAT:
+        found = header.get("format") if isinstance(header, dict) else None
+        raise CheckpointError(f"{path}: field 'format' is {found!r}, expected {CHECKPOINT_FORMAT!r}")
     try:
-        config = PointNet2Config.from_dict(json.loads(header["config"]), source=f"{path}: config")
-        metadata = json.loads(header.get("metadata", "{}"))
+        config = PointNet2Config.from_dict(header["config"], source=f"{path}: config")
+        metadata = dict(header.get("metadata") or {})
     except (KeyError, ValueError, TypeError) as exc:
         raise CheckpointError(f"{path}: field 'config' is not a valid PointNet2Config ({exc})") from exc
     return config, tensors, metadata
