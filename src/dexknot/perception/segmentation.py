@@ -7,7 +7,10 @@ first-frame back-end (:class:`FirstFrameSegmenter`) and a propagation back-end
 with the classical ones (see ``dexknot.perception.backends``).
 
 Classical back-end (:class:`ClassicalSegmenter`), per frame:
-1. table removal: the dominant plane of the depth cloud (open3d RANSAC ``segment_plane``)
+1. table removal: the dominant plane of the depth cloud (seeded numpy RANSAC, see
+   :func:`ransac_plane`; open3d's ``segment_plane`` is multi-threaded and gave different
+   planes for the same seed and points from one call to the next, which broke the
+   byte-identical outputs of the ``track`` stage)
    is the table; pixels less than ``min_height_m`` above it, or without depth, are dropped;
 2. first frame: the above-table connected components holding a prompt keypoint (or lying
    mostly inside the box) propose the bag; OpenCV GrabCut inside it (proposal = probable
@@ -32,13 +35,14 @@ from typing import Protocol, runtime_checkable
 
 import cv2
 import numpy as np
-import open3d as o3d
 from scipy.ndimage import gaussian_filter
 
 from dexknot.perception.geometry import PinholeIntrinsics
 from dexknot.perception.params import ClassicalSegmenterParams
 
 log = logging.getLogger(__name__)
+
+_RANSAC_BLOCK = 4096  # points scored per block in ransac_plane (memory bound, not a knob)
 
 
 @dataclass(frozen=True)
@@ -119,6 +123,34 @@ def _check_rgb(rgb: np.ndarray) -> np.ndarray:
     return rgb
 
 
+def ransac_plane(points: np.ndarray, distance: float, iterations: int,
+                 rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """Dominant plane of (N, 3) points by RANSAC, all hypotheses scored at once.
+
+    Returns the plane (a, b, c, d) with unit normal (a*x + b*y + c*z + d = 0) of the
+    hypothesis with the most points within ``distance`` (the first on a tie), and the
+    (N,) bool inlier mask. Deterministic for a given ``rng`` state.
+    """
+    pts = np.asarray(points, dtype=np.float64)
+    picks = rng.integers(0, len(pts), size=(iterations, 3))
+    a, b, c = pts[picks[:, 0]], pts[picks[:, 1]], pts[picks[:, 2]]
+    normals = np.cross(b - a, c - a)
+    length = np.linalg.norm(normals, axis=1)
+    usable = length > 1e-12  # three collinear (or repeated) points define no plane
+    normals = normals[usable] / length[usable, None]
+    offsets = -np.sum(normals * a[usable], axis=1)
+    if len(normals) == 0:
+        return np.array([0.0, 0.0, 1.0, 0.0]), np.zeros(len(pts), bool)
+    counts = np.zeros(len(normals), np.int64)
+    # Score in blocks of points so memory stays ~ block x iterations.
+    for start in range(0, len(pts), _RANSAC_BLOCK):
+        block = pts[start : start + _RANSAC_BLOCK]
+        counts += np.sum(np.abs(block @ normals.T + offsets) <= distance, axis=0)
+    best = int(np.argmax(counts))
+    inliers = np.abs(pts @ normals[best] + offsets[best]) <= distance
+    return np.array([*normals[best], offsets[best]]), inliers
+
+
 class ClassicalSegmenter:
     """Depth + colour + connected-components bag segmenter (both first frame and propagation).
 
@@ -176,10 +208,9 @@ class ClassicalSegmenter:
         idx = valid[::stride]
         zz = z.ravel()[idx]
         pts = np.stack([xs.ravel()[idx] * zz, ys.ravel()[idx] * zz, zz], axis=1).astype(np.float64)
-        o3d.utility.random.seed(p.seed)
-        cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
-        model, inliers = cloud.segment_plane(p.plane_distance_m, 3, p.plane_ransac_iterations)
-        inl = pts[np.asarray(inliers)]
+        model, inliers = ransac_plane(pts, p.plane_distance_m, p.plane_ransac_iterations,
+                                      np.random.default_rng(p.seed))
+        inl = pts[inliers]
         # Least-squares refinement on the inliers: the RANSAC model is from 3 points only.
         centroid = inl.mean(axis=0)
         normal = np.linalg.svd(inl - centroid, full_matrices=False)[2][2]
