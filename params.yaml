@@ -169,6 +169,7 @@ track:
     backend: lk
     device: cpu
     lk:
+      colour: true
       win_size: 11
       max_level: 3
       max_iterations: 30

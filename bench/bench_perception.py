@@ -1,5 +1,7 @@
 """Perception speed at 640x480: ms/frame for LK tracking of 10 points (with depth and mask
-checks), bag cloud construction to 4096 points, and classical mask propagation.
+checks), bag cloud construction to 4096 points, and classical mask propagation; frames/s of
+the whole ``track`` stage's work (segment, track, clouds, 3-D keypoints, store, quality) on
+simulated videos, with one worker and with all cores.
 Goals (issue 4): tracking <= 3 ms/frame, cloud <= 25 ms/frame. Writes reports/bench/perception.json.
 
 The knobs are the params.yaml schema defaults (track.tracker.lk, track.cloud,
@@ -9,7 +11,9 @@ track.segmentation.classical); the synthetic scene is a textured bag 5 cm above 
 from __future__ import annotations
 
 import dataclasses
+import os
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -20,7 +24,11 @@ import fpsample  # noqa: E402
 import numpy as np  # noqa: E402
 from common import write_result  # noqa: E402
 
+from dexknot.config import SynthParams, TrackParams  # noqa: E402
+from dexknot.ingest import discover_recordings, ingest_recordings  # noqa: E402
 from dexknot.io.recording import Intrinsics  # noqa: E402
+from dexknot.perception.video_tracks import track_videos  # noqa: E402
+from dexknot.sim.synth import run_synth  # noqa: E402
 from dexknot.perception.geometry import build_cloud  # noqa: E402
 from dexknot.perception.params import CloudParams  # noqa: E402
 from dexknot.perception.point_tracking import LKTrackerParams, LucasKanadeTracker  # noqa: E402
@@ -35,6 +43,9 @@ K = Intrinsics(615.0, 615.0, 319.5, 239.5, W, H)
 LK = LKTrackerParams()
 SEG = ClassicalSegmenterParams()
 CLOUD = dataclasses.replace(CloudParams(), workspace_min=[-1.0, -1.0, -0.05], workspace_max=[1.0, 1.0, 1.0])
+# The whole-stage run: default synth and track params on a few short simulated videos.
+STAGE_BAGS, STAGE_DEFORMATIONS, STAGE_FRAMES = ["bag01", "bag04"], ["VC", "TF"], 20
+REPO = Path(__file__).resolve().parents[1]
 
 
 def camera_to_base(height_m: float, tilt_deg: float) -> np.ndarray:
@@ -71,6 +82,27 @@ def scene(t: int, T: np.ndarray, table_tex: np.ndarray, bag_tex: np.ndarray):
 def stats(ms: list[float]) -> dict[str, float]:
     a = np.asarray(ms)
     return {"median_ms": float(np.median(a)), "p90_ms": float(np.percentile(a, 90)), "mean_ms": float(a.mean())}
+
+
+def track_stage_speed() -> dict[str, dict[str, float]]:
+    """Frames/s of :func:`track_videos` (the ``track`` stage's work) with 1 worker and all cores."""
+    synth = SynthParams(catalog=str(REPO / "configs" / "bags.yaml"), bags=STAGE_BAGS, deformations=STAGE_DEFORMATIONS,
+                        frames_per_video=STAGE_FRAMES)
+    out: dict[str, dict[str, float]] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp)
+        run_synth(synth, root / "raw", seed=0, progress=False)
+        ingest_recordings(discover_recordings(root / "raw" / "recordings"), root / "ingested", progress=False)
+        paths = sorted((root / "ingested" / "videos").glob("*.zarr"))
+        for label, workers in (("one_worker", 1), ("all_cores", os.cpu_count() or 1)):
+            params = dataclasses.replace(TrackParams(), workers=workers, max_unusable_video_share=1.0)
+            start = time.perf_counter()
+            report = track_videos(paths, root / f"tracks_{label}", params, seed=0, progress=False)
+            seconds = time.perf_counter() - start
+            frames = report.stats()["frames"]
+            out[label] = {"workers": workers, "videos": len(paths), "frames": frames, "seconds": round(seconds, 2),
+                          "frames_per_second": round(frames / seconds, 2)}
+    return out
 
 
 def main() -> None:
@@ -115,6 +147,7 @@ def main() -> None:
         "cloud_4096": {**stats(cloud_ms), "goal_ms": 25.0, "masked_points_median": int(np.median(n_masked)),
                        "max_points_before_filter": CLOUD.max_points_before_filter},
         "segmentation_propagation": {**stats(seg_ms), "iou_min": float(min(iou))},
+        "track_stage": track_stage_speed(),
         "versions": {"opencv": cv2.__version__, "fpsample": getattr(fpsample, "__version__", "unknown")},
     })
 

@@ -6,6 +6,7 @@ from dexknot.config import Params
 from dexknot.evaluation.tracking_report import aggregate_quality, plot_error_over_time
 from dexknot.io.atomic import atomic_write_json
 from dexknot.io.store import read_index
+from dexknot.perception.backends import BackendUnavailableError
 from dexknot.perception.video_tracks import TrackError, track_videos
 from dexknot.pipeline import UserFacingError, run_stage, stage_seed
 
@@ -16,7 +17,7 @@ def track_stage(params: Params, run) -> dict:
     paths = [ingested / e["path"] for e in read_index(ingested)]
     try:
         report = track_videos(paths, cfg.out_dir, cfg, stage_seed(params.seed, "track"))
-    except TrackError as exc:
+    except (TrackError, BackendUnavailableError) as exc:
         raise UserFacingError(str(exc)) from exc
     quality = aggregate_quality(report.videos)
     atomic_write_json(cfg.report, {"stats": report.stats(), "quality": quality, "videos": report.videos})

@@ -9,6 +9,7 @@ import json
 import sqlite3
 from pathlib import Path
 
+import numpy as np
 import pytest
 import yaml
 
@@ -17,8 +18,10 @@ from tests.pipeline_repo import make_pipeline_repo, run
 pytestmark = pytest.mark.slow
 
 # The tiny scale: 2 bags x 2 deformation states x 4 frames, every stage on 2 processes.
+# With about 16 valid frames there are about 120 possible pairs, so p_m is raised from
+# the paper's 0.001 to keep the pair set non-empty.
 TINY = ["synth.bags=[bag01,bag04]", "synth.deformations=[VC,TF]", "synth.frames_per_video=4", "synth.workers=2",
-        "ingest.workers=2"]
+        "ingest.workers=2", "track.workers=2", "pairs.p_m=0.3"]
 
 
 @pytest.fixture(scope="module")
@@ -51,9 +54,35 @@ def test_repro_writes_every_stage_output(pipeline_repo: Path) -> None:
     assert "videos_ingested" in shown
 
 
+def test_repro_tracks_every_video_and_samples_pairs(pipeline_repo: Path) -> None:
+    tracks = json.loads((pipeline_repo / "data" / "tracks" / "index.json").read_text())
+    assert [(v["video_id"], v["n_frames"]) for v in tracks["videos"]] == [
+        ("bag01_TF_001", 4), ("bag01_VC_001", 4), ("bag04_TF_001", 4), ("bag04_VC_001", 4)]
+    assert tracks["n_points"] == 4096
+    tracking = json.loads((pipeline_repo / "reports" / "metrics" / "tracking.json").read_text())
+    assert tracking["videos"] == 4 and tracking["frames"] == 16 and tracking["frames_valid"] > 0
+    assert tracking["frames_per_second"] > 0
+    for label in ("overall", "VC", "TF"):
+        quality = tracking["quality"][label]
+        assert 0 <= quality["average_jaccard"] <= 100 and 0 <= quality["delta_avg"] <= 100
+        assert quality["kp3d_mean_mm"] >= 0
+    report = json.loads((pipeline_repo / "reports" / "track.json").read_text())
+    assert [v["status"] for v in report["videos"]] == ["ok"] * 4
+    assert (pipeline_repo / "reports" / "figures" / "tracking_error.png").stat().st_size > 10_000
+    pairs = json.loads((pipeline_repo / "reports" / "metrics" / "pairs.json").read_text())
+    assert pairs["count"] > 0 and pairs["n_frames"] == tracking["frames_valid"]
+    assert set(pairs["pairs_per_bag"]) <= {"bag01", "bag04"} and 0 <= pairs["cross_bag_share"] <= 1
+    with np.load(pipeline_repo / "data" / "pairs" / "pairs.npz") as data:
+        assert len(data["frame_a"]) == pairs["count"]
+    with sqlite3.connect(pipeline_repo / "mlflow.db") as db:
+        names = {row[0] for row in db.execute("select name from runs where run_uuid in (?, ?)",
+                                              (tracking["mlflow_run_id"], pairs["mlflow_run_id"]))}
+    assert names == {"track", "pairs"}
+
+
 def test_forced_rerun_reproduces_identical_outputs(pipeline_repo: Path) -> None:
     before = _data_outs(pipeline_repo)
-    assert before
+    assert {"data/tracks", "data/pairs"} <= set(before)
     run(pipeline_repo, "dvc", "repro", "--force")
     assert _data_outs(pipeline_repo) == before
 

@@ -18,6 +18,7 @@ from dexknot.evaluation.tracking_metrics import TAPVID_THRESHOLDS
 from dexknot.ingest import ingest_recordings
 from dexknot.io.recording import Annotations, write_folder_recording
 from dexknot.io.store import IngestedVideo
+from dexknot.perception.backends import BackendUnavailableError
 from dexknot.perception.params import CloudParams
 from dexknot.perception.track_store import TrackedVideo, read_track_index
 from dexknot.perception.video_tracks import TrackError, track_ingested_video, track_videos
@@ -163,6 +164,15 @@ def test_unusable_share_fails_naming_the_videos(tmp_path, sim_videos):
     assert any("no valid frame" in w for w in blind_entry["warnings"])
     flags = TrackedVideo.open(tmp_path / "tracks" / "videos" / "bag09_VC_001.zarr")["frame_valid"][...]
     assert not flags.any(), "the bad frames are kept in the store, flagged invalid"
+
+
+def test_missing_learned_backend_stops_before_any_video(tmp_path, sim_videos):
+    paths = _ingest(tmp_path, {"bag02_TF_001": sim_videos["bag02_TF_001"]})
+    params = _track_params()
+    params = dataclasses.replace(params, tracker=dataclasses.replace(params.tracker, backend="tapir"))
+    with pytest.raises(BackendUnavailableError, match="track.tracker.tapir.checkpoint"):
+        track_videos(paths, tmp_path / "tracks", params, seed=0, progress=False)
+    assert not (tmp_path / "tracks").exists()
 
 
 def test_no_videos_is_an_error(tmp_path):

@@ -5,7 +5,9 @@ once per new frame, returning ``(points_xy, visible)``; it never looks ahead, so
 policy can call it at every control step. :func:`track_video` runs a whole video.
 
 Default back-end (:class:`LucasKanadeTracker`): pyramidal Lucas-Kanade (OpenCV) per frame,
-and, per point:
+on the three colour channels by default (``colour``; on the simulated set this raised AJ
+from 52 to 63 over grey: thin colour-banded handles in front of a grey wall have little
+grey contrast), and, per point:
 - forward-backward check: track t-1 -> t -> t-1; a round trip error above
   ``fb_threshold_px`` (or a failed LK status) rejects the step;
 - re-anchoring: the first-frame appearance (a (2r+1)^2 patch) is searched by normalised
@@ -154,9 +156,16 @@ class LucasKanadeTracker:
         self._since_visible = np.zeros(0, np.int64)
 
     # -- appearance helpers -------------------------------------------------------------
+    def _image(self, frame: np.ndarray) -> np.ndarray:
+        """What flow and patches see: the RGB channels (``colour``) or the grey image."""
+        frame = np.asarray(frame)
+        if self.params.colour and frame.ndim == 3 and frame.shape[2] == 3:
+            return np.ascontiguousarray(frame, dtype=np.uint8)
+        return _to_gray(frame)
+
     def _patch(self, gray: np.ndarray, xy: np.ndarray) -> np.ndarray | None:
         r = self.params.patch_radius
-        h, w = gray.shape
+        h, w = gray.shape[:2]
         x, y = float(xy[0]), float(xy[1])
         if not (r <= x <= w - 1 - r and r <= y <= h - 1 - r):
             return None
@@ -169,7 +178,7 @@ class LucasKanadeTracker:
         if template is None:
             return -np.inf, centre
         r = self.params.patch_radius
-        h, w = gray.shape
+        h, w = gray.shape[:2]
         cx, cy = int(round(float(centre[0]))), int(round(float(centre[1])))
         x0, x1 = max(cx - radius - r, 0), min(cx + radius + r + 1, w)
         y0, y1 = max(cy - radius - r, 0), min(cy + radius + r + 1, h)
@@ -214,8 +223,8 @@ class LucasKanadeTracker:
         pts = np.asarray(points_xy, dtype=np.float32).reshape(-1, 2)
         if not np.all(np.isfinite(pts)):
             raise ValueError("points_xy: expected finite pixel coordinates")
-        gray = _to_gray(frame0)
-        h, w = gray.shape
+        gray = self._image(frame0)
+        h, w = gray.shape[:2]
         self._prev_gray = gray
         self._points = pts.copy()
         self._visible = (pts[:, 0] >= 0) & (pts[:, 0] <= w - 1) & (pts[:, 1] >= 0) & (pts[:, 1] <= h - 1)
@@ -234,10 +243,10 @@ class LucasKanadeTracker:
         if self._prev_gray is None:
             raise RuntimeError("LucasKanadeTracker.step called before init")
         p = self.params
-        gray = _to_gray(frame)
+        gray = self._image(frame)
         if gray.shape != self._prev_gray.shape:
             raise ValueError(f"frame: expected size {self._prev_gray.shape}, got {gray.shape}")
-        h, w = gray.shape
+        h, w = gray.shape[:2]
         n = len(self._points)
         if n == 0:
             self._prev_gray = gray

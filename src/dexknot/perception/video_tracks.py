@@ -211,6 +211,18 @@ def _track_one(path: Path, out_dir: Path, params: Any, seed: int) -> dict[str, A
     return entry
 
 
+def _check_backends(path: Path, params: Any) -> None:
+    """Build the configured back-ends once, so a missing package or checkpoint stops the
+    stage with one message instead of failing every video in the pool.
+
+    Raises:
+        BackendUnavailableError: naming the package or the params field of the checkpoint.
+    """
+    meta = IngestedVideo.open(path).meta
+    make_segmenter(params.segmentation, meta.intrinsics, meta.depth_scale)
+    make_point_tracker(params.tracker, meta.depth_scale)
+
+
 def _init_worker() -> None:
     # One process per core: library thread pools would only oversubscribe the cores.
     import cv2
@@ -254,9 +266,11 @@ def track_videos(paths: Sequence[Path], out_dir: str | Path, params: Any, seed: 
     Raises:
         TrackError: no videos, or more than ``params.max_unusable_video_share`` of them
             unusable (each named with its reason).
+        BackendUnavailableError: a learned back-end's package or checkpoint is missing.
     """
     if not paths:
         raise TrackError("no ingested videos to track (run the ingest stage first)")
+    _check_backends(Path(paths[0]), params)
     out_dir = Path(out_dir)
     n_workers = max(1, min(params.workers or os.cpu_count() or 1, len(paths)))
     start = time.perf_counter()
