@@ -170,7 +170,7 @@ track:
     device: cpu
     lk:
       colour: true
-      win_size: 11
+      win_size: 15
       max_level: 3
       max_iterations: 30
       epsilon: 0.01

@@ -65,7 +65,7 @@ def _sliding_object(t: int, bg: np.ndarray, obj: np.ndarray) -> np.ndarray:
 def test_reanchoring_removes_drift_that_forward_backward_misses(lk_params):
     # Near the object's edge the LK window sees mostly the static background, so the flow
     # is consistently wrong (forward-backward passes) and the point slides off the object.
-    # A 21 px window reaches the background from these points (the default 11 px does not).
+    # A 21 px window reaches the background from these points (the default 15 px does not).
     lk_params = dataclasses.replace(lk_params, win_size=21)
     bg, obj = textured_image(H, W, 1), textured_image(H, W, 2)
     frames = [_sliding_object(t, bg, obj) for t in range(40)]

@@ -111,12 +111,15 @@ def plot_error_over_time(videos: Sequence[Mapping[str, Any]], path: str | Path) 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
+    from matplotlib.ticker import MaxNLocator
+
     fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=100)
     curves = error_over_time(videos)
     for label, curve in curves.items():
         ax.plot(np.arange(len(curve)), curve, marker=".", label=label)
     if curves:
         ax.set_xlabel("frame")
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
         ax.set_ylabel("mean 2-D keypoint error (px)")
         ax.set_ylim(bottom=0)
         ax.legend(title="deformation")

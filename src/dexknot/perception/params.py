@@ -34,7 +34,7 @@ class LKTrackerParams:
     """Knobs of :class:`dexknot.perception.point_tracking.LucasKanadeTracker` (``track.tracker.lk``)."""
 
     colour: bool = param(True, help="flow and appearance patches on the RGB channels (false = grey image)")
-    win_size: int = param(11, min=5, max=101, help="LK integration window side (px, odd)")
+    win_size: int = param(15, min=5, max=101, help="LK integration window side (px, odd)")
     max_level: int = param(3, min=0, max=8, help="pyramid levels above the base image (0 = no pyramid)")
     max_iterations: int = param(30, min=1, max=1000, help="LK iterations per level")
     epsilon: float = param(0.01, min=1e-6, max=1.0, help="LK convergence threshold (px)")
