@@ -169,7 +169,8 @@ track:
     backend: lk
     device: cpu
     lk:
-      win_size: 11
+      colour: true
+      win_size: 15
       max_level: 3
       max_iterations: 30
       epsilon: 0.01
