@@ -83,7 +83,10 @@ def run_train_encoder(params: Params, seed: int, run: Any = None, progress: bool
     deformation_of = {v.video_id: v.deformation for v in videos}
     reference_frame = choose_reference(videos, frames, cfg.reference_video, cfg.reference_deformation,
                                        cfg.reference_frame, params.track.out_dir)
-    train_ids, held_out = split_videos(videos, cfg.val_videos_per_deformation, seed,
+    # Only videos with a usable frame can be validated on (a video may have none).
+    with_frames = {vid for vid, _ in frames}
+    train_ids, held_out = split_videos([v for v in videos if v.video_id in with_frames],
+                                       cfg.val_videos_per_deformation, seed,
                                        keep_in_training=[reference_frame.video_id])
     if not held_out:
         raise EncoderDataError(f"{params.track.out_dir}: no video can be held out for validation (each deformation "
