@@ -101,7 +101,6 @@ stages:
       - ${encoder.out_dir}
       - ${encoder.checkpoint_dir}:
           persist: true
-          cache: false
       - ${encoder.report}:
           cache: false
       - ${encoder.figures_dir}/encoder_feature_field.png
