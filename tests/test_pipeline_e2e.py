@@ -96,6 +96,9 @@ def test_queued_experiment_logs_into_main_store(pipeline_repo: Path) -> None:
     shown = json.loads(run(pipeline_repo, "dvc", "exp", "show", "--json").stdout)
     assert "zstd9" in json.dumps(shown)
     with sqlite3.connect(pipeline_repo / "mlflow.db") as db:
-        rows = list(db.execute("select r.name from runs r join tags t on t.run_uuid = r.run_uuid "
+        rows = list(db.execute("select r.name, s.value from runs r join tags t on t.run_uuid = r.run_uuid "
+                               "join tags s on s.run_uuid = r.run_uuid and s.key = 'dexknot.stage' "
                                "where t.key = 'dvc.exp_name' and t.value = 'zstd9'"))
-    assert rows == [("zstd9",)]
+    # ingest reruns with the new level; track reruns on the re-encoded store (whose data is
+    # unchanged, so its outputs are too and pairs is skipped)
+    assert sorted(rows) == [("zstd9", "ingest"), ("zstd9", "track")]
