@@ -1,0 +1,1 @@
+"""The dual-arm dexterous robot: joint order and limits shared by the sim, demos, policy and runtime."""
