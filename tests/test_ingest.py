@@ -95,3 +95,46 @@ def test_synthetic_recording_passes_ingest_unchanged(tmp_path: Path) -> None:
     assert set(truth) == set(original.ground_truth)
     for key, array in original.ground_truth.items():
         np.testing.assert_array_equal(truth[key], array)
+
+
+def _write_realsense_recording(directory: Path, name: str, n_frames: int = 10) -> tuple[Path, np.ndarray, np.ndarray]:
+    """A real ``.db3`` written by pyrealsense2's software device and recorder, with its sidecars."""
+    from dexknot.io.realsense import sidecar_paths, write_realsense_db3
+    from dexknot.io.recording import Intrinsics
+
+    rng = np.random.default_rng(3)
+    rgb = rng.integers(0, 256, size=(n_frames, 480, 640, 3), dtype=np.uint8)
+    depth = rng.integers(300, 2000, size=(n_frames, 480, 640), dtype=np.uint16)
+    path = directory / f"{name}.db3"
+    directory.mkdir(parents=True, exist_ok=True)
+    write_realsense_db3(path, rgb, depth, Intrinsics(615.0, 615.0, 320.0, 240.0, 640, 480), 0.001, 30)
+    meta_file, annotations_file = sidecar_paths(path)
+    meta_file.write_text(json.dumps({"bag_id": "tote", "deformation": "HC", "camera_to_base": np.eye(4).tolist()}))
+    keypoints = np.stack([np.linspace(100, 540, 10), np.full(10, 240.0)], axis=1)
+    annotations_file.write_text(json.dumps({"frame": 0, "keypoints": keypoints.tolist()}))
+    return path, rgb, depth
+
+
+def test_realsense_db3_recording_is_ingested_with_stream_intrinsics(tmp_path: Path) -> None:
+    _, rgb, depth = _write_realsense_recording(tmp_path / "recs", "take01")
+    make_recording(tmp_path / "recs" / "bag01_VC_000")
+    report = _ingest(tmp_path / "recs", tmp_path / "store")
+    assert report.metrics()["videos_ingested"] == 2
+    entry = {e["video_id"]: e for e in read_index(tmp_path / "store")}["take01"]
+    assert (entry["bag_id"], entry["deformation"], entry["n_frames"], entry["fps"]) == ("tote", "HC", 10, 30.0)
+    video = IngestedVideo.open(video_path(tmp_path / "store", "take01"))
+    np.testing.assert_array_equal(video.rgb[...], rgb)
+    np.testing.assert_array_equal(video.depth[...], depth)
+    intr = video.meta.intrinsics
+    assert (intr.fx, intr.cx, intr.width, intr.height, video.meta.depth_scale) == (615.0, 320.0, 640, 480, 0.001)
+    assert video.ground_truth() is None
+
+
+def test_realsense_recording_without_annotations_is_named(tmp_path: Path) -> None:
+    from dexknot.io.realsense import sidecar_paths
+
+    path, _, _ = _write_realsense_recording(tmp_path / "recs", "take02", n_frames=3)
+    sidecar_paths(path)[1].unlink()
+    with pytest.raises(IngestError, match=r"take02\.db3.*take02\.annotations\.json.*file missing"):
+        _ingest(tmp_path / "recs", tmp_path / "store")
+    assert not (tmp_path / "store" / "index.json").exists()

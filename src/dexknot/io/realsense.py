@@ -58,7 +58,8 @@ from pathlib import Path
 import numpy as np
 import pyrealsense2 as rs
 
-from dexknot.io.recording import Intrinsics, RecordingError
+from dexknot.io.recording import (Annotations, Intrinsics, RecordingError, RecordingMeta, check_depth_frame,
+                                  check_rgb_frame, load_json, parse_annotations, parse_meta)
 
 log = logging.getLogger(__name__)
 
@@ -114,6 +115,45 @@ def sidecar_paths(path: str | Path) -> tuple[Path, Path]:
         raise RecordingError(path, "file name", f"expected a RealSense recording ending in {RECORDING_SUFFIXES}")
     stem = path.with_suffix("")
     return stem.with_name(stem.name + _META_SUFFIX), stem.with_name(stem.name + _ANNOTATIONS_SUFFIX)
+
+
+class RealSenseRecording:
+    """A RealSense file with its sidecars, validated, as a source for ingest.
+
+    Opening plays the whole file back once (frames are held in memory, about 1.5 MB
+    per 640x480 frame pair) and validates ``X.meta.json`` (intrinsics, fps and depth
+    scale come from the streams and override the sidecar) and ``X.annotations.json``.
+    The video id is the file name without its suffix.
+    """
+
+    def __init__(self, path: str | Path, max_rotation_error: float = 1e-3):
+        self.path = Path(path)
+        meta_file, annotations_file = sidecar_paths(self.path)
+        if not self.path.is_file():
+            raise RecordingError(self.path, "(file)", "RealSense recording not found")
+        self.video_id = self.path.stem
+        sidecar_meta = load_json(meta_file, self.path)
+        self._rgb, self._depth, self.streams = read_realsense_recording(self.path)
+        self.n_frames = self.streams.n_frames
+        stream_values = {"intrinsics": self.streams.intrinsics, "fps": self.streams.fps,
+                         "depth_scale": self.streams.depth_scale}
+        if isinstance(sidecar_meta, dict):
+            sidecar_meta = {"source": "realsense", **sidecar_meta}
+        self.meta: RecordingMeta = parse_meta(sidecar_meta, self.path, max_rotation_error, stream_values)
+        self.annotations: Annotations = parse_annotations(load_json(annotations_file, self.path), self.path,
+                                                          self.meta.intrinsics, self.n_frames,
+                                                          field=annotations_file.name)
+
+    def frames(self):
+        """Yield ``(rgb (H, W, 3) uint8, depth (H, W) uint16)`` per frame, validated."""
+        intr = self.meta.intrinsics
+        for index, (rgb, depth) in enumerate(zip(self._rgb, self._depth)):
+            yield (check_rgb_frame(rgb, self.path, f"color frame {index}", intr),
+                   check_depth_frame(depth, self.path, f"depth frame {index}", intr))
+
+    def ground_truth(self) -> None:
+        """A real recording has no ground truth."""
+        return None
 
 
 def _float32_decimal(value: float) -> float:
