@@ -127,3 +127,147 @@ ingest:
   max_rotation_error: 0.001
   report: reports/ingest.json
   metrics: reports/metrics/ingest.json
+
+track:
+  min_valid_keypoints: 6
+  max_unusable_video_share: 0.2
+  workers: 0
+  compression_level: 3
+  out_dir: data/tracks
+  report: reports/track.json
+  metrics: reports/metrics/tracking.json
+  figures_dir: reports/figures
+  segmentation:
+    first_frame: classical
+    propagation: classical
+    device: cpu
+    sam_checkpoint: ''
+    sam_model_type: vit_b
+    sam2_checkpoint: ''
+    sam2_config: configs/sam2.1/sam2.1_hiera_s.yaml
+    cutie_checkpoint: ''
+    cutie_max_internal_size: 480
+    classical:
+      max_depth_m: 2.0
+      plane_distance_m: 0.005
+      plane_ransac_iterations: 200
+      plane_sample_points: 5000
+      plane_refit_every: 10
+      min_height_m: 0.01
+      colour_bins: [8, 16, 16]
+      colour_smoothing_bins: 1.0
+      colour_prior: 0.0001
+      grabcut_iterations: 3
+      seed_radius_px: 6
+      colour_threshold: 0.5
+      morph_radius_px: 0
+      box_min_inside_fraction: 0.6
+      propagate_margin_px: 15
+      min_area_px: 200
+      seed: 0
+  tracker:
+    backend: lk
+    device: cpu
+    lk:
+      win_size: 11
+      max_level: 3
+      max_iterations: 30
+      epsilon: 0.01
+      fb_threshold_px: 1.0
+      patch_radius: 7
+      reanchor_radius: 3
+      reanchor_ncc: 0.8
+      visible_ncc: 0.4
+      confident_ncc: 0.6
+      recovery_radius: 24
+      recovery_ncc: 0.7
+      depth_jump_m: 0.03
+      depth_window_radius: 2
+      depth_min_valid: 3
+      mask_margin_px: 3
+    tapir:
+      checkpoint: ''
+      resolution: [256, 256]
+      visibility_threshold: 0.5
+      query_chunk_size: 64
+    cotracker:
+      checkpoint: ''
+      window_len: 16
+  cloud:
+    n_points: 4096
+    workspace_min: [0.15, -0.6, 0.74]
+    workspace_max: [1.05, 0.6, 1.5]
+    max_points_before_filter: 8192
+    outlier_method: image
+    outlier_neighbors: 16
+    outlier_window_radius: 1
+    outlier_std_ratio: 2.0
+    fps_bucket_height: 7
+    min_points: 512
+  keypoints:
+    depth_window_radius: 2
+    depth_min_valid: 3
+    max_attach_distance_m: 0.015
+
+pairs:
+  p_m: 0.001
+  exclude_deformations: []
+  min_valid_keypoints: 6
+  out_dir: data/pairs
+  metrics: reports/metrics/pairs.json
+
+# Correspondence encoder (train_encoder stage). Default scale: 1024-point clouds, 3 epochs
+# (minutes on 2 CPU cores); the model keeps the paper's d = 512 and m = 150. Paper scale
+# (GPU): see README, "Paper scale".
+encoder:
+  model:
+    feature_dim: 512
+    n_points: 1024
+    use_color: false
+    sa_npoints: [256, 64, 16, 4]
+    sa_radii: [0.1, 0.2, 0.4, 0.8]
+    sa_nsamples: [32, 32, 32, 32]
+    sa_mlps: [[32, 32, 64], [64, 64, 128], [128, 128, 256], [256, 256, 512]]
+    fp_mlps: [[128, 128, 128], [256, 128], [256, 256], [256, 256]]
+    head_hidden: 256
+    norm: layer
+    normalize_input: true
+    target_radius: 0.5
+  loss:
+    n_negatives: 150
+    temperature: 0.1
+    exclusion_radius: 0.01
+    symmetric: true
+  augmentation:
+    enabled: true
+    max_rotation_deg: 180.0
+    scale_min: 0.85
+    scale_max: 1.15
+    jitter_std: 0.002
+    jitter_clip: 0.005
+    max_dropout: 0.2
+  optim:
+    lr: 0.001
+    weight_decay: 0.01
+    warmup_steps: 0
+    min_lr_ratio: 0.01
+  batch_size: 4
+  max_epochs: 3
+  max_train_pairs: 0
+  early_stopping_patience: 5
+  val_videos_per_deformation: 1
+  exclude_deformations: []
+  reference_video: ''
+  reference_deformation: VC
+  reference_frame: -1
+  similarity_threshold: 0.5
+  report_frames_per_video: 5
+  id_thresholds_cm: [2.0, 5.0]
+  novel_tracks_dir: ''
+  threads: 0
+  accelerator: cpu
+  out_dir: models/encoder
+  checkpoint_dir: data/encoder_checkpoints
+  report: reports/encoder.json
+  figures_dir: reports/figures
+  metrics: reports/metrics/encoder.json
