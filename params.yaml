@@ -127,3 +127,91 @@ ingest:
   max_rotation_error: 0.001
   report: reports/ingest.json
   metrics: reports/metrics/ingest.json
+
+# Demonstration preprocessing (stage `demos`, pending: see docs/architecture.md "Pending stages").
+# Tracking and 3-D lifting use track.tracker and track.keypoints.
+demos:
+  demos_dir: data/raw/demos
+  encoder_checkpoint: models/encoder/encoder.safetensors
+  reference: models/encoder/reference.npz
+  keypoint_source: track          # track | reidentify (w/o TAP ablation) | ground_truth (oracle, diagnosis only)
+  similarity_threshold: 0.5
+  identify_cloud:
+    n_points: 4096
+    workspace_min: [0.15, -0.6, 0.755]
+    workspace_max: [1.05, 0.6, 1.5]
+    max_points_before_filter: 8192
+    outlier_method: image
+    outlier_neighbors: 16
+    outlier_window_radius: 1
+    outlier_std_ratio: 2.0
+    fps_bucket_height: 7
+    min_points: 512
+  policy_cloud:
+    n_points: 1024
+    workspace_min: [0.15, -0.6, 0.755]
+    workspace_max: [1.05, 0.6, 1.5]
+    max_points_before_filter: 8192
+    outlier_method: image
+    outlier_neighbors: 16
+    outlier_window_radius: 1
+    outlier_std_ratio: 2.0
+    fps_bucket_height: 7
+    min_points: 256
+  image_size: [96, 128]
+  val_fraction: 0.1
+  normalizer_eps: 0.0001
+  limit_tolerance: 0.001
+  error_thresholds_m: [0.02, 0.05]
+  workers: 0
+  compression_level: 3
+  chunk_steps: 64
+  out_dir: data/demos
+  report: reports/demos.json
+  figures_dir: reports/figures
+  metrics: reports/metrics/demos.json
+
+# Policy training (stages `train_policy@dexknot`, `@dp3`, `@dp`, pending): same network and loop for
+# the three methods, which differ only in the observation encoder.
+policy:
+  network:
+    d_model: 256
+    horizon: 16
+    n_obs_steps: 1
+    n_action_steps: 8
+    n_layers: 6
+    n_heads: 4
+    mlp_ratio: 4.0
+    dropout: 0.1
+    attn_dropout: 0.1
+    unet_down_dims: [256, 512, 1024]
+    image_base_width: 64
+    num_train_timesteps: 100
+    num_inference_steps: 10
+  train:
+    epochs: 3
+    batch_size: 32
+    lr: 0.0001
+    weight_decay: 1.0e-06
+    warmup_steps: 50
+    ema: true
+    ema_power: 0.75
+    ema_max_decay: 0.9999
+    val_every_n_epochs: 1
+    val_num_inference_steps: 10
+    max_val_batches: 4
+    plot_windows: 4
+    accelerator: auto
+    devices: 1
+    bf16: false
+    compile: false
+    num_workers: 0
+    torch_threads: 0
+    resume: true
+    checkpoint_dir: models/policy_checkpoints
+  dexknot: {obs_type: keypoints, head: dit}
+  dp3: {obs_type: pointcloud, head: dit}
+  dp: {obs_type: image, head: dit}
+  out_dir: models/policy
+  metrics_dir: reports/metrics
+  figures_dir: reports/figures

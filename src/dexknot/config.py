@@ -19,6 +19,7 @@ from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from dexknot.perception.params import CloudParams, KeypointParams, SegmentationParams, TrackerParams
+from dexknot.policy.params import DemosParams, PolicyParams
 from dexknot.schema import ParamsError, param, validate
 
 __all__ = ["DEFORMATION_LABELS", "Params", "ParamsError", "load_params", "param", "to_container", "to_yaml",
@@ -241,6 +242,8 @@ class Params:
     ingest: IngestParams = field(default_factory=IngestParams)
     track: TrackParams = field(default_factory=TrackParams)
     pairs: PairsParams = field(default_factory=PairsParams)
+    demos: DemosParams = field(default_factory=DemosParams)
+    policy: PolicyParams = field(default_factory=PolicyParams)
 
 
 def load_params(path: str | Path = "params.yaml", overrides: list[str] | None = None) -> Params:

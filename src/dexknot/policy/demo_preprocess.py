@@ -1,0 +1,363 @@
+"""The ``demos`` stage's work: demonstration episodes to the replay store for policy training.
+
+Per episode (:func:`preprocess_episode`), online as the robot sees it at run time:
+1. keypoints x_t (10 x 3, base frame) from ``keypoint_source``:
+   - ``track`` (default, the paper): identify the 10 keypoints on frame 0 with the trained
+     encoder (argmax feature similarity to the reference observation) on the bag cloud,
+     then track their pixels with the online point tracker and lift them to 3-D with depth;
+   - ``reidentify`` (the "w/o TAP" ablation): identify on every step's cloud;
+   - ``ground_truth`` (oracle, diagnosis only): the synthetic ``/ground_truth/keypoints_3d``.
+   A keypoint that cannot be lifted at a step (occluded, no depth) keeps its last value
+   and is marked invalid, so the policy always gets finite input, as at run time.
+   The identification cloud is the depth inside a workspace box that starts just above the
+   table (``demos.identify_cloud``): at frame 0 the hands are away and only the bag remains.
+2. the DP3 cloud (``demos.policy_cloud``, workspace crop + FPS, no segmentation, as DP3);
+3. the head RGB downsized to ``demos.image_size`` (DP);
+4. the keypoint error against the synthetic ground truth when the episode has it.
+
+:func:`preprocess_demos` runs all episodes in a spawn process pool (progress bar), splits
+episodes into train / val with the stage seed, computes the normaliser statistics from
+the train episodes and writes the store of :mod:`dexknot.io.demo_store`. Randomness (only
+the with-replacement fill of small clouds) comes from ``SeedSequence([seed, crc32(episode
+id), step, purpose])``, so the output does not depend on worker count or order.
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+import math
+import multiprocessing
+import os
+import time
+import zlib
+from collections.abc import Sequence
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+from tqdm import tqdm
+
+from dexknot.io.demo_episode import DemoEpisodeFile
+from dexknot.io.demo_store import normalizer_stats, write_demo_store
+from dexknot.perception.backends import make_point_tracker
+from dexknot.perception.geometry import build_cloud, lift_keypoints
+from dexknot.perception.params import CloudParams, KeypointParams, TrackerParams
+from dexknot.policy.params import DemosParams
+
+log = logging.getLogger(__name__)
+
+N_KEYPOINTS = 10
+CURVE_BINS = 20  # episode progress bins of the keypoint-error-over-time curve
+_IDENTIFY_PURPOSE, _POLICY_PURPOSE = 0, 1  # SeedSequence keys: the two clouds draw independent fills
+
+
+class DemoPreprocessError(RuntimeError):
+    """An episode or the encoder files cannot be preprocessed (names the file and what is wrong)."""
+
+
+@dataclass(frozen=True)
+class EpisodeInputs:
+    """What every worker needs besides the episode file (picklable)."""
+
+    keypoint_source: str
+    encoder_checkpoint: str
+    reference: str
+    similarity_threshold: float
+    identify_cloud: CloudParams
+    policy_cloud: CloudParams
+    tracker: TrackerParams
+    keypoints: KeypointParams
+    image_size: tuple[int, int]
+    limit_tolerance: float
+    seed: int
+
+
+@dataclass
+class EpisodeResult:
+    """One preprocessed episode: store arrays (leading axis T), keypoint error, warnings."""
+
+    episode_id: str
+    info: dict[str, Any]
+    arrays: dict[str, np.ndarray]
+    keypoint_error: np.ndarray | None
+    warnings: list[str] = field(default_factory=list)
+    seconds: float = 0.0
+
+
+def load_identifier(encoder_checkpoint: str, reference: str) -> tuple[Any, Any]:
+    """The trained encoder (eval mode) and the reference observation, loaded once per process per file version."""
+    stamps = []
+    for path, what in ((encoder_checkpoint, "encoder checkpoint"), (reference, "reference observation")):
+        if not Path(path).is_file():
+            raise DemoPreprocessError(f"{path}: {what} not found (written by the train_encoder stage; "
+                                      f"see demos.encoder_checkpoint and demos.reference)")
+        stat = Path(path).stat()
+        stamps.append((str(Path(path).resolve()), stat.st_mtime_ns, stat.st_size))
+    return _load_identifier(*stamps)
+
+
+@functools.lru_cache(maxsize=2)
+def _load_identifier(encoder_stamp: tuple[str, int, int], reference_stamp: tuple[str, int, int]) -> tuple[Any, Any]:
+    from dexknot.models.pointnet2 import CheckpointError, load_encoder
+    from dexknot.policy.keypoint_identification import ReferenceError, ReferenceObservation
+
+    try:
+        return load_encoder(encoder_stamp[0]), ReferenceObservation.load(reference_stamp[0])
+    except (CheckpointError, ReferenceError) as exc:
+        raise DemoPreprocessError(str(exc)) from exc
+
+
+def _rng(seed: int, episode_id: str, step: int, purpose: int) -> np.random.Generator:
+    return np.random.default_rng(np.random.SeedSequence([seed, zlib.crc32(episode_id.encode()), step, purpose]))
+
+
+class _KeypointSource:
+    """Keypoints x_t of one episode, step by step (see the module docstring)."""
+
+    def __init__(self, episode: DemoEpisodeFile, inputs: EpisodeInputs, episode_id: str):
+        self.episode, self.inputs, self.episode_id = episode, inputs, episode_id
+        meta = episode.meta
+        self.intrinsics, self.scale = meta.intrinsics, meta.depth_scale
+        self.camera_to_base = np.asarray(meta.camera_to_base, np.float64)
+        self.warnings: list[str] = []
+        self.last = np.full((N_KEYPOINTS, 3), np.nan)
+        if inputs.keypoint_source == "ground_truth":
+            if episode.keypoints_3d_gt is None:
+                raise DemoPreprocessError(f"{episode.path}: /ground_truth/keypoints_3d: missing, but "
+                                          "demos.keypoint_source=ground_truth needs it (synthetic episodes only)")
+        else:
+            self.encoder, self.reference = load_identifier(inputs.encoder_checkpoint, inputs.reference)
+            self.tracker = make_point_tracker(inputs.tracker, self.scale) if inputs.keypoint_source == "track" else None
+
+    def _identify(self, step: int, rgb: np.ndarray, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(10, 3) positions, (10,) reliable, (10, 2) pixels of identification on this step's cloud."""
+        from dexknot.policy.keypoint_identification import identify_keypoints
+
+        cloud = build_cloud(depth, None, self.intrinsics, self.scale, self.camera_to_base, self.inputs.identify_cloud,
+                            _rng(self.inputs.seed, self.episode_id, step, _IDENTIFY_PURPOSE))
+        if not cloud.valid:
+            return np.full((N_KEYPOINTS, 3), np.nan), np.zeros(N_KEYPOINTS, bool), np.full((N_KEYPOINTS, 2), np.nan)
+        color = None
+        if self.encoder.config.use_color:
+            color = rgb.reshape(-1, 3)[cloud.pixel_index].astype(np.float32) / 255.0
+        found = identify_keypoints(self.encoder, self.reference, cloud.points, self.inputs.similarity_threshold,
+                                   color)
+        pixel = cloud.pixel_index[found.point_index]
+        width = self.intrinsics.width
+        pixels = np.stack([pixel % width, pixel // width], axis=1).astype(np.float32)
+        return found.positions.astype(np.float64), found.reliable, pixels
+
+    def step(self, step: int, rgb: np.ndarray, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(10, 3) float64 keypoints (last value held where invalid) and (10,) bool valid."""
+        source = self.inputs.keypoint_source
+        if source == "ground_truth":
+            return self.episode.keypoints_3d_gt[step], np.ones(N_KEYPOINTS, bool)
+        if source == "reidentify" or step == 0:
+            positions, reliable, pixels = self._identify(step, rgb, depth)
+            valid = np.isfinite(positions).all(axis=1)
+            if step == 0:
+                if not np.isfinite(positions).all():
+                    raise DemoPreprocessError(
+                        f"{self.episode.path}: frame 0: the identification cloud has fewer than "
+                        f"demos.identify_cloud.min_points={self.inputs.identify_cloud.min_points} points; "
+                        "check demos.identify_cloud.workspace_min/max against the camera_to_base attribute")
+                weak = np.flatnonzero(~reliable).tolist()
+                if weak:
+                    self.warnings.append(f"keypoints {weak} identified on frame 0 with similarity below "
+                                         f"demos.similarity_threshold={self.inputs.similarity_threshold}")
+                if self.tracker is not None:
+                    self.tracker.init(rgb, pixels, depth, None)
+        else:
+            pixels, visible = self.tracker.step(rgb, depth, None)
+            kp = self.inputs.keypoints
+            positions, valid = lift_keypoints(pixels, visible, depth, self.intrinsics, self.scale,
+                                              self.camera_to_base, kp.depth_window_radius, kp.depth_min_valid)
+        self.last = np.where(valid[:, None], positions, self.last)
+        return self.last.copy(), valid
+
+
+def preprocess_episode(path: str | Path, inputs: EpisodeInputs) -> EpisodeResult:
+    """Validate and preprocess one episode file (see the module docstring)."""
+    start = time.perf_counter()
+    path = Path(path)
+    episode_id = path.stem
+    with DemoEpisodeFile(path, limit_tolerance=inputs.limit_tolerance) as episode:
+        n = episode.n_steps
+        meta = episode.meta
+        height, width = inputs.image_size
+        arrays = {"keypoints": np.zeros((n, N_KEYPOINTS, 3), np.float32),
+                  "keypoints_valid": np.zeros((n, N_KEYPOINTS), bool),
+                  "state": episode.qpos.astype(np.float32), "action": episode.action.astype(np.float32),
+                  "pointcloud": np.zeros((n, inputs.policy_cloud.n_points, 3), np.float32),
+                  "image": np.zeros((n, height, width, 3), np.uint8)}
+        source = _KeypointSource(episode, inputs, episode_id)
+        bad_clouds = []
+        for t in range(n):
+            rgb, depth = episode.rgb(t), episode.depth(t)
+            arrays["keypoints"][t], arrays["keypoints_valid"][t] = source.step(t, rgb, depth)
+            cloud = build_cloud(depth, None, meta.intrinsics, meta.depth_scale, meta.camera_to_base,
+                                inputs.policy_cloud, _rng(inputs.seed, episode_id, t, _POLICY_PURPOSE))
+            arrays["pointcloud"][t] = cloud.points
+            if not cloud.valid:
+                bad_clouds.append(t)
+            arrays["image"][t] = cv2.resize(rgb, (width, height), interpolation=cv2.INTER_AREA)
+        truth = episode.keypoints_3d_gt
+    warnings = list(source.warnings)
+    if bad_clouds:
+        warnings.append(f"DP3 cloud below demos.policy_cloud.min_points in {len(bad_clouds)} of {n} steps "
+                        f"(first {bad_clouds[:10]})")
+    invalid_share = 1.0 - float(arrays["keypoints_valid"].mean())
+    error = None if truth is None else np.linalg.norm(arrays["keypoints"] - truth, axis=-1)
+    info = {"episode_id": episode_id, "bag_id": meta.bag_id, "deformation": meta.deformation,
+            "success": meta.success, "n_steps": n, "source_file": path.name,
+            "keypoint_invalid_share": round(invalid_share, 4)}
+    return EpisodeResult(episode_id, info, arrays, error, warnings, time.perf_counter() - start)
+
+
+def _init_worker() -> None:
+    # One process per core: library thread pools would only oversubscribe the cores.
+    import torch
+
+    cv2.setNumThreads(1)
+    torch.set_num_threads(1)
+
+
+def split_episodes(episode_ids: Sequence[str], val_fraction: float, seed: int) -> dict[str, str]:
+    """episode id -> "train" / "val": ``ceil(val_fraction * E)`` val episodes drawn with ``seed``
+    (none when the fraction is 0 or there is a single episode; at least one train episode)."""
+    ids = sorted(episode_ids)
+    n_val = 0 if val_fraction <= 0 or len(ids) < 2 else min(len(ids) - 1, math.ceil(val_fraction * len(ids)))
+    val = set(np.random.default_rng(seed).permutation(len(ids))[:n_val].tolist())
+    return {episode_id: "val" if i in val else "train" for i, episode_id in enumerate(ids)}
+
+
+def keypoint_error_report(results: Sequence[EpisodeResult], thresholds_m: Sequence[float]) -> dict[str, Any]:
+    """Keypoint error against ground truth over the episodes that have it.
+
+    Returns ``{"n_episodes", "mean_m", "median_m", "first_frame_mean_m", "within_<t>cm",
+    "per_deformation": {label: mean_m}, "curve_m": [mean error per progress bin]}``, or
+    ``{"n_episodes": 0}`` without ground truth.
+    """
+    with_truth = [r for r in results if r.keypoint_error is not None]
+    if not with_truth:
+        return {"n_episodes": 0}
+    errors = np.concatenate([r.keypoint_error.ravel() for r in with_truth])
+    out: dict[str, Any] = {
+        "n_episodes": len(with_truth), "mean_m": float(errors.mean()), "median_m": float(np.median(errors)),
+        "first_frame_mean_m": float(np.mean([r.keypoint_error[0].mean() for r in with_truth]))}
+    for threshold in thresholds_m:
+        out[f"within_{threshold * 100:g}cm"] = float((errors <= threshold).mean())
+    labels = sorted({r.info["deformation"] for r in with_truth})
+    out["per_deformation"] = {label: float(np.mean([r.keypoint_error.mean() for r in with_truth
+                                                    if r.info["deformation"] == label])) for label in labels}
+    # Each episode's per-step mean error, resampled at the progress bin centres (episodes differ in length).
+    centres = (np.arange(CURVE_BINS) + 0.5) / CURVE_BINS
+    curves = [np.interp(centres, (np.arange(len(r.keypoint_error)) + 0.5) / len(r.keypoint_error),
+                        r.keypoint_error.mean(axis=1)) for r in with_truth]
+    out["curve_m"] = [float(v) for v in np.mean(curves, axis=0)]
+    return out
+
+
+def plot_keypoint_error(report: dict[str, Any], keypoint_source: str, path: str | Path) -> None:
+    """PNG of the mean keypoint error over episode progress (or a note without ground truth)."""
+    import io
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from dexknot.io.atomic import atomic_write_bytes
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=100)
+    if report.get("n_episodes", 0):
+        curve = np.asarray(report["curve_m"]) * 100
+        progress = (np.arange(CURVE_BINS) + 0.5) / CURVE_BINS
+        ax.plot(progress, curve, marker=".")
+        ax.set_xlabel("episode progress")
+        ax.set_ylabel("mean keypoint error (cm)")
+        ax.set_ylim(bottom=0)
+        ax.grid(alpha=0.3)
+    else:
+        ax.text(0.5, 0.5, "no ground truth in the demonstrations", ha="center", va="center")
+        ax.set_axis_off()
+    ax.set_title(f"Demonstration keypoints vs ground truth (keypoint_source={keypoint_source})")
+    fig.tight_layout()
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", metadata={"Software": None})
+    plt.close(fig)
+    atomic_write_bytes(path, buffer.getvalue())
+
+
+def episode_inputs(params: DemosParams, tracker: TrackerParams, keypoints: KeypointParams, seed: int) -> EpisodeInputs:
+    """The worker inputs from the ``demos`` params and ``track.tracker`` / ``track.keypoints``."""
+    return EpisodeInputs(keypoint_source=params.keypoint_source, encoder_checkpoint=params.encoder_checkpoint,
+                         reference=params.reference, similarity_threshold=params.similarity_threshold,
+                         identify_cloud=params.identify_cloud, policy_cloud=params.policy_cloud, tracker=tracker,
+                         keypoints=keypoints, image_size=(int(params.image_size[0]), int(params.image_size[1])),
+                         limit_tolerance=params.limit_tolerance, seed=seed)
+
+
+def discover_episodes(demos_dir: str | Path) -> list[Path]:
+    """The ``*.hdf5`` episode files of ``demos_dir``, sorted by name."""
+    folder = Path(demos_dir)
+    if not folder.is_dir():
+        raise DemoPreprocessError(f"{folder}: demonstrations folder not found (demos.demos_dir)")
+    files = sorted(folder.glob("*.hdf5"))
+    if not files:
+        raise DemoPreprocessError(f"{folder}: no demonstration episodes (*.hdf5) found (demos.demos_dir)")
+    return files
+
+
+def preprocess_demos(params: DemosParams, tracker: TrackerParams, keypoints: KeypointParams, seed: int,
+                     progress: bool = True) -> dict[str, Any]:
+    """Preprocess every episode of ``params.demos_dir`` and write the store at ``params.out_dir``.
+
+    Returns the report: ``{"episodes": [info + warnings + seconds], "keypoint_error": ...,
+    "stats": {...}}``. Raises :class:`DemoPreprocessError` or the importer's
+    ``DemoEpisodeError`` for bad input.
+    """
+    paths = discover_episodes(params.demos_dir)
+    inputs = episode_inputs(params, tracker, keypoints, seed)
+    n_workers = max(1, min(params.workers or os.cpu_count() or 1, len(paths)))
+    start = time.perf_counter()
+    results: list[EpisodeResult] = []
+    with tqdm(total=len(paths), desc="demos", unit="episode", disable=not progress) as bar:
+        if n_workers == 1:
+            for path in paths:
+                results.append(preprocess_episode(path, inputs))
+                bar.update()
+        else:
+            context = multiprocessing.get_context("spawn")
+            with ProcessPoolExecutor(max_workers=n_workers, mp_context=context, initializer=_init_worker) as pool:
+                for result in pool.map(preprocess_episode, paths, [inputs] * len(paths)):
+                    results.append(result)
+                    bar.update()
+    seconds = time.perf_counter() - start
+    results.sort(key=lambda r: r.episode_id)
+    split = split_episodes([r.episode_id for r in results], params.val_fraction, seed)
+    for result in results:
+        result.info["split"] = split[result.episode_id]
+        for warning in result.warnings:
+            log.warning("episode %s: %s", result.episode_id, warning)
+    arrays = {name: np.concatenate([r.arrays[name] for r in results]) for name in results[0].arrays}
+    ends = np.cumsum([r.info["n_steps"] for r in results])
+    train_mask = np.concatenate([np.full(r.info["n_steps"], r.info["split"] == "train") for r in results])
+    normalizer = normalizer_stats({name: arrays[name][train_mask] for name in arrays}, params.normalizer_eps)
+    write_demo_store(params.out_dir, arrays, ends, [r.info for r in results],
+                     {"keypoint_source": params.keypoint_source, "n_points": params.policy_cloud.n_points,
+                      "image_size": list(inputs.image_size)}, normalizer, params.chunk_steps,
+                     params.compression_level)
+    n_steps = int(ends[-1])
+    stats = {"episodes": len(results), "steps": n_steps,
+             "val_episodes": sum(1 for r in results if r.info["split"] == "val"),
+             "keypoint_invalid_share": round(1.0 - float(arrays["keypoints_valid"].mean()), 4),
+             "constant_action_dims": int(np.sum(normalizer["fields"]["action"]["constant"])),
+             "seconds": round(seconds, 3), "steps_per_second": round(n_steps / seconds, 3) if seconds > 0 else 0.0}
+    log.info("preprocessed %d episodes (%d steps) in %.1f s", len(results), n_steps, seconds)
+    return {"episodes": [{**r.info, "warnings": r.warnings, "seconds": round(r.seconds, 3)} for r in results],
+            "keypoint_error": keypoint_error_report(results, params.error_thresholds_m), "stats": stats}
