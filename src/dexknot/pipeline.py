@@ -43,11 +43,14 @@ def configure_logging(level: int = logging.INFO) -> None:
 
 
 def run_stage(stage: str, body: StageBody, params_file: str | Path = "params.yaml",
-              sections: tuple[str, ...] | None = None) -> None:
+              sections: tuple[str, ...] | None = None, section: str | None = None,
+              metrics_path: Callable[[Params], str | Path] | None = None) -> None:
     """Run one DVC stage: load params, open its MLflow run, call ``body``, write its metrics.
 
     ``body`` returns the stage's metrics; they are logged to MLflow and written,
-    with the MLflow run id, to the path at ``params.<stage>.metrics``.
+    with the MLflow run id, to the path at ``params.<stage>.metrics``. A stage whose
+    params section has another name (the ``train_policy@<method>`` stages read ``policy``)
+    gives ``section``, and ``metrics_path(params)`` when the section has no single metrics file.
     """
     from dexknot.ingest import IngestError
     from dexknot.io.recording import RecordingError
@@ -57,14 +60,16 @@ def run_stage(stage: str, body: StageBody, params_file: str | Path = "params.yam
     os.environ.setdefault("MUJOCO_GL", "egl")
     try:
         params = load_params(params_file)
-        section = getattr(params, stage)
-        logged = {"seed": params.seed, stage: to_container(section)}
+        section_name = section or stage
+        section_params = getattr(params, section_name)
+        logged = {"seed": params.seed, section_name: to_container(section_params)}
         for name in sections or ():
             logged[name] = to_container(getattr(params, name))
         with stage_run(stage, logged, experiment=params.tracking.experiment) as run:
             metrics = body(params, run)
             run.log_metrics(metrics)
-            atomic_write_json(section.metrics, {**metrics, **run.metrics_record()})
+            target = metrics_path(params) if metrics_path is not None else section_params.metrics
+            atomic_write_json(target, {**metrics, **run.metrics_record()})
     except (ParamsError, RecordingError, IngestError, TrackingError, UserFacingError) as exc:
         log.error("stage %s failed: %s", stage, exc)
         sys.exit(1)
