@@ -117,6 +117,31 @@ synth:
       pair_jitter_deg: 5.0
       lean_same_side: true
 
+robot:
+  mount_position: [0.0, 0.19, 1.12]
+  mount_rpy_deg: [0.0, 110.0, 0.0]
+  home_posture: [-0.118, -1.834, 0.168, 1.232, 0.011, 1.432, 1.798]
+  arm_kp: 600.0
+  arm_damping: 40.0
+  arm_armature: 0.1
+  hand_kp: 2.0
+  hand_damping: 0.05
+  hand_armature: 0.002
+  distal_coupling: 0.8
+  link_radius: 0.04
+  grasp_radius: 0.03
+  grasp_close: 0.6
+  grasp_open: 0.3
+  grasp_timeconst: 0.005
+  grasp_torquescale: 0.0
+  ik_damping: 0.02
+  ik_max_iterations: 60
+  ik_tolerance: 0.0005
+  ik_rotation_weight: 0.15
+  ik_max_step: 0.3
+  rgb: [0.7, 0.72, 0.75]
+  hand_rgb: [0.25, 0.25, 0.28]
+
 ingest:
   recordings_dir: data/raw/recordings
   out_dir: data/ingested

@@ -171,6 +171,42 @@ class SynthParams:
 
 
 @dataclass(frozen=True)
+class RobotParams:
+    """The simulated dual-arm robot: two RM75-6F arms with 6-actuator hand stand-ins (``dexknot.sim.robot_model``)."""
+
+    mount_position: list[float] = _spec([0.0, 0.19, 1.12],
+                                        help="left arm base position (m, world); the right arm mirrors y")
+    mount_rpy_deg: list[float] = _spec([0.0, 110.0, 0.0],
+                                       help="left arm base roll, pitch, yaw (deg, extrinsic xyz); right mirrors")
+    home_posture: list[float] = _spec([-0.118, -1.834, 0.168, 1.232, 0.011, 1.432, 1.798],
+                                      help="right arm j1..j7 at rest (rad), pinch above the bag; the left arm mirrors it")
+    arm_kp: float = _spec(600.0, min=1.0, help="arm position-actuator stiffness (N m / rad)")
+    arm_damping: float = _spec(40.0, min=0.0, help="arm joint damping (N m s / rad)")
+    arm_armature: float = _spec(0.1, min=0.0, help="arm joint armature (kg m^2), stabilises stiff servos")
+    hand_kp: float = _spec(2.0, min=0.01, help="finger position-actuator stiffness (N m / rad)")
+    hand_damping: float = _spec(0.05, min=0.0, help="finger joint damping (N m s / rad)")
+    hand_armature: float = _spec(0.002, min=0.0, help="finger joint armature (kg m^2)")
+    distal_coupling: float = _spec(0.8, min=0.0, max=2.0, help="distal joint angle = this x proximal (coupling)")
+    link_radius: float = _spec(0.04, min=0.005, max=0.2, help="arm link capsule radius (m), visual only")
+    grasp_radius: float = _spec(0.03, min=0.001, max=0.2,
+                                help="a closing pinch grasps the nearest handle vertex within this of the pinch point (m)")
+    grasp_close: float = _spec(0.6, min=0.0, max=1.0,
+                               help="pinch closure (fraction of the index/thumb-flex range) that activates a grasp")
+    grasp_open: float = _spec(0.3, min=0.0, max=1.0, help="pinch closure below which a grasp is released")
+    grasp_timeconst: float = _spec(0.005, min=0.002, max=1.0, help="solref time constant of the grasp weld (s)")
+    grasp_torquescale: float = _spec(0.0, min=0.0, max=1.0,
+                                     help="weld torque scale; 0 = position only (handle vertices cannot rotate)")
+    ik_damping: float = _spec(0.02, min=1e-6, max=10.0, help="damped-least-squares damping of the IK (m)")
+    ik_max_iterations: int = _spec(60, min=1, max=10000, help="IK iterations per solve")
+    ik_tolerance: float = _spec(0.0005, min=1e-7, max=0.1, help="IK stops when the position error is below this (m)")
+    ik_rotation_weight: float = _spec(0.15, min=0.0, max=10.0,
+                                      help="weight of the orientation error (m per rad) against position")
+    ik_max_step: float = _spec(0.3, min=0.001, max=3.0, help="largest joint change per IK iteration (rad)")
+    rgb: list[float] = _spec([0.7, 0.72, 0.75], min=0.0, max=1.0, help="arm colour")
+    hand_rgb: list[float] = _spec([0.25, 0.25, 0.28], min=0.0, max=1.0, help="hand colour")
+
+
+@dataclass(frozen=True)
 class IngestParams:
     """Validation of raw recordings and the canonical chunked store (``ingest`` stage)."""
 
@@ -238,6 +274,7 @@ class Params:
     seed: int = _spec(0, min=0, max=2**32 - 1, help="root seed; each stage derives its own from it")
     tracking: TrackingParams = field(default_factory=TrackingParams)
     synth: SynthParams = field(default_factory=SynthParams)
+    robot: RobotParams = field(default_factory=RobotParams)
     ingest: IngestParams = field(default_factory=IngestParams)
     track: TrackParams = field(default_factory=TrackParams)
     pairs: PairsParams = field(default_factory=PairsParams)

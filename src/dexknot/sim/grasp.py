@@ -1,0 +1,109 @@
+"""Pinch grasps: an index-thumb pinch closing near a handle vertex welds it to the palm.
+
+A grasp is a ``weld`` equality ``<side>_grasp`` (palm = body1, handle vertex = body2),
+inactive at load. When a hand's pinch closure (the smaller of its index and thumb-flex
+commands as a fraction of their range) rises to ``robot.grasp_close`` and a handle
+vertex (pins excluded) lies within ``robot.grasp_radius`` of the ``pinch`` site, the
+weld is retargeted to that vertex with the *current* relative pose written into
+``eq_data`` before it is activated, so the handle does not jump (without it the rope
+jumps ~26 mm, DESIGN.md). Closure falling below ``robot.grasp_open`` releases it.
+Hooking without full closure is plain finger contact, not a weld.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from dexknot.config import RobotParams
+from dexknot.robot.joints import HAND_JOINTS, HAND_LIMITS, SIDES, joint_slice
+from dexknot.sim.bag_model import HANDLES
+
+_INDEX = HAND_JOINTS.index("index")
+_THUMB_FLEX = HAND_JOINTS.index("thumb_flex")
+
+
+def pinch_closure(command: np.ndarray, side: str) -> float:
+    """Pinch closure in 0..1 of one hand from a (26,) joint command (rad)."""
+    hand = np.asarray(command)[joint_slice(side, "hand")]
+    frac = [(hand[k] - HAND_LIMITS[k, 0]) / (HAND_LIMITS[k, 1] - HAND_LIMITS[k, 0]) for k in (_INDEX, _THUMB_FLEX)]
+    return float(min(frac))
+
+
+@dataclass(frozen=True)
+class Grasp:
+    """A held vertex: handle name (``left``/``right``) and vertex index (simulation order, outer pin = 0)."""
+
+    handle: str
+    vertex: int
+
+
+class GraspController:
+    """Activates and releases the two grasp welds from the hands' closure commands.
+
+    Args:
+        model: compiled robot world (:func:`dexknot.sim.robot_model.add_robot`).
+        params: ``robot`` params (radius, closure thresholds, torque scale).
+    """
+
+    def __init__(self, model: mujoco.MjModel, params: RobotParams):
+        self.model = model
+        self.params = params
+        self.eq = {side: model.equality(f"{side}_grasp").id for side in SIDES}
+        self.palm = {side: model.body(f"{side}_palm").id for side in SIDES}
+        self.pinch = {side: model.site(f"{side}_pinch").id for side in SIDES}
+        self.vertex_bodies: dict[str, np.ndarray] = {}
+        for handle in HANDLES:
+            flex = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_FLEX, f"handle_{handle}")
+            n = int(model.flex_vertnum[flex])
+            # Pinned end vertices have no body of their own: only 1..n-2 can be grasped.
+            self.vertex_bodies[handle] = np.array([model.body(f"handle_{handle}_{i}").id for i in range(1, n - 1)])
+        self.held: dict[str, Grasp | None] = {side: None for side in SIDES}
+
+    def nearest_vertex(self, data: mujoco.MjData, side: str) -> tuple[Grasp | None, float]:
+        """The grasp-able vertex nearest the pinch site of ``side`` and its distance (m)."""
+        pinch = data.site_xpos[self.pinch[side]]
+        best, best_dist = None, np.inf
+        for handle, bodies in self.vertex_bodies.items():
+            dist = np.linalg.norm(data.xpos[bodies] - pinch, axis=1)
+            k = int(np.argmin(dist))
+            if dist[k] < best_dist:
+                best, best_dist = Grasp(handle, k + 1), float(dist[k])
+        return best, best_dist
+
+    def attach(self, data: mujoco.MjData, side: str, grasp: Grasp) -> None:
+        """Weld ``grasp``'s vertex to the palm of ``side`` at their current relative pose."""
+        m = self.model
+        eq = self.eq[side]
+        body2 = int(self.vertex_bodies[grasp.handle][grasp.vertex - 1])
+        body1 = self.palm[side]
+        m.eq_obj2id[eq] = body2
+        rot1 = data.xmat[body1].reshape(3, 3)
+        rel_pos = rot1.T @ (data.xpos[body2] - data.xpos[body1])
+        rel_quat, inv1 = np.zeros(4), np.zeros(4)
+        mujoco.mju_negQuat(inv1, data.xquat[body1])
+        mujoco.mju_mulQuat(rel_quat, inv1, data.xquat[body2])
+        # eq_data of a weld: anchor on body2 (3), pose of body2 in body1 (3 + 4), torque scale.
+        m.eq_data[eq, 0:3] = 0.0
+        m.eq_data[eq, 3:6] = rel_pos
+        m.eq_data[eq, 6:10] = rel_quat
+        m.eq_data[eq, 10] = self.params.grasp_torquescale
+        data.eq_active[eq] = 1
+        self.held[side] = grasp
+
+    def release(self, data: mujoco.MjData, side: str) -> None:
+        data.eq_active[self.eq[side]] = 0
+        self.held[side] = None
+
+    def update(self, data: mujoco.MjData, command: np.ndarray) -> None:
+        """Apply the closure thresholds of both hands for this control step (call after ``mj_forward``)."""
+        for side in SIDES:
+            closure = pinch_closure(command, side)
+            if self.held[side] is None and closure >= self.params.grasp_close:
+                grasp, dist = self.nearest_vertex(data, side)
+                if grasp is not None and dist <= self.params.grasp_radius:
+                    self.attach(data, side, grasp)
+            elif self.held[side] is not None and closure < self.params.grasp_open:
+                self.release(data, side)

@@ -1,0 +1,92 @@
+"""The bag world with the dual-arm robot: built, settled and ready to step at 10 Hz control.
+
+:func:`build_robot_world` samples a deformation state and bag pose (the same samplers as
+the manual-deformation videos), composes :func:`dexknot.sim.bag_model.build_world_spec`
+(without the person's mocap hands) with :func:`dexknot.sim.robot_model.add_robot`,
+puts the arms at their home posture and lets the handles settle.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from dexknot.config import RobotParams, SynthParams
+from dexknot.robot.joints import ARM_JOINTS, SIDES
+from dexknot.sim.bag_model import HANDLES, BagPose, build_world_spec
+from dexknot.sim.catalog import BagSpec
+from dexknot.sim.deformation import DeformationSample, handle_curves, sample_deformation
+from dexknot.sim.grasp import GraspController
+from dexknot.sim.ik import ArmIK
+from dexknot.sim.manual_video import sample_pose
+from dexknot.sim.robot_model import RobotHandles, add_robot, calibrate_pinch, home_posture
+
+
+@dataclass
+class RobotWorld:
+    """A compiled, settled robot world.
+
+    Attributes:
+        model, data: MuJoCo model and state.
+        robot: joint/actuator index maps in the 26-D order.
+        grasps: the pinch-weld controller.
+        ik: per side, IK of the ``pinch`` site.
+        sample, pose: the deformation state and bag placement drawn.
+        rest_length: per handle, rest arc length (m).
+    """
+
+    model: mujoco.MjModel
+    data: mujoco.MjData
+    robot: RobotHandles
+    grasps: GraspController
+    ik: dict[str, ArmIK]
+    sample: DeformationSample
+    pose: BagPose
+    rest_length: dict[str, float]
+
+    def vertices(self, handle: str) -> np.ndarray:
+        """(N, 3) world positions of a handle's vertices, outer pin first (m)."""
+        flex = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_FLEX, f"handle_{handle}")
+        adr, num = int(self.model.flex_vertadr[flex]), int(self.model.flex_vertnum[flex])
+        return self.data.flexvert_xpos[adr:adr + num].copy()
+
+    def site(self, side: str, name: str) -> np.ndarray:
+        return self.data.site(f"{side}_{name}").xpos.copy()
+
+    def stretch(self) -> np.ndarray:
+        """(2,) relative length change of the left and right handle."""
+        return np.array([np.linalg.norm(np.diff(self.vertices(h), axis=0), axis=1).sum() / self.rest_length[h] - 1.0
+                         for h in HANDLES])
+
+
+def build_robot_world(bag: BagSpec, deformation: str, synth: SynthParams, robot: RobotParams,
+                      rng: np.random.Generator) -> RobotWorld:
+    """Sample a start state of ``deformation`` for ``bag`` and build the robot world around it.
+
+    The arms start at ``robot.home_posture`` with open hands, held by their servos while the
+    handles settle for ``synth.physics.settle_time``.
+    """
+    phys = synth.physics
+    sample = sample_deformation(synth.deformation, deformation, rng)
+    curves = handle_curves(bag, sample, phys.n_segments, phys.rim_clearance)
+    pose = sample_pose(synth, rng)
+    spec = build_world_spec(bag, curves, sample.section, pose, phys, synth.world, synth.hand,
+                            synth.width, synth.height, with_hands=False)
+    add_robot(spec, robot)
+    model = spec.compile()
+    calibrate_pinch(model, robot)
+    data = mujoco.MjData(model)
+    handles = RobotHandles(model)
+    q_home = home_posture(robot)
+    handles.set_qpos(data, q_home)
+    handles.set_ctrl(data, q_home)
+    mujoco.mj_forward(model, data)
+    iks = {side: ArmIK(model, [f"{side}_arm_{j}" for j in ARM_JOINTS], f"{side}_pinch", robot) for side in SIDES}
+    world = RobotWorld(model=model, data=data, robot=handles, grasps=GraspController(model, robot), ik=iks,
+                       sample=sample, pose=pose, rest_length={})
+    world.rest_length = {h: float(np.linalg.norm(np.diff(world.vertices(h), axis=0), axis=1).sum()) for h in HANDLES}
+    for _ in range(int(round(phys.settle_time / phys.timestep))):
+        mujoco.mj_step(model, data)
+    return world
