@@ -142,6 +142,17 @@ robot:
   rgb: [0.7, 0.72, 0.75]
   hand_rgb: [0.25, 0.25, 0.28]
 
+knot:
+  mode: geometric
+  hold_steps: 3
+  link_threshold: 0.5
+  rim_closure_depth: 0.05
+  inner_fraction: 0.5
+  hook_tolerance: 0.025
+  separation: 0.2
+  max_stretch: 0.1
+  crossing_height: 0.12
+
 ingest:
   recordings_dir: data/raw/recordings
   out_dir: data/ingested

@@ -207,6 +207,25 @@ class RobotParams:
 
 
 @dataclass(frozen=True)
+class KnotParams:
+    """The staged knot check (``dexknot.sim.knot_check``), shared by the expert, the evaluation and the tests."""
+
+    mode: str = _spec("geometric", choices=("physical", "geometric"),
+                      help="stage predicates: physical linking numbers, or the documented geometric fallback")
+    hold_steps: int = _spec(3, min=1, max=100, help="control steps a stage must hold to count")
+    link_threshold: float = _spec(0.5, min=0.0, max=1.0, help="|Lk| above this counts as linked")
+    rim_closure_depth: float = _spec(0.05, min=0.0, max=1.0, help="handle loops close this far below the pins (m)")
+    inner_fraction: float = _spec(0.5, min=0.0, max=1.0,
+                                  help="vertices at this rest fraction from the outer pin or more are the inner part")
+    hook_tolerance: float = _spec(0.025, min=0.0, max=0.2,
+                                  help="geometric hook: closed fingertips within this of the handle part (m)")
+    separation: float = _spec(0.2, min=0.0, max=2.0, help="S4: fingertips of the two hands at least this apart (m)")
+    max_stretch: float = _spec(0.1, min=0.0, max=1.0, help="S4: no handle stretched by more than this fraction")
+    crossing_height: float = _spec(0.12, min=0.0, max=1.0,
+                                   help="S4 (physical): closest approach of the handles within this above the rim (m)")
+
+
+@dataclass(frozen=True)
 class IngestParams:
     """Validation of raw recordings and the canonical chunked store (``ingest`` stage)."""
 
@@ -275,6 +294,7 @@ class Params:
     tracking: TrackingParams = field(default_factory=TrackingParams)
     synth: SynthParams = field(default_factory=SynthParams)
     robot: RobotParams = field(default_factory=RobotParams)
+    knot: KnotParams = field(default_factory=KnotParams)
     ingest: IngestParams = field(default_factory=IngestParams)
     track: TrackParams = field(default_factory=TrackParams)
     pairs: PairsParams = field(default_factory=PairsParams)
