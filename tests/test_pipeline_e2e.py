@@ -85,6 +85,11 @@ def test_queued_experiment_logs_into_main_store(pipeline_repo: Path) -> None:
     shown = json.loads(run(pipeline_repo, "dvc", "exp", "show", "--json").stdout)
     assert "zstd9" in json.dumps(shown)
     with sqlite3.connect(pipeline_repo / "mlflow.db") as db:
-        rows = list(db.execute("select r.name from runs r join tags t on t.run_uuid = r.run_uuid "
-                               "where t.key = 'dvc.exp_name' and t.value = 'zstd9'"))
-    assert rows == [("zstd9",)]
+        rows = list(db.execute(
+            "select r.name, s.value from runs r join tags t on t.run_uuid = r.run_uuid "
+            "join tags s on s.run_uuid = r.run_uuid and s.key = 'dexknot.stage' "
+            "where t.key = 'dvc.exp_name' and t.value = 'zstd9'"))
+    # Every stage the changed param reran logged one run, named after the experiment.
+    stages = [stage for _, stage in rows]
+    assert "ingest" in stages and len(stages) == len(set(stages))
+    assert {name for name, _ in rows} == {"zstd9"}
