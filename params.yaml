@@ -117,6 +117,42 @@ synth:
       pair_jitter_deg: 5.0
       lean_same_side: true
 
+robot:
+  mount_position: [0.0, 0.19, 1.12]
+  mount_rpy_deg: [0.0, 110.0, 0.0]
+  home_posture: [-0.118, -1.834, 0.168, 1.232, 0.011, 1.432, 1.798]
+  arm_kp: 600.0
+  arm_damping: 40.0
+  arm_armature: 0.1
+  hand_kp: 2.0
+  hand_damping: 0.05
+  hand_armature: 0.002
+  distal_coupling: 0.8
+  link_radius: 0.04
+  grasp_radius: 0.03
+  grasp_close: 0.6
+  grasp_open: 0.3
+  grasp_timeconst: 0.005
+  grasp_torquescale: 0.0
+  ik_damping: 0.02
+  ik_max_iterations: 60
+  ik_tolerance: 0.0005
+  ik_rotation_weight: 0.15
+  ik_max_step: 0.3
+  rgb: [0.7, 0.72, 0.75]
+  hand_rgb: [0.25, 0.25, 0.28]
+
+knot:
+  mode: geometric
+  hold_steps: 3
+  link_threshold: 0.5
+  rim_closure_depth: 0.05
+  inner_fraction: 0.5
+  hook_tolerance: 0.025
+  separation: 0.2
+  max_stretch: 0.1
+  crossing_height: 0.12
+
 ingest:
   recordings_dir: data/raw/recordings
   out_dir: data/ingested
@@ -272,3 +308,91 @@ encoder:
   report: reports/encoder.json
   figures_dir: reports/figures
   metrics: reports/metrics/encoder.json
+
+# Demonstration preprocessing (stage `demos`, pending: see docs/architecture.md "Pending stages").
+# Tracking and 3-D lifting use track.tracker and track.keypoints.
+demos:
+  demos_dir: data/raw/demos
+  encoder_checkpoint: models/encoder/encoder.safetensors
+  reference: models/encoder/reference.npz
+  keypoint_source: track          # track | reidentify (w/o TAP ablation) | ground_truth (oracle, diagnosis only)
+  similarity_threshold: 0.5
+  identify_cloud:
+    n_points: 4096
+    workspace_min: [0.15, -0.6, 0.755]
+    workspace_max: [1.05, 0.6, 1.5]
+    max_points_before_filter: 8192
+    outlier_method: image
+    outlier_neighbors: 16
+    outlier_window_radius: 1
+    outlier_std_ratio: 2.0
+    fps_bucket_height: 7
+    min_points: 512
+  policy_cloud:
+    n_points: 1024
+    workspace_min: [0.15, -0.6, 0.755]
+    workspace_max: [1.05, 0.6, 1.5]
+    max_points_before_filter: 8192
+    outlier_method: image
+    outlier_neighbors: 16
+    outlier_window_radius: 1
+    outlier_std_ratio: 2.0
+    fps_bucket_height: 7
+    min_points: 256
+  image_size: [96, 128]
+  val_fraction: 0.1
+  normalizer_eps: 0.0001
+  limit_tolerance: 0.001
+  error_thresholds_m: [0.02, 0.05]
+  workers: 0
+  compression_level: 3
+  chunk_steps: 64
+  out_dir: data/demos
+  report: reports/demos.json
+  figures_dir: reports/figures
+  metrics: reports/metrics/demos.json
+
+# Policy training (stages `train_policy@dexknot`, `@dp3`, `@dp`, pending): same network and loop for
+# the three methods, which differ only in the observation encoder.
+policy:
+  network:
+    d_model: 256
+    horizon: 16
+    n_obs_steps: 1
+    n_action_steps: 8
+    n_layers: 6
+    n_heads: 4
+    mlp_ratio: 4.0
+    dropout: 0.1
+    attn_dropout: 0.1
+    unet_down_dims: [256, 512, 1024]
+    image_base_width: 64
+    num_train_timesteps: 100
+    num_inference_steps: 10
+  train:
+    epochs: 3
+    batch_size: 32
+    lr: 0.0001
+    weight_decay: 1.0e-06
+    warmup_steps: 50
+    ema: true
+    ema_power: 0.75
+    ema_max_decay: 0.9999
+    val_every_n_epochs: 1
+    val_num_inference_steps: 10
+    max_val_batches: 4
+    plot_windows: 4
+    accelerator: auto
+    devices: 1
+    bf16: false
+    compile: false
+    num_workers: 0
+    torch_threads: 0
+    resume: true
+    checkpoint_dir: models/policy_checkpoints
+  dexknot: {obs_type: keypoints, head: dit}
+  dp3: {obs_type: pointcloud, head: dit}
+  dp: {obs_type: image, head: dit}
+  out_dir: models/policy
+  metrics_dir: reports/metrics
+  figures_dir: reports/figures
