@@ -1,38 +1,119 @@
-"""Policy cost on CPU: DDIM inference latency per re-plan (10 and 16 steps) and training throughput,
-for DexKnot (keypoints), DP3 (point cloud) and DP (image), at paper sizes (D = 256, H = 16).
+"""Policy cost per control step on CPU, for DexKnot (keypoints), DP3 (point cloud) and DP (image).
+
+Per method, at paper sizes (D = 256, H = 16, 640x480 RGB-D head camera):
+- observation processing: DexKnot = one step of the runtime keypoint provider
+  (``OnlineKeypoints``: LK tracking of the 10 keypoints + 3-D lifting); DP3 = workspace crop + FPS to 1024 points
+  (``demos.policy_cloud``); DP = resize of the RGB to 96x128; and, for the "w/o TAP"
+  ablation, re-identification every step (4096-point cloud + PointNet++ encoder at its
+  default size, untrained: the cost does not depend on the weights);
+- policy inference (DDIM 10 and 16 steps, one chunk per re-plan) and the control step it
+  gives: ``replan_step_ms`` = observation + inference (the step that re-plans, the one that
+  must fit the budget) and ``amortised_step_ms`` = observation + inference / n_action_steps;
+- training throughput (samples/s, batch 16).
+Goal for DexKnot: a full re-planning step <= 25 ms on 2 CPU cores (the 10 Hz loop allows 100 ms).
 Writes reports/bench/policy.json.
 
-Runs with torch.set_num_threads(2) on a machine whose 2 cores may be shared with other
-work: the numbers are upper bounds on a dedicated 2-core machine.
+Runs with torch.set_num_threads(2) and OpenCV on 2 threads, on a machine whose 2 cores may be
+shared with other work: the numbers are upper bounds on a dedicated 2-core machine.
 """
 
 from __future__ import annotations
 
 import sys
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from common import write_result  # noqa: E402
 
+from dexknot.io.recording import Intrinsics  # noqa: E402
 from dexknot.models.diffusion_policy import DiffusionPolicy, DiffusionPolicyConfig  # noqa: E402
+from dexknot.models.pointnet2 import PointNet2Config, PointNet2Encoder  # noqa: E402
+from dexknot.perception.geometry import build_cloud  # noqa: E402
+from dexknot.perception.params import KeypointParams, TrackerParams  # noqa: E402
+from dexknot.policy.keypoint_identification import ReferenceObservation  # noqa: E402
+from dexknot.policy.online_keypoints import OnlineKeypoints  # noqa: E402
+from dexknot.policy.params import DemosParams  # noqa: E402
+from dexknot.robot.joints import JOINT_LIMITS  # noqa: E402
 
 THREADS = 2
-N_POINTS = 1024
+WIDTH, HEIGHT = 640, 480
 IMAGE_SHAPE = (3, 96, 128)
 TRAIN_BATCH = 16
 TRAIN_STEPS = 3
-INFERENCE_REPEATS = 7
+REPEATS = 7
 DDIM_STEPS = (10, 16)
-DEPTHS = (4, 6, 8)
+GOAL_MS = 25.0
 METHODS = {"dexknot": {"obs_type": "keypoints"},
-           "dp3": {"obs_type": "pointcloud", "n_points": N_POINTS},
-           "dp3_unet": {"obs_type": "pointcloud", "n_points": N_POINTS, "head": "unet"},
+           "dp3": {"obs_type": "pointcloud", "n_points": 1024},
+           "dp3_unet": {"obs_type": "pointcloud", "n_points": 1024, "head": "unet"},
            "dp": {"obs_type": "image", "image_shape": IMAGE_SHAPE}}
-LIMITS = np.stack([np.full(26, -np.pi), np.full(26, np.pi)], axis=1)
+# Head camera 0.75 m above the table looking down (as the simulated world's demonstration camera).
+CAMERA_TO_BASE = np.array([[0.0, -1.0, 0.0, 0.6], [-1.0, 0.0, 0.0, 0.0], [0.0, 0.0, -1.0, 1.5], [0, 0, 0, 1]])
+INTRINSICS = Intrinsics(fx=615.0, fy=615.0, cx=WIDTH / 2, cy=HEIGHT / 2, width=WIDTH, height=HEIGHT)
+
+
+def scene(n_frames: int) -> tuple[np.ndarray, np.ndarray]:
+    """A textured bag-sized blob (about 60k pixels) sliding 2 px per frame over a plain table: RGB, depth mm."""
+    rng = np.random.default_rng(0)
+    texture = cv2.GaussianBlur(rng.integers(0, 256, (HEIGHT, WIDTH + 2 * n_frames, 3)).astype(np.float32), (0, 0), 2)
+    texture = np.clip(texture * 3 - 250, 0, 255).astype(np.uint8)
+    v, u = np.mgrid[0:HEIGHT, 0:WIDTH]
+    rgb = np.empty((n_frames, HEIGHT, WIDTH, 3), np.uint8)
+    depth = np.full((n_frames, HEIGHT, WIDTH), 750, np.uint16)
+    for t in range(n_frames):
+        blob = ((u - 300 - 2 * t) / 160.0) ** 2 + ((v - 240) / 120.0) ** 2 <= 1.0
+        rgb[t] = np.where(blob[..., None], texture[:, 2 * n_frames - 2 * t: 2 * n_frames - 2 * t + WIDTH], 90)
+        depth[t][blob] = 650
+    return rgb, depth
+
+
+def median_ms(fn, repeats: int = REPEATS) -> dict[str, float]:
+    fn()  # warm-up: first-call allocations and kernel selection
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return {"median_ms": round(1e3 * float(np.median(times)), 2), "min_ms": round(1e3 * min(times), 2)}
+
+
+def observation_costs() -> dict[str, dict[str, float]]:
+    """Median ms of each method's per-step observation processing on 640x480 RGB-D."""
+    demos = DemosParams()
+    rgb, depth = scene(2 * REPEATS + 4)
+    torch.manual_seed(0)
+    encoder = PointNet2Encoder(PointNet2Config()).eval()
+    first_cloud = build_cloud(depth[0], None, INTRINSICS, 0.001, CAMERA_TO_BASE, demos.identify_cloud,
+                              np.random.default_rng(0)).points
+    reference = ReferenceObservation.from_encoder(encoder, first_cloud, np.arange(0, 4000, 400))
+
+    def provider(source: str) -> tuple[OnlineKeypoints, Iterator[int]]:
+        online = OnlineKeypoints(source, encoder, reference, INTRINSICS, 0.001, CAMERA_TO_BASE, demos.identify_cloud,
+                                 TrackerParams(), KeypointParams(), demos.similarity_threshold,
+                                 lambda step: np.random.default_rng(step))
+        online.step(rgb[0], depth[0])  # the first step identifies (once per episode)
+        return online, iter(range(1, len(rgb)))
+
+    tracked, tracked_frames = provider("track")
+    reidentified, reidentified_frames = provider("reidentify")
+
+    def online_step(online: OnlineKeypoints, frames: Iterator[int]) -> None:
+        t = next(frames)
+        online.step(rgb[t], depth[t])
+
+    height, width = IMAGE_SHAPE[1:]
+    return {"dexknot": median_ms(lambda: online_step(tracked, tracked_frames)),
+            "dp3": median_ms(lambda: build_cloud(depth[1], None, INTRINSICS, 0.001, CAMERA_TO_BASE,
+                                                 demos.policy_cloud, np.random.default_rng(0))),
+            "dp": median_ms(lambda: torch.from_numpy(cv2.resize(rgb[1], (width, height),
+                                                                interpolation=cv2.INTER_AREA)).permute(2, 0, 1)),
+            "dexknot_reidentify": median_ms(lambda: online_step(reidentified, reidentified_frames), repeats=3)}
 
 
 def make_obs(config: DiffusionPolicyConfig, batch: int) -> dict[str, torch.Tensor]:
@@ -44,30 +125,21 @@ def make_obs(config: DiffusionPolicyConfig, batch: int) -> dict[str, torch.Tenso
     return obs
 
 
-def median_ms(fn, repeats: int) -> dict[str, float]:
-    fn()  # warm-up: first-call allocations and kernel selection
-    times = []
-    for _ in range(repeats):
-        start = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - start)
-    return {"median_ms": round(1e3 * float(np.median(times)), 2), "min_ms": round(1e3 * min(times), 2)}
-
-
-def bench_method(config: DiffusionPolicyConfig) -> dict:
+def bench_method(config: DiffusionPolicyConfig, observation_ms: float) -> dict:
     torch.manual_seed(0)
-    policy = DiffusionPolicy(config, LIMITS)
-    result: dict = {"parameters_M": round(sum(p.numel() for p in policy.parameters()) / 1e6, 2)}
+    policy = DiffusionPolicy(config, JOINT_LIMITS)
+    result: dict = {"parameters_M": round(sum(p.numel() for p in policy.parameters()) / 1e6, 2),
+                    "observation_ms": observation_ms}
     policy.eval()
     obs = make_obs(config, 1)
     generator = torch.Generator().manual_seed(0)
     with torch.no_grad():
-        result["encoder"] = median_ms(lambda: policy.encoder(policy.normalize_obs(obs)), INFERENCE_REPEATS)
+        result["encoder"] = median_ms(lambda: policy.encoder(policy.normalize_obs(obs)))
     for steps in DDIM_STEPS:
-        timing = median_ms(lambda: policy.predict_action_chunk(obs, generator=generator, num_inference_steps=steps),
-                           INFERENCE_REPEATS)
-        timing["per_control_step_amortised_ms"] = round(timing["median_ms"] / config.n_action_steps, 2)
-        result[f"inference_ddim{steps}"] = timing
+        timing = median_ms(lambda: policy.predict_action_chunk(obs, generator=generator, num_inference_steps=steps))
+        timing["replan_step_ms"] = round(observation_ms + timing["median_ms"], 2)
+        timing["amortised_step_ms"] = round(observation_ms + timing["median_ms"] / config.n_action_steps, 2)
+        result[f"ddim{steps}"] = timing
     policy.train()
     optimizer = torch.optim.AdamW(policy.parameters(), lr=1e-4)
     batch = {"obs": make_obs(config, TRAIN_BATCH), "action": torch.randn(TRAIN_BATCH, config.horizon, config.action_dim)}
@@ -86,25 +158,28 @@ def bench_method(config: DiffusionPolicyConfig) -> dict:
 
 def main() -> None:
     torch.set_num_threads(THREADS)
+    cv2.setNumThreads(THREADS)
+    observation = observation_costs()
+    results = {name: bench_method(DiffusionPolicyConfig(**overrides), observation[name.split("_")[0]]["median_ms"])
+               for name, overrides in METHODS.items()}
+    dexknot = results["dexknot"]
+    reidentify_ms = observation["dexknot_reidentify"]["median_ms"]
     default = DiffusionPolicyConfig()
-    results = {name: bench_method(DiffusionPolicyConfig(**overrides)) for name, overrides in METHODS.items()}
-    depth_sweep = {}
-    for depth in DEPTHS:
-        config = DiffusionPolicyConfig(n_layers=depth)
-        policy = DiffusionPolicy(config, LIMITS).eval()
-        obs = make_obs(config, 1)
-        depth_sweep[f"n_layers_{depth}"] = {
-            f"ddim{steps}": median_ms(lambda: policy.predict_action_chunk(obs, num_inference_steps=steps),
-                                      INFERENCE_REPEATS)
-            for steps in DDIM_STEPS}
     path = write_result("policy", {
         "torch_threads": THREADS,
         "caveat": "2 CPU cores shared with other engineers' jobs while measured: timings are noisy upper bounds",
         "defaults": {"d_model": default.d_model, "horizon": default.horizon, "n_layers": default.n_layers,
                      "n_heads": default.n_heads, "n_action_steps": default.n_action_steps,
                      "unet_down_dims": list(default.unet_down_dims)},
-        "inputs": {"n_points": N_POINTS, "image_shape": list(IMAGE_SHAPE), "inference_batch": 1},
-        "methods": results, "dexknot_depth_sweep": depth_sweep})
+        "inputs": {"camera": f"{WIDTH}x{HEIGHT} RGB-D", "n_points": 1024, "image_shape": list(IMAGE_SHAPE),
+                   "inference_batch": 1},
+        "observation": observation,
+        "methods": results,
+        "dexknot_reidentify_replan_step_ms": {f"ddim{s}": round(reidentify_ms + dexknot[f"ddim{s}"]["median_ms"], 2)
+                                              for s in DDIM_STEPS},
+        "goal": {"dexknot_replan_step_ms_max": GOAL_MS,
+                 "met_ddim10": dexknot["ddim10"]["replan_step_ms"] <= GOAL_MS,
+                 "met_ddim16": dexknot["ddim16"]["replan_step_ms"] <= GOAL_MS}})
     print(path.read_text())
 
 

@@ -1,16 +1,11 @@
 """The ``demos`` stage's work: demonstration episodes to the replay store for policy training.
 
 Per episode (:func:`preprocess_episode`), online as the robot sees it at run time:
-1. keypoints x_t (10 x 3, base frame) from ``keypoint_source``:
-   - ``track`` (default, the paper): identify the 10 keypoints on frame 0 with the trained
-     encoder (argmax feature similarity to the reference observation) on the bag cloud,
-     then track their pixels with the online point tracker and lift them to 3-D with depth;
-   - ``reidentify`` (the "w/o TAP" ablation): identify on every step's cloud;
-   - ``ground_truth`` (oracle, diagnosis only): the synthetic ``/ground_truth/keypoints_3d``.
-   A keypoint that cannot be lifted at a step (occluded, no depth) keeps its last value
-   and is marked invalid, so the policy always gets finite input, as at run time.
-   The identification cloud is the depth inside a workspace box that starts just above the
-   table (``demos.identify_cloud``): at frame 0 the hands are away and only the bag remains.
+1. keypoints x_t (10 x 3, base frame) from ``keypoint_source``: ``track`` (default, the
+   paper) and ``reidentify`` (the "w/o TAP" ablation) through
+   :class:`dexknot.policy.online_keypoints.OnlineKeypoints`, the provider the controller
+   uses at run time; ``ground_truth`` (oracle, diagnosis only) reads the synthetic
+   ``/ground_truth/keypoints_3d``;
 2. the DP3 cloud (``demos.policy_cloud``, workspace crop + FPS, no segmentation, as DP3);
 3. the head RGB downsized to ``demos.image_size`` (DP);
 4. the keypoint error against the synthetic ground truth when the episode has it.
@@ -43,14 +38,13 @@ from tqdm import tqdm
 
 from dexknot.io.demo_episode import DemoEpisodeFile
 from dexknot.io.demo_store import normalizer_stats, write_demo_store
-from dexknot.perception.backends import make_point_tracker
-from dexknot.perception.geometry import build_cloud, lift_keypoints
+from dexknot.perception.geometry import build_cloud
 from dexknot.perception.params import CloudParams, KeypointParams, TrackerParams
+from dexknot.policy.online_keypoints import N_KEYPOINTS, IdentificationError, OnlineKeypoints
 from dexknot.policy.params import DemosParams
 
 log = logging.getLogger(__name__)
 
-N_KEYPOINTS = 10
 CURVE_BINS = 20  # episode progress bins of the keypoint-error-over-time curve
 _IDENTIFY_PURPOSE, _POLICY_PURPOSE = 0, 1  # SeedSequence keys: the two clouds draw independent fills
 
@@ -115,69 +109,19 @@ def _rng(seed: int, episode_id: str, step: int, purpose: int) -> np.random.Gener
     return np.random.default_rng(np.random.SeedSequence([seed, zlib.crc32(episode_id.encode()), step, purpose]))
 
 
-class _KeypointSource:
-    """Keypoints x_t of one episode, step by step (see the module docstring)."""
-
-    def __init__(self, episode: DemoEpisodeFile, inputs: EpisodeInputs, episode_id: str):
-        self.episode, self.inputs, self.episode_id = episode, inputs, episode_id
-        meta = episode.meta
-        self.intrinsics, self.scale = meta.intrinsics, meta.depth_scale
-        self.camera_to_base = np.asarray(meta.camera_to_base, np.float64)
-        self.warnings: list[str] = []
-        self.last = np.full((N_KEYPOINTS, 3), np.nan)
-        if inputs.keypoint_source == "ground_truth":
-            if episode.keypoints_3d_gt is None:
-                raise DemoPreprocessError(f"{episode.path}: /ground_truth/keypoints_3d: missing, but "
-                                          "demos.keypoint_source=ground_truth needs it (synthetic episodes only)")
-        else:
-            self.encoder, self.reference = load_identifier(inputs.encoder_checkpoint, inputs.reference)
-            self.tracker = make_point_tracker(inputs.tracker, self.scale) if inputs.keypoint_source == "track" else None
-
-    def _identify(self, step: int, rgb: np.ndarray, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(10, 3) positions, (10,) reliable, (10, 2) pixels of identification on this step's cloud."""
-        from dexknot.policy.keypoint_identification import identify_keypoints
-
-        cloud = build_cloud(depth, None, self.intrinsics, self.scale, self.camera_to_base, self.inputs.identify_cloud,
-                            _rng(self.inputs.seed, self.episode_id, step, _IDENTIFY_PURPOSE))
-        if not cloud.valid:
-            return np.full((N_KEYPOINTS, 3), np.nan), np.zeros(N_KEYPOINTS, bool), np.full((N_KEYPOINTS, 2), np.nan)
-        color = None
-        if self.encoder.config.use_color:
-            color = rgb.reshape(-1, 3)[cloud.pixel_index].astype(np.float32) / 255.0
-        found = identify_keypoints(self.encoder, self.reference, cloud.points, self.inputs.similarity_threshold,
-                                   color)
-        pixel = cloud.pixel_index[found.point_index]
-        width = self.intrinsics.width
-        pixels = np.stack([pixel % width, pixel // width], axis=1).astype(np.float32)
-        return found.positions.astype(np.float64), found.reliable, pixels
-
-    def step(self, step: int, rgb: np.ndarray, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(10, 3) float64 keypoints (last value held where invalid) and (10,) bool valid."""
-        source = self.inputs.keypoint_source
-        if source == "ground_truth":
-            return self.episode.keypoints_3d_gt[step], np.ones(N_KEYPOINTS, bool)
-        if source == "reidentify" or step == 0:
-            positions, reliable, pixels = self._identify(step, rgb, depth)
-            valid = np.isfinite(positions).all(axis=1)
-            if step == 0:
-                if not np.isfinite(positions).all():
-                    raise DemoPreprocessError(
-                        f"{self.episode.path}: frame 0: the identification cloud has fewer than "
-                        f"demos.identify_cloud.min_points={self.inputs.identify_cloud.min_points} points; "
-                        "check demos.identify_cloud.workspace_min/max against the camera_to_base attribute")
-                weak = np.flatnonzero(~reliable).tolist()
-                if weak:
-                    self.warnings.append(f"keypoints {weak} identified on frame 0 with similarity below "
-                                         f"demos.similarity_threshold={self.inputs.similarity_threshold}")
-                if self.tracker is not None:
-                    self.tracker.init(rgb, pixels, depth, None)
-        else:
-            pixels, visible = self.tracker.step(rgb, depth, None)
-            kp = self.inputs.keypoints
-            positions, valid = lift_keypoints(pixels, visible, depth, self.intrinsics, self.scale,
-                                              self.camera_to_base, kp.depth_window_radius, kp.depth_min_valid)
-        self.last = np.where(valid[:, None], positions, self.last)
-        return self.last.copy(), valid
+def _online_keypoints(episode: DemoEpisodeFile, inputs: EpisodeInputs, episode_id: str) -> OnlineKeypoints | None:
+    """The online keypoint provider of the episode, or None for the ground-truth source."""
+    if inputs.keypoint_source == "ground_truth":
+        if episode.keypoints_3d_gt is None:
+            raise DemoPreprocessError(f"{episode.path}: /ground_truth/keypoints_3d: missing, but "
+                                      "demos.keypoint_source=ground_truth needs it (synthetic episodes only)")
+        return None
+    encoder, reference = load_identifier(inputs.encoder_checkpoint, inputs.reference)
+    meta = episode.meta
+    return OnlineKeypoints(inputs.keypoint_source, encoder, reference, meta.intrinsics, meta.depth_scale,
+                           meta.camera_to_base, inputs.identify_cloud, inputs.tracker, inputs.keypoints,
+                           inputs.similarity_threshold,
+                           lambda step: _rng(inputs.seed, episode_id, step, _IDENTIFY_PURPOSE))
 
 
 def preprocess_episode(path: str | Path, inputs: EpisodeInputs) -> EpisodeResult:
@@ -194,11 +138,17 @@ def preprocess_episode(path: str | Path, inputs: EpisodeInputs) -> EpisodeResult
                   "state": episode.qpos.astype(np.float32), "action": episode.action.astype(np.float32),
                   "pointcloud": np.zeros((n, inputs.policy_cloud.n_points, 3), np.float32),
                   "image": np.zeros((n, height, width, 3), np.uint8)}
-        source = _KeypointSource(episode, inputs, episode_id)
+        online = _online_keypoints(episode, inputs, episode_id)
         bad_clouds = []
         for t in range(n):
             rgb, depth = episode.rgb(t), episode.depth(t)
-            arrays["keypoints"][t], arrays["keypoints_valid"][t] = source.step(t, rgb, depth)
+            if online is None:
+                arrays["keypoints"][t], arrays["keypoints_valid"][t] = episode.keypoints_3d_gt[t], True
+            else:
+                try:
+                    arrays["keypoints"][t], arrays["keypoints_valid"][t] = online.step(rgb, depth)
+                except IdentificationError as exc:
+                    raise DemoPreprocessError(f"{path}: frame {t}: {exc} (demos.identify_cloud)") from exc
             cloud = build_cloud(depth, None, meta.intrinsics, meta.depth_scale, meta.camera_to_base,
                                 inputs.policy_cloud, _rng(inputs.seed, episode_id, t, _POLICY_PURPOSE))
             arrays["pointcloud"][t] = cloud.points
@@ -206,7 +156,7 @@ def preprocess_episode(path: str | Path, inputs: EpisodeInputs) -> EpisodeResult
                 bad_clouds.append(t)
             arrays["image"][t] = cv2.resize(rgb, (width, height), interpolation=cv2.INTER_AREA)
         truth = episode.keypoints_3d_gt
-    warnings = list(source.warnings)
+    warnings = list(online.warnings) if online is not None else []
     if bad_clouds:
         warnings.append(f"DP3 cloud below demos.policy_cloud.min_points in {len(bad_clouds)} of {n} steps "
                         f"(first {bad_clouds[:10]})")

@@ -1,0 +1,45 @@
+"""The online keypoint provider (controller, demos, evaluation) on the small synthetic scene."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dexknot.models.pointnet2 import load_encoder
+from dexknot.perception.params import KeypointParams, TrackerParams
+from dexknot.policy.keypoint_identification import ReferenceObservation
+from dexknot.policy.online_keypoints import IdentificationError, OnlineKeypoints
+from tests.policy.demo_data import (CAMERA_TO_BASE, INTRINSICS, SHIFT_PX, SMALL_IDENTIFY_CLOUD, base_metres_per_px,
+                                    make_episode, write_encoder)
+
+
+def provider(tmp_path: Path, source: str) -> OnlineKeypoints:
+    encoder_path, reference_path = write_encoder(tmp_path, make_episode(4, seed=0))
+    return OnlineKeypoints(source, load_encoder(encoder_path), ReferenceObservation.load(reference_path), INTRINSICS,
+                           0.001, CAMERA_TO_BASE, SMALL_IDENTIFY_CLOUD, TrackerParams(), KeypointParams(), 0.5,
+                           lambda step: np.random.default_rng(step))
+
+
+def test_tracking_follows_the_bag_and_holds_lost_points(tmp_path: Path) -> None:
+    episode = make_episode(5, seed=0)
+    online = provider(tmp_path, "track")
+    first, valid = online.step(episode.head_rgb[0], episode.head_depth[0])
+    assert valid.all() and np.allclose(first[:, 2], 0.85, atol=0.01)
+    for t in range(1, 5):
+        positions, valid = online.step(episode.head_rgb[t], episode.head_depth[t])
+    np.testing.assert_allclose(positions[:, 1] - first[:, 1], -4 * SHIFT_PX * base_metres_per_px(), atol=0.003)
+    empty = np.zeros_like(episode.head_depth[0])
+    held, valid = online.step(episode.head_rgb[4], empty)
+    assert not valid.any(), "no depth: nothing can be lifted"
+    np.testing.assert_array_equal(held, positions)
+
+
+def test_first_step_needs_a_cloud_and_source_is_checked(tmp_path: Path) -> None:
+    online = provider(tmp_path, "reidentify")
+    episode = make_episode(2, seed=0)
+    with pytest.raises(IdentificationError, match="fewer than min_points=64"):
+        online.step(episode.head_rgb[0], np.zeros_like(episode.head_depth[0]))
+    with pytest.raises(ValueError, match="expected one of"):
+        provider(tmp_path, "ground_truth")
