@@ -161,6 +161,7 @@ demos:
   image_size: [96, 128]
   val_fraction: 0.1
   normalizer_eps: 0.0001
+  skip_failed: true
   limit_tolerance: 0.001
   error_thresholds_m: [0.02, 0.05]
   workers: 0

@@ -9,7 +9,7 @@ Per method, at paper sizes (D = 256, H = 16, 640x480 RGB-D head camera):
 - policy inference (DDIM 10 and 16 steps, one chunk per re-plan) and the control step it
   gives: ``replan_step_ms`` = observation + inference (the step that re-plans, the one that
   must fit the budget) and ``amortised_step_ms`` = observation + inference / n_action_steps;
-- training throughput (samples/s, batch 16).
+- training throughput (samples/s, batch 16; not for the U-Net variant of DP3).
 Goal for DexKnot: a full re-planning step <= 25 ms on 2 CPU cores (the 10 Hz loop allows 100 ms).
 Writes reports/bench/policy.json.
 
@@ -19,6 +19,8 @@ shared with other work: the numbers are upper bounds on a dedicated 2-core machi
 
 from __future__ import annotations
 
+import logging
+import os
 import sys
 import time
 from collections.abc import Iterator
@@ -45,8 +47,8 @@ THREADS = 2
 WIDTH, HEIGHT = 640, 480
 IMAGE_SHAPE = (3, 96, 128)
 TRAIN_BATCH = 16
-TRAIN_STEPS = 3
-REPEATS = 7
+TRAIN_STEPS = 2
+REPEATS = 5
 DDIM_STEPS = (10, 16)
 GOAL_MS = 25.0
 METHODS = {"dexknot": {"obs_type": "keypoints"},
@@ -55,6 +57,7 @@ METHODS = {"dexknot": {"obs_type": "keypoints"},
            "dp": {"obs_type": "image", "image_shape": IMAGE_SHAPE}}
 # Head camera 0.75 m above the table looking down (as the simulated world's demonstration camera).
 CAMERA_TO_BASE = np.array([[0.0, -1.0, 0.0, 0.6], [-1.0, 0.0, 0.0, 0.0], [0.0, 0.0, -1.0, 1.5], [0, 0, 0, 1]])
+log = logging.getLogger("bench_policy")
 INTRINSICS = Intrinsics(fx=615.0, fy=615.0, cx=WIDTH / 2, cy=HEIGHT / 2, width=WIDTH, height=HEIGHT)
 
 
@@ -74,13 +77,19 @@ def scene(n_frames: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def median_ms(fn, repeats: int = REPEATS) -> dict[str, float]:
+    """Wall time (median, min) and process CPU time (median, all threads) of ``fn`` in ms.
+
+    On a shared machine the wall time includes waiting for a core; the CPU time does not.
+    """
     fn()  # warm-up: first-call allocations and kernel selection
-    times = []
+    times, cpu = [], []
     for _ in range(repeats):
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.process_time()
         fn()
         times.append(time.perf_counter() - start)
-    return {"median_ms": round(1e3 * float(np.median(times)), 2), "min_ms": round(1e3 * min(times), 2)}
+        cpu.append(time.process_time() - start_cpu)
+    return {"median_ms": round(1e3 * float(np.median(times)), 2), "min_ms": round(1e3 * min(times), 2),
+            "cpu_median_ms": round(1e3 * float(np.median(cpu)), 2)}
 
 
 def observation_costs() -> dict[str, dict[str, float]]:
@@ -113,7 +122,7 @@ def observation_costs() -> dict[str, dict[str, float]]:
                                                  demos.policy_cloud, np.random.default_rng(0))),
             "dp": median_ms(lambda: torch.from_numpy(cv2.resize(rgb[1], (width, height),
                                                                 interpolation=cv2.INTER_AREA)).permute(2, 0, 1)),
-            "dexknot_reidentify": median_ms(lambda: online_step(reidentified, reidentified_frames), repeats=3)}
+            "dexknot_reidentify": median_ms(lambda: online_step(reidentified, reidentified_frames), repeats=2)}
 
 
 def make_obs(config: DiffusionPolicyConfig, batch: int) -> dict[str, torch.Tensor]:
@@ -125,7 +134,7 @@ def make_obs(config: DiffusionPolicyConfig, batch: int) -> dict[str, torch.Tenso
     return obs
 
 
-def bench_method(config: DiffusionPolicyConfig, observation_ms: float) -> dict:
+def bench_method(config: DiffusionPolicyConfig, observation_ms: float, train: bool = True) -> dict:
     torch.manual_seed(0)
     policy = DiffusionPolicy(config, JOINT_LIMITS)
     result: dict = {"parameters_M": round(sum(p.numel() for p in policy.parameters()) / 1e6, 2),
@@ -140,6 +149,9 @@ def bench_method(config: DiffusionPolicyConfig, observation_ms: float) -> dict:
         timing["replan_step_ms"] = round(observation_ms + timing["median_ms"], 2)
         timing["amortised_step_ms"] = round(observation_ms + timing["median_ms"] / config.n_action_steps, 2)
         result[f"ddim{steps}"] = timing
+    log.info("inference of %s/%s done", config.obs_type, config.head)
+    if not train:
+        return result
     policy.train()
     optimizer = torch.optim.AdamW(policy.parameters(), lr=1e-4)
     batch = {"obs": make_obs(config, TRAIN_BATCH), "action": torch.randn(TRAIN_BATCH, config.horizon, config.action_dim)}
@@ -157,17 +169,24 @@ def bench_method(config: DiffusionPolicyConfig, observation_ms: float) -> dict:
 
 
 def main() -> None:
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", stream=sys.stderr)
+    load_before = os.getloadavg()[0]
     torch.set_num_threads(THREADS)
     cv2.setNumThreads(THREADS)
     observation = observation_costs()
-    results = {name: bench_method(DiffusionPolicyConfig(**overrides), observation[name.split("_")[0]]["median_ms"])
+    log.info("observation processing: %s", {k: v["median_ms"] for k, v in observation.items()})
+    # The U-Net head variant of DP3: inference only (its training cost is far above the DiT's on 2 cores).
+    results = {name: bench_method(DiffusionPolicyConfig(**overrides), observation[name.split("_")[0]]["median_ms"],
+                                  train=name != "dp3_unet")
                for name, overrides in METHODS.items()}
     dexknot = results["dexknot"]
     reidentify_ms = observation["dexknot_reidentify"]["median_ms"]
     default = DiffusionPolicyConfig()
     path = write_result("policy", {
         "torch_threads": THREADS,
-        "caveat": "2 CPU cores shared with other engineers' jobs while measured: timings are noisy upper bounds",
+        "caveat": "2 CPU cores shared with other engineers' jobs while measured (see the load average): wall "
+                  "times are upper bounds; cpu_median_ms is the process CPU time (all threads) per call",
+        "load_average_1min_before_after": [round(load_before, 2), round(os.getloadavg()[0], 2)],
         "defaults": {"d_model": default.d_model, "horizon": default.horizon, "n_layers": default.n_layers,
                      "n_heads": default.n_heads, "n_action_steps": default.n_action_steps,
                      "unet_down_dims": list(default.unet_down_dims)},
@@ -180,7 +199,7 @@ def main() -> None:
         "goal": {"dexknot_replan_step_ms_max": GOAL_MS,
                  "met_ddim10": dexknot["ddim10"]["replan_step_ms"] <= GOAL_MS,
                  "met_ddim16": dexknot["ddim16"]["replan_step_ms"] <= GOAL_MS}})
-    print(path.read_text())
+    log.info("wrote %s", path)
 
 
 if __name__ == "__main__":

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -129,6 +130,21 @@ def test_missing_encoder_and_missing_ground_truth_are_named(demo_root: Path, tmp
                        type(episode)(**{**episode.__dict__, "keypoints_3d_gt": None}))
     with pytest.raises(DemoPreprocessError, match="ground_truth/keypoints_3d: missing"):
         _run(tmp_path, "y", keypoint_source="ground_truth")
+
+
+def test_unsuccessful_episodes_are_left_out(demo_root: Path, tmp_path: Path) -> None:
+    paths = write_episodes(tmp_path / "demos", 2, N_STEPS)
+    episode = make_episode(N_STEPS, seed=7)
+    failed = type(episode)(**{**episode.__dict__, "meta": replace(episode.meta, success=False)})
+    write_demo_episode(tmp_path / "demos" / "episode_failed.hdf5", failed)
+    encoder = {"encoder_checkpoint": str(demo_root / "encoder" / "encoder.safetensors"),
+               "reference": str(demo_root / "encoder" / "reference.npz")}
+    report, store = _run(tmp_path, "kept", **encoder)
+    assert [e["episode_id"] for e in store.episodes] == [p.stem for p in paths]
+    assert [e["episode_id"] for e in report["skipped"]] == ["episode_failed"]
+    assert report["stats"]["skipped_episodes"] == 1
+    _, everything = _run(tmp_path, "all", skip_failed=False, **encoder)
+    assert len(everything.episodes) == 3
 
 
 def test_bad_episode_stops_with_the_importer_error(demo_root: Path, tmp_path: Path) -> None:

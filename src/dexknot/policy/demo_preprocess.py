@@ -67,16 +67,17 @@ class EpisodeInputs:
     keypoints: KeypointParams
     image_size: tuple[int, int]
     limit_tolerance: float
+    skip_failed: bool
     seed: int
 
 
 @dataclass
 class EpisodeResult:
-    """One preprocessed episode: store arrays (leading axis T), keypoint error, warnings."""
+    """One preprocessed episode: store arrays (leading axis T; None when skipped), keypoint error, warnings."""
 
     episode_id: str
     info: dict[str, Any]
-    arrays: dict[str, np.ndarray]
+    arrays: dict[str, np.ndarray] | None
     keypoint_error: np.ndarray | None
     warnings: list[str] = field(default_factory=list)
     seconds: float = 0.0
@@ -132,6 +133,10 @@ def preprocess_episode(path: str | Path, inputs: EpisodeInputs) -> EpisodeResult
     with DemoEpisodeFile(path, limit_tolerance=inputs.limit_tolerance) as episode:
         n = episode.n_steps
         meta = episode.meta
+        if inputs.skip_failed and not meta.success:
+            info = {"episode_id": episode_id, "bag_id": meta.bag_id, "deformation": meta.deformation,
+                    "success": False, "n_steps": n, "source_file": path.name}
+            return EpisodeResult(episode_id, info, None, None, ["skipped: success is false (demos.skip_failed)"])
         height, width = inputs.image_size
         arrays = {"keypoints": np.zeros((n, N_KEYPOINTS, 3), np.float32),
                   "keypoints_valid": np.zeros((n, N_KEYPOINTS), bool),
@@ -249,7 +254,7 @@ def episode_inputs(params: DemosParams, tracker: TrackerParams, keypoints: Keypo
                          reference=params.reference, similarity_threshold=params.similarity_threshold,
                          identify_cloud=params.identify_cloud, policy_cloud=params.policy_cloud, tracker=tracker,
                          keypoints=keypoints, image_size=(int(params.image_size[0]), int(params.image_size[1])),
-                         limit_tolerance=params.limit_tolerance, seed=seed)
+                         limit_tolerance=params.limit_tolerance, skip_failed=params.skip_failed, seed=seed)
 
 
 def discover_episodes(demos_dir: str | Path) -> list[Path]:
@@ -267,8 +272,8 @@ def preprocess_demos(params: DemosParams, tracker: TrackerParams, keypoints: Key
                      progress: bool = True) -> dict[str, Any]:
     """Preprocess every episode of ``params.demos_dir`` and write the store at ``params.out_dir``.
 
-    Returns the report: ``{"episodes": [info + warnings + seconds], "keypoint_error": ...,
-    "stats": {...}}``. Raises :class:`DemoPreprocessError` or the importer's
+    Returns the report: ``{"episodes": [info + warnings + seconds], "skipped": [...],
+    "keypoint_error": ..., "stats": {...}}``. Raises :class:`DemoPreprocessError` or the importer's
     ``DemoEpisodeError`` for bad input.
     """
     paths = discover_episodes(params.demos_dir)
@@ -288,7 +293,11 @@ def preprocess_demos(params: DemosParams, tracker: TrackerParams, keypoints: Key
                     results.append(result)
                     bar.update()
     seconds = time.perf_counter() - start
-    results.sort(key=lambda r: r.episode_id)
+    skipped = sorted((r for r in results if r.arrays is None), key=lambda r: r.episode_id)
+    results = sorted((r for r in results if r.arrays is not None), key=lambda r: r.episode_id)
+    if not results:
+        raise DemoPreprocessError(f"{params.demos_dir}: all {len(skipped)} episodes are unsuccessful "
+                                  "(success attribute false) and demos.skip_failed is true")
     split = split_episodes([r.episode_id for r in results], params.val_fraction, seed)
     for result in results:
         result.info["split"] = split[result.episode_id]
@@ -303,11 +312,12 @@ def preprocess_demos(params: DemosParams, tracker: TrackerParams, keypoints: Key
                       "image_size": list(inputs.image_size)}, normalizer, params.chunk_steps,
                      params.compression_level)
     n_steps = int(ends[-1])
-    stats = {"episodes": len(results), "steps": n_steps,
+    stats = {"episodes": len(results), "skipped_episodes": len(skipped), "steps": n_steps,
              "val_episodes": sum(1 for r in results if r.info["split"] == "val"),
              "keypoint_invalid_share": round(1.0 - float(arrays["keypoints_valid"].mean()), 4),
              "constant_action_dims": int(np.sum(normalizer["fields"]["action"]["constant"])),
              "seconds": round(seconds, 3), "steps_per_second": round(n_steps / seconds, 3) if seconds > 0 else 0.0}
     log.info("preprocessed %d episodes (%d steps) in %.1f s", len(results), n_steps, seconds)
     return {"episodes": [{**r.info, "warnings": r.warnings, "seconds": round(r.seconds, 3)} for r in results],
+            "skipped": [{**r.info, "warnings": r.warnings} for r in skipped],
             "keypoint_error": keypoint_error_report(results, params.error_thresholds_m), "stats": stats}
