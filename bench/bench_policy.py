@@ -13,8 +13,11 @@ Per method, at paper sizes (D = 256, H = 16, 640x480 RGB-D head camera):
 Goal for DexKnot: a full re-planning step <= 25 ms on 2 CPU cores (the 10 Hz loop allows 100 ms).
 Writes reports/bench/policy.json.
 
-Runs with torch.set_num_threads(2) and OpenCV on 2 threads, on a machine whose 2 cores may be
-shared with other work: the numbers are upper bounds on a dedicated 2-core machine.
+Runs with torch and OpenCV on ``BENCH_THREADS`` threads (default 2). On a machine whose 2 cores
+are shared with other work, 2 threads make each parallel region wait for a descheduled
+thread (measured: DDIM 10 of the DexKnot DiT took 1.9-6.4 s with 2 threads against
+0.28-0.44 s with 1 thread under the same load), so the shared development machine is
+measured with ``BENCH_THREADS=1``; the numbers are upper bounds on a dedicated machine.
 """
 
 from __future__ import annotations
@@ -43,7 +46,8 @@ from dexknot.policy.online_keypoints import OnlineKeypoints  # noqa: E402
 from dexknot.policy.params import DemosParams  # noqa: E402
 from dexknot.robot.joints import JOINT_LIMITS  # noqa: E402
 
-THREADS = 2
+THREADS = int(os.environ.get("BENCH_THREADS", "2"))  # intra-op threads (torch and OpenCV)
+DEPTH_SWEEP = (2, 4)  # DiT depths also timed for DexKnot (inference only), to show what fits the goal
 WIDTH, HEIGHT = 640, 480
 IMAGE_SHAPE = (3, 96, 128)
 TRAIN_BATCH = 16
@@ -180,10 +184,13 @@ def main() -> None:
                                   train=name != "dp3_unet")
                for name, overrides in METHODS.items()}
     dexknot = results["dexknot"]
+    depth_sweep = {f"n_layers_{depth}": bench_method(DiffusionPolicyConfig(n_layers=depth),
+                                                     observation["dexknot"]["median_ms"], train=False)
+                   for depth in DEPTH_SWEEP}
     reidentify_ms = observation["dexknot_reidentify"]["median_ms"]
     default = DiffusionPolicyConfig()
     path = write_result("policy", {
-        "torch_threads": THREADS,
+        "threads": THREADS,
         "caveat": "2 CPU cores shared with other engineers' jobs while measured (see the load average): wall "
                   "times are upper bounds; cpu_median_ms is the process CPU time (all threads) per call",
         "load_average_1min_before_after": [round(load_before, 2), round(os.getloadavg()[0], 2)],
@@ -194,6 +201,7 @@ def main() -> None:
                    "inference_batch": 1},
         "observation": observation,
         "methods": results,
+        "dexknot_depth_sweep": depth_sweep,
         "dexknot_reidentify_replan_step_ms": {f"ddim{s}": round(reidentify_ms + dexknot[f"ddim{s}"]["median_ms"], 2)
                                               for s in DDIM_STEPS},
         "goal": {"dexknot_replan_step_ms_max": GOAL_MS,
