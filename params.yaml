@@ -118,17 +118,18 @@ synth:
       lean_same_side: true
 
 robot:
-  mount_position: [0.0, 0.19, 1.12]
-  mount_rpy_deg: [0.0, 110.0, 0.0]
-  home_posture: [-0.118, -1.834, 0.168, 1.232, 0.011, 1.432, 1.798]
+  mount_position: [0.05, 0.2, 1.0]
+  mount_rpy_deg: [0.0, 90.0, 0.0]
+  home_posture: [0.989, -2.255, 1.895, 1.866, 2.719, -1.857, 1.083]
   arm_kp: 600.0
   arm_damping: 40.0
   arm_armature: 0.1
   hand_kp: 2.0
   hand_damping: 0.05
   hand_armature: 0.002
+  finger_contact_timeconst: 0.02
   distal_coupling: 0.8
-  link_radius: 0.04
+  link_radius: 0.035
   grasp_radius: 0.03
   grasp_close: 0.6
   grasp_open: 0.3
@@ -138,9 +139,11 @@ robot:
   ik_max_iterations: 60
   ik_tolerance: 0.0005
   ik_rotation_weight: 0.15
+  ik_posture_gain: 0.1
   ik_max_step: 0.3
   rgb: [0.7, 0.72, 0.75]
   hand_rgb: [0.25, 0.25, 0.28]
+
 
 knot:
   mode: geometric

@@ -137,6 +137,56 @@ class SynthHandParams:
 
 
 @dataclass(frozen=True)
+class SynthExpertParams:
+    """The scripted knotting expert (``dexknot.sim.expert``); offsets in the bag frame (m), times as episode fractions."""
+
+    right_grasp_fraction: float = _spec(0.62, min=0.05, max=0.95,
+                                        help="right-handle vertex (arc fraction from its outer pin) the right hand threads")
+    present_height: float = _spec(0.7, min=0.1, max=0.95,
+                                  help="left apex lifted to this fraction of its slack height above the rim")
+    eye_inset: float = _spec(0.02, min=0.0, max=0.1, help="threading point: this far inside the left inner pin (m)")
+    eye_height: float = _spec(0.035, min=0.0, max=0.2, help="threading point: this high above the rim (m)")
+    eye_depth: float = _spec(0.05, min=0.01, max=0.2, help="the bight starts/ends this far in front of/behind the eye (m)")
+    approach: list[float] = _spec([-0.04, 0.0, 0.04], help="pre-grasp offset from a grasp target (m, bag frame)")
+    hook_offset: float = _spec(0.012, min=0.0, max=0.1, help="hook: pinch this far behind the left inner keypoint (m)")
+    pull_left: list[float] = _spec([-0.03, -0.05, 0.06], help="tightening move of the left hand (m, bag frame)")
+    pull_right: list[float] = _spec([0.02, 0.03, 0.02], help="tightening move of the right hand (m, bag frame)")
+    randomisation: float = _spec(0.006, min=0.0, max=0.05,
+                                 help="uniform jitter of every waypoint (m), so demonstrations vary like human ones")
+    timing_jitter: float = _spec(0.02, min=0.0, max=0.1, help="uniform jitter of every phase boundary (episode fraction)")
+    t_grasp: float = _spec(0.2, min=0.05, max=0.9, help="both first grasps closed")
+    t_present: float = _spec(0.32, min=0.05, max=0.9, help="left eye presented, bight in front of it")
+    t_thread: float = _spec(0.48, min=0.05, max=0.9, help="bight pushed through the eye (slow: contact)")
+    t_hook: float = _spec(0.6, min=0.05, max=0.95, help="right hand hooks the left inner part; left hand released")
+    t_regrasp: float = _spec(0.76, min=0.05, max=0.95, help="left hand holds the right outer part")
+    t_pull: float = _spec(0.95, min=0.05, max=1.0, help="tightening pull done")
+    close_fraction: float = _spec(0.03, min=0.0, max=0.2, help="duration of a hand closing or opening (episode fraction)")
+
+
+@dataclass(frozen=True)
+class SynthDemosParams:
+    """Scripted demonstrations written by the synth stage (data/raw/demos/)."""
+
+    enabled: bool = _spec(True, help="write demonstrations")
+    bag_set: str = _spec("demonstration", choices=("correspondence", "demonstration", "evaluation"),
+                         help="catalog set of the demonstration bags")
+    bags: list[str] = _spec([], help="bag ids; empty = every bag of bag_set")
+    deformations: list[str] = _spec(["VC", "HC"], choices=DEFORMATION_LABELS, help="start states of kept episodes")
+    episodes_per_bag_deformation: int = _spec(9, min=1, help="successful episodes kept per (bag, deformation)")
+    max_attempts_per_bag_deformation: int = _spec(27, min=1, help="expert attempts per (bag, deformation) at most")
+    probe_deformations: list[str] = _spec(["DC", "TF", "IF"], choices=DEFORMATION_LABELS,
+                                          help="extra states where the expert's success is only measured")
+    probe_episodes: int = _spec(2, min=0, help="measured attempts per (bag, probe deformation)")
+    steps: int = _spec(160, min=10, help="control steps per episode")
+    fps: float = _spec(10.0, min=1.0, max=100.0, help="control and camera rate (Hz)")
+    render: bool = _spec(True, help="render head RGB-D every step (off only for success measurements)")
+    abort_stretch: float = _spec(0.25, min=0.01, max=2.0, help="a handle stretched past this fraction aborts the episode")
+    metrics: str = _spec("reports/metrics/expert.json", help="expert success table (DVC metrics)")
+    figure: str = _spec("reports/figures/expert_episode.gif", help="GIF of one expert episode")
+    expert: SynthExpertParams = field(default_factory=SynthExpertParams)
+
+
+@dataclass(frozen=True)
 class SynthParams:
     """The simulated bag world that writes the default recordings (``synth`` stage)."""
 
@@ -168,17 +218,18 @@ class SynthParams:
     depth_noise: SynthDepthNoiseParams = field(default_factory=SynthDepthNoiseParams)
     hand: SynthHandParams = field(default_factory=SynthHandParams)
     deformation: SynthDeformationParams = field(default_factory=SynthDeformationParams)
+    demos: SynthDemosParams = field(default_factory=SynthDemosParams)
 
 
 @dataclass(frozen=True)
 class RobotParams:
     """The simulated dual-arm robot: two RM75-6F arms with 6-actuator hand stand-ins (``dexknot.sim.robot_model``)."""
 
-    mount_position: list[float] = _spec([0.0, 0.19, 1.12],
+    mount_position: list[float] = _spec([0.05, 0.2, 1.0],
                                         help="left arm base position (m, world); the right arm mirrors y")
-    mount_rpy_deg: list[float] = _spec([0.0, 110.0, 0.0],
+    mount_rpy_deg: list[float] = _spec([0.0, 90.0, 0.0],
                                        help="left arm base roll, pitch, yaw (deg, extrinsic xyz); right mirrors")
-    home_posture: list[float] = _spec([-0.118, -1.834, 0.168, 1.232, 0.011, 1.432, 1.798],
+    home_posture: list[float] = _spec([0.989, -2.255, 1.895, 1.866, 2.719, -1.857, 1.083],
                                       help="right arm j1..j7 at rest (rad), pinch above the bag; the left arm mirrors it")
     arm_kp: float = _spec(600.0, min=1.0, help="arm position-actuator stiffness (N m / rad)")
     arm_damping: float = _spec(40.0, min=0.0, help="arm joint damping (N m s / rad)")
@@ -186,8 +237,10 @@ class RobotParams:
     hand_kp: float = _spec(2.0, min=0.01, help="finger position-actuator stiffness (N m / rad)")
     hand_damping: float = _spec(0.05, min=0.0, help="finger joint damping (N m s / rad)")
     hand_armature: float = _spec(0.002, min=0.0, help="finger joint armature (kg m^2)")
+    finger_contact_timeconst: float = _spec(0.02, min=0.002, max=1.0,
+                                            help="solref time constant of finger contacts (s); softer pushes ropes gently")
     distal_coupling: float = _spec(0.8, min=0.0, max=2.0, help="distal joint angle = this x proximal (coupling)")
-    link_radius: float = _spec(0.04, min=0.005, max=0.2, help="arm link capsule radius (m), visual only")
+    link_radius: float = _spec(0.035, min=0.005, max=0.2, help="arm link capsule radius (m), visual only")
     grasp_radius: float = _spec(0.03, min=0.001, max=0.2,
                                 help="a closing pinch grasps the nearest handle vertex within this of the pinch point (m)")
     grasp_close: float = _spec(0.6, min=0.0, max=1.0,
@@ -201,6 +254,8 @@ class RobotParams:
     ik_tolerance: float = _spec(0.0005, min=1e-7, max=0.1, help="IK stops when the position error is below this (m)")
     ik_rotation_weight: float = _spec(0.15, min=0.0, max=10.0,
                                       help="weight of the orientation error (m per rad) against position")
+    ik_posture_gain: float = _spec(0.1, min=0.0, max=1.0,
+                                   help="null-space pull of the IK towards the home posture per iteration")
     ik_max_step: float = _spec(0.3, min=0.001, max=3.0, help="largest joint change per IK iteration (rad)")
     rgb: list[float] = _spec([0.7, 0.72, 0.75], min=0.0, max=1.0, help="arm colour")
     hand_rgb: list[float] = _spec([0.25, 0.25, 0.28], min=0.0, max=1.0, help="hand colour")

@@ -8,7 +8,7 @@ import pytest
 
 from dexknot.config import RobotParams, SynthParams
 from dexknot.robot.joints import ARM_JOINTS, ARM_LIMITS, JOINT_NAMES, N_JOINTS, joint_slice
-from dexknot.sim.grasp import Grasp, pinch_closure
+from dexknot.sim.grasp import Grasp, hand_command, pinch_closure
 from dexknot.sim.robot_model import dh_forward, home_posture
 from dexknot.sim.robot_world import build_robot_world
 from tests.sim.conftest import CATALOG
@@ -78,8 +78,9 @@ def test_ik_reaches_a_pose_with_orientation(world) -> None:
 def test_pinch_closure_is_the_smaller_of_index_and_thumb_flex() -> None:
     command = np.zeros(N_JOINTS)
     hand = joint_slice("right", "hand")
-    command[hand.start + 1] = 1.2  # thumb flex at its upper limit
-    command[hand.start + 2] = 0.8  # index at half range
+    command[hand] = hand_command(1.0)
+    assert pinch_closure(command, "right") == pytest.approx(1.0)
+    command[hand.start + 2] *= 0.5  # index half way
     assert pinch_closure(command, "right") == pytest.approx(0.5)
     assert pinch_closure(command, "left") == 0.0
 
@@ -99,16 +100,19 @@ def test_weld_grasp_moves_the_vertex_with_the_palm_without_a_jump(catalog) -> No
     # No jump when the weld activates: the vertex stays where it was (it was at rest).
     assert np.linalg.norm(d.xpos[body] - before) < 1e-3
     arm = joint_slice("right", "arm")
-    q = world.robot.qpos(d)
-    command = q.copy()
-    command[arm.start] += 0.08  # swing the whole arm about j1 (the handle stays slack)
+    command = world.robot.qpos(d)
+    # Lift the palm 3 cm (IK of the pinch site); the handle stays slack.
+    lifted = world.ik["right"].solve(d.site("right_pinch").xpos + np.array([0.0, 0.0, 0.03]), None,
+                                     command[arm], d.qpos)
+    command[arm] = lifted.q
     world.robot.set_ctrl(d, command)
     errors = []
     for _ in range(400):
         mujoco.mj_step(m, d)
         expected = d.xpos[palm] + d.xmat[palm].reshape(3, 3) @ offset
         errors.append(np.linalg.norm(d.xpos[body] - expected))
-    assert np.linalg.norm(d.xpos[body] - before) > 0.015  # the vertex was carried
-    assert max(errors) < 1.5e-3  # and followed the palm (the weld error grows only with handle tension)
+    assert np.linalg.norm(d.xpos[body] - before) > 0.02  # the vertex was carried
+    # It followed the palm: ~2 mm while the arm accelerates, ~1 mm once it holds still (handle weight).
+    assert max(errors) < 2.5e-3 and errors[-1] < 1.5e-3
     world.grasps.release(d, "right")
     assert d.eq_active[world.grasps.eq["right"]] == 0

@@ -2,7 +2,7 @@
 
 A grasp is a ``weld`` equality ``<side>_grasp`` (palm = body1, handle vertex = body2),
 inactive at load. When a hand's pinch closure (the smaller of its index and thumb-flex
-commands as a fraction of their range) rises to ``robot.grasp_close`` and a handle
+commands as a fraction of the full pinch posture, where the two tips meet) rises to ``robot.grasp_close`` and a handle
 vertex (pins excluded) lies within ``robot.grasp_radius`` of the ``pinch`` site, the
 weld is retargeted to that vertex with the *current* relative pose written into
 ``eq_data`` before it is activated, so the handle does not jump (without it the rope
@@ -18,18 +18,28 @@ import mujoco
 import numpy as np
 
 from dexknot.config import RobotParams
-from dexknot.robot.joints import HAND_JOINTS, HAND_LIMITS, SIDES, joint_slice
+from dexknot.robot.joints import HAND_JOINTS, SIDES, joint_slice
 from dexknot.sim.bag_model import HANDLES
+from dexknot.sim.robot_model import PINCH_POSTURE
 
 _INDEX = HAND_JOINTS.index("index")
 _THUMB_FLEX = HAND_JOINTS.index("thumb_flex")
 
 
 def pinch_closure(command: np.ndarray, side: str) -> float:
-    """Pinch closure in 0..1 of one hand from a (26,) joint command (rad)."""
+    """Pinch closure of one hand from a (26,) joint command (rad): 0 open, 1 = tips meet (can exceed 1)."""
     hand = np.asarray(command)[joint_slice(side, "hand")]
-    frac = [(hand[k] - HAND_LIMITS[k, 0]) / (HAND_LIMITS[k, 1] - HAND_LIMITS[k, 0]) for k in (_INDEX, _THUMB_FLEX)]
-    return float(min(frac))
+    return float(min(hand[_INDEX] / PINCH_POSTURE["index"], hand[_THUMB_FLEX] / PINCH_POSTURE["thumb_flex"]))
+
+
+def hand_command(closure: float) -> np.ndarray:
+    """(6,) hand joint command (rad) for a pinch closure in 0..1: thumb opposed, fingers curl with the index."""
+    out = np.zeros(len(HAND_JOINTS))
+    out[HAND_JOINTS.index("thumb_yaw")] = PINCH_POSTURE["thumb_yaw"]
+    out[_THUMB_FLEX] = closure * PINCH_POSTURE["thumb_flex"]
+    for finger in ("index", "middle", "ring", "little"):
+        out[HAND_JOINTS.index(finger)] = closure * PINCH_POSTURE["index"]
+    return out
 
 
 @dataclass(frozen=True)
@@ -61,6 +71,11 @@ class GraspController:
             # Pinned end vertices have no body of their own: only 1..n-2 can be grasped.
             self.vertex_bodies[handle] = np.array([model.body(f"handle_{handle}_{i}").id for i in range(1, n - 1)])
         self.held: dict[str, Grasp | None] = {side: None for side in SIDES}
+        # Finger geoms of each hand (the only robot geoms that collide) and their collision bits.
+        self.finger_geoms = {side: np.array([g for g in range(model.ngeom) if model.geom_contype[g]
+                                             and model.body(int(model.geom_bodyid[g])).name.startswith(f"{side}_")])
+                             for side in SIDES}
+        self._contype = {side: model.geom_contype[self.finger_geoms[side]].copy() for side in SIDES}
 
     def nearest_vertex(self, data: mujoco.MjData, side: str) -> tuple[Grasp | None, float]:
         """The grasp-able vertex nearest the pinch site of ``side`` and its distance (m)."""
@@ -91,10 +106,14 @@ class GraspController:
         m.eq_data[eq, 6:10] = rel_quat
         m.eq_data[eq, 10] = self.params.grasp_torquescale
         data.eq_active[eq] = 1
+        # A holding hand's fingers are wrapped round the rope the weld holds; their contacts with
+        # it would fight the weld (measured: stretch blow-ups), so they stop colliding until release.
+        m.geom_contype[self.finger_geoms[side]] = 0
         self.held[side] = grasp
 
     def release(self, data: mujoco.MjData, side: str) -> None:
         data.eq_active[self.eq[side]] = 0
+        self.model.geom_contype[self.finger_geoms[side]] = self._contype[side]
         self.held[side] = None
 
     def update(self, data: mujoco.MjData, command: np.ndarray) -> None:

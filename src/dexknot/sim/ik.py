@@ -70,12 +70,14 @@ class ArmIK:
         return self.data.site_xpos[self.site].copy(), self.data.site_xmat[self.site].reshape(3, 3).copy()
 
     def solve(self, target_pos: np.ndarray, target_rot: np.ndarray | None, q_init: np.ndarray,
-              sim_qpos: np.ndarray | None = None) -> IKResult:
+              sim_qpos: np.ndarray | None = None, q_rest: np.ndarray | None = None) -> IKResult:
         """Joint angles that put the site at ``target_pos`` (3,) m with rotation ``target_rot`` (3, 3) or any.
 
         Args:
             q_init: (7,) start (rad), usually the current arm joints (keeps solutions continuous).
             sim_qpos: full qpos of the simulation (the rest of the world; only arm joints change).
+            q_rest: (7,) preferred posture; the redundant (null-space) motion pulls towards it with
+                gain ``robot.ik_posture_gain``, which keeps the elbow where the rest posture has it.
         """
         p = self.params
         if sim_qpos is not None:
@@ -103,7 +105,10 @@ class ArmIK:
             else:
                 jac, err = jac_p, e_pos
             lam2 = p.ik_damping ** 2
-            dq = jac.T @ np.linalg.solve(jac @ jac.T + lam2 * np.eye(len(err)), err)
+            jac_pinv = jac.T @ np.linalg.inv(jac @ jac.T + lam2 * np.eye(len(err)))
+            dq = jac_pinv @ err
+            if q_rest is not None and p.ik_posture_gain > 0:
+                dq += (np.eye(len(q)) - jac_pinv @ jac) @ (p.ik_posture_gain * (q_rest - q))
             step = float(np.abs(dq).max())
             if step > p.ik_max_step:
                 dq *= p.ik_max_step / step

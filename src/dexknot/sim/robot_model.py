@@ -48,7 +48,7 @@ FINGER_LENGTHS = {"index": (0.045, 0.035), "middle": (0.05, 0.037), "ring": (0.0
 THUMB_LENGTHS = (0.04, 0.035)
 FINGER_RADIUS = 0.008
 # Full pinch posture (rad) of thumb yaw, thumb flex, index: where the IK pinch point is defined.
-PINCH_POSTURE = {"thumb_yaw": 1.35, "thumb_flex": 0.45, "index": 0.75}
+PINCH_POSTURE = {"thumb_yaw": 0.4, "thumb_flex": 0.3, "index": 1.0}
 
 
 def dh_transform(theta: float, d: float, a: float, alpha: float) -> np.ndarray:
@@ -99,6 +99,7 @@ def _finger_xml(name: str, joint_name: str, base: np.ndarray, lengths: tuple[flo
     direction = direction / np.linalg.norm(direction)
     l1, l2 = lengths
     geom = (f'contype="2" conaffinity="0" condim="3" friction="1 0.01 0.001" '
+            f'solref="{params.finger_contact_timeconst:.6g} 1" '
             f'rgba="{_fmt(params.hand_rgb)} 1" mass="0.02"')
     joint = f'damping="{params.hand_damping:.6g}" armature="{params.hand_armature:.6g}"'
     return f"""
@@ -168,15 +169,15 @@ def _hand_xml(params: RobotParams) -> str:
         fingers += _finger_xml(name, name, np.array([x, 0.0, 2 * pz]), FINGER_LENGTHS[name], "-1 0 0", params,
                                HAND_LIMITS[HAND_JOINTS.index(name)], np.array([0.0, 0.0, 1.0]))
     yaw_lo, yaw_hi = HAND_LIMITS[0]
-    thumb = _finger_xml("thumb", "thumb_flex", np.zeros(3), THUMB_LENGTHS, "0 -1 0", params, HAND_LIMITS[1],
-                        np.array([1.0, 0.0, 0.6]))
+    thumb = _finger_xml("thumb", "thumb_flex", np.zeros(3), THUMB_LENGTHS, "-0.55 -0.36 0.65", params, HAND_LIMITS[1],
+                        np.array([1.0, 1.0, 1.4]))
     joint = f'damping="{params.hand_damping:.6g}" armature="{params.hand_armature:.6g}"'
     return f"""
       <body name="palm" pos="0 0 {flange:.6g}" gravcomp="1">
         <geom type="box" size="{px:.6g} {py:.6g} {pz:.6g}" pos="0 0 {pz:.6g}" contype="0" conaffinity="0"
               rgba="{_fmt(params.hand_rgb)} 1" mass="0.3"/>
         <site name="pinch" pos="0 0 0.12" size="0.006" rgba="1 0 0 0"/>{fingers}
-        <body name="thumb_base" pos="{px * 0.8:.6g} {py:.6g} {0.35 * pz:.6g}">
+        <body name="thumb_base" pos="{px * 0.8:.6g} {py:.6g} {1.4 * pz:.6g}">
           <joint name="hand_thumb_yaw" axis="0 0 1" range="{yaw_lo:.6g} {yaw_hi:.6g}" {joint}/>
           <geom type="sphere" size="{FINGER_RADIUS * 1.2:.6g}" contype="0" conaffinity="0"
                 rgba="{_fmt(params.hand_rgb)} 1" mass="0.02"/>{thumb}

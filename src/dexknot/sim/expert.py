@@ -1,0 +1,193 @@
+"""The scripted knotting expert: waypoints from the true handle state, IK, hand-closure schedules.
+
+The four stages of the task, as both hands do them (times are ``synth.demos.expert.t_*``
+fractions of the episode, each jittered by ``timing_jitter``):
+
+1. *Thread* (to ``t_thread``). The left hand pinches the left handle's apex and lifts it
+   (``present_height``) so its eye stands open; the right hand pinches the right handle
+   at ``right_grasp_fraction`` of its inner part, carries it in front of the left eye
+   near the left inner pin (``eye_inset``, ``eye_height``) and pushes the bight through
+   the eye, slowly because that is where the ropes touch.
+2. *Right hook* (to ``t_hook``). Still holding the bight, the right hand moves behind the
+   left handle's inner part (``hook_offset`` behind keypoint 3) so the bight wraps it; the
+   left hand lets the left apex go.
+3. *Left hook* (to ``t_regrasp``). The left hand pinches the right handle's outer part
+   (keypoint 8).
+4. *Tighten* (to ``t_pull``). Both hands pull (``pull_left``, ``pull_right``) and hold.
+
+Every target is computed when its phase starts, from the current true handle vertices
+and keypoints (so it follows the bag as it moves), plus a uniform jitter of
+``randomisation`` metres. Targets are interpolated with a smoothstep at the control
+rate and solved to joint angles by :class:`dexknot.sim.ik.ArmIK` from the previous
+solution, keeping each hand's home orientation (soft orientation term).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+
+from dexknot.config import SynthExpertParams
+from dexknot.robot.joints import N_JOINTS, SIDES, joint_slice
+from dexknot.sim.grasp import hand_command
+from dexknot.sim.keypoints import keypoints_from_handles
+from dexknot.sim.robot_world import RobotWorld
+
+Target = Callable[[], np.ndarray]
+
+
+@dataclass
+class Segment:
+    """Move one hand's pinch to ``target()`` (computed at ``start``) by step ``end``, closure ramping to ``closure``."""
+
+    end: int
+    target: Target | None
+    closure: float
+
+
+def _smoothstep(x: float) -> float:
+    x = min(max(x, 0.0), 1.0)
+    return x * x * (3.0 - 2.0 * x)
+
+
+class ScriptedExpert:
+    """Produces the (26,) joint command of every control step of one episode.
+
+    Args:
+        world: the settled robot world (read for the current handle state; not stepped here).
+        params: ``synth.demos.expert``.
+        steps: episode length in control steps.
+        rng: randomisation of waypoints and phase boundaries.
+    """
+
+    def __init__(self, world: RobotWorld, params: SynthExpertParams, steps: int, rng: np.random.Generator):
+        self.world = world
+        self.params = params
+        self.steps = steps
+        self.rng = rng
+        self.rot_bag = world.pose.rotation()
+        data = world.data
+        self.home_rot = {s: data.site(f"{s}_pinch").xmat.reshape(3, 3).copy() for s in SIDES}
+        self.q_arm = {s: world.robot.qpos(data)[joint_slice(s, "arm")] for s in SIDES}
+        self.q_home = {s: q.copy() for s, q in self.q_arm.items()}
+        self.plan = self._plan()
+        self._index = {s: -1 for s in SIDES}
+        self._start_pos = {s: world.site(s, "pinch") for s in SIDES}
+        self._start_closure = {s: 0.0 for s in SIDES}
+        self._segment_start = {s: 0 for s in SIDES}
+        self._target = {s: world.site(s, "pinch") for s in SIDES}
+        self._closure = {s: 0.0 for s in SIDES}
+        self._goal = {s: world.site(s, "pinch") for s in SIDES}
+
+    # ----- state read-outs -----
+    def _bag(self, offset) -> np.ndarray:
+        return self.rot_bag @ np.asarray(offset, float)
+
+    def _jitter(self) -> np.ndarray:
+        return self.rng.uniform(-self.params.randomisation, self.params.randomisation, size=3)
+
+    def _keypoints(self) -> np.ndarray:
+        return keypoints_from_handles(self.world.vertices("left"), self.world.vertices("right"))
+
+    def _vertex(self, handle: str, fraction: float) -> np.ndarray:
+        verts = self.world.vertices(handle)
+        return verts[int(np.clip(round(fraction * (len(verts) - 1)), 1, len(verts) - 2))]
+
+    def _eye_point(self) -> np.ndarray:
+        """Threading point inside the left eye: above the rim, inside the left inner pin (world, m)."""
+        p = self.params
+        inner_pin = self.world.vertices("left")[-1]
+        return inner_pin + self._bag([0.0, p.eye_inset, p.eye_height])
+
+    def _present_point(self) -> np.ndarray:
+        verts = self.world.vertices("left")
+        mid = 0.5 * (verts[0] + verts[-1])
+        half_gap = 0.5 * np.linalg.norm(verts[-1] - verts[0])
+        half_length = 0.5 * self.world.rest_length["left"]
+        height = self.params.present_height * np.sqrt(max(half_length ** 2 - half_gap ** 2, 0.0))
+        return mid + np.array([0.0, 0.0, height])
+
+    # ----- the plan -----
+    def _plan(self) -> dict[str, list[Segment]]:
+        p = self.params
+        n = self.steps
+
+        def at(fraction: float) -> int:
+            jitter = self.rng.uniform(-p.timing_jitter, p.timing_jitter) if p.timing_jitter > 0 else 0.0
+            return int(np.clip(round((fraction + jitter) * n), 1, n - 1))
+
+        close = max(1, int(round(p.close_fraction * n)))
+        t_grasp, t_present, t_thread = at(p.t_grasp), at(p.t_present), at(p.t_thread)
+        t_hook, t_regrasp, t_pull = at(p.t_hook), at(p.t_regrasp), at(p.t_pull)
+        t_present = max(t_present, t_grasp + close + 1)
+        t_thread = max(t_thread, t_present + 2)
+        t_hook = max(t_hook, t_thread + 2)
+        t_regrasp = max(t_regrasp, t_hook + close + 2)
+        t_pull = min(max(t_pull, t_regrasp + close + 1), n)
+        approach = np.asarray(p.approach, float)
+        jit = {k: self._jitter() for k in ("apex", "bight", "eye", "hook", "outer", "pull_l", "pull_r", "present")}
+        eye_depth = self._bag([p.eye_depth, 0.0, 0.0])
+        grasp_apex: Target = lambda: self._keypoints()[2] + jit["apex"]
+        grasp_bight: Target = lambda: self._vertex("right", p.right_grasp_fraction) + jit["bight"]
+        grasp_outer: Target = lambda: self._keypoints()[8] + jit["outer"]
+        hold: dict[str, Target] = {s: (lambda s=s: self.world.site(s, "pinch")) for s in SIDES}
+        left = [
+            Segment(t_grasp - close - 2, lambda: grasp_apex() + self._bag(approach), 0.0),
+            Segment(t_grasp - close, grasp_apex, 0.0),
+            Segment(t_grasp, None, 1.0),
+            Segment(t_present, lambda: self._present_point() + jit["present"], 1.0),
+            Segment(t_hook - close, None, 1.0),
+            Segment(t_hook, None, 0.0),
+            Segment(t_regrasp - close - 2, lambda: grasp_outer() + self._bag(approach), 0.0),
+            Segment(t_regrasp - close, grasp_outer, 0.0),
+            Segment(t_regrasp, None, 1.0),
+            Segment(t_pull, lambda: hold["left"]() + self._bag(p.pull_left) + jit["pull_l"], 1.0),
+            Segment(n, None, 1.0),
+        ]
+        right = [
+            Segment(t_grasp - close - 2, lambda: grasp_bight() + self._bag(approach), 0.0),
+            Segment(t_grasp - close, grasp_bight, 0.0),
+            Segment(t_grasp, None, 1.0),
+            Segment(t_present, lambda: self._eye_point() - eye_depth + jit["eye"], 1.0),
+            Segment(t_thread, lambda: self._eye_point() + eye_depth + jit["eye"], 1.0),
+            Segment(t_hook, lambda: self._keypoints()[4] + self._bag([p.hook_offset, 0.0, 0.0]) + jit["hook"], 1.0),
+            Segment(t_regrasp, None, 1.0),
+            Segment(t_pull, lambda: hold["right"]() + self._bag(p.pull_right) + jit["pull_r"], 1.0),
+            Segment(n, None, 1.0),
+        ]
+        return {"left": left, "right": right}
+
+    def _advance(self, side: str, step: int) -> Segment:
+        """The segment of ``side`` active at ``step``; entering one fixes its start and goal."""
+        plan = self.plan[side]
+        while self._index[side] < 0 or (step >= plan[self._index[side]].end and self._index[side] < len(plan) - 1):
+            self._segment_start[side] = plan[self._index[side]].end if self._index[side] >= 0 else 0
+            self._index[side] += 1
+            segment = plan[self._index[side]]
+            self._start_pos[side] = self._target[side].copy()
+            self._start_closure[side] = self._closure[side]
+            self._goal[side] = segment.target() if segment.target is not None else self._start_pos[side]
+        return plan[self._index[side]]
+
+    def target(self, side: str) -> np.ndarray:
+        """The pinch waypoint (3,) of ``side`` at the last commanded step (world, m)."""
+        return self._target[side].copy()
+
+    def command(self, step: int) -> np.ndarray:
+        """(26,) joint command (rad) for control step ``step`` (0-based)."""
+        out = np.zeros(N_JOINTS)
+        sim_qpos = self.world.data.qpos.copy()
+        for side in SIDES:
+            segment = self._advance(side, step)
+            start = self._segment_start[side]
+            frac = _smoothstep((step + 1 - start) / max(segment.end - start, 1))
+            self._target[side] = (1 - frac) * self._start_pos[side] + frac * self._goal[side]
+            self._closure[side] = (1 - frac) * self._start_closure[side] + frac * segment.closure
+            result = self.world.ik[side].solve(self._target[side], self.home_rot[side], self.q_arm[side], sim_qpos,
+                                               q_rest=self.q_home[side])
+            self.q_arm[side] = result.q
+            out[joint_slice(side, "arm")] = result.q
+            out[joint_slice(side, "hand")] = hand_command(self._closure[side])
+        return out
