@@ -116,19 +116,54 @@ synth:
       bulge_rad: [0.2, 0.5]
       pair_jitter_deg: 5.0
       lean_same_side: true
+  demos:
+    enabled: true
+    bag_set: demonstration
+    bags: []
+    deformations: [VC, HC]
+    episodes_per_bag_deformation: 9
+    max_attempts_per_bag_deformation: 27
+    probe_deformations: [DC, TF, IF]
+    probe_episodes: 2
+    steps: 160
+    fps: 10.0
+    render: true
+    abort_stretch: 0.25
+    metrics: reports/metrics/expert.json
+    figure: reports/figures/expert_episode.gif
+    expert:
+      right_grasp_fraction: 0.6
+      present_height: 0.7
+      eye_inset: 0.03
+      eye_height: 0.04
+      eye_depth: 0.05
+      approach: [-0.04, 0.0, 0.04]
+      hook_offset: 0.012
+      pull_left: [-0.02, -0.1, 0.06]
+      pull_right: [0.01, 0.0, 0.01]
+      randomisation: 0.006
+      timing_jitter: 0.02
+      t_grasp: 0.2
+      t_present: 0.32
+      t_thread: 0.48
+      t_hook: 0.6
+      t_regrasp: 0.76
+      t_pull: 0.95
+      close_fraction: 0.03
 
 robot:
-  mount_position: [0.0, 0.19, 1.12]
-  mount_rpy_deg: [0.0, 110.0, 0.0]
-  home_posture: [-0.118, -1.834, 0.168, 1.232, 0.011, 1.432, 1.798]
+  mount_position: [0.05, 0.2, 1.0]
+  mount_rpy_deg: [0.0, 90.0, 0.0]
+  home_posture: [0.989, -2.255, 1.895, 1.866, 2.719, -1.857, 1.083]
   arm_kp: 600.0
   arm_damping: 40.0
   arm_armature: 0.1
   hand_kp: 2.0
   hand_damping: 0.05
   hand_armature: 0.002
+  finger_contact_timeconst: 0.02
   distal_coupling: 0.8
-  link_radius: 0.04
+  link_radius: 0.035
   grasp_radius: 0.03
   grasp_close: 0.6
   grasp_open: 0.3
@@ -137,10 +172,13 @@ robot:
   ik_damping: 0.02
   ik_max_iterations: 60
   ik_tolerance: 0.0005
-  ik_rotation_weight: 0.15
+  ik_rotation_tolerance: 0.01
+  ik_rotation_weight: 0.05
+  ik_posture_gain: 0.1
   ik_max_step: 0.3
   rgb: [0.7, 0.72, 0.75]
   hand_rgb: [0.25, 0.25, 0.28]
+
 
 knot:
   mode: geometric
@@ -149,8 +187,8 @@ knot:
   rim_closure_depth: 0.05
   inner_fraction: 0.5
   hook_tolerance: 0.025
-  separation: 0.2
-  max_stretch: 0.1
+  separation: 0.15
+  max_stretch: 0.15
   crossing_height: 0.12
 
 ingest:

@@ -20,9 +20,13 @@ pytestmark = pytest.mark.slow
 # The tiny scale: 2 bags x 2 deformation states x 4 frames, every stage on 2 processes.
 # With about 16 valid frames there are about 120 possible pairs, so p_m is raised from
 # the paper's 0.001 to keep the pair set non-empty; a small encoder trains for 1 epoch.
+# One short expert attempt (it cannot knot in 20 steps: the stage then shows that failed
+# attempt in its GIF).
 TINY = ["synth.bags=[bag01,bag04]", "synth.deformations=[VC,TF]", "synth.frames_per_video=4", "synth.workers=2",
         "ingest.workers=2", "track.workers=2", "pairs.p_m=0.3", "encoder.max_epochs=1", "encoder.model.n_points=256",
-        "encoder.model.sa_npoints=[64,16,8,4]", "encoder.model.feature_dim=64", "encoder.report_frames_per_video=2"]
+        "encoder.model.sa_npoints=[64,16,8,4]", "encoder.model.feature_dim=64", "encoder.report_frames_per_video=2",
+        "synth.demos.bags=[bag07]", "synth.demos.deformations=[VC]", "synth.demos.episodes_per_bag_deformation=1",
+        "synth.demos.max_attempts_per_bag_deformation=1", "synth.demos.probe_episodes=0", "synth.demos.steps=20"]
 
 
 @pytest.fixture(scope="module")
@@ -43,6 +47,11 @@ def test_repro_writes_every_stage_output(pipeline_repo: Path) -> None:
     synth = json.loads((pipeline_repo / "reports" / "metrics" / "synth.json").read_text())
     assert synth["videos"] == 4 and synth["frames"] == 16
     assert (pipeline_repo / "reports" / "figures" / "synth_contact_sheet.png").stat().st_size > 10_000
+    expert = json.loads((pipeline_repo / "reports" / "metrics" / "expert.json").read_text())
+    assert expert["episodes_kept"] + expert["episodes_rejected"] == 1
+    assert expert["cells"]["bag07_VC"]["attempts"] == 1
+    assert len(list((pipeline_repo / "data" / "raw" / "demos").glob("*.hdf5"))) == expert["episodes_kept"]
+    assert (pipeline_repo / "reports" / "figures" / "expert_episode.gif").stat().st_size > 10_000
     index = json.loads((pipeline_repo / "data" / "ingested" / "index.json").read_text())
     assert [(v["bag_id"], v["deformation"], v["n_frames"]) for v in index["videos"]] == [
         ("bag01", "TF", 4), ("bag01", "VC", 4), ("bag04", "TF", 4), ("bag04", "VC", 4)]
