@@ -127,3 +127,10 @@ ingest:
   max_rotation_error: 0.001
   report: reports/ingest.json
   metrics: reports/metrics/ingest.json
+
+annotate:
+  encoder: ""
+  similarity_threshold: 0.5
+  move_threshold_px: 5.0
+  device: cpu
+  metrics: reports/metrics/annotate.json

@@ -50,6 +50,62 @@ def _ingest(args: argparse.Namespace) -> int:
     return 0
 
 
+def _annotate(args: argparse.Namespace) -> int:
+    from dexknot.annotate.importers import AnnotationImportError
+    from dexknot.annotate.proposals import ProposalError
+
+    try:
+        return _annotate_recordings(args)
+    except (AnnotationImportError, ProposalError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+
+
+def _annotate_recordings(args: argparse.Namespace) -> int:
+    from dexknot.annotate.importers import import_coco, import_labelme
+    from dexknot.annotate.proposals import ProposalError, load_proposer, measure_proposals
+    from dexknot.annotate.recordings import RecordingSet
+    from dexknot.annotate.server import AnnotationServer, AnnotationSession
+    from dexknot.config import load_params
+    from dexknot.io.atomic import atomic_write_json
+    from dexknot.pipeline import stage_seed
+
+    params = load_params(args.params)
+    cfg = params.annotate
+    recordings = RecordingSet(args.recordings_dir, params.ingest.max_rotation_error)
+    names = args.names.split(",") if args.names else None
+    if args.import_coco or args.import_labelme:
+        imported = (import_coco(args.import_coco, recordings.ids, names) if args.import_coco
+                    else import_labelme(args.import_labelme, recordings.ids, names))
+        for video_id, keypoints in imported.items():
+            saved = recordings.save(video_id, {"keypoints": keypoints.tolist()}, None, cfg.move_threshold_px)
+            print(f"imported {video_id}: {saved.annotations_path}")
+        return 0
+    encoder_dir = args.encoder or cfg.encoder
+    proposer = load_proposer(encoder_dir, params.track, cfg.similarity_threshold, stage_seed(params.seed, "annotate"),
+                             cfg.device) if encoder_dir else None
+    if args.measure:
+        if proposer is None:
+            raise ProposalError("--measure needs an encoder: --encoder models/encoder (or annotate.encoder)")
+        result = measure_proposals(proposer, (recordings.get(v) for v in recordings.ids), cfg.move_threshold_px)
+        atomic_write_json(args.out or cfg.metrics, result)
+        summary = result["encoder_proposals"]["all"]
+        print(f"proposals on {summary['n_recordings']} recordings: mean {summary['mean_px']} px, "
+              f"{summary['share_beyond_threshold']:.0%} beyond {cfg.move_threshold_px} px -> {args.out or cfg.metrics}")
+        return 0
+    server = AnnotationServer(AnnotationSession(recordings, proposer, params.track.keypoints, cfg.move_threshold_px),
+                              args.port)
+    print(f"annotating {len(recordings.ids)} recordings in {recordings.root}: open {server.url} (Ctrl+C stops)",
+          flush=True)
+    try:
+        server.serve_forever()
+    except KeyboardInterrupt:
+        pass
+    finally:
+        server.server_close()
+    return 0
+
+
 def _doctor(args: argparse.Namespace) -> int:
     from dexknot.doctor import run_doctor
 
@@ -76,6 +132,21 @@ def build_parser() -> argparse.ArgumentParser:
     ingest.add_argument("recordings", nargs="+", help="recording folders or RealSense .bag/.db3 files")
     ingest.add_argument("--out", help="store folder (default: ingest.out_dir)")
     ingest.set_defaults(func=_ingest)
+
+    annotate = commands.add_parser("annotate", help="annotate first-frame keypoints in a local web page "
+                                                    "(or import them, or measure encoder proposals)")
+    annotate.add_argument("recordings_dir", help="folder of recordings (folders or RealSense .bag/.db3 files)")
+    annotate.add_argument("--encoder", help="encoder folder for proposals (default: annotate.encoder)")
+    annotate.add_argument("--port", type=int, default=0, help="port on 127.0.0.1 (default: a free one)")
+    annotate.add_argument("--measure", action="store_true",
+                          help="no page: measure proposals against the ground truth of synthetic recordings")
+    annotate.add_argument("--out", help="metrics file of --measure (default: annotate.metrics)")
+    source = annotate.add_mutually_exclusive_group()
+    source.add_argument("--import-coco", metavar="FILE", help="no page: import a COCO keypoints JSON")
+    source.add_argument("--import-labelme", metavar="FILE", nargs="+", help="no page: import LabelMe JSON files")
+    annotate.add_argument("--names", help="the export's 10 keypoint names, comma-separated, in our order "
+                                          "(default: the export uses our names)")
+    annotate.set_defaults(func=_annotate)
 
     doctor = commands.add_parser("doctor", help="check this machine: packages, EGL, open3d, MLflow, disk")
     doctor.set_defaults(func=_doctor)

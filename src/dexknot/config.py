@@ -225,6 +225,21 @@ class PairsParams:
 
 
 @dataclass(frozen=True)
+class AnnotateParams:
+    """First-frame annotation of real recordings (``dexknot annotate``); clouds use ``track.*``."""
+
+    encoder: str = _spec("", help="encoder folder (encoder.safetensors + reference.npz) for proposals; "
+                                  "empty = no proposals (the --encoder flag overrides)")
+    similarity_threshold: float = _spec(0.5, min=-1.0, max=1.0,
+                                        help="a proposed keypoint with a lower feature similarity is marked for attention")
+    move_threshold_px: float = _spec(5.0, min=0.0, max=1000.0,
+                                     help="a proposal moved farther than this (px) counts as moved, else accepted")
+    device: str = _spec("cpu", help="torch device of the encoder")
+    metrics: str = _spec("reports/metrics/annotate.json",
+                         help="proposal accuracy on recordings with ground truth (--measure)")
+
+
+@dataclass(frozen=True)
 class TrackingParams:
     """MLflow tracking (shared by every stage)."""
 
@@ -241,6 +256,7 @@ class Params:
     ingest: IngestParams = field(default_factory=IngestParams)
     track: TrackParams = field(default_factory=TrackParams)
     pairs: PairsParams = field(default_factory=PairsParams)
+    annotate: AnnotateParams = field(default_factory=AnnotateParams)
 
 
 def load_params(path: str | Path = "params.yaml", overrides: list[str] | None = None) -> Params:

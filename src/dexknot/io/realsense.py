@@ -123,10 +123,11 @@ class RealSenseRecording:
     Opening plays the whole file back once (frames are held in memory, about 1.5 MB
     per 640x480 frame pair) and validates ``X.meta.json`` (intrinsics, fps and depth
     scale come from the streams and override the sidecar) and ``X.annotations.json``.
-    The video id is the file name without its suffix.
+    The video id is the file name without its suffix. With ``require_annotations=False``
+    a file without ``X.annotations.json`` opens with ``annotations`` None.
     """
 
-    def __init__(self, path: str | Path, max_rotation_error: float = 1e-3):
+    def __init__(self, path: str | Path, max_rotation_error: float = 1e-3, require_annotations: bool = True):
         self.path = Path(path)
         meta_file, annotations_file = sidecar_paths(self.path)
         if not self.path.is_file():
@@ -140,9 +141,11 @@ class RealSenseRecording:
         if isinstance(sidecar_meta, dict):
             sidecar_meta = {"source": "realsense", **sidecar_meta}
         self.meta: RecordingMeta = parse_meta(sidecar_meta, self.path, max_rotation_error, stream_values)
-        self.annotations: Annotations = parse_annotations(load_json(annotations_file, self.path), self.path,
-                                                          self.meta.intrinsics, self.n_frames,
-                                                          field=annotations_file.name)
+        self.annotations_path = annotations_file
+        self.annotations: Annotations | None = None
+        if require_annotations or annotations_file.exists():
+            self.annotations = parse_annotations(load_json(annotations_file, self.path), self.path,
+                                                 self.meta.intrinsics, self.n_frames, field=annotations_file.name)
 
     def frames(self):
         """Yield ``(rgb (H, W, 3) uint8, depth (H, W) uint16)`` per frame, validated."""

@@ -313,10 +313,12 @@ class FolderRecording:
     """A validated folder recording whose frames are read on demand.
 
     Opening checks ``meta.json``, ``annotations.json`` and the frame lists
-    (counts, names); :meth:`frames` checks each frame as it is decoded.
+    (counts, names); :meth:`frames` checks each frame as it is decoded. With
+    ``require_annotations=False`` a recording not yet annotated opens with
+    ``annotations`` None (the annotation tool reads those).
     """
 
-    def __init__(self, path: str | Path, max_rotation_error: float = 1e-3):
+    def __init__(self, path: str | Path, max_rotation_error: float = 1e-3, require_annotations: bool = True):
         self.path = Path(path)
         if not self.path.is_dir():
             raise RecordingError(self.path, "(folder)", "recording folder not found")
@@ -347,8 +349,11 @@ class FolderRecording:
         missing = _missing_indices(self._depth_files, self.n_frames)
         if missing:
             raise RecordingError(self.path, "depth/", f"missing depth frames {missing[:10]}")
-        self.annotations = parse_annotations(load_json(self.path / "annotations.json", self.path), self.path,
-                                             self.meta.intrinsics, self.n_frames)
+        self.annotations_path = self.path / "annotations.json"
+        self.annotations: Annotations | None = None
+        if require_annotations or self.annotations_path.exists():
+            self.annotations = parse_annotations(load_json(self.annotations_path, self.path), self.path,
+                                                 self.meta.intrinsics, self.n_frames)
 
     def _count_video_frames(self) -> int:
         capture = cv2.VideoCapture(str(self._video))

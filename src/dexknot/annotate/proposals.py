@@ -1,0 +1,224 @@
+"""Keypoint proposals for annotation: identification by the trained encoder, projected to pixels.
+
+The first frame is segmented (``track.segmentation``; prompt: the recording's saved box, else
+the whole image), its masked depth becomes a cloud exactly as the ``track`` stage builds it
+(``track.cloud``), keypoint i is the cloud point most similar to the reference keypoint i
+(:func:`dexknot.policy.keypoint_identification.identify_keypoints`), and its pixel is the
+pixel that point came from (exact, no re-projection error). Points below
+``annotate.similarity_threshold`` are marked for attention.
+
+The encoder folder is the ``train_encoder`` stage's output: ``encoder.safetensors``
+(:func:`dexknot.models.pointnet2.save_encoder`) and ``reference.npz``
+(:class:`~dexknot.policy.keypoint_identification.ReferenceObservation`).
+"""
+
+from __future__ import annotations
+
+import logging
+import zlib
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from dexknot.annotate.recordings import FirstFrame
+from dexknot.config import TrackParams
+from dexknot.models.pointnet2 import CheckpointError, PointNet2Encoder, load_encoder, read_checkpoint
+from dexknot.perception.backends import make_segmenter
+from dexknot.perception.geometry import Cloud, attach_to_cloud, build_cloud, lift_keypoints
+from dexknot.perception.segmentation import SegmentationPrompt
+from dexknot.policy.keypoint_identification import (
+    ReferenceError,
+    ReferenceObservation,
+    identify_keypoints,
+    identify_keypoints_geometric,
+)
+
+log = logging.getLogger(__name__)
+
+ENCODER_FILE = "encoder.safetensors"
+REFERENCE_FILE = "reference.npz"
+
+
+class ProposalError(ValueError):
+    """An encoder folder or a first frame from which no proposal can be made."""
+
+
+@dataclass(frozen=True)
+class Proposal:
+    """Proposed first-frame keypoints.
+
+    Attributes:
+        keypoints_xy: (10, 2) float64 pixels (u, v); NaN when no cloud could be built.
+        similarity: (10,) float32 feature similarity in [-1, 1].
+        low_similarity: (10,) bool, below the threshold: marked for the person's attention.
+    """
+
+    keypoints_xy: np.ndarray
+    similarity: np.ndarray
+    low_similarity: np.ndarray
+
+    def to_json(self, encoder: str) -> dict[str, Any]:
+        return {"encoder": encoder, "keypoints": np.round(self.keypoints_xy, 2).tolist(),
+                "similarity": [round(float(s), 4) for s in self.similarity],
+                "low_similarity": [bool(f) for f in self.low_similarity]}
+
+
+@dataclass(frozen=True)
+class Proposer:
+    """An encoder with its reference observation and the knobs the proposals need."""
+
+    encoder: PointNet2Encoder
+    reference: ReferenceObservation
+    source: str
+    metadata: dict[str, Any]
+    track: TrackParams
+    similarity_threshold: float
+    seed: int
+
+
+def load_proposer(encoder_dir: str | Path, track: TrackParams, similarity_threshold: float, seed: int,
+                  device: str = "cpu") -> Proposer:
+    """Read ``encoder.safetensors`` and ``reference.npz`` from ``encoder_dir``.
+
+    Raises :class:`ProposalError` naming the file and what is wrong.
+    """
+    folder = Path(encoder_dir)
+    weights, reference_file = folder / ENCODER_FILE, folder / REFERENCE_FILE
+    for file in (weights, reference_file):
+        if not file.is_file():
+            raise ProposalError(f"{file}: missing; --encoder expects the train_encoder stage's folder "
+                                f"with {ENCODER_FILE} and {REFERENCE_FILE} (dvc repro train_encoder)")
+    try:
+        encoder = load_encoder(weights, map_location=device)
+        _, _, metadata = read_checkpoint(weights)
+        reference = ReferenceObservation.load(reference_file)
+    except (CheckpointError, ReferenceError) as exc:
+        raise ProposalError(str(exc)) from exc
+    if reference.keypoint_features.shape[1] != encoder.config.feature_dim:
+        raise ProposalError(f"{reference_file}: keypoint_features have d={reference.keypoint_features.shape[1]} "
+                            f"but {weights} gives feature_dim={encoder.config.feature_dim}")
+    return Proposer(encoder, reference, str(folder), metadata, track, similarity_threshold, seed)
+
+
+def _cloud_rng(seed: int, video_id: str) -> np.random.Generator:
+    return np.random.default_rng(np.random.SeedSequence([seed, zlib.crc32(video_id.encode("utf-8"))]))
+
+
+def first_frame_cloud(frame: FirstFrame, track: TrackParams, seed: int,
+                      prompt: SegmentationPrompt | None = None) -> Cloud:
+    """The bag cloud of frame 0, as the ``track`` stage builds it.
+
+    ``prompt`` defaults to the saved box, else the whole image (before any annotation
+    there is nothing else to go on).
+    """
+    intr = frame.meta.intrinsics
+    if prompt is None:
+        box = frame.annotations.box if frame.annotations is not None else None
+        prompt = SegmentationPrompt(box=box or (0.0, 0.0, intr.width - 1.0, intr.height - 1.0))
+    segmenter = make_segmenter(track.segmentation, intr, frame.meta.depth_scale)
+    mask = segmenter.first_frame(frame.rgb, frame.depth, prompt)
+    return build_cloud(frame.depth, mask, intr, frame.meta.depth_scale, frame.meta.camera_to_base, track.cloud,
+                       _cloud_rng(seed, frame.video_id))
+
+
+def _pixels(cloud: Cloud, point_index: np.ndarray, width: int) -> np.ndarray:
+    flat = cloud.pixel_index[np.asarray(point_index, np.int64)]
+    v, u = np.divmod(flat, width)
+    return np.stack([u, v], axis=1).astype(np.float64)
+
+
+def _colours(encoder: PointNet2Encoder, frame: FirstFrame, cloud: Cloud) -> np.ndarray | None:
+    if not encoder.config.use_color:
+        return None
+    return frame.rgb.reshape(-1, 3)[np.maximum(cloud.pixel_index, 0)].astype(np.float32) / 255.0
+
+
+def propose(proposer: Proposer, frame: FirstFrame, cloud: Cloud | None = None) -> Proposal:
+    """Identify the 10 keypoints on frame 0 of ``frame`` and return their pixels.
+
+    Raises :class:`ProposalError` when the segmented cloud is empty or too small
+    (fewer than ``track.cloud.min_points`` points).
+    """
+    cloud = cloud if cloud is not None else first_frame_cloud(frame, proposer.track, proposer.seed)
+    if not cloud.valid:
+        raise ProposalError(f"{frame.path}: frame 0 gives a bag cloud of {cloud.n_unique} points "
+                            f"(< track.cloud.min_points={proposer.track.cloud.min_points}); no proposal")
+    found = identify_keypoints(proposer.encoder, proposer.reference, cloud.points, proposer.similarity_threshold,
+                               _colours(proposer.encoder, frame, cloud))
+    return Proposal(_pixels(cloud, found.point_index, frame.meta.intrinsics.width), found.similarity,
+                    ~found.reliable)
+
+
+def propose_geometric(reference: ReferenceObservation, frame: FirstFrame, cloud: Cloud) -> np.ndarray:
+    """(10, 2) pixels of the geometric baseline (principal-axes alignment to the reference)."""
+    found = identify_keypoints_geometric(reference.cloud, reference.keypoint_idx, cloud.points)
+    return _pixels(cloud, found.point_index, frame.meta.intrinsics.width)
+
+
+def reference_from_frame(encoder: PointNet2Encoder, frame: FirstFrame, track: TrackParams,
+                         seed: int) -> ReferenceObservation:
+    """A reference observation from an annotated first frame: its cloud, the cloud points
+    nearest the lifted annotated keypoints, and their features.
+
+    Raises :class:`ProposalError` when the frame is not annotated or a keypoint has no
+    cloud point within ``track.keypoints.max_attach_distance_m``.
+    """
+    if frame.annotations is None:
+        raise ProposalError(f"{frame.annotations_path}: missing; a reference needs an annotated first frame")
+    ann = frame.annotations
+    prompt = SegmentationPrompt(box=ann.box) if ann.box is not None else SegmentationPrompt(points_xy=ann.keypoints_xy)
+    cloud = first_frame_cloud(frame, track, seed, prompt)
+    meta, kp = frame.meta, track.keypoints
+    keypoints_3d, ok = lift_keypoints(ann.keypoints_xy, np.ones(len(ann.keypoints_xy), bool), frame.depth,
+                                      meta.intrinsics, meta.depth_scale, meta.camera_to_base,
+                                      kp.depth_window_radius, kp.depth_min_valid)
+    index, _ = attach_to_cloud(keypoints_3d, ok, cloud.points, kp.max_attach_distance_m)
+    if not cloud.valid or (index < 0).any():
+        raise ProposalError(f"{frame.annotations_path}: keypoints {np.flatnonzero(index < 0).tolist()} have no "
+                            f"bag cloud point within track.keypoints.max_attach_distance_m")
+    return ReferenceObservation.from_encoder(encoder, cloud.points, index, _colours(encoder, frame, cloud))
+
+
+def _summary(distances: np.ndarray, flags: np.ndarray | None, threshold_px: float) -> dict[str, float | int]:
+    out: dict[str, float | int] = {"n_recordings": int(len(distances)), "n_keypoints": int(distances.size),
+                                   "mean_px": round(float(distances.mean()), 3),
+                                   "median_px": round(float(np.median(distances)), 3),
+                                   "share_beyond_threshold": round(float(np.mean(distances > threshold_px)), 4)}
+    if flags is not None:
+        out["share_low_similarity"] = round(float(np.mean(flags)), 4)
+    return out
+
+
+def measure_proposals(proposer: Proposer, frames: Iterable[FirstFrame], move_threshold_px: float) -> dict[str, Any]:
+    """Proposal accuracy on first frames with ground truth (synthetic recordings).
+
+    For the encoder's proposals and the geometric baseline: mean and median pixel distance
+    to the true frame-0 keypoints and the share farther than ``move_threshold_px`` (the
+    points a person would have to move), overall and per deformation state. Recordings
+    without ground truth are skipped.
+    """
+    rows: list[tuple[str, np.ndarray, np.ndarray, np.ndarray]] = []
+    for frame in tqdm(list(frames), desc="proposals", unit="recording"):
+        if frame.keypoints_true is None:
+            continue
+        cloud = first_frame_cloud(frame, proposer.track, proposer.seed)
+        proposal = propose(proposer, frame, cloud)
+        geometric = propose_geometric(proposer.reference, frame, cloud)
+        rows.append((frame.meta.deformation, np.linalg.norm(proposal.keypoints_xy - frame.keypoints_true, axis=1),
+                     np.linalg.norm(geometric - frame.keypoints_true, axis=1), proposal.low_similarity))
+    if not rows:
+        raise ProposalError("no recording with ground truth (gt/ground_truth.npz) to measure proposals on")
+    result: dict[str, Any] = {"encoder": proposer.source, "encoder_metadata": proposer.metadata,
+                              "move_threshold_px": float(move_threshold_px), "encoder_proposals": {},
+                              "geometric_proposals": {}}
+    groups = ["all"] + sorted({row[0] for row in rows})
+    for group in groups:
+        chosen = [row for row in rows if group in ("all", row[0])]
+        result["encoder_proposals"][group] = _summary(np.stack([r[1] for r in chosen]),
+                                                      np.stack([r[3] for r in chosen]), move_threshold_px)
+        result["geometric_proposals"][group] = _summary(np.stack([r[2] for r in chosen]), None, move_threshold_px)
+    return result
