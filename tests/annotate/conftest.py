@@ -11,12 +11,13 @@ import numpy as np
 import pytest
 import torch
 
-from dexknot.annotate.proposals import ENCODER_FILE, REFERENCE_FILE, reference_from_frame
+from dexknot.annotate.proposals import reference_from_frame
 from dexknot.annotate.recordings import RecordingSet, read_first_frame
 from dexknot.annotate.server import AnnotationServer, AnnotationSession
 from dexknot.config import TrackParams
 from dexknot.io.recording import Annotations, Intrinsics, RecordingMeta, write_folder_recording
-from dexknot.models.pointnet2 import PointNet2Config, PointNet2Encoder, save_encoder
+from dexknot.models.encoder_bundle import save_bundle
+from dexknot.models.pointnet2 import PointNet2Config, PointNet2Encoder
 from dexknot.perception.params import CloudParams, KeypointParams
 
 WIDTH, HEIGHT = 160, 120
@@ -73,11 +74,8 @@ def encoder_dir(tmp_path: Path) -> Path:
                                                sa_nsamples=(8, 8), sa_mlps=((16,), (32,)), fp_mlps=((16,), (32,)),
                                                head_hidden=16)).eval()
     frame = read_first_frame(scene_recording(tmp_path / "reference" / "bag01_VC_000"))
-    folder = tmp_path / "encoder"
-    folder.mkdir()
-    save_encoder(folder / ENCODER_FILE, encoder, {"trained": False})
-    reference_from_frame(encoder, frame, small_track_params(), seed=0).save(folder / REFERENCE_FILE)
-    return folder
+    reference = reference_from_frame(encoder, frame, small_track_params(), seed=0)
+    return save_bundle(tmp_path / "encoder", encoder, reference, {"trained": False})
 
 
 @pytest.fixture

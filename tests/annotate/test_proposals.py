@@ -19,10 +19,10 @@ def test_measure_reports_distances_per_deformation(recordings_dir, encoder_dir):
     assert summary["n_recordings"] == 2 and summary["n_keypoints"] == 20
     assert summary["mean_px"] < 3.0 and summary["share_beyond_threshold"] == 0.0
     assert result["geometric_proposals"]["VC"]["n_recordings"] == 2
-    assert result["encoder_metadata"] == {"trained": False}
+    assert result["encoder_metadata"]["trained"] is False
 
 
 def test_an_incomplete_encoder_folder_is_named(encoder_dir):
     (encoder_dir / "reference.npz").unlink()
-    with pytest.raises(ProposalError, match="reference.npz: missing"):
+    with pytest.raises(ProposalError, match="reference.npz"):
         load_proposer(encoder_dir, small_track_params(), similarity_threshold=0.5, seed=0)

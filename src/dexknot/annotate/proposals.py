@@ -7,9 +7,8 @@ the whole image), its masked depth becomes a cloud exactly as the ``track`` stag
 pixel that point came from (exact, no re-projection error). Points below
 ``annotate.similarity_threshold`` are marked for attention.
 
-The encoder folder is the ``train_encoder`` stage's output: ``encoder.safetensors``
-(:func:`dexknot.models.pointnet2.save_encoder`) and ``reference.npz``
-(:class:`~dexknot.policy.keypoint_identification.ReferenceObservation`).
+The encoder folder is the ``train_encoder`` stage's bundle (``models/encoder/``, read with
+:func:`dexknot.models.encoder_bundle.load_bundle`): weights, reference observation, config.
 """
 
 from __future__ import annotations
@@ -26,21 +25,18 @@ from tqdm import tqdm
 
 from dexknot.annotate.recordings import FirstFrame
 from dexknot.config import TrackParams
-from dexknot.models.pointnet2 import CheckpointError, PointNet2Encoder, load_encoder, read_checkpoint
+from dexknot.models.encoder_bundle import load_bundle
+from dexknot.models.pointnet2 import CheckpointError, PointNet2Encoder
 from dexknot.perception.backends import make_segmenter
 from dexknot.perception.geometry import Cloud, attach_to_cloud, build_cloud, lift_keypoints
 from dexknot.perception.segmentation import SegmentationPrompt
 from dexknot.policy.keypoint_identification import (
-    ReferenceError,
     ReferenceObservation,
     identify_keypoints,
     identify_keypoints_geometric,
 )
 
 log = logging.getLogger(__name__)
-
-ENCODER_FILE = "encoder.safetensors"
-REFERENCE_FILE = "reference.npz"
 
 
 class ProposalError(ValueError):
@@ -82,26 +78,14 @@ class Proposer:
 
 def load_proposer(encoder_dir: str | Path, track: TrackParams, similarity_threshold: float, seed: int,
                   device: str = "cpu") -> Proposer:
-    """Read ``encoder.safetensors`` and ``reference.npz`` from ``encoder_dir``.
-
-    Raises :class:`ProposalError` naming the file and what is wrong.
-    """
-    folder = Path(encoder_dir)
-    weights, reference_file = folder / ENCODER_FILE, folder / REFERENCE_FILE
-    for file in (weights, reference_file):
-        if not file.is_file():
-            raise ProposalError(f"{file}: missing; --encoder expects the train_encoder stage's folder "
-                                f"with {ENCODER_FILE} and {REFERENCE_FILE} (dvc repro train_encoder)")
+    """The encoder bundle in ``encoder_dir``; :class:`ProposalError` names the file and what is wrong."""
     try:
-        encoder = load_encoder(weights, map_location=device)
-        _, _, metadata = read_checkpoint(weights)
-        reference = ReferenceObservation.load(reference_file)
-    except (CheckpointError, ReferenceError) as exc:
-        raise ProposalError(str(exc)) from exc
-    if reference.keypoint_features.shape[1] != encoder.config.feature_dim:
-        raise ProposalError(f"{reference_file}: keypoint_features have d={reference.keypoint_features.shape[1]} "
-                            f"but {weights} gives feature_dim={encoder.config.feature_dim}")
-    return Proposer(encoder, reference, str(folder), metadata, track, similarity_threshold, seed)
+        bundle = load_bundle(encoder_dir, map_location=device)
+    except CheckpointError as exc:
+        raise ProposalError(f"{exc} (--encoder expects the train_encoder stage's folder, e.g. models/encoder)") \
+            from exc
+    return Proposer(bundle.encoder, bundle.reference, str(encoder_dir), bundle.config, track, similarity_threshold,
+                    seed)
 
 
 def _cloud_rng(seed: int, video_id: str) -> np.random.Generator:

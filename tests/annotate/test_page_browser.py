@@ -1,0 +1,62 @@
+"""The annotation page in a real browser: Debian's chromium driven by Playwright.
+
+Playwright never downloads a browser here: it launches /usr/bin/chromium, which the
+fixture installs with apt-get when missing (as root); without it the test is skipped.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from .conftest import KEYPOINTS
+
+CHROMIUM = Path("/usr/bin/chromium")
+CHROMIUM_ARGS = ["--no-sandbox", "--disable-background-networking", "--disable-component-update",
+                 "--disable-default-apps", "--disable-sync", "--no-first-run", "--disable-gpu"]
+
+
+@pytest.fixture(scope="module")
+def chromium() -> Path:
+    if not CHROMIUM.exists():
+        if os.geteuid() != 0 or shutil.which("apt-get") is None:
+            pytest.skip("Debian chromium is missing and cannot be installed here (needs root and apt-get)")
+        env = {**os.environ, "DEBIAN_FRONTEND": "noninteractive"}
+        result = subprocess.run(["apt-get", "install", "-y", "--no-install-recommends", "chromium"], env=env,
+                                capture_output=True, text=True)
+        if result.returncode != 0 or not CHROMIUM.exists():
+            pytest.skip(f"apt-get install chromium failed: {result.stderr.strip()[-300:]}")
+    return CHROMIUM
+
+
+@pytest.mark.slow
+def test_place_ten_points_and_save(recordings_dir, serve, chromium):
+    sync_api = pytest.importorskip("playwright.sync_api", reason="playwright (dev extra) is not installed")
+    server = serve(recordings_dir)
+    with sync_api.sync_playwright() as playwright:
+        browser = playwright.chromium.launch(executable_path=str(chromium), headless=True, args=CHROMIUM_ARGS)
+        try:
+            page = browser.new_page(viewport={"width": 1000, "height": 600})
+            page.goto(server.url)
+            sync_api.expect(page.locator("#status")).to_contain_text("click to place keypoint 1")
+            sync_api.expect(page.locator("#progress")).to_have_text("1 of 2 recordings annotated")
+            box = page.locator("#frame").bounding_box()
+            scale = box["width"] / 160.0
+            for u, v in KEYPOINTS:
+                page.mouse.click(box["x"] + (u + 0.5) * scale, box["y"] + (v + 0.5) * scale)
+            page.mouse.click(box["x"] + 9.5 * scale, box["y"] + 9.5 * scale)  # an 11th click places nothing
+            sync_api.expect(page.locator("#status")).to_contain_text("all 10 keypoints placed")
+            page.keyboard.press("s")
+            sync_api.expect(page.locator("#status")).to_contain_text("saved")
+            sync_api.expect(page.locator("#progress")).to_have_text("2 of 2 recordings annotated")
+        finally:
+            browser.close()
+    saved = json.loads((recordings_dir / "bag01_VC_000" / "annotations.json").read_text())
+    assert saved["frame"] == 0
+    np.testing.assert_allclose(saved["keypoints"], KEYPOINTS, atol=1.0)
