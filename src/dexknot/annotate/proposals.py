@@ -183,14 +183,21 @@ def measure_proposals(proposer: Proposer, frames: Iterable[FirstFrame], move_thr
     For the encoder's proposals and the geometric baseline: mean and median pixel distance
     to the true frame-0 keypoints and the share farther than ``move_threshold_px`` (the
     points a person would have to move), overall and per deformation state. Recordings
-    without ground truth are skipped.
+    without ground truth are skipped; those without a usable cloud are counted
+    (``no_proposal``) and listed.
     """
     rows: list[tuple[str, np.ndarray, np.ndarray, np.ndarray]] = []
+    failed: list[tuple[str, str]] = []
     for frame in tqdm(list(frames), desc="proposals", unit="recording"):
         if frame.keypoints_true is None:
             continue
         cloud = first_frame_cloud(frame, proposer.track, proposer.seed)
-        proposal = propose(proposer, frame, cloud)
+        try:
+            proposal = propose(proposer, frame, cloud)
+        except ProposalError as exc:
+            log.warning("%s", exc)
+            failed.append((frame.meta.deformation, frame.video_id))
+            continue
         geometric = propose_geometric(proposer.reference, frame, cloud)
         rows.append((frame.meta.deformation, np.linalg.norm(proposal.keypoints_xy - frame.keypoints_true, axis=1),
                      np.linalg.norm(geometric - frame.keypoints_true, axis=1), proposal.low_similarity))
@@ -198,11 +205,12 @@ def measure_proposals(proposer: Proposer, frames: Iterable[FirstFrame], move_thr
         raise ProposalError("no recording with ground truth (gt/ground_truth.npz) to measure proposals on")
     result: dict[str, Any] = {"encoder": proposer.source, "encoder_metadata": proposer.metadata,
                               "move_threshold_px": float(move_threshold_px), "encoder_proposals": {},
-                              "geometric_proposals": {}}
+                              "geometric_proposals": {}, "no_proposal": [video for _, video in failed]}
     groups = ["all"] + sorted({row[0] for row in rows})
     for group in groups:
         chosen = [row for row in rows if group in ("all", row[0])]
-        result["encoder_proposals"][group] = _summary(np.stack([r[1] for r in chosen]),
-                                                      np.stack([r[3] for r in chosen]), move_threshold_px)
+        result["encoder_proposals"][group] = {
+            **_summary(np.stack([r[1] for r in chosen]), np.stack([r[3] for r in chosen]), move_threshold_px),
+            "n_no_proposal": sum(group in ("all", d) for d, _ in failed)}
         result["geometric_proposals"][group] = _summary(np.stack([r[2] for r in chosen]), None, move_threshold_px)
     return result
