@@ -274,7 +274,6 @@ encoder:
 
 annotate:
   encoder: ""
-  similarity_threshold: 0.5
   move_threshold_px: 5.0
   device: cpu
   metrics: reports/metrics/annotate.json

@@ -82,16 +82,20 @@ def _annotate_recordings(args: argparse.Namespace) -> int:
             print(f"imported {video_id}: {saved.annotations_path}")
         return 0
     encoder_dir = args.encoder or cfg.encoder
-    proposer = load_proposer(encoder_dir, params.track, cfg.similarity_threshold, stage_seed(params.seed, "annotate"),
-                             cfg.device) if encoder_dir else None
+    proposer = load_proposer(encoder_dir, params.track, params.encoder.similarity_threshold,
+                             stage_seed(params.seed, "annotate"), cfg.device) if encoder_dir else None
     if args.measure:
         if proposer is None:
             raise ProposalError("--measure needs an encoder: --encoder models/encoder (or annotate.encoder)")
         result = measure_proposals(proposer, (recordings.get(v) for v in recordings.ids), cfg.move_threshold_px)
         atomic_write_json(args.out or cfg.metrics, result)
-        summary = result["encoder_proposals"]["all"]
-        print(f"proposals on {summary['n_recordings']} recordings: mean {summary['mean_px']} px, "
-              f"{summary['share_beyond_threshold']:.0%} beyond {cfg.move_threshold_px} px -> {args.out or cfg.metrics}")
+        for prompt in ("whole_image_prompt", "box_prompt"):
+            if result[prompt] is None:
+                continue
+            summary = result[prompt]["encoder_proposals"]["all"]
+            print(f"{prompt}: proposals on {summary['n_recordings']} recordings: mean {summary['mean_px']} px, "
+                  f"{summary['share_beyond_threshold']:.0%} beyond {cfg.move_threshold_px} px")
+        print(f"wrote {args.out or cfg.metrics}")
         return 0
     server = AnnotationServer(AnnotationSession(recordings, proposer, params.track.keypoints, cfg.move_threshold_px),
                               args.port)

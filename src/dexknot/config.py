@@ -228,12 +228,11 @@ class PairsParams:
 
 @dataclass(frozen=True)
 class AnnotateParams:
-    """First-frame annotation of real recordings (``dexknot annotate``); clouds use ``track.*``."""
+    """First-frame annotation of real recordings (``dexknot annotate``); clouds use ``track.*``,
+    low-similarity proposals ``encoder.similarity_threshold``."""
 
     encoder: str = _spec("", help="encoder folder (encoder.safetensors + reference.npz) for proposals; "
                                   "empty = no proposals (the --encoder flag overrides)")
-    similarity_threshold: float = _spec(0.5, min=-1.0, max=1.0,
-                                        help="a proposed keypoint with a lower feature similarity is marked for attention")
     move_threshold_px: float = _spec(5.0, min=0.0, max=1000.0,
                                      help="a proposal moved farther than this (px) counts as moved, else accepted")
     device: str = _spec("cpu", help="torch device of the encoder")

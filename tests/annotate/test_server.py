@@ -10,7 +10,7 @@ import numpy as np
 
 from dexknot.annotate.proposals import load_proposer
 
-from .conftest import KEYPOINTS, small_track_params
+from .conftest import BAG_COLS, BAG_ROWS, KEYPOINTS, small_track_params
 
 
 def request(server, method: str, path: str, body=None, host: str | None = None) -> tuple[int, bytes]:
@@ -110,3 +110,27 @@ def test_proposals_appear_and_the_effort_is_recorded(recordings_dir, encoder_dir
     request(server, "POST", "/api/recording/bag01_VC_000/save", {"keypoints": final.tolist()})
     record = json.loads((recordings_dir / "bag01_VC_000" / "annotations.json").read_text())["proposal"]
     assert record["n_accepted"] == 10 and np.allclose(record["keypoints"], proposed)
+
+
+def test_a_drawn_box_reproposes_and_is_saved(recordings_dir, encoder_dir, serve):
+    proposer = load_proposer(encoder_dir, small_track_params(), similarity_threshold=0.5, seed=0)
+    server = serve(recordings_dir, proposer)
+    box = [BAG_COLS[0] - 5.0, BAG_ROWS[0] - 5.0, BAG_COLS[1] + 5.0, BAG_ROWS[1] + 5.0]
+    status, body = request(server, "POST", "/api/recording/bag01_VC_000/propose", {"box": box})
+    assert status == 200, body
+    proposed = np.asarray(json.loads(body)["proposal"]["keypoints"])
+    assert proposed.shape == (10, 2) and np.all((proposed >= box[:2]) & (proposed <= box[2:]))
+    assert json.loads(request(server, "GET", "/api/recording/bag01_VC_000")[1])["proposal"]["keypoints"] \
+        == proposed.tolist()
+    status, _ = request(server, "POST", "/api/recording/bag01_VC_000/propose", {"box": [10, 10, 5, 20]})
+    assert status == 400
+    status, _ = request(server, "POST", "/api/recording/bag01_VC_000/save",
+                        {"keypoints": proposed.tolist(), "box": box})
+    saved = json.loads((recordings_dir / "bag01_VC_000" / "annotations.json").read_text())
+    assert status == 200 and saved["box"] == box and saved["proposal"]["n_accepted"] == 10
+
+
+def test_proposing_without_an_encoder_is_refused(recordings_dir, serve):
+    server = serve(recordings_dir)
+    status, body = request(server, "POST", "/api/recording/bag01_VC_000/propose", {"box": [0, 0, 50, 50]})
+    assert status == 409 and "--encoder" in json.loads(body)["error"]

@@ -4,8 +4,9 @@ The first frame is segmented (``track.segmentation``; prompt: the recording's sa
 the whole image), its masked depth becomes a cloud exactly as the ``track`` stage builds it
 (``track.cloud``), keypoint i is the cloud point most similar to the reference keypoint i
 (:func:`dexknot.policy.keypoint_identification.identify_keypoints`), and its pixel is the
-pixel that point came from (exact, no re-projection error). Points below
-``annotate.similarity_threshold`` are marked for attention.
+pixel that point came from (exact, no re-projection error). The cloud is first subsampled
+to the reference cloud's size (``encoder.model.n_points``, as the encoder was trained).
+Points below ``encoder.similarity_threshold`` are marked for attention.
 
 The encoder folder is the ``train_encoder`` stage's bundle (``models/encoder/``, read with
 :func:`dexknot.models.encoder_bundle.load_bundle`): weights, reference observation, config.
@@ -37,6 +38,8 @@ from dexknot.policy.keypoint_identification import (
 )
 
 log = logging.getLogger(__name__)
+
+RGB_MAX = 255.0  # uint8 colours; the encoder takes them in [0, 1]
 
 
 class ProposalError(ValueError):
@@ -109,6 +112,23 @@ def first_frame_cloud(frame: FirstFrame, track: TrackParams, seed: int,
                        _cloud_rng(seed, frame.video_id))
 
 
+def subsample_index(n: int, n_points: int, seed: int, video_id: str, keep: np.ndarray | None = None) -> np.ndarray:
+    """Sorted indices of ``min(n, n_points)`` of ``n`` cloud points drawn uniformly (as the
+    encoder's training clouds are subsampled), always including the indices ``keep``."""
+    if n <= n_points:
+        return np.arange(n)
+    must = np.unique(np.asarray(keep if keep is not None else [], np.int64))
+    others = np.setdiff1d(np.arange(n), must)
+    chosen = _cloud_rng(seed + 1, video_id).choice(others, n_points - len(must), replace=False)
+    return np.sort(np.concatenate([must, chosen]))
+
+
+def take(cloud: Cloud, index: np.ndarray) -> Cloud:
+    """The cloud restricted to the points ``index``."""
+    return Cloud(cloud.points[index], cloud.pixel_index[index], cloud.valid, cloud.resampled,
+                 min(cloud.n_unique, len(index)), cloud.counts)
+
+
 def _pixels(cloud: Cloud, point_index: np.ndarray, width: int) -> np.ndarray:
     flat = cloud.pixel_index[np.asarray(point_index, np.int64)]
     v, u = np.divmod(flat, width)
@@ -118,19 +138,25 @@ def _pixels(cloud: Cloud, point_index: np.ndarray, width: int) -> np.ndarray:
 def _colours(encoder: PointNet2Encoder, frame: FirstFrame, cloud: Cloud) -> np.ndarray | None:
     if not encoder.config.use_color:
         return None
-    return frame.rgb.reshape(-1, 3)[np.maximum(cloud.pixel_index, 0)].astype(np.float32) / 255.0
+    return frame.rgb.reshape(-1, 3)[np.maximum(cloud.pixel_index, 0)].astype(np.float32) / RGB_MAX
 
 
-def propose(proposer: Proposer, frame: FirstFrame, cloud: Cloud | None = None) -> Proposal:
+def propose(proposer: Proposer, frame: FirstFrame, cloud: Cloud | None = None,
+            box: tuple[float, float, float, float] | None = None) -> Proposal:
     """Identify the 10 keypoints on frame 0 of ``frame`` and return their pixels.
 
-    Raises :class:`ProposalError` when the segmented cloud is empty or too small
-    (fewer than ``track.cloud.min_points`` points).
+    ``box`` (u0, v0, u1, v1) prompts the segmentation (default: the saved box, else the
+    whole image); ``cloud`` skips the segmentation. Raises :class:`ProposalError` when the
+    segmented cloud is empty or too small (fewer than ``track.cloud.min_points`` points).
     """
-    cloud = cloud if cloud is not None else first_frame_cloud(frame, proposer.track, proposer.seed)
+    if cloud is None:
+        prompt = SegmentationPrompt(box=box) if box is not None else None
+        cloud = first_frame_cloud(frame, proposer.track, proposer.seed, prompt)
     if not cloud.valid:
         raise ProposalError(f"{frame.path}: frame 0 gives a bag cloud of {cloud.n_unique} points "
                             f"(< track.cloud.min_points={proposer.track.cloud.min_points}); no proposal")
+    cloud = take(cloud, subsample_index(len(cloud.points), len(proposer.reference.cloud), proposer.seed,
+                                        frame.video_id))
     found = identify_keypoints(proposer.encoder, proposer.reference, cloud.points, proposer.similarity_threshold,
                                _colours(proposer.encoder, frame, cloud))
     return Proposal(_pixels(cloud, found.point_index, frame.meta.intrinsics.width), found.similarity,
@@ -143,10 +169,11 @@ def propose_geometric(reference: ReferenceObservation, frame: FirstFrame, cloud:
     return _pixels(cloud, found.point_index, frame.meta.intrinsics.width)
 
 
-def reference_from_frame(encoder: PointNet2Encoder, frame: FirstFrame, track: TrackParams,
-                         seed: int) -> ReferenceObservation:
-    """A reference observation from an annotated first frame: its cloud, the cloud points
-    nearest the lifted annotated keypoints, and their features.
+def reference_from_frame(encoder: PointNet2Encoder, frame: FirstFrame, track: TrackParams, seed: int,
+                         n_points: int | None = None) -> ReferenceObservation:
+    """A reference observation from an annotated first frame: its cloud (subsampled to
+    ``n_points``, keeping the keypoint points), the cloud points nearest the lifted
+    annotated keypoints, and their features.
 
     Raises :class:`ProposalError` when the frame is not annotated or a keypoint has no
     cloud point within ``track.keypoints.max_attach_distance_m``.
@@ -164,6 +191,9 @@ def reference_from_frame(encoder: PointNet2Encoder, frame: FirstFrame, track: Tr
     if not cloud.valid or (index < 0).any():
         raise ProposalError(f"{frame.annotations_path}: keypoints {np.flatnonzero(index < 0).tolist()} have no "
                             f"bag cloud point within track.keypoints.max_attach_distance_m")
+    if n_points is not None:
+        kept = subsample_index(len(cloud.points), n_points, seed, frame.video_id, keep=index)
+        cloud, index = take(cloud, kept), np.searchsorted(kept, index)
     return ReferenceObservation.from_encoder(encoder, cloud.points, index, _colours(encoder, frame, cloud))
 
 
@@ -177,21 +207,14 @@ def _summary(distances: np.ndarray, flags: np.ndarray | None, threshold_px: floa
     return out
 
 
-def measure_proposals(proposer: Proposer, frames: Iterable[FirstFrame], move_threshold_px: float) -> dict[str, Any]:
-    """Proposal accuracy on first frames with ground truth (synthetic recordings).
-
-    For the encoder's proposals and the geometric baseline: mean and median pixel distance
-    to the true frame-0 keypoints and the share farther than ``move_threshold_px`` (the
-    points a person would have to move), overall and per deformation state. Recordings
-    without ground truth are skipped; those without a usable cloud are counted
-    (``no_proposal``) and listed.
-    """
+def _measure_prompt(proposer: Proposer, frames: list[FirstFrame], move_threshold_px: float,
+                    use_box: bool) -> dict[str, Any]:
     rows: list[tuple[str, np.ndarray, np.ndarray, np.ndarray]] = []
     failed: list[tuple[str, str]] = []
-    for frame in tqdm(list(frames), desc="proposals", unit="recording"):
-        if frame.keypoints_true is None:
-            continue
-        cloud = first_frame_cloud(frame, proposer.track, proposer.seed)
+    label = "box" if use_box else "whole image"
+    for frame in tqdm(frames, desc=f"proposals ({label} prompt)", unit="recording"):
+        box = frame.annotations.box if use_box and frame.annotations is not None else None
+        cloud = first_frame_cloud(frame, proposer.track, proposer.seed, SegmentationPrompt(box=box) if box else None)
         try:
             proposal = propose(proposer, frame, cloud)
         except ProposalError as exc:
@@ -202,15 +225,34 @@ def measure_proposals(proposer: Proposer, frames: Iterable[FirstFrame], move_thr
         rows.append((frame.meta.deformation, np.linalg.norm(proposal.keypoints_xy - frame.keypoints_true, axis=1),
                      np.linalg.norm(geometric - frame.keypoints_true, axis=1), proposal.low_similarity))
     if not rows:
-        raise ProposalError("no recording with ground truth (gt/ground_truth.npz) to measure proposals on")
-    result: dict[str, Any] = {"encoder": proposer.source, "encoder_metadata": proposer.metadata,
-                              "move_threshold_px": float(move_threshold_px), "encoder_proposals": {},
-                              "geometric_proposals": {}, "no_proposal": [video for _, video in failed]}
-    groups = ["all"] + sorted({row[0] for row in rows})
-    for group in groups:
+        raise ProposalError("no recording gave a usable first-frame cloud to measure proposals on")
+    result: dict[str, Any] = {"encoder_proposals": {}, "geometric_proposals": {},
+                              "no_proposal": [video for _, video in failed]}
+    for group in ["all"] + sorted({row[0] for row in rows}):
         chosen = [row for row in rows if group in ("all", row[0])]
         result["encoder_proposals"][group] = {
             **_summary(np.stack([r[1] for r in chosen]), np.stack([r[3] for r in chosen]), move_threshold_px),
             "n_no_proposal": sum(group in ("all", d) for d, _ in failed)}
         result["geometric_proposals"][group] = _summary(np.stack([r[2] for r in chosen]), None, move_threshold_px)
     return result
+
+
+def measure_proposals(proposer: Proposer, frames: Iterable[FirstFrame], move_threshold_px: float) -> dict[str, Any]:
+    """Proposal accuracy on first frames with ground truth (synthetic recordings).
+
+    For the encoder's proposals and the geometric baseline: mean and median pixel distance
+    to the true frame-0 keypoints and the share farther than ``move_threshold_px`` (the
+    points a person would have to move), overall and per deformation state, once with the
+    segmentation prompted by the whole image (nothing drawn yet) and once by the
+    recording's saved box (recordings with one; None when none has). Recordings without
+    ground truth are skipped; those without a usable cloud are counted (``n_no_proposal``)
+    and listed (``no_proposal``).
+    """
+    chosen = [frame for frame in frames if frame.keypoints_true is not None]
+    if not chosen:
+        raise ProposalError("no recording with ground truth (gt/ground_truth.npz) to measure proposals on")
+    boxed = [frame for frame in chosen if frame.annotations is not None and frame.annotations.box is not None]
+    metadata = {k: v for k, v in proposer.metadata.items() if k != "architecture"}
+    return {"encoder": proposer.source, "encoder_metadata": metadata, "move_threshold_px": float(move_threshold_px),
+            "whole_image_prompt": _measure_prompt(proposer, chosen, move_threshold_px, use_box=False),
+            "box_prompt": _measure_prompt(proposer, boxed, move_threshold_px, use_box=True) if boxed else None}

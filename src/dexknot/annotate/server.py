@@ -8,6 +8,7 @@ request reaches a file outside it):
 - ``GET /api/recording/<id>``: image size, the saved annotation, the proposal if any;
 - ``GET /api/recording/<id>/rgb.png`` and ``/depth.png`` (colour-mapped, missing depth magenta);
 - ``POST /api/recording/<id>/check`` ``{"keypoints"}``: which points fall on missing depth;
+- ``POST /api/recording/<id>/propose`` ``{"box"}``: a new proposal, segmentation prompted by the box;
 - ``POST /api/recording/<id>/save`` ``{"keypoints", "box"?}``: validate and write atomically.
 
 Requests whose ``Host`` header is not this server's loopback address are refused (a web
@@ -61,6 +62,9 @@ class AnnotationSession:
     def proposal(self, frame: FirstFrame) -> dict[str, Any] | None:
         """The proposal shown for ``frame``: the one saved with its annotation, else (for a
         recording not yet annotated) a new one from the encoder; None without either."""
+        with self._lock:
+            if frame.video_id in self._proposals:
+                return self._proposals[frame.video_id]
         saved = (frame.annotation_json or {}).get("proposal")
         if saved is not None:
             return saved
@@ -74,6 +78,24 @@ class AnnotationSession:
                     log.warning("%s", exc)
                     self._proposals[frame.video_id] = {"error": str(exc)}
             return self._proposals[frame.video_id]
+
+    def repropose(self, frame: FirstFrame, box: Any) -> dict[str, Any]:
+        """A new proposal for ``frame`` with the segmentation prompted by ``box`` (u0, v0, u1, v1);
+        it replaces the one shown (and the one a save compares against).
+
+        Raises ValueError for a malformed box and :class:`ProposalError` without encoder or cloud.
+        """
+        intr = frame.meta.intrinsics
+        values = np.asarray(box, np.float64) if isinstance(box, list) else np.zeros(0)
+        if values.shape != (4,) or not np.isfinite(values).all() or not (values[0] < values[2] and values[1] < values[3]):
+            raise ValueError(f"box: expected [u0, v0, u1, v1] with u0 < u1 and v0 < v1, got {box!r}")
+        values = np.clip(values, 0, [intr.width - 1, intr.height - 1, intr.width - 1, intr.height - 1])
+        if self.proposer is None:
+            raise ProposalError("no encoder: start with --encoder models/encoder for proposals")
+        with self._lock:
+            proposal = propose(self.proposer, frame, box=tuple(float(v) for v in values)).to_json(self.proposer.source)
+            self._proposals[frame.video_id] = proposal
+        return proposal
 
     def missing_depth(self, frame: FirstFrame, keypoints: Any) -> list[int]:
         """Indices of the given points (placed ones; null entries skipped) without robust depth."""
@@ -187,7 +209,7 @@ class AnnotationHandler(BaseHTTPRequestHandler):
         if routed is None:
             return
         parts, frame = routed
-        if frame is None or len(parts) != 4 or parts[3] not in ("check", "save"):
+        if frame is None or len(parts) != 4 or parts[3] not in ("check", "propose", "save"):
             self._error(HTTPStatus.NOT_FOUND, "not found")
             return
         length = int(self.headers.get("Content-Length") or 0)
@@ -207,9 +229,15 @@ class AnnotationHandler(BaseHTTPRequestHandler):
             if parts[3] == "check":
                 self._json({"missing_depth": session.missing_depth(frame, body.get("keypoints"))})
                 return
+            if parts[3] == "propose":
+                self._json({"proposal": session.repropose(frame, body.get("box"))})
+                return
             proposal = session.proposal(frame)
             usable = proposal if proposal is not None and "keypoints" in proposal else None
             saved = session.recordings.save(frame.video_id, body, usable, session.move_threshold_px)
+        except ProposalError as exc:
+            self._error(HTTPStatus.CONFLICT, str(exc))
+            return
         except (RecordingError, TypeError, ValueError) as exc:
             self._error(HTTPStatus.BAD_REQUEST, str(exc))
             return

@@ -10,6 +10,7 @@ const el = (id) => document.getElementById(id);
 const app = {
   recordings: [], names: [], index: 0, current: null, points: [], proposal: null,
   history: [], rgb: null, depth: null, showDepth: false, missing: new Set(), drag: null,
+  box: null, boxStart: null, encoder: null,
 };
 
 function describe(name) {
@@ -72,6 +73,13 @@ function draw() {
     ctx.globalAlpha = 0.55;
     ctx.drawImage(app.depth, 0, 0);
     ctx.globalAlpha = 1;
+  }
+  if (app.box) {
+    ctx.setLineDash([6, 4]);
+    ctx.lineWidth = 2;
+    ctx.strokeStyle = "#ffe14d";
+    ctx.strokeRect(app.box[0] + 0.5, app.box[1] + 0.5, app.box[2] - app.box[0], app.box[3] - app.box[1]);
+    ctx.setLineDash([]);
   }
   app.points.forEach((p, i) => {
     if (!p) return;
@@ -136,6 +144,7 @@ async function show(index) {
   app.points = start ? start.map((p) => [p[0], p[1]]) : new Array(N).fill(null);
   app.history = [];
   app.missing = new Set();
+  app.box = info.annotations && info.annotations.box ? [...info.annotations.box] : null;
   el("recording-name").textContent = `${info.id} (${info.bag_id}, ${info.deformation}) ` +
     `${app.index + 1}/${app.recordings.length}`;
   const note = info.annotations ? "saved annotation loaded for editing" :
@@ -155,6 +164,11 @@ function canvasPoint(event) {
 
 canvas.addEventListener("mousedown", (event) => {
   const [u, v] = canvasPoint(event);
+  if (event.shiftKey) {
+    app.boxStart = [u, v];
+    app.box = [u, v, u, v];
+    return;
+  }
   let nearest = -1;
   let best = HIT_RADIUS;
   app.points.forEach((p, i) => {
@@ -176,12 +190,41 @@ canvas.addEventListener("mousedown", (event) => {
 });
 
 canvas.addEventListener("mousemove", (event) => {
+  if (app.boxStart) {
+    const [u, v] = canvasPoint(event);
+    const [u0, v0] = app.boxStart;
+    app.box = [Math.min(u0, u), Math.min(v0, v), Math.max(u0, u), Math.max(v0, v)];
+    draw();
+    return;
+  }
   if (app.drag === null) return;
   app.points[app.drag] = canvasPoint(event);
   draw();
 });
 
+async function proposeFromBox() {
+  if (!app.encoder) { setStatus("box kept (saved with the annotation); start with --encoder for proposals"); return; }
+  setStatus("proposing from the box ...");
+  try {
+    const result = await api(`/api/recording/${encodeURIComponent(app.current.id)}/propose`, {box: app.box});
+    pushHistory();
+    app.proposal = result.proposal;
+    app.points = result.proposal.keypoints.map((p) => [p[0], p[1]]);
+    setStatus("proposed from the box: confirm or drag, then save");
+    changed();
+  } catch (error) {
+    setStatus(`no proposal: ${error.message}`);
+  }
+}
+
 window.addEventListener("mouseup", () => {
+  if (app.boxStart) {
+    app.boxStart = null;
+    if (app.box[2] - app.box[0] < 2 || app.box[3] - app.box[1] < 2) { app.box = null; draw(); return; }
+    draw();
+    proposeFromBox();
+    return;
+  }
   if (app.drag === null) return;
   app.drag = null;
   changed();
@@ -199,7 +242,8 @@ async function save() {
     return;
   }
   try {
-    const result = await api(`/api/recording/${encodeURIComponent(app.current.id)}/save`, {keypoints: app.points});
+    const body = app.box ? {keypoints: app.points, box: app.box} : {keypoints: app.points};
+    const result = await api(`/api/recording/${encodeURIComponent(app.current.id)}/save`, body);
     app.recordings[app.index].done = true;
     app.current.annotations = {keypoints: app.points};
     updateProgress(result.done, result.total);
@@ -240,6 +284,7 @@ window.addEventListener("keydown", (event) => {
   const state = await api("/api/state");
   app.recordings = state.recordings;
   app.names = state.keypoint_names;
+  app.encoder = state.encoder;
   updateProgress(state.done, state.total);
   const first = app.recordings.findIndex((r) => !r.done);
   await show(first < 0 ? 0 : first);
