@@ -107,6 +107,10 @@ def _annotate_recordings(args: argparse.Namespace) -> int:
         pass
     finally:
         server.server_close()
+    effort = recordings.effort()
+    print(f"{sum(recordings.is_annotated(v) for v in recordings.ids)} of {len(recordings.ids)} recordings annotated; "
+          f"proposals used on {effort['n_recordings_proposed']}: {effort['n_accepted']} points accepted, "
+          f"{effort['n_moved']} moved (mean {effort['mean_moved_px']} px)")
     return 0
 
 

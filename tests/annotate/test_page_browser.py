@@ -15,7 +15,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from .conftest import KEYPOINTS
+from dexknot.annotate.proposals import load_proposer
+
+from .conftest import KEYPOINTS, scene_recording, small_track_params
 
 CHROMIUM = Path("/usr/bin/chromium")
 CHROMIUM_ARGS = ["--no-sandbox", "--disable-background-networking", "--disable-component-update",
@@ -36,9 +38,13 @@ def chromium() -> Path:
 
 
 @pytest.mark.slow
-def test_place_ten_points_and_save(recordings_dir, serve, chromium):
+def test_place_ten_points_and_save_then_accept_proposals(recordings_dir, encoder_dir, serve, chromium, tmp_path):
     sync_api = pytest.importorskip("playwright.sync_api", reason="playwright (dev extra) is not installed")
     server = serve(recordings_dir)
+    proposed_dir = tmp_path / "to_propose"
+    scene_recording(proposed_dir / "bag01_VC_005", annotated=False)
+    proposer = load_proposer(encoder_dir, small_track_params(), similarity_threshold=0.5, seed=0)
+    proposing_server = serve(proposed_dir, proposer)
     with sync_api.sync_playwright() as playwright:
         browser = playwright.chromium.launch(executable_path=str(chromium), headless=True, args=CHROMIUM_ARGS)
         try:
@@ -55,8 +61,17 @@ def test_place_ten_points_and_save(recordings_dir, serve, chromium):
             page.keyboard.press("s")
             sync_api.expect(page.locator("#status")).to_contain_text("saved")
             sync_api.expect(page.locator("#progress")).to_have_text("2 of 2 recordings annotated")
+
+            page.goto(proposing_server.url)  # with an encoder: the 10 points arrive proposed
+            sync_api.expect(page.locator("#status")).to_contain_text("proposed by the encoder")
+            sync_api.expect(page.locator("#legend li.placed")).to_have_count(10)
+            page.keyboard.press("s")
+            sync_api.expect(page.locator("#status")).to_contain_text("10 proposals accepted, 0 moved")
         finally:
             browser.close()
     saved = json.loads((recordings_dir / "bag01_VC_000" / "annotations.json").read_text())
     assert saved["frame"] == 0
     np.testing.assert_allclose(saved["keypoints"], KEYPOINTS, atol=1.0)
+    accepted = json.loads((proposed_dir / "bag01_VC_005" / "annotations.json").read_text())
+    assert accepted["proposal"]["n_accepted"] == 10
+    assert np.linalg.norm(np.asarray(accepted["keypoints"]) - KEYPOINTS, axis=1).max() < 5.0

@@ -105,6 +105,8 @@ def test_proposals_appear_and_the_effort_is_recorded(recordings_dir, encoder_dir
     record = json.loads((recordings_dir / "bag01_VC_000" / "annotations.json").read_text())["proposal"]
     assert (record["n_accepted"], record["n_moved"]) == (9, 1)
     assert record["moved_px"][4] == 20.0 and max(record["moved_px"][:4] + record["moved_px"][5:]) == 0.0
+    assert json.loads(body)["effort"] == {"n_recordings_proposed": 1, "n_accepted": 9, "n_moved": 1,
+                                          "mean_moved_px": 20.0}
     # the record survives editing: the distances are recomputed against the original proposal
     final[4] = proposed[4]
     request(server, "POST", "/api/recording/bag01_VC_000/save", {"keypoints": final.tolist()})

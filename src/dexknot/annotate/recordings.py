@@ -122,14 +122,35 @@ class RecordingSet:
             return self._frames[video_id]
 
     def is_annotated(self, video_id: str) -> bool:
-        path = self.paths[video_id]
         if video_id in self._frames:
             return self._frames[video_id].annotations is not None
+        return self.annotation_path(video_id).is_file()
+
+    def annotation_path(self, video_id: str) -> Path:
+        path = self.paths[video_id]
         if path.is_dir():
-            return (path / "annotations.json").is_file()
+            return path / "annotations.json"
         from dexknot.io.realsense import sidecar_paths
 
-        return sidecar_paths(path)[1].is_file()
+        return sidecar_paths(path)[1]
+
+    def effort(self) -> dict[str, Any]:
+        """Totals of the saved ``proposal`` records: recordings annotated from a proposal,
+        proposed points accepted and moved, mean distance of the moved ones (px)."""
+        records = []
+        for video_id in self.paths:
+            file = self.annotation_path(video_id)
+            if file.is_file():
+                try:
+                    record = json.loads(file.read_text()).get("proposal")
+                except (json.JSONDecodeError, AttributeError):
+                    continue  # a broken file shows up when the recording is opened
+                if isinstance(record, dict) and "moved_px" in record:
+                    records.append(record)
+        moved = [d for r in records for d in r["moved_px"] if d > r["move_threshold_px"]]
+        return {"n_recordings_proposed": len(records), "n_accepted": sum(r["n_accepted"] for r in records),
+                "n_moved": sum(r["n_moved"] for r in records),
+                "mean_moved_px": round(float(np.mean(moved)), 2) if moved else 0.0}
 
     def save(self, video_id: str, data: Mapping[str, Any], proposal: Mapping[str, Any] | None,
              move_threshold_px: float) -> FirstFrame:

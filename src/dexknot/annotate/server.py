@@ -113,7 +113,7 @@ class AnnotationSession:
         return {"recordings": [{"id": v, "done": d} for v, d in zip(ids, done)], "done": int(sum(done)),
                 "total": len(ids), "keypoint_names": list(KEYPOINT_NAMES),
                 "encoder": self.proposer.source if self.proposer else None,
-                "move_threshold_px": self.move_threshold_px}
+                "move_threshold_px": self.move_threshold_px, "effort": self.recordings.effort()}
 
 
 def depth_overlay_png(frame: FirstFrame) -> bytes:
@@ -244,6 +244,7 @@ class AnnotationHandler(BaseHTTPRequestHandler):
         state = session.state()
         log.info("saved %s", saved.annotations_path)
         self._json({"saved": str(saved.annotations_path), "done": state["done"], "total": state["total"],
+                    "effort": state["effort"],
                     "missing_depth": session.missing_depth(saved, body.get("keypoints")),
                     "proposal": (saved.annotation_json or {}).get("proposal")})
 

@@ -40,8 +40,10 @@ function loadImage(src) {
 
 function setStatus(text) { el("status").textContent = text; }
 
-function updateProgress(done, total) {
-  el("progress").textContent = `${done} of ${total} recordings annotated`;
+function updateProgress(done, total, effort) {
+  const proposals = effort && effort.n_recordings_proposed ?
+    ` (proposals: ${effort.n_accepted} points accepted, ${effort.n_moved} moved)` : "";
+  el("progress").textContent = `${done} of ${total} recordings annotated${proposals}`;
 }
 
 function nextUnplaced() { return app.points.findIndex((p) => p === null); }
@@ -246,7 +248,7 @@ async function save() {
     const result = await api(`/api/recording/${encodeURIComponent(app.current.id)}/save`, body);
     app.recordings[app.index].done = true;
     app.current.annotations = {keypoints: app.points};
-    updateProgress(result.done, result.total);
+    updateProgress(result.done, result.total, result.effort);
     const effort = result.proposal ? ` (${result.proposal.n_accepted} proposals accepted, ` +
       `${result.proposal.n_moved} moved)` : "";
     setStatus(`saved ${result.saved}${effort}`);
@@ -285,7 +287,7 @@ window.addEventListener("keydown", (event) => {
   app.recordings = state.recordings;
   app.names = state.keypoint_names;
   app.encoder = state.encoder;
-  updateProgress(state.done, state.total);
+  updateProgress(state.done, state.total, state.effort);
   const first = app.recordings.findIndex((r) => !r.done);
   await show(first < 0 ? 0 : first);
 })().catch((error) => setStatus(error.message));
