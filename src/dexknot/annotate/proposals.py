@@ -207,6 +207,22 @@ def _summary(distances: np.ndarray, flags: np.ndarray | None, threshold_px: floa
     return out
 
 
+def _scalar_summary(config: dict[str, Any], skip: tuple[str, ...] = ("architecture", "encoder")) -> dict[str, Any]:
+    """The scalar entries of the bundle's config, one level deep (training counts, best epoch,
+    reference video), for the metrics file; lists and the params section are left out."""
+    out: dict[str, Any] = {}
+    for key, value in config.items():
+        if key in skip:
+            continue
+        if isinstance(value, dict):
+            inner = {k: v for k, v in value.items() if isinstance(v, (str, int, float, bool))}
+            if inner:
+                out[key] = inner
+        elif isinstance(value, (str, int, float, bool)):
+            out[key] = value
+    return out
+
+
 def _measure_prompt(proposer: Proposer, frames: list[FirstFrame], move_threshold_px: float,
                     use_box: bool) -> dict[str, Any]:
     rows: list[tuple[str, np.ndarray, np.ndarray, np.ndarray]] = []
@@ -252,7 +268,7 @@ def measure_proposals(proposer: Proposer, frames: Iterable[FirstFrame], move_thr
     if not chosen:
         raise ProposalError("no recording with ground truth (gt/ground_truth.npz) to measure proposals on")
     boxed = [frame for frame in chosen if frame.annotations is not None and frame.annotations.box is not None]
-    metadata = {k: v for k, v in proposer.metadata.items() if k != "architecture"}
+    metadata = _scalar_summary(proposer.metadata)
     return {"encoder": proposer.source, "encoder_metadata": metadata, "move_threshold_px": float(move_threshold_px),
             "whole_image_prompt": _measure_prompt(proposer, chosen, move_threshold_px, use_box=False),
             "box_prompt": _measure_prompt(proposer, boxed, move_threshold_px, use_box=True) if boxed else None}
