@@ -435,3 +435,8 @@ policy:
   out_dir: models/policy
   metrics_dir: reports/metrics
   figures_dir: reports/figures
+annotate:
+  encoder: ""
+  move_threshold_px: 5.0
+  device: cpu
+  metrics: reports/metrics/annotate.json

@@ -340,6 +340,20 @@ class PairsParams:
 
 
 @dataclass(frozen=True)
+class AnnotateParams:
+    """First-frame annotation of real recordings (``dexknot annotate``); clouds use ``track.*``,
+    low-similarity proposals ``encoder.similarity_threshold``."""
+
+    encoder: str = _spec("", help="encoder folder (encoder.safetensors + reference.npz) for proposals; "
+                                  "empty = no proposals (the --encoder flag overrides)")
+    move_threshold_px: float = _spec(5.0, min=0.0, max=1000.0,
+                                     help="a proposal moved farther than this (px) counts as moved, else accepted")
+    device: str = _spec("cpu", help="torch device of the encoder")
+    metrics: str = _spec("reports/metrics/annotate.json",
+                         help="proposal accuracy on recordings with ground truth (--measure)")
+
+
+@dataclass(frozen=True)
 class TrackingParams:
     """MLflow tracking (shared by every stage)."""
 
@@ -361,6 +375,7 @@ class Params:
     encoder: EncoderParams = field(default_factory=EncoderParams)
     demos: DemosParams = field(default_factory=DemosParams)
     policy: PolicyParams = field(default_factory=PolicyParams)
+    annotate: AnnotateParams = field(default_factory=AnnotateParams)
 
 
 def load_params(path: str | Path = "params.yaml", overrides: list[str] | None = None) -> Params:
