@@ -8,17 +8,26 @@ stages:
       - stages/synth.py
       - src/dexknot/sim
       - src/dexknot/io/recording.py
+      - src/dexknot/io/demo_episode.py
+      - src/dexknot/robot
       - ${synth.catalog}
     params:
       - seed
       - synth
+      - robot
+      - knot
     outs:
       - ${synth.out_dir}/recordings
       - ${synth.out_dir}/synth_summary.json
+      - ${synth.out_dir}/demos
+      - ${synth.out_dir}/demos_summary.json
       - ${synth.figures_dir}/synth_contact_sheet.png
       - ${synth.figures_dir}/synth_video.gif
+      - ${synth.demos.figure}
     metrics:
       - ${synth.metrics}:
+          cache: false
+      - ${synth.demos.metrics}:
           cache: false
   ingest:
     cmd: python stages/ingest.py

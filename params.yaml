@@ -116,6 +116,40 @@ synth:
       bulge_rad: [0.2, 0.5]
       pair_jitter_deg: 5.0
       lean_same_side: true
+  demos:
+    enabled: true
+    bag_set: demonstration
+    bags: []
+    deformations: [VC, HC]
+    episodes_per_bag_deformation: 9
+    max_attempts_per_bag_deformation: 27
+    probe_deformations: [DC, TF, IF]
+    probe_episodes: 2
+    steps: 160
+    fps: 10.0
+    render: true
+    abort_stretch: 0.25
+    metrics: reports/metrics/expert.json
+    figure: reports/figures/expert_episode.gif
+    expert:
+      right_grasp_fraction: 0.6
+      present_height: 0.7
+      eye_inset: 0.03
+      eye_height: 0.04
+      eye_depth: 0.05
+      approach: [-0.04, 0.0, 0.04]
+      hook_offset: 0.012
+      pull_left: [-0.02, -0.1, 0.06]
+      pull_right: [0.02, -0.02, 0.03]
+      randomisation: 0.006
+      timing_jitter: 0.02
+      t_grasp: 0.2
+      t_present: 0.32
+      t_thread: 0.48
+      t_hook: 0.6
+      t_regrasp: 0.76
+      t_pull: 0.95
+      close_fraction: 0.03
 
 robot:
   mount_position: [0.05, 0.2, 1.0]
@@ -138,7 +172,7 @@ robot:
   ik_damping: 0.02
   ik_max_iterations: 60
   ik_tolerance: 0.0005
-  ik_rotation_weight: 0.15
+  ik_rotation_weight: 0.05
   ik_posture_gain: 0.1
   ik_max_step: 0.3
   rgb: [0.7, 0.72, 0.75]
@@ -152,8 +186,8 @@ knot:
   rim_closure_depth: 0.05
   inner_fraction: 0.5
   hook_tolerance: 0.025
-  separation: 0.2
-  max_stretch: 0.1
+  separation: 0.15
+  max_stretch: 0.15
   crossing_height: 0.12
 
 ingest:

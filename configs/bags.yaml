@@ -3,7 +3,9 @@
 #
 # sets:                   which bags each use draws from
 #   correspondence        manual-deformation videos (encoder training); these videos carry keypoint markers
-#   demonstration         scripted demonstrations (no markers): 2 correspondence types + 1 new type
+#   demonstration         scripted demonstrations (no markers): 2 correspondence types + 1 new type, all with
+#                         long handles (>= 0.38 m): threading one handle through the other's eye needs the
+#                         length (shorter handles stretch > 25 % in the expert's threading move)
 #   evaluation            novel bags for closed-loop evaluation (never seen in training)
 # bags.<id>:
 #   body.shape            box | ellipsoid: the rigid bag body resting on the table
@@ -31,7 +33,7 @@
 
 sets:
   correspondence: [bag01, bag02, bag03, bag04, bag05, bag06]
-  demonstration: [bag01, bag02, bag07]
+  demonstration: [bag04, bag06, bag07]
   evaluation: [bag08, bag09, bag10]
 
 bags:

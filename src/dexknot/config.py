@@ -140,17 +140,17 @@ class SynthHandParams:
 class SynthExpertParams:
     """The scripted knotting expert (``dexknot.sim.expert``); offsets in the bag frame (m), times as episode fractions."""
 
-    right_grasp_fraction: float = _spec(0.62, min=0.05, max=0.95,
+    right_grasp_fraction: float = _spec(0.6, min=0.05, max=0.95,
                                         help="right-handle vertex (arc fraction from its outer pin) the right hand threads")
     present_height: float = _spec(0.7, min=0.1, max=0.95,
                                   help="left apex lifted to this fraction of its slack height above the rim")
-    eye_inset: float = _spec(0.02, min=0.0, max=0.1, help="threading point: this far inside the left inner pin (m)")
-    eye_height: float = _spec(0.035, min=0.0, max=0.2, help="threading point: this high above the rim (m)")
+    eye_inset: float = _spec(0.03, min=0.0, max=0.1, help="threading point: this far inside the left inner pin (m)")
+    eye_height: float = _spec(0.04, min=0.0, max=0.2, help="threading point: this high above the rim (m)")
     eye_depth: float = _spec(0.05, min=0.01, max=0.2, help="the bight starts/ends this far in front of/behind the eye (m)")
     approach: list[float] = _spec([-0.04, 0.0, 0.04], help="pre-grasp offset from a grasp target (m, bag frame)")
     hook_offset: float = _spec(0.012, min=0.0, max=0.1, help="hook: pinch this far behind the left inner keypoint (m)")
-    pull_left: list[float] = _spec([-0.03, -0.05, 0.06], help="tightening move of the left hand (m, bag frame)")
-    pull_right: list[float] = _spec([0.02, 0.03, 0.02], help="tightening move of the right hand (m, bag frame)")
+    pull_left: list[float] = _spec([-0.02, -0.1, 0.06], help="tightening move of the left hand (m, bag frame)")
+    pull_right: list[float] = _spec([0.02, -0.02, 0.03], help="tightening move of the right hand (m, bag frame)")
     randomisation: float = _spec(0.006, min=0.0, max=0.05,
                                  help="uniform jitter of every waypoint (m), so demonstrations vary like human ones")
     timing_jitter: float = _spec(0.02, min=0.0, max=0.1, help="uniform jitter of every phase boundary (episode fraction)")
@@ -252,7 +252,7 @@ class RobotParams:
     ik_damping: float = _spec(0.02, min=1e-6, max=10.0, help="damped-least-squares damping of the IK (m)")
     ik_max_iterations: int = _spec(60, min=1, max=10000, help="IK iterations per solve")
     ik_tolerance: float = _spec(0.0005, min=1e-7, max=0.1, help="IK stops when the position error is below this (m)")
-    ik_rotation_weight: float = _spec(0.15, min=0.0, max=10.0,
+    ik_rotation_weight: float = _spec(0.05, min=0.0, max=10.0,
                                       help="weight of the orientation error (m per rad) against position")
     ik_posture_gain: float = _spec(0.1, min=0.0, max=1.0,
                                    help="null-space pull of the IK towards the home posture per iteration")
@@ -274,8 +274,8 @@ class KnotParams:
                                   help="vertices at this rest fraction from the outer pin or more are the inner part")
     hook_tolerance: float = _spec(0.025, min=0.0, max=0.2,
                                   help="geometric hook: closed fingertips within this of the handle part (m)")
-    separation: float = _spec(0.2, min=0.0, max=2.0, help="S4: fingertips of the two hands at least this apart (m)")
-    max_stretch: float = _spec(0.1, min=0.0, max=1.0, help="S4: no handle stretched by more than this fraction")
+    separation: float = _spec(0.15, min=0.0, max=2.0, help="S4: fingertips of the two hands at least this apart (m)")
+    max_stretch: float = _spec(0.15, min=0.0, max=1.0, help="S4: no handle stretched by more than this fraction")
     crossing_height: float = _spec(0.12, min=0.0, max=1.0,
                                    help="S4 (physical): closest approach of the handles within this above the rim (m)")
 

@@ -17,7 +17,7 @@ import numpy as np
 
 from dexknot.config import KnotParams, RobotParams, SynthParams
 from dexknot.io.demo_episode import DemoEpisode, DemoEpisodeMeta
-from dexknot.robot.joints import SIDES
+from dexknot.robot.joints import JOINT_LIMITS, SIDES
 from dexknot.sim.camera import HeadCamera, camera_to_base, intrinsics_of
 from dexknot.sim.catalog import BagSpec
 from dexknot.sim.depth_noise import apply_depth_noise, to_depth_units
@@ -88,7 +88,8 @@ def run_expert_episode(bag: BagSpec, deformation: str, synth: SynthParams, robot
         intr = camera.intrinsics if camera else None
         cam_to_base = camera_to_base(d, "head")
         for step in range(demos.steps):
-            qpos.append(world.robot.qpos(d))
+            # MuJoCo joint limits are soft (a few mrad of penetration); an encoder reports within range.
+            qpos.append(np.clip(world.robot.qpos(d), JOINT_LIMITS[:, 0], JOINT_LIMITS[:, 1]))
             keypoints.append(keypoints_from_handles(world.vertices("left"), world.vertices("right")))
             if camera is not None:
                 frame = camera.render(d)

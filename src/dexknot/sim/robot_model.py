@@ -15,7 +15,7 @@ to it by a joint equality (``robot.distal_coupling``). Palm frame: z along the a
 ``index_tip`` and ``thumb_tip`` mark the pinch, ``pinch`` the point where they meet at
 full pinch closure (the IK target of a grasp).
 
-Collisions: only finger and thumb geoms collide, and only with the handle flexes
+Collisions: only index-finger and thumb geoms collide, and only with the handle flexes
 (finger ``contype`` 2, handle ``conaffinity`` gains bit 2): arm links are visual, so
 the scripted expert and a policy are not blocked by the table or the bag body, while
 a hook with a finger is real contact (mocap geoms would not collide with flexes; geoms
@@ -47,6 +47,7 @@ FINGER_X = {"index": 0.028, "middle": 0.009, "ring": -0.010, "little": -0.029}
 FINGER_LENGTHS = {"index": (0.045, 0.035), "middle": (0.05, 0.037), "ring": (0.047, 0.035), "little": (0.038, 0.03)}
 THUMB_LENGTHS = (0.04, 0.035)
 FINGER_RADIUS = 0.008
+COLLIDING_FINGERS = ("index", "thumb")
 # Full pinch posture (rad) of thumb yaw, thumb flex, index: where the IK pinch point is defined.
 PINCH_POSTURE = {"thumb_yaw": 0.4, "thumb_flex": 0.3, "index": 1.0}
 
@@ -98,7 +99,10 @@ def _finger_xml(name: str, joint_name: str, base: np.ndarray, lengths: tuple[flo
     """A two-segment finger along ``direction`` (palm frame); proximal joint ``hand_<joint_name>``."""
     direction = direction / np.linalg.norm(direction)
     l1, l2 = lengths
-    geom = (f'contype="2" conaffinity="0" condim="3" friction="1 0.01 0.001" '
+    # Only the pinch fingers collide: the other three curl along visually (each colliding capsule
+    # against the handle rods costs physics time, ~5x slower stepping with all ten).
+    contype = 2 if name in COLLIDING_FINGERS else 0
+    geom = (f'contype="{contype}" conaffinity="0" condim="3" friction="1 0.01 0.001" '
             f'solref="{params.finger_contact_timeconst:.6g} 1" '
             f'rgba="{_fmt(params.hand_rgb)} 1" mass="0.02"')
     joint = f'damping="{params.hand_damping:.6g}" armature="{params.hand_armature:.6g}"'

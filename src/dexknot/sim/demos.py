@@ -1,0 +1,189 @@
+"""Scripted demonstrations: expert episodes per (bag, deformation), only successful ones kept.
+
+Entry point :func:`run_demos`. Each (bag, deformation) *cell* runs expert attempts until
+``synth.demos.episodes_per_bag_deformation`` succeed or ``max_attempts_per_bag_deformation``
+were made; attempt ``a`` of a cell draws everything from
+``SeedSequence([seed, crc32(cell), a])``, so the kept episodes are byte-identical whatever
+the number of workers (cells run in parallel, attempts within a cell in order). Kept
+episodes are written as ``<out_dir>/demos/<bag>_<deformation>_<k>.hdf5`` in the format
+of :mod:`dexknot.io.demo_episode`; rejected attempts are only counted. Probe
+deformations (``probe_deformations``) are simulated without rendering to measure the
+expert's success there too; nothing of them is written.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing
+import os
+import shutil
+import time
+import zlib
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from dexknot.config import KnotParams, RobotParams, SynthParams
+from dexknot.io.atomic import atomic_write_json
+from dexknot.io.demo_episode import write_demo_episode
+from dexknot.sim.catalog import Catalog, CatalogError, load_catalog
+from dexknot.sim.demonstration import run_expert_episode
+from dexknot.sim.knot_check import STAGES
+
+log = logging.getLogger(__name__)
+
+DEMOS_DIR = "demos"
+SUMMARY_FILE = "demos_summary.json"
+
+
+@dataclass(frozen=True)
+class DemoCell:
+    """One (bag, deformation) cell: ``keep`` successes wanted (0 = probe only, ``attempts`` tries)."""
+
+    bag_id: str
+    deformation: str
+    keep: int
+    attempts: int
+    render: bool
+
+    @property
+    def name(self) -> str:
+        return f"{self.bag_id}_{self.deformation}"
+
+
+def attempt_seed(seed: int, cell: str, attempt: int) -> np.random.SeedSequence:
+    """The sub-seed of one attempt of one cell (independent of worker order)."""
+    return np.random.SeedSequence([int(seed), zlib.crc32(cell.encode("utf-8")), int(attempt)])
+
+
+def plan_cells(synth: SynthParams, catalog: Catalog) -> list[DemoCell]:
+    """Kept cells (demonstration deformations) then probe cells, sorted by name.
+
+    Raises:
+        CatalogError: a requested bag is not in the catalog.
+    """
+    demos = synth.demos
+    bag_ids = list(demos.bags) if demos.bags else list(catalog.bag_ids(demos.bag_set))
+    cells = []
+    for bag_id in bag_ids:
+        if bag_id not in catalog.bags:
+            raise CatalogError(catalog.path, bag_id, "synth.demos.bags", "bag id requested in params is not in the catalog")
+        allowed = catalog.bags[bag_id].deformations
+        for label in demos.deformations:
+            if label in allowed:
+                cells.append(DemoCell(bag_id, label, demos.episodes_per_bag_deformation,
+                                      demos.max_attempts_per_bag_deformation, demos.render))
+        if demos.probe_episodes > 0:
+            for label in demos.probe_deformations:
+                if label in allowed and label not in demos.deformations:
+                    cells.append(DemoCell(bag_id, label, 0, demos.probe_episodes, False))
+    return sorted(cells, key=lambda c: (c.keep == 0, c.name))
+
+
+def run_cell(cell: DemoCell, synth: SynthParams, robot: RobotParams, knot: KnotParams, catalog: Catalog,
+             seed: int, demos_dir: Path) -> dict[str, Any]:
+    """Run one cell's attempts, write its kept episodes; returns its summary entry."""
+    bag = catalog.bags[cell.bag_id]
+    kept, attempts, unstable = [], [], 0
+    stage_counts = {s: 0 for s in STAGES}
+    start = time.perf_counter()
+    for attempt in range(cell.attempts):
+        if cell.keep and len(kept) >= cell.keep:
+            break
+        result = run_expert_episode(bag, cell.deformation, synth, robot, knot,
+                                    attempt_seed(seed, cell.name, attempt), render=cell.render)
+        unstable += result.unstable is not None
+        for stage in STAGES:
+            stage_counts[stage] += result.knot.reached[stage] is not None
+        success = bool(result.episode.meta.success)
+        attempts.append({"attempt": attempt, "success": success, "stage_reached": result.knot.stage_reached,
+                         "unstable": result.unstable, "max_stretch": round(result.knot.max_stretch, 4)})
+        if success and cell.keep:
+            name = f"{cell.name}_{len(kept):03d}.hdf5"
+            write_demo_episode(demos_dir / name, result.episode)
+            kept.append(name)
+    n = len(attempts)
+    successes = sum(a["success"] for a in attempts)
+    return {"cell": cell.name, "bag_id": cell.bag_id, "deformation": cell.deformation, "kept": kept,
+            "probe": cell.keep == 0, "attempts": n, "successes": successes, "rejected": n - len(kept) if cell.keep else n,
+            "success_rate": round(successes / n, 4) if n else 0.0, "unstable": unstable,
+            "stage_reached": {s: stage_counts[s] for s in STAGES}, "attempt_log": attempts,
+            "seconds": time.perf_counter() - start}
+
+
+def _worker(args: tuple) -> dict[str, Any]:
+    cell, synth, robot, knot, catalog_path, seed, demos_dir = args
+    return run_cell(cell, synth, robot, knot, load_catalog(catalog_path), seed, Path(demos_dir))
+
+
+def run_demos(synth: SynthParams, robot: RobotParams, knot: KnotParams, out_dir: str | Path, seed: int,
+              progress: bool = True) -> dict[str, Any]:
+    """Generate the demonstrations under ``<out_dir>/demos/`` (replaced) and a summary.
+
+    Writes ``<out_dir>/demos_summary.json`` (deterministic) and returns it with ``timing``.
+
+    Raises:
+        CatalogError: bad catalog or unknown bag id.
+    """
+    out_dir = Path(out_dir)
+    catalog = load_catalog(synth.catalog)
+    cells = plan_cells(synth, catalog) if synth.demos.enabled else []
+    demos_dir = out_dir / DEMOS_DIR
+    if demos_dir.exists():
+        shutil.rmtree(demos_dir)
+    demos_dir.mkdir(parents=True)
+    workers = max(1, min(synth.workers or os.cpu_count() or 1, max(len(cells), 1)))
+    start = time.perf_counter()
+    entries: list[dict[str, Any]] = []
+    bar = tqdm(total=len(cells), desc="expert cells", unit="cell", disable=not progress)
+    if workers == 1:
+        for cell in cells:
+            entries.append(run_cell(cell, synth, robot, knot, catalog, seed, demos_dir))
+            bar.update()
+    else:
+        # spawn: a fresh interpreter per worker, so no GL or MuJoCo state is inherited by fork.
+        ctx = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+            futures = [pool.submit(_worker, (cell, synth, robot, knot, catalog.path, seed, str(demos_dir)))
+                       for cell in cells]
+            for future in as_completed(futures):
+                entries.append(future.result())
+                bar.update()
+    bar.close()
+    wall = time.perf_counter() - start
+    entries.sort(key=lambda e: (e["probe"], e["cell"]))
+    seconds = {e["cell"]: e.pop("seconds") for e in entries}
+    kept = [name for e in entries for name in e["kept"]]
+    summary = {"seed": int(seed), "knot_mode": knot.mode, "episodes": kept, "n_episodes": len(kept),
+               "n_rejected": sum(e["rejected"] for e in entries if not e["probe"]), "cells": entries}
+    atomic_write_json(out_dir / SUMMARY_FILE, summary)
+    n_attempts = sum(e["attempts"] for e in entries)
+    summary = dict(summary)
+    summary["timing"] = {"wall_seconds": wall, "workers": workers, "attempts": n_attempts,
+                         "seconds_per_attempt": wall * workers / n_attempts if n_attempts else 0.0,
+                         "cell_seconds": seconds}
+    return summary
+
+
+def success_table(summary: dict[str, Any]) -> dict[str, Any]:
+    """The expert's success per deformation and per bag (for ``reports/metrics/expert.json``)."""
+    by_deformation: dict[str, dict[str, int]] = {}
+    by_bag: dict[str, dict[str, int]] = {}
+    for e in summary["cells"]:
+        for table, key in ((by_deformation, e["deformation"]), (by_bag, e["bag_id"])):
+            row = table.setdefault(key, {"attempts": 0, "successes": 0})
+            row["attempts"] += e["attempts"]
+            row["successes"] += e["successes"]
+    for table in (by_deformation, by_bag):
+        for row in table.values():
+            row["success_rate"] = round(row["successes"] / row["attempts"], 4) if row["attempts"] else 0.0
+    cells = {e["cell"]: {"attempts": e["attempts"], "successes": e["successes"], "success_rate": e["success_rate"],
+                         "unstable": e["unstable"], "stage_reached": e["stage_reached"], "probe": e["probe"]}
+             for e in summary["cells"]}
+    return {"knot_mode": summary["knot_mode"], "episodes_kept": summary["n_episodes"],
+            "episodes_rejected": summary["n_rejected"], "by_deformation": by_deformation, "by_bag": by_bag,
+            "cells": cells}
