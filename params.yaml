@@ -140,7 +140,7 @@ synth:
       approach: [-0.04, 0.0, 0.04]
       hook_offset: 0.012
       pull_left: [-0.02, -0.1, 0.06]
-      pull_right: [0.02, -0.02, 0.03]
+      pull_right: [0.01, 0.0, 0.01]
       randomisation: 0.006
       timing_jitter: 0.02
       t_grasp: 0.2
@@ -172,6 +172,7 @@ robot:
   ik_damping: 0.02
   ik_max_iterations: 60
   ik_tolerance: 0.0005
+  ik_rotation_tolerance: 0.01
   ik_rotation_weight: 0.05
   ik_posture_gain: 0.1
   ik_max_step: 0.3

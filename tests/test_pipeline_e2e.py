@@ -16,9 +16,12 @@ from tests.pipeline_repo import make_pipeline_repo, run
 
 pytestmark = pytest.mark.slow
 
-# The tiny scale: 2 bags x 2 deformation states x 4 frames, every stage on 2 processes.
+# The tiny scale: 2 bags x 2 deformation states x 4 frames, every stage on 2 processes; one short expert
+# attempt (it cannot knot in 20 steps: the stage then shows that failed attempt in its GIF).
 TINY = ["synth.bags=[bag01,bag04]", "synth.deformations=[VC,TF]", "synth.frames_per_video=4", "synth.workers=2",
-        "ingest.workers=2"]
+        "ingest.workers=2", "synth.demos.bags=[bag07]", "synth.demos.deformations=[VC]",
+        "synth.demos.episodes_per_bag_deformation=1", "synth.demos.max_attempts_per_bag_deformation=1",
+        "synth.demos.probe_episodes=0", "synth.demos.steps=20"]
 
 
 @pytest.fixture(scope="module")
@@ -39,6 +42,11 @@ def test_repro_writes_every_stage_output(pipeline_repo: Path) -> None:
     synth = json.loads((pipeline_repo / "reports" / "metrics" / "synth.json").read_text())
     assert synth["videos"] == 4 and synth["frames"] == 16
     assert (pipeline_repo / "reports" / "figures" / "synth_contact_sheet.png").stat().st_size > 10_000
+    expert = json.loads((pipeline_repo / "reports" / "metrics" / "expert.json").read_text())
+    assert expert["episodes_kept"] + expert["episodes_rejected"] == 1
+    assert expert["cells"]["bag07_VC"]["attempts"] == 1
+    assert len(list((pipeline_repo / "data" / "raw" / "demos").glob("*.hdf5"))) == expert["episodes_kept"]
+    assert (pipeline_repo / "reports" / "figures" / "expert_episode.gif").stat().st_size > 10_000
     index = json.loads((pipeline_repo / "data" / "ingested" / "index.json").read_text())
     assert [(v["bag_id"], v["deformation"], v["n_frames"]) for v in index["videos"]] == [
         ("bag01", "TF", 4), ("bag01", "VC", 4), ("bag04", "TF", 4), ("bag04", "VC", 4)]

@@ -150,7 +150,7 @@ class SynthExpertParams:
     approach: list[float] = _spec([-0.04, 0.0, 0.04], help="pre-grasp offset from a grasp target (m, bag frame)")
     hook_offset: float = _spec(0.012, min=0.0, max=0.1, help="hook: pinch this far behind the left inner keypoint (m)")
     pull_left: list[float] = _spec([-0.02, -0.1, 0.06], help="tightening move of the left hand (m, bag frame)")
-    pull_right: list[float] = _spec([0.02, -0.02, 0.03], help="tightening move of the right hand (m, bag frame)")
+    pull_right: list[float] = _spec([0.01, 0.0, 0.01], help="tightening move of the right hand (m, bag frame)")
     randomisation: float = _spec(0.006, min=0.0, max=0.05,
                                  help="uniform jitter of every waypoint (m), so demonstrations vary like human ones")
     timing_jitter: float = _spec(0.02, min=0.0, max=0.1, help="uniform jitter of every phase boundary (episode fraction)")
@@ -252,6 +252,8 @@ class RobotParams:
     ik_damping: float = _spec(0.02, min=1e-6, max=10.0, help="damped-least-squares damping of the IK (m)")
     ik_max_iterations: int = _spec(60, min=1, max=10000, help="IK iterations per solve")
     ik_tolerance: float = _spec(0.0005, min=1e-7, max=0.1, help="IK stops when the position error is below this (m)")
+    ik_rotation_tolerance: float = _spec(0.01, min=1e-6, max=1.0,
+                                         help="IK stops when also the orientation error is below this (rad)")
     ik_rotation_weight: float = _spec(0.05, min=0.0, max=10.0,
                                       help="weight of the orientation error (m per rad) against position")
     ik_posture_gain: float = _spec(0.1, min=0.0, max=1.0,

@@ -119,7 +119,7 @@ def _geometric_episode() -> list[KnotObservation]:
 
 
 def test_geometric_check_detects_each_stage_in_order_on_a_scripted_episode() -> None:
-    params = KnotParams(mode="geometric", hold_steps=3)
+    params = KnotParams(mode="geometric", hold_steps=3, separation=0.2)
     result = check_episode(_geometric_episode(), params)
     reached = result.reached
     assert 10 <= reached["S1"] <= 14
@@ -130,22 +130,22 @@ def test_geometric_check_detects_each_stage_in_order_on_a_scripted_episode() -> 
 def test_stages_must_be_held_and_in_order() -> None:
     episode = _geometric_episode()
     # A hold longer than the S3 phase: S3 is never held, so S4 never counts either.
-    result = check_episode(episode, KnotParams(mode="geometric", hold_steps=6))
+    result = check_episode(episode, KnotParams(mode="geometric", hold_steps=6, separation=0.2))
     assert result.reached["S2"] is not None and result.reached["S3"] is not None
-    result = check_episode(episode[:5] + episode[15:], KnotParams(mode="geometric"))
+    result = check_episode(episode[:5] + episode[15:], KnotParams(mode="geometric", separation=0.2))
     # Without threading nothing counts, even though the hooks and the pull happen.
     assert result.stage_reached == 0 and not result.success
 
 
 def test_stretch_past_the_limit_blocks_tightening() -> None:
     episode = [dataclasses.replace(o, stretch=np.full(2, 0.3)) for o in _geometric_episode()]
-    result = check_episode(episode, KnotParams(mode="geometric"))
+    result = check_episode(episode, KnotParams(mode="geometric", separation=0.2))
     assert result.reached["S3"] is not None and result.reached["S4"] is None
     assert result.max_stretch == pytest.approx(0.3)
 
 
 def test_physical_check_uses_linking_numbers() -> None:
-    params = KnotParams(mode="physical", hold_steps=2)
+    params = KnotParams(mode="physical", hold_steps=2, separation=0.2)
     threaded = threaded_right()
     check = StagedKnotCheck(params)
     assert not check.update(_obs(LEFT, RIGHT))["S1"]

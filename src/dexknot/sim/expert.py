@@ -9,8 +9,8 @@ fractions of the episode, each jittered by ``timing_jitter``):
    near the left inner pin (``eye_inset``, ``eye_height``) and pushes the bight through
    the eye, slowly because that is where the ropes touch.
 2. *Right hook* (to ``t_hook``). Still holding the bight, the right hand moves behind the
-   left handle's inner part (``hook_offset`` behind keypoint 3) so the bight wraps it; the
-   left hand lets the left apex go.
+   left handle's inner part (``hook_offset`` behind keypoint 4) so the bight wraps it, and
+   from then on follows that keypoint as it moves; the left hand lets the left apex go.
 3. *Left hook* (to ``t_regrasp``). The left hand pinches the right handle's outer part
    (keypoint 8).
 4. *Tighten* (to ``t_pull``). Both hands pull (``pull_left``, ``pull_right``) and hold.
@@ -40,11 +40,16 @@ Target = Callable[[], np.ndarray]
 
 @dataclass
 class Segment:
-    """Move one hand's pinch to ``target()`` (computed at ``start``) by step ``end``, closure ramping to ``closure``."""
+    """Move one hand's pinch to ``target()`` by step ``end``, closure ramping to ``closure``.
+
+    The target is computed when the segment starts, or every step if ``track`` (the hand then
+    follows a handle part that moves, e.g. the hooked left inner part).
+    """
 
     end: int
     target: Target | None
     closure: float
+    track: bool = False
 
 
 def _smoothstep(x: float) -> float:
@@ -133,6 +138,7 @@ class ScriptedExpert:
         grasp_bight: Target = lambda: self._vertex("right", p.right_grasp_fraction) + jit["bight"]
         grasp_outer: Target = lambda: self._keypoints()[8] + jit["outer"]
         hold: dict[str, Target] = {s: (lambda s=s: self.world.site(s, "pinch")) for s in SIDES}
+        hook: Target = lambda: self._keypoints()[4] + self._bag([p.hook_offset, 0.0, 0.0]) + jit["hook"]
         left = [
             Segment(t_grasp - close - 2, lambda: grasp_apex() + self._bag(approach), 0.0),
             Segment(t_grasp - close, grasp_apex, 0.0),
@@ -152,10 +158,10 @@ class ScriptedExpert:
             Segment(t_grasp, None, 1.0),
             Segment(t_present, lambda: self._eye_point() - eye_depth + jit["eye"], 1.0),
             Segment(t_thread, lambda: self._eye_point() + eye_depth + jit["eye"], 1.0),
-            Segment(t_hook, lambda: self._keypoints()[4] + self._bag([p.hook_offset, 0.0, 0.0]) + jit["hook"], 1.0),
-            Segment(t_regrasp, None, 1.0),
-            Segment(t_pull, lambda: hold["right"]() + self._bag(p.pull_right) + jit["pull_r"], 1.0),
-            Segment(n, None, 1.0),
+            Segment(t_hook, hook, 1.0),
+            Segment(t_regrasp, hook, 1.0, track=True),
+            Segment(t_pull, lambda: hook() + self._bag(p.pull_right) + jit["pull_r"], 1.0, track=True),
+            Segment(n, lambda: hook() + self._bag(p.pull_right) + jit["pull_r"], 1.0, track=True),
         ]
         return {"left": left, "right": right}
 
@@ -181,6 +187,8 @@ class ScriptedExpert:
         sim_qpos = self.world.data.qpos.copy()
         for side in SIDES:
             segment = self._advance(side, step)
+            if segment.track:
+                self._goal[side] = segment.target()
             start = self._segment_start[side]
             frac = _smoothstep((step + 1 - start) / max(segment.end - start, 1))
             self._target[side] = (1 - frac) * self._start_pos[side] + frac * self._goal[side]

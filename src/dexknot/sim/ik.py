@@ -95,7 +95,7 @@ class ArmIK:
                 rot_err = float(np.linalg.norm(e_rot))
             else:
                 e_rot, rot_err = np.zeros(3), 0.0
-            if pos_err < p.ik_tolerance and (target_rot is None or rot_err * w < p.ik_tolerance * 4):
+            if pos_err < p.ik_tolerance and rot_err < p.ik_rotation_tolerance:
                 break
             mujoco.mj_jacSite(self.model, self.data, self._jacp, self._jacr, self.site)
             jac_p = self._jacp[:, self.dof_adr]

@@ -135,21 +135,26 @@ def make_previews(recordings_dir: str | Path, figures_dir: str | Path) -> dict[s
     return {"contact_sheet": str(sheet), "gif": str(gif)}
 
 
-def make_episode_gif(episode_path: str | Path, out_gif: str | Path, scale: float = 0.5, stride: int = 2) -> Path:
-    """GIF of one demonstration episode file: head RGB above depth, every ``stride``-th step, real time."""
-    from dexknot.io.demo_episode import DemoEpisodeFile
 
-    episode_path = Path(episode_path)
+def write_episode_gif(rgb: np.ndarray, depth: np.ndarray, fps: float, label: str, out_gif: str | Path,
+                      scale: float = 0.5, stride: int = 2) -> Path:
+    """GIF of an episode: ``rgb`` (T, H, W, 3) uint8 above ``depth`` (T, H, W) uint16 mm, every ``stride``-th step."""
     frames = []
-    with DemoEpisodeFile(episode_path) as episode:
-        fps = float(episode.meta.fps)
-        for step in range(0, episode.n_steps, stride):
-            panel = np.concatenate([episode.rgb(step), depth_colour(episode.depth(step))], axis=0)
-            panel = cv2.resize(panel, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
-            frames.append(_label(panel, f"{episode_path.stem} t={step}"))
+    for step in range(0, len(rgb), stride):
+        panel = np.concatenate([rgb[step], depth_colour(depth[step])], axis=0)
+        panel = cv2.resize(panel, None, fx=scale, fy=scale, interpolation=cv2.INTER_AREA)
+        frames.append(_label(panel, f"{label} t={step}"))
     buf = io.BytesIO()
     iio.imwrite(buf, np.stack(frames), extension=".gif", duration=1000.0 * stride / fps, loop=0)
     out_gif = Path(out_gif)
     out_gif.parent.mkdir(parents=True, exist_ok=True)
     atomic_write_bytes(out_gif, buf.getvalue())
     return out_gif
+
+
+def make_episode_gif(episode_path: str | Path, out_gif: str | Path) -> Path:
+    """GIF of one demonstration episode file (head RGB above depth, real time)."""
+    from dexknot.io.demo_episode import read_demo_episode
+
+    episode = read_demo_episode(episode_path)
+    return write_episode_gif(episode.head_rgb, episode.head_depth, episode.meta.fps, Path(episode_path).stem, out_gif)
