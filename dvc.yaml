@@ -117,3 +117,55 @@ stages:
     metrics:
       - ${encoder.metrics}:
           cache: false
+  demos:
+    cmd: python stages/demos.py
+    deps:
+      - stages/demos.py
+      - src/dexknot/policy/demo_preprocess.py
+      - src/dexknot/policy/online_keypoints.py
+      - src/dexknot/policy/params.py
+      - src/dexknot/io/demo_episode.py
+      - src/dexknot/io/demo_store.py
+      - src/dexknot/perception
+      - src/dexknot/policy/keypoint_identification.py
+      - src/dexknot/models/pointnet2.py
+      - ${demos.demos_dir}
+      - ${demos.encoder_checkpoint}
+      - ${demos.reference}
+    params:
+      - seed
+      - demos
+      - track.tracker
+      - track.keypoints
+    outs:
+      - ${demos.out_dir}
+      - ${demos.figures_dir}/demos_keypoint_error.png
+      - ${demos.report}:
+          cache: false
+    metrics:
+      - ${demos.metrics}:
+          cache: false
+  train_policy:
+    foreach: [dexknot, dp3, dp]
+    do:
+      cmd: python stages/train_policy.py ${item}
+      deps:
+        - stages/train_policy.py
+        - src/dexknot/policy/train_policy.py
+        - src/dexknot/policy/windows.py
+        - src/dexknot/policy/params.py
+        - src/dexknot/robot
+        - src/dexknot/models
+        - ${demos.out_dir}
+      params:
+        - seed
+        - demos.keypoint_source
+        - policy.network
+        - policy.train
+        - policy.${item}
+      outs:
+        - ${policy.out_dir}/${item}
+        - ${policy.figures_dir}/policy_${item}_samples.png
+      metrics:
+        - ${policy.metrics_dir}/train_policy_${item}.json:
+            cache: false

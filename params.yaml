@@ -121,10 +121,10 @@ synth:
     bag_set: demonstration
     bags: []
     deformations: [VC, HC]
-    episodes_per_bag_deformation: 9
-    max_attempts_per_bag_deformation: 27
+    episodes_per_bag_deformation: 2
+    max_attempts_per_bag_deformation: 8
     probe_deformations: [DC, TF, IF]
-    probe_episodes: 2
+    probe_episodes: 1
     steps: 160
     fps: 10.0
     render: true

@@ -20,13 +20,19 @@ pytestmark = pytest.mark.slow
 # The tiny scale: 2 bags x 2 deformation states x 4 frames, every stage on 2 processes.
 # With about 16 valid frames there are about 120 possible pairs, so p_m is raised from
 # the paper's 0.001 to keep the pair set non-empty; a small encoder trains for 1 epoch.
-# One short expert attempt (it cannot knot in 20 steps: the stage then shows that failed
-# attempt in its GIF).
+# Demonstrations: 60-step expert attempts, at most 3 per cell, on 2 bags x 2 states; with
+# the root seed 0 exactly two succeed (bag04 VC attempt 2, bag06 HC attempt 0: measured),
+# so the demos store has a training and a validation episode; tiny policies train 1 epoch.
 TINY = ["synth.bags=[bag01,bag04]", "synth.deformations=[VC,TF]", "synth.frames_per_video=4", "synth.workers=2",
         "ingest.workers=2", "track.workers=2", "pairs.p_m=0.3", "encoder.max_epochs=1", "encoder.model.n_points=256",
         "encoder.model.sa_npoints=[64,16,8,4]", "encoder.model.feature_dim=64", "encoder.report_frames_per_video=2",
-        "synth.demos.bags=[bag07]", "synth.demos.deformations=[VC]", "synth.demos.episodes_per_bag_deformation=1",
-        "synth.demos.max_attempts_per_bag_deformation=1", "synth.demos.probe_episodes=0", "synth.demos.steps=20"]
+        "synth.demos.bags=[bag04,bag06]", "synth.demos.deformations=[HC,VC]",
+        "synth.demos.episodes_per_bag_deformation=1", "synth.demos.max_attempts_per_bag_deformation=3",
+        "synth.demos.probe_episodes=0", "synth.demos.steps=60", "demos.workers=2", "demos.val_fraction=0.5",
+        "demos.identify_cloud.n_points=256", "demos.policy_cloud.n_points=128", "policy.train.epochs=1",
+        "policy.train.batch_size=16", "policy.network.n_layers=1", "policy.network.d_model=64",
+        "policy.network.unet_down_dims=[32,64,128]", "policy.network.image_base_width=16",
+        "policy.train.max_val_batches=1"]
 
 
 @pytest.fixture(scope="module")
@@ -48,8 +54,7 @@ def test_repro_writes_every_stage_output(pipeline_repo: Path) -> None:
     assert synth["videos"] == 4 and synth["frames"] == 16
     assert (pipeline_repo / "reports" / "figures" / "synth_contact_sheet.png").stat().st_size > 10_000
     expert = json.loads((pipeline_repo / "reports" / "metrics" / "expert.json").read_text())
-    assert expert["episodes_kept"] + expert["episodes_rejected"] == 1
-    assert expert["cells"]["bag07_VC"]["attempts"] == 1
+    assert expert["episodes_kept"] == 2, expert
     assert len(list((pipeline_repo / "data" / "raw" / "demos").glob("*.hdf5"))) == expert["episodes_kept"]
     assert (pipeline_repo / "reports" / "figures" / "expert_episode.gif").stat().st_size > 10_000
     index = json.loads((pipeline_repo / "data" / "ingested" / "index.json").read_text())
@@ -104,6 +109,22 @@ def test_repro_trains_the_encoder_and_reports_identification(pipeline_repo: Path
     with sqlite3.connect(pipeline_repo / "mlflow.db") as db:
         curves = {row[0] for row in db.execute("select key from metrics where run_uuid = ?", (metrics["mlflow_run_id"],))}
     assert {"train_loss_step", "val_id_error_m", "held_out.all.learned.mean_error_cm"} <= curves
+
+
+def test_repro_preprocesses_demonstrations_and_trains_every_method(pipeline_repo: Path) -> None:
+    demos = json.loads((pipeline_repo / "reports" / "metrics" / "demos.json").read_text())
+    assert demos["episodes"] == 2 and demos["val_episodes"] == 1 and demos["steps"] == 120
+    assert demos["keypoint_error_mean_m"] > 0
+    assert (pipeline_repo / "reports" / "figures" / "demos_keypoint_error.png").stat().st_size > 1000
+    runs = {}
+    for method in ("dexknot", "dp3", "dp"):
+        metrics = json.loads((pipeline_repo / "reports" / "metrics" / f"train_policy_{method}.json").read_text())
+        assert metrics["val_action_mse"] > 0 and metrics["global_step"] > 0
+        assert (pipeline_repo / "models" / "policy" / method / "model.safetensors").is_file()
+        runs[metrics["mlflow_run_id"]] = method
+    with sqlite3.connect(pipeline_repo / "mlflow.db") as db:
+        names = {row[0] for row in db.execute("select name from runs where run_uuid in (?, ?, ?)", tuple(runs))}
+    assert names == {"train_policy@dexknot", "train_policy@dp3", "train_policy@dp"}
 
 
 def test_forced_rerun_reproduces_identical_outputs(pipeline_repo: Path) -> None:

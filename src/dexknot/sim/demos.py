@@ -94,8 +94,18 @@ def run_cell(cell: DemoCell, synth: SynthParams, robot: RobotParams, knot: KnotP
     for attempt in range(cell.attempts):
         if cell.keep and len(kept) >= cell.keep:
             break
+        # Physics never reads the camera, so an attempt is simulated without rendering and
+        # only a kept success is simulated again with the camera (about 8x cheaper per rejected
+        # attempt; the replay is bitwise identical, which is checked).
         result = run_expert_episode(bag, cell.deformation, synth, robot, knot,
-                                    attempt_seed(seed, cell.name, attempt), render=cell.render)
+                                    attempt_seed(seed, cell.name, attempt), render=False)
+        if result.episode.meta.success and cell.keep and cell.render and len(kept) < cell.keep:
+            rendered = run_expert_episode(bag, cell.deformation, synth, robot, knot,
+                                          attempt_seed(seed, cell.name, attempt), render=True)
+            if not np.array_equal(rendered.episode.qpos, result.episode.qpos):
+                raise RuntimeError(f"{cell.name} attempt {attempt}: the rendered replay diverged from the "
+                                   "simulation (physics must not depend on rendering)")
+            result = rendered
         unstable += result.unstable is not None
         for stage in STAGES:
             stage_counts[stage] += result.knot.reached[stage] is not None
