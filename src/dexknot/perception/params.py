@@ -205,7 +205,9 @@ class CloudParams:
     min_points: int = param(512, min=1, max=1000000, help="least distinct points of a valid cloud")
 
     def __post_init__(self) -> None:
-        _fail_on("track.cloud", {
+        # One class serves track.cloud, demos.identify_cloud and demos.policy_cloud: name the values.
+        _fail_on(f"cloud settings (n_points={self.n_points}, min_points={self.min_points}, "
+                 f"max_points_before_filter={self.max_points_before_filter}, in track.cloud or demos.*_cloud)", {
             "workspace_min": len(self.workspace_min) == 3,
             "workspace_max": len(self.workspace_max) == 3
             and all(hi >= lo for lo, hi in zip(self.workspace_min, self.workspace_max)),
