@@ -51,7 +51,7 @@ class Proposal:
     """Proposed first-frame keypoints.
 
     Attributes:
-        keypoints_xy: (10, 2) float64 pixels (u, v); NaN when no cloud could be built.
+        keypoints_xy: (10, 2) float64 pixels (u, v), each the pixel of the chosen cloud point.
         similarity: (10,) float32 feature similarity in [-1, 1].
         low_similarity: (10,) bool, below the threshold: marked for the person's attention.
     """
