@@ -116,6 +116,80 @@ synth:
       bulge_rad: [0.2, 0.5]
       pair_jitter_deg: 5.0
       lean_same_side: true
+  demos:
+    enabled: true
+    bag_set: demonstration
+    bags: []
+    deformations: [VC, HC]
+    episodes_per_bag_deformation: 9
+    max_attempts_per_bag_deformation: 27
+    probe_deformations: [DC, TF, IF]
+    probe_episodes: 2
+    steps: 160
+    fps: 10.0
+    render: true
+    abort_stretch: 0.25
+    metrics: reports/metrics/expert.json
+    figure: reports/figures/expert_episode.gif
+    expert:
+      right_grasp_fraction: 0.6
+      present_height: 0.7
+      eye_inset: 0.03
+      eye_height: 0.04
+      eye_depth: 0.05
+      approach: [-0.04, 0.0, 0.04]
+      hook_offset: 0.012
+      pull_left: [-0.02, -0.1, 0.06]
+      pull_right: [0.01, 0.0, 0.01]
+      randomisation: 0.006
+      timing_jitter: 0.02
+      t_grasp: 0.2
+      t_present: 0.32
+      t_thread: 0.48
+      t_hook: 0.6
+      t_regrasp: 0.76
+      t_pull: 0.95
+      close_fraction: 0.03
+
+robot:
+  mount_position: [0.05, 0.2, 1.0]
+  mount_rpy_deg: [0.0, 90.0, 0.0]
+  home_posture: [0.989, -2.255, 1.895, 1.866, 2.719, -1.857, 1.083]
+  arm_kp: 600.0
+  arm_damping: 40.0
+  arm_armature: 0.1
+  hand_kp: 2.0
+  hand_damping: 0.05
+  hand_armature: 0.002
+  finger_contact_timeconst: 0.02
+  distal_coupling: 0.8
+  link_radius: 0.035
+  grasp_radius: 0.03
+  grasp_close: 0.6
+  grasp_open: 0.3
+  grasp_timeconst: 0.005
+  grasp_torquescale: 0.0
+  ik_damping: 0.02
+  ik_max_iterations: 60
+  ik_tolerance: 0.0005
+  ik_rotation_tolerance: 0.01
+  ik_rotation_weight: 0.05
+  ik_posture_gain: 0.1
+  ik_max_step: 0.3
+  rgb: [0.7, 0.72, 0.75]
+  hand_rgb: [0.25, 0.25, 0.28]
+
+
+knot:
+  mode: geometric
+  hold_steps: 3
+  link_threshold: 0.5
+  rim_closure_depth: 0.05
+  inner_fraction: 0.5
+  hook_tolerance: 0.025
+  separation: 0.15
+  max_stretch: 0.15
+  crossing_height: 0.12
 
 ingest:
   recordings_dir: data/raw/recordings
@@ -169,7 +243,8 @@ track:
     backend: lk
     device: cpu
     lk:
-      win_size: 11
+      colour: true
+      win_size: 15
       max_level: 3
       max_iterations: 30
       epsilon: 0.01
@@ -272,6 +347,94 @@ encoder:
   figures_dir: reports/figures
   metrics: reports/metrics/encoder.json
 
+# Demonstration preprocessing (stage `demos`, pending: see docs/architecture.md "Pending stages").
+# Tracking and 3-D lifting use track.tracker and track.keypoints.
+demos:
+  demos_dir: data/raw/demos
+  encoder_checkpoint: models/encoder/encoder.safetensors
+  reference: models/encoder/reference.npz
+  keypoint_source: track          # track | reidentify (w/o TAP ablation) | ground_truth (oracle, diagnosis only)
+  similarity_threshold: 0.5
+  identify_cloud:
+    n_points: 4096
+    workspace_min: [0.15, -0.6, 0.755]
+    workspace_max: [1.05, 0.6, 1.5]
+    max_points_before_filter: 8192
+    outlier_method: image
+    outlier_neighbors: 16
+    outlier_window_radius: 1
+    outlier_std_ratio: 2.0
+    fps_bucket_height: 7
+    min_points: 512
+  policy_cloud:
+    n_points: 1024
+    workspace_min: [0.15, -0.6, 0.755]
+    workspace_max: [1.05, 0.6, 1.5]
+    max_points_before_filter: 8192
+    outlier_method: image
+    outlier_neighbors: 16
+    outlier_window_radius: 1
+    outlier_std_ratio: 2.0
+    fps_bucket_height: 7
+    min_points: 256
+  image_size: [96, 128]
+  val_fraction: 0.1
+  normalizer_eps: 0.0001
+  skip_failed: true
+  limit_tolerance: 0.001
+  error_thresholds_m: [0.02, 0.05]
+  workers: 0
+  compression_level: 3
+  chunk_steps: 64
+  out_dir: data/demos
+  report: reports/demos.json
+  figures_dir: reports/figures
+  metrics: reports/metrics/demos.json
+
+# Policy training (stages `train_policy@dexknot`, `@dp3`, `@dp`, pending): same network and loop for
+# the three methods, which differ only in the observation encoder.
+policy:
+  network:
+    d_model: 256
+    horizon: 16
+    n_obs_steps: 1
+    n_action_steps: 8
+    n_layers: 6
+    n_heads: 4
+    mlp_ratio: 4.0
+    dropout: 0.1
+    attn_dropout: 0.1
+    unet_down_dims: [256, 512, 1024]
+    image_base_width: 64
+    num_train_timesteps: 100
+    num_inference_steps: 10
+  train:
+    epochs: 3
+    batch_size: 32
+    lr: 0.0001
+    weight_decay: 1.0e-06
+    warmup_steps: 50
+    ema: true
+    ema_power: 0.75
+    ema_max_decay: 0.9999
+    val_every_n_epochs: 1
+    val_num_inference_steps: 10
+    max_val_batches: 4
+    plot_windows: 4
+    accelerator: auto
+    devices: 1
+    bf16: false
+    compile: false
+    num_workers: 0
+    torch_threads: 0
+    resume: true
+    checkpoint_dir: models/policy_checkpoints
+  dexknot: {obs_type: keypoints, head: dit}
+  dp3: {obs_type: pointcloud, head: dit}
+  dp: {obs_type: image, head: dit}
+  out_dir: models/policy
+  metrics_dir: reports/metrics
+  figures_dir: reports/figures
 annotate:
   encoder: ""
   move_threshold_px: 5.0

@@ -9,6 +9,7 @@ import json
 import sqlite3
 from pathlib import Path
 
+import numpy as np
 import pytest
 import yaml
 
@@ -16,11 +17,16 @@ from tests.pipeline_repo import make_pipeline_repo, run
 
 pytestmark = pytest.mark.slow
 
-# The tiny scale: 2 bags x 2 deformation states x 4 frames, every stage on 2 processes; every
-# frame pair kept; a small encoder trained for 1 epoch.
+# The tiny scale: 2 bags x 2 deformation states x 4 frames, every stage on 2 processes.
+# With about 16 valid frames there are about 120 possible pairs, so p_m is raised from
+# the paper's 0.001 to keep the pair set non-empty; a small encoder trains for 1 epoch.
+# One short expert attempt (it cannot knot in 20 steps: the stage then shows that failed
+# attempt in its GIF).
 TINY = ["synth.bags=[bag01,bag04]", "synth.deformations=[VC,TF]", "synth.frames_per_video=4", "synth.workers=2",
-        "ingest.workers=2", "track.workers=2", "pairs.p_m=1.0", "encoder.max_epochs=1", "encoder.model.n_points=256",
-        "encoder.model.sa_npoints=[64,16,8,4]", "encoder.model.feature_dim=64", "encoder.report_frames_per_video=2"]
+        "ingest.workers=2", "track.workers=2", "pairs.p_m=0.3", "encoder.max_epochs=1", "encoder.model.n_points=256",
+        "encoder.model.sa_npoints=[64,16,8,4]", "encoder.model.feature_dim=64", "encoder.report_frames_per_video=2",
+        "synth.demos.bags=[bag07]", "synth.demos.deformations=[VC]", "synth.demos.episodes_per_bag_deformation=1",
+        "synth.demos.max_attempts_per_bag_deformation=1", "synth.demos.probe_episodes=0", "synth.demos.steps=20"]
 
 
 @pytest.fixture(scope="module")
@@ -41,6 +47,11 @@ def test_repro_writes_every_stage_output(pipeline_repo: Path) -> None:
     synth = json.loads((pipeline_repo / "reports" / "metrics" / "synth.json").read_text())
     assert synth["videos"] == 4 and synth["frames"] == 16
     assert (pipeline_repo / "reports" / "figures" / "synth_contact_sheet.png").stat().st_size > 10_000
+    expert = json.loads((pipeline_repo / "reports" / "metrics" / "expert.json").read_text())
+    assert expert["episodes_kept"] + expert["episodes_rejected"] == 1
+    assert expert["cells"]["bag07_VC"]["attempts"] == 1
+    assert len(list((pipeline_repo / "data" / "raw" / "demos").glob("*.hdf5"))) == expert["episodes_kept"]
+    assert (pipeline_repo / "reports" / "figures" / "expert_episode.gif").stat().st_size > 10_000
     index = json.loads((pipeline_repo / "data" / "ingested" / "index.json").read_text())
     assert [(v["bag_id"], v["deformation"], v["n_frames"]) for v in index["videos"]] == [
         ("bag01", "TF", 4), ("bag01", "VC", 4), ("bag04", "TF", 4), ("bag04", "VC", 4)]
@@ -51,6 +62,32 @@ def test_repro_writes_every_stage_output(pipeline_repo: Path) -> None:
     assert names == ["ingest"]
     shown = run(pipeline_repo, "dvc", "metrics", "show", "--json").stdout
     assert "videos_ingested" in shown
+
+
+def test_repro_tracks_every_video_and_samples_pairs(pipeline_repo: Path) -> None:
+    tracks = json.loads((pipeline_repo / "data" / "tracks" / "index.json").read_text())
+    assert [(v["video_id"], v["n_frames"]) for v in tracks["videos"]] == [
+        ("bag01_TF_001", 4), ("bag01_VC_001", 4), ("bag04_TF_001", 4), ("bag04_VC_001", 4)]
+    assert tracks["n_points"] == 4096
+    tracking = json.loads((pipeline_repo / "reports" / "metrics" / "tracking.json").read_text())
+    assert tracking["videos"] == 4 and tracking["frames"] == 16 and tracking["frames_valid"] > 0
+    assert tracking["frames_per_second"] > 0
+    for label in ("overall", "VC", "TF"):
+        quality = tracking["quality"][label]
+        assert 0 <= quality["average_jaccard"] <= 100 and 0 <= quality["delta_avg"] <= 100
+        assert quality["kp3d_mean_mm"] >= 0
+    report = json.loads((pipeline_repo / "reports" / "track.json").read_text())
+    assert [v["status"] for v in report["videos"]] == ["ok"] * 4
+    assert (pipeline_repo / "reports" / "figures" / "tracking_error.png").stat().st_size > 10_000
+    pairs = json.loads((pipeline_repo / "reports" / "metrics" / "pairs.json").read_text())
+    assert pairs["count"] > 0 and pairs["n_frames"] == tracking["frames_valid"]
+    assert set(pairs["pairs_per_bag"]) <= {"bag01", "bag04"} and 0 <= pairs["cross_bag_share"] <= 1
+    with np.load(pipeline_repo / "data" / "pairs" / "pairs.npz") as data:
+        assert len(data["frame_a"]) == pairs["count"]
+    with sqlite3.connect(pipeline_repo / "mlflow.db") as db:
+        names = {row[0] for row in db.execute("select name from runs where run_uuid in (?, ?)",
+                                              (tracking["mlflow_run_id"], pairs["mlflow_run_id"]))}
+    assert names == {"track", "pairs"}
 
 
 def test_repro_trains_the_encoder_and_reports_identification(pipeline_repo: Path) -> None:
@@ -71,7 +108,7 @@ def test_repro_trains_the_encoder_and_reports_identification(pipeline_repo: Path
 
 def test_forced_rerun_reproduces_identical_outputs(pipeline_repo: Path) -> None:
     before = _data_outs(pipeline_repo)
-    assert before
+    assert {"data/tracks", "data/pairs"} <= set(before)
     run(pipeline_repo, "dvc", "repro", "--force")
     assert _data_outs(pipeline_repo) == before
 
@@ -85,6 +122,11 @@ def test_queued_experiment_logs_into_main_store(pipeline_repo: Path) -> None:
     shown = json.loads(run(pipeline_repo, "dvc", "exp", "show", "--json").stdout)
     assert "zstd9" in json.dumps(shown)
     with sqlite3.connect(pipeline_repo / "mlflow.db") as db:
-        rows = list(db.execute("select r.name from runs r join tags t on t.run_uuid = r.run_uuid "
-                               "where t.key = 'dvc.exp_name' and t.value = 'zstd9'"))
-    assert rows == [("zstd9",)]
+        rows = list(db.execute(
+            "select r.name, s.value from runs r join tags t on t.run_uuid = r.run_uuid "
+            "join tags s on s.run_uuid = r.run_uuid and s.key = 'dexknot.stage' "
+            "where t.key = 'dvc.exp_name' and t.value = 'zstd9'"))
+    # Every stage the changed param reran logged one run, named after the experiment.
+    stages = [stage for _, stage in rows]
+    assert "ingest" in stages and len(stages) == len(set(stages))
+    assert {name for name, _ in rows} == {"zstd9"}
