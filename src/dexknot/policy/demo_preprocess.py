@@ -43,14 +43,14 @@ from tqdm import tqdm
 
 from dexknot.io.demo_episode import DemoEpisodeFile
 from dexknot.io.demo_store import normalizer_stats, write_demo_store
-from dexknot.perception.backends import make_point_tracker
-from dexknot.perception.geometry import build_cloud, lift_keypoints
+from dexknot.perception.geometry import build_cloud
 from dexknot.perception.params import CloudParams, KeypointParams, TrackerParams
+from dexknot.policy.online_keypoints import (N_KEYPOINTS, Camera, KeypointPerceptionError, KeypointSettings,
+                                              OnlineKeypoints)
 from dexknot.policy.params import DemosParams
 
 log = logging.getLogger(__name__)
 
-N_KEYPOINTS = 10
 CURVE_BINS = 20  # episode progress bins of the keypoint-error-over-time curve
 _IDENTIFY_PURPOSE, _POLICY_PURPOSE = 0, 1  # SeedSequence keys: the two clouds draw independent fills
 
@@ -120,64 +120,34 @@ class _KeypointSource:
 
     def __init__(self, episode: DemoEpisodeFile, inputs: EpisodeInputs, episode_id: str):
         self.episode, self.inputs, self.episode_id = episode, inputs, episode_id
-        meta = episode.meta
-        self.intrinsics, self.scale = meta.intrinsics, meta.depth_scale
-        self.camera_to_base = np.asarray(meta.camera_to_base, np.float64)
         self.warnings: list[str] = []
-        self.last = np.full((N_KEYPOINTS, 3), np.nan)
+        self.online: OnlineKeypoints | None = None
         if inputs.keypoint_source == "ground_truth":
             if episode.keypoints_3d_gt is None:
                 raise DemoPreprocessError(f"{episode.path}: /ground_truth/keypoints_3d: missing, but "
                                           "demos.keypoint_source=ground_truth needs it (synthetic episodes only)")
         else:
-            self.encoder, self.reference = load_identifier(inputs.encoder_checkpoint, inputs.reference)
-            self.tracker = make_point_tracker(inputs.tracker, self.scale) if inputs.keypoint_source == "track" else None
-
-    def _identify(self, step: int, rgb: np.ndarray, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(10, 3) positions, (10,) reliable, (10, 2) pixels of identification on this step's cloud."""
-        from dexknot.policy.keypoint_identification import identify_keypoints
-
-        cloud = build_cloud(depth, None, self.intrinsics, self.scale, self.camera_to_base, self.inputs.identify_cloud,
-                            _rng(self.inputs.seed, self.episode_id, step, _IDENTIFY_PURPOSE))
-        if not cloud.valid:
-            return np.full((N_KEYPOINTS, 3), np.nan), np.zeros(N_KEYPOINTS, bool), np.full((N_KEYPOINTS, 2), np.nan)
-        color = None
-        if self.encoder.config.use_color:
-            color = rgb.reshape(-1, 3)[cloud.pixel_index].astype(np.float32) / 255.0
-        found = identify_keypoints(self.encoder, self.reference, cloud.points, self.inputs.similarity_threshold,
-                                   color)
-        pixel = cloud.pixel_index[found.point_index]
-        width = self.intrinsics.width
-        pixels = np.stack([pixel % width, pixel // width], axis=1).astype(np.float32)
-        return found.positions.astype(np.float64), found.reliable, pixels
+            meta = episode.meta
+            encoder, reference = load_identifier(inputs.encoder_checkpoint, inputs.reference)
+            camera = Camera(meta.intrinsics, meta.depth_scale, np.asarray(meta.camera_to_base, np.float64))
+            settings = KeypointSettings(inputs.keypoint_source, inputs.identify_cloud, inputs.tracker,
+                                        inputs.keypoints, inputs.similarity_threshold)
+            self.online = OnlineKeypoints(encoder, reference, camera, settings)
 
     def step(self, step: int, rgb: np.ndarray, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(10, 3) float64 keypoints (last value held where invalid) and (10,) bool valid."""
-        source = self.inputs.keypoint_source
-        if source == "ground_truth":
+        if self.online is None:
             return self.episode.keypoints_3d_gt[step], np.ones(N_KEYPOINTS, bool)
-        if source == "reidentify" or step == 0:
-            positions, reliable, pixels = self._identify(step, rgb, depth)
-            valid = np.isfinite(positions).all(axis=1)
-            if step == 0:
-                if not np.isfinite(positions).all():
-                    raise DemoPreprocessError(
-                        f"{self.episode.path}: frame 0: the identification cloud has fewer than "
-                        f"demos.identify_cloud.min_points={self.inputs.identify_cloud.min_points} points; "
-                        "check demos.identify_cloud.workspace_min/max against the camera_to_base attribute")
-                weak = np.flatnonzero(~reliable).tolist()
-                if weak:
-                    self.warnings.append(f"keypoints {weak} identified on frame 0 with similarity below "
-                                         f"demos.similarity_threshold={self.inputs.similarity_threshold}")
-                if self.tracker is not None:
-                    self.tracker.init(rgb, pixels, depth, None)
-        else:
-            pixels, visible = self.tracker.step(rgb, depth, None)
-            kp = self.inputs.keypoints
-            positions, valid = lift_keypoints(pixels, visible, depth, self.intrinsics, self.scale,
-                                              self.camera_to_base, kp.depth_window_radius, kp.depth_min_valid)
-        self.last = np.where(valid[:, None], positions, self.last)
-        return self.last.copy(), valid
+        try:
+            found = self.online.step(rgb, depth, _rng(self.inputs.seed, self.episode_id, step, _IDENTIFY_PURPOSE))
+        except KeypointPerceptionError as exc:
+            raise DemoPreprocessError(f"{self.episode.path}: {exc} (demos.identify_cloud)") from exc
+        if step == 0:
+            weak = np.flatnonzero(~found.reliable).tolist()
+            if weak:
+                self.warnings.append(f"keypoints {weak} identified on frame 0 with similarity below "
+                                     f"demos.similarity_threshold={self.inputs.similarity_threshold}")
+        return found.positions, found.valid
 
 
 def preprocess_episode(path: str | Path, inputs: EpisodeInputs) -> EpisodeResult:

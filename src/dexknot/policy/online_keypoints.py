@@ -1,0 +1,118 @@
+"""The policy's keypoints x_t step by step, as the robot sees them (demos stage and robot runtime).
+
+``track`` (the paper): on the first step identify the 10 keypoints with the trained encoder
+(argmax feature similarity to the reference observation) on the identification cloud, then
+follow their pixels with the online point tracker and lift them to 3-D with depth.
+``reidentify`` (the "w/o TAP" ablation): identify on every step's cloud.
+A keypoint that cannot be found at a step (occluded, no depth) keeps its last value and is
+marked invalid, so the policy always gets finite input.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from dexknot.perception.backends import make_point_tracker
+from dexknot.perception.geometry import PinholeIntrinsics, build_cloud, lift_keypoints
+from dexknot.perception.params import CloudParams, KeypointParams, TrackerParams
+
+N_KEYPOINTS = 10
+ONLINE_SOURCES = ("track", "reidentify")
+
+
+class KeypointPerceptionError(RuntimeError):
+    """The first step's identification cloud is too small to identify the keypoints."""
+
+
+@dataclass(frozen=True)
+class Camera:
+    """Head camera of one episode: pinhole intrinsics (px), depth units (m per unit), (4, 4) camera-to-base."""
+
+    intrinsics: PinholeIntrinsics
+    depth_scale: float
+    camera_to_base: np.ndarray
+
+
+@dataclass(frozen=True)
+class KeypointSettings:
+    """How keypoints are found: source, identification cloud, tracker, lifting, similarity threshold."""
+
+    source: str
+    identify_cloud: CloudParams
+    tracker: TrackerParams
+    keypoints: KeypointParams
+    similarity_threshold: float
+
+
+@dataclass
+class KeypointStep:
+    """One step: (10, 3) float64 metres base frame (last value held where invalid), (10,) bool valid,
+    and on identification steps the (10,) bool reliable flags (similarity above the threshold)."""
+
+    positions: np.ndarray
+    valid: np.ndarray
+    reliable: np.ndarray | None
+
+
+class OnlineKeypoints:
+    """Keypoints of one episode from RGB-D frames; ``encoder``/``reference`` as in
+    :func:`dexknot.policy.keypoint_identification.identify_keypoints`."""
+
+    def __init__(self, encoder: Any, reference: Any, camera: Camera, settings: KeypointSettings) -> None:
+        if settings.source not in ONLINE_SOURCES:
+            raise ValueError(f"keypoint source must be one of {ONLINE_SOURCES}, got {settings.source!r}")
+        self.encoder, self.reference, self.camera, self.settings = encoder, reference, camera, settings
+        self.tracker = make_point_tracker(settings.tracker, camera.depth_scale) if settings.source == "track" else None
+        self.last = np.full((N_KEYPOINTS, 3), np.nan)
+        self.started = False
+
+    def identify(self, rgb: np.ndarray, depth: np.ndarray,
+                 rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(10, 3) positions, (10,) reliable, (10, 2) pixels identified on this frame's cloud (NaN without a cloud)."""
+        from dexknot.policy.keypoint_identification import identify_keypoints
+
+        cam = self.camera
+        cloud = build_cloud(depth, None, cam.intrinsics, cam.depth_scale, cam.camera_to_base,
+                            self.settings.identify_cloud, rng)
+        if not cloud.valid:
+            return np.full((N_KEYPOINTS, 3), np.nan), np.zeros(N_KEYPOINTS, bool), np.full((N_KEYPOINTS, 2), np.nan)
+        color = None
+        if self.encoder.config.use_color:
+            color = rgb.reshape(-1, 3)[cloud.pixel_index].astype(np.float32) / 255.0
+        found = identify_keypoints(self.encoder, self.reference, cloud.points, self.settings.similarity_threshold,
+                                   color)
+        pixel = cloud.pixel_index[found.point_index]
+        width = depth.shape[1]
+        pixels = np.stack([pixel % width, pixel // width], axis=1).astype(np.float32)
+        return found.positions.astype(np.float64), found.reliable, pixels
+
+    def step(self, rgb: np.ndarray, depth: np.ndarray, rng: np.random.Generator) -> KeypointStep:
+        """Keypoints of the next frame ((H, W, 3) uint8 RGB, (H, W) depth units); ``rng`` fills small clouds.
+
+        Raises:
+            KeypointPerceptionError: the first frame has no valid identification cloud.
+        """
+        reliable = None
+        if self.settings.source == "reidentify" or not self.started:
+            positions, reliable, pixels = self.identify(rgb, depth, rng)
+            valid = np.isfinite(positions).all(axis=1)
+            if not self.started:
+                if not valid.all():
+                    cloud = self.settings.identify_cloud
+                    raise KeypointPerceptionError(
+                        f"first frame: the identification cloud has fewer than min_points={cloud.min_points} "
+                        f"points inside the workspace box {cloud.workspace_min}..{cloud.workspace_max} (base frame); "
+                        "check the camera_to_base transform and the box")
+                if self.tracker is not None:
+                    self.tracker.init(rgb, pixels, depth, None)
+                self.started = True
+        else:
+            pixels, visible = self.tracker.step(rgb, depth, None)
+            kp, cam = self.settings.keypoints, self.camera
+            positions, valid = lift_keypoints(pixels, visible, depth, cam.intrinsics, cam.depth_scale,
+                                              cam.camera_to_base, kp.depth_window_radius, kp.depth_min_valid)
+        self.last = np.where(valid[:, None], positions, self.last)
+        return KeypointStep(self.last.copy(), valid, reliable)
