@@ -395,3 +395,33 @@ policy:
   out_dir: models/policy
   metrics_dir: reports/metrics
   figures_dir: reports/figures
+
+# Deploy (stage `deploy`, pending until train_policy is in dvc.yaml): bundle the chosen policy and
+# the encoder, push to the target, register in MLflow (alias `production`). Tokens are never params.
+deploy:
+  method: dexknot
+  policy_dir: models/policy
+  encoder_dir: models/encoder
+  bundle_dir: models/bundle
+  target: models/deployed
+  runtime_url: ''
+  registered_model: dexknot-policy
+  alias: production
+  keep_releases: 3
+  timeout_s: 120.0
+  safety:
+    max_joint_step: 0.05
+    state_limit_tolerance: 0.05
+    watchdog_s: 0.5
+    num_inference_steps: 10
+  server:
+    host: 127.0.0.1
+    port: 8000
+    deploy_port: 8001
+    inference_threads: 2
+    torch_threads: 1
+    max_message_bytes: 16777216
+    max_upload_bytes: 2147483648
+    token_env: DEXKNOT_DEPLOY_TOKEN
+    token_file_env: DEXKNOT_DEPLOY_TOKEN_FILE
+  metrics: reports/metrics/deploy.json

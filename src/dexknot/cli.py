@@ -1,4 +1,4 @@
-"""The `dexknot` command: params, ingest, doctor (and more as stages arrive)."""
+"""The `dexknot` command: params, ingest, doctor, serve (the robot runtime), push and rollback of bundles."""
 
 from __future__ import annotations
 
@@ -59,6 +59,66 @@ def _doctor(args: argparse.Namespace) -> int:
     return 0 if all(c.ok for c in results) else 1
 
 
+def _server_params(path: str):
+    """``deploy.server`` of the params file, or its defaults where there is none (on the robot)."""
+    from dexknot.config import load_params
+    from dexknot.deploy.params import DeployParams
+
+    return load_params(path).deploy if Path(path).is_file() else DeployParams()
+
+
+def _serve(args: argparse.Namespace) -> int:
+    from dexknot.deploy.targets import read_token
+    from dexknot.runtime.server import RuntimeStartError, ServerConfig, run_server
+
+    configure_logging(logging.INFO)
+    deploy = _server_params(args.params)
+    server = deploy.server
+    token = read_token(server.token_env, server.token_file_env)
+    if token is None:
+        log.warning("no deploy token in $%s or $%s: the deploy endpoint refuses every upload",
+                    server.token_env, server.token_file_env)
+    config = ServerConfig(host=args.host or server.host, port=args.port or server.port,
+                          deploy_port=args.deploy_port or server.deploy_port,
+                          inference_threads=args.inference_threads or server.inference_threads,
+                          torch_threads=args.torch_threads or server.torch_threads,
+                          max_message_bytes=server.max_message_bytes, max_upload_bytes=server.max_upload_bytes,
+                          token=token)
+    try:
+        run_server(args.bundle, config)
+    except RuntimeStartError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _push(args: argparse.Namespace) -> int:
+    from dexknot.deploy.targets import parse_target, push
+
+    deploy = _server_params(args.params)
+    target = parse_target(args.target, deploy.keep_releases, deploy.server.token_env, deploy.server.token_file_env)
+    result = push(target, args.bundle, deploy.timeout_s)
+    print(f"pushed {result.version} to {result.target}; active: {result.active_version}")
+    return 0
+
+
+def _rollback(args: argparse.Namespace) -> int:
+    from dexknot.deploy.releases import ReleaseStore
+    from dexknot.deploy.targets import HttpTarget, LocalTarget, parse_target
+
+    deploy = _server_params(args.params)
+    target = parse_target(args.target, deploy.keep_releases, deploy.server.token_env, deploy.server.token_file_env)
+    if isinstance(target, HttpTarget):
+        print(f"active: {target.rollback(deploy.timeout_s)['active_version']}")
+    elif isinstance(target, LocalTarget):
+        print(f"active: {ReleaseStore(target.root).rollback().name}")
+    else:
+        print("error: roll an ssh target back on the host: ln -sfn \"$(readlink previous)\" .c && mv -T .c current",
+              file=sys.stderr)
+        return 1
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="dexknot", description=__doc__)
     parser.add_argument("--params", default="params.yaml", help="params file (default: params.yaml)")
@@ -79,11 +139,32 @@ def build_parser() -> argparse.ArgumentParser:
 
     doctor = commands.add_parser("doctor", help="check this machine: packages, EGL, open3d, MLflow, disk")
     doctor.set_defaults(func=_doctor)
+
+    serve = commands.add_parser("serve", help="the robot runtime: serve a bundle over the openpi websocket protocol")
+    serve.add_argument("--bundle", required=True,
+                       help="a bundle folder, or a target folder (releases/, current) which also accepts deploys")
+    serve.add_argument("--host", help="bind address (default deploy.server.host = 127.0.0.1)")
+    serve.add_argument("--port", type=int, help="websocket port (default deploy.server.port)")
+    serve.add_argument("--deploy-port", type=int, help="HTTP deploy endpoint port (default deploy.server.deploy_port)")
+    serve.add_argument("--inference-threads", type=int, help="observations processed in parallel")
+    serve.add_argument("--torch-threads", type=int, help="intra-op threads per inference")
+    serve.set_defaults(func=_serve)
+
+    push_cmd = commands.add_parser("push", help="push a bundle to a target (local folder, ssh://, http(s)://)")
+    push_cmd.add_argument("bundle", help="the bundle folder (deploy.bundle_dir)")
+    push_cmd.add_argument("--target", required=True, help="as deploy.target")
+    push_cmd.set_defaults(func=_push)
+
+    rollback = commands.add_parser("rollback", help="make the previous bundle of a target current again")
+    rollback.add_argument("--target", required=True, help="a local target folder or a runtime's http(s)://host:port")
+    rollback.set_defaults(func=_rollback)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     from dexknot.config import ParamsError
+    from dexknot.deploy.bundle import BundleError
+    from dexknot.deploy.targets import TargetError
     from dexknot.ingest import IngestError
     from dexknot.io.recording import RecordingError
 
@@ -91,7 +172,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (ParamsError, IngestError, RecordingError) as exc:
+    except (ParamsError, IngestError, RecordingError, BundleError, TargetError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
 

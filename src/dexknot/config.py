@@ -19,6 +19,7 @@ from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from dexknot.correspondence.params import EncoderParams
+from dexknot.deploy.params import DeployParams
 from dexknot.perception.params import CloudParams, KeypointParams, SegmentationParams, TrackerParams
 from dexknot.policy.params import DemosParams, PolicyParams
 from dexknot.schema import ParamsError, param, validate
@@ -304,6 +305,7 @@ class Params:
     encoder: EncoderParams = field(default_factory=EncoderParams)
     demos: DemosParams = field(default_factory=DemosParams)
     policy: PolicyParams = field(default_factory=PolicyParams)
+    deploy: DeployParams = field(default_factory=DeployParams)
 
 
 def load_params(path: str | Path = "params.yaml", overrides: list[str] | None = None) -> Params:

@@ -144,6 +144,18 @@ class RecedingHorizonController:
         predictions = np.stack([chunk[self.t - start] for start, chunk in self._chunks])
         return ensemble_weights(len(predictions), self.ensemble_k) @ predictions
 
+    def planned_actions(self) -> np.ndarray:
+        """After :meth:`step`: the rest of the latest chunk from the step just taken on, ``(n, action_dim)``.
+
+        Row 0 is the action :meth:`step` returned (ensembled when temporal ensembling is on).
+        """
+        if not self._chunks or self.t == 0:
+            raise RuntimeError("controller: planned_actions() needs a step() first")
+        start, chunk = self._chunks[-1]
+        rest = np.array(chunk[self.t - 1 - start:], copy=True)
+        rest[0] = self._last_action
+        return rest
+
     def step(self) -> np.ndarray:
         """Observe, re-plan if due, and return the action ``(action_dim,)`` for this step."""
         start = self.clock()
@@ -151,6 +163,7 @@ class RecedingHorizonController:
         if self.t % self.n_action_steps == 0:
             self._plan()
         action = self._action()
+        self._last_action = action
         elapsed = self.clock() - start
         self.report.step_times.append(elapsed)
         if elapsed > self.budget_s:

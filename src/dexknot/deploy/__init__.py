@@ -1,0 +1,1 @@
+"""Deploying a trained policy: the bundle, its targets and the deploy stage's work."""

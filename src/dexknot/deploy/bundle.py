@@ -1,0 +1,232 @@
+"""The deployable bundle: one self-contained, versioned, checksummed folder that the robot runtime loads.
+
+Layout (no pickle anywhere; every file is safetensors, JSON or a no-pickle ``.npz``)::
+
+    policy/model.safetensors   EMA weights, normaliser buffers, joint limits (dexknot.models.checkpoint)
+    policy/config.json         the resolved DiffusionPolicyConfig + training metadata
+    policy/normalizer.json     normaliser statistics (also in the weights; checked to agree)
+    encoder/encoder.safetensors, encoder/reference.npz, encoder/config.json
+                               the correspondence encoder and the reference observation with its
+                               keypoint features (dexknot.models.encoder_bundle)
+    runtime.json               what the runtime needs besides weights: method, perception settings
+                               (keypoint source, identification / policy cloud, tracker, lifting,
+                               segmenter), image size, joint order and limits, control cadence
+    SHA256SUMS                 ``sha256sum -c`` format, so a host without Python can verify a copy
+    manifest.json              bundle format and version, sha256 + size of every other file,
+                               provenance (git commit, DVC experiment, MLflow run ids) and package versions
+
+The bundle version is ``<method>-<first 12 hex of the sha256 over the sorted file list>``:
+equal content gives an equal version, any changed byte a new one.
+:func:`verify_bundle` checks every listed file and refuses unlisted files, links and paths
+leaving the folder; :func:`load_bundle` verifies, then rebuilds the models from code + safetensors.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+from dataclasses import dataclass
+from importlib import metadata as importlib_metadata
+from pathlib import Path
+from typing import Any
+
+from dexknot.io.atomic import atomic_directory
+
+BUNDLE_FORMAT = "dexknot.bundle.v1"
+MANIFEST_FILE = "manifest.json"
+SUMS_FILE = "SHA256SUMS"
+RUNTIME_FILE = "runtime.json"
+POLICY_DIR = "policy"
+ENCODER_DIR = "encoder"
+POLICY_FILES = ("model.safetensors", "config.json", "normalizer.json")
+ENCODER_FILES = ("encoder.safetensors", "reference.npz", "config.json")
+RUNTIME_FORMAT_VERSION = 1
+VERSION_HEX = 12  # digits of the content hash in the version: collisions are out of reach for a robot's releases
+RECORDED_PACKAGES = ("dexknot", "torch", "numpy", "safetensors", "diffusers", "opencv-python-headless", "fpsample")
+_READ_CHUNK = 1 << 20
+
+
+class BundleError(ValueError):
+    """A bundle that is incomplete, altered or unreadable (names the file and what is wrong)."""
+
+
+@dataclass
+class LoadedBundle:
+    """A verified bundle with its models built: policy (eval), encoder bundle (or None without keypoints)."""
+
+    path: Path
+    manifest: dict[str, Any]
+    runtime: dict[str, Any]
+    policy: Any
+    encoder: Any
+
+    @property
+    def version(self) -> str:
+        return self.manifest["bundle_version"]
+
+
+def sha256_file(path: str | Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as handle:
+        for block in iter(lambda: handle.read(_READ_CHUNK), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def package_versions() -> dict[str, str]:
+    versions = {}
+    for name in RECORDED_PACKAGES:
+        try:
+            versions[name] = importlib_metadata.version(name)
+        except importlib_metadata.PackageNotFoundError:
+            versions[name] = "not installed"
+    return versions
+
+
+def content_version(method: str, files: dict[str, dict[str, Any]]) -> str:
+    listing = "\n".join(f"{files[name]['sha256']}  {name}" for name in sorted(files))
+    return f"{method}-{hashlib.sha256(listing.encode()).hexdigest()[:VERSION_HEX]}"
+
+
+def _copy_checked(source_dir: Path, names: tuple[str, ...], target_dir: Path, what: str) -> None:
+    target_dir.mkdir()
+    for name in names:
+        source = source_dir / name
+        if not source.is_file():
+            raise BundleError(f"{source}: missing ({what} export)")
+        shutil.copyfile(source, target_dir / name)
+
+
+def _listing(root: Path) -> dict[str, dict[str, Any]]:
+    files = {}
+    for path in sorted(root.rglob("*")):
+        rel = path.relative_to(root).as_posix()
+        if path.is_symlink():
+            raise BundleError(f"{path}: links are not allowed in a bundle")
+        if path.is_file() and rel not in (MANIFEST_FILE, SUMS_FILE):
+            files[rel] = {"sha256": sha256_file(path), "bytes": path.stat().st_size}
+    return files
+
+
+def export_bundle(out_dir: str | Path, policy_dir: str | Path, encoder_dir: str | Path | None,
+                  runtime: dict[str, Any], provenance: dict[str, Any]) -> dict[str, Any]:
+    """Write the bundle folder ``out_dir`` atomically from a policy export and the encoder bundle.
+
+    Both inputs are loaded first (a policy or encoder that does not load is never bundled).
+    Args:
+        policy_dir: a :func:`dexknot.models.checkpoint.save_policy` folder (the EMA export).
+        encoder_dir: the ``models/encoder/`` folder; None for methods without keypoints.
+        runtime: the ``runtime.json`` content (see :func:`dexknot.deploy.settings.runtime_settings`).
+        provenance: ``{"git_commit", "dvc_exp_name", "mlflow_run_ids": {...}}``.
+    Returns:
+        the manifest.
+    """
+    from dexknot.models.checkpoint import CheckpointError, load_policy
+    from dexknot.models.encoder_bundle import load_bundle as load_encoder_bundle
+    from dexknot.models.pointnet2 import CheckpointError as EncoderCheckpointError
+
+    policy_dir = Path(policy_dir)
+    try:
+        load_policy(policy_dir)
+        if encoder_dir is not None:
+            load_encoder_bundle(encoder_dir)
+    except (CheckpointError, EncoderCheckpointError) as exc:
+        raise BundleError(f"cannot bundle: {exc}") from exc
+    with atomic_directory(out_dir) as tmp:
+        _copy_checked(policy_dir, POLICY_FILES, tmp / POLICY_DIR, "policy")
+        if encoder_dir is not None:
+            _copy_checked(Path(encoder_dir), ENCODER_FILES, tmp / ENCODER_DIR, "encoder")
+        (tmp / RUNTIME_FILE).write_text(json.dumps({"format_version": RUNTIME_FORMAT_VERSION, **runtime},
+                                                   indent=2, sort_keys=True) + "\n")
+        files = _listing(tmp)
+        manifest = {"format": BUNDLE_FORMAT, "bundle_version": content_version(runtime["method"], files),
+                    "method": runtime["method"], "files": files, "provenance": provenance,
+                    "packages": package_versions()}
+        (tmp / SUMS_FILE).write_text("".join(f"{files[name]['sha256']}  {name}\n" for name in sorted(files)))
+        (tmp / MANIFEST_FILE).write_text(json.dumps(manifest, indent=2, sort_keys=True) + "\n")
+    return manifest
+
+
+def read_manifest(path: str | Path) -> dict[str, Any]:
+    manifest_path = Path(path) / MANIFEST_FILE
+    if not manifest_path.is_file():
+        raise BundleError(f"{manifest_path}: missing (not a dexknot bundle)")
+    try:
+        manifest = json.loads(manifest_path.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise BundleError(f"{manifest_path}: not valid JSON ({exc})") from None
+    if not isinstance(manifest, dict) or manifest.get("format") != BUNDLE_FORMAT:
+        raise BundleError(f"{manifest_path}: field 'format' must be {BUNDLE_FORMAT!r}")
+    if not isinstance(manifest.get("files"), dict) or not isinstance(manifest.get("bundle_version"), str):
+        raise BundleError(f"{manifest_path}: fields 'files' (object) and 'bundle_version' (string) are required")
+    return manifest
+
+
+def verify_bundle(path: str | Path) -> dict[str, Any]:
+    """Check every file of the bundle folder ``path`` against its manifest; returns the manifest.
+
+    Raises:
+        BundleError: a listed file missing or with another sha256 or size, an unlisted file,
+            a link, a listed path leaving the folder, or a version not matching the content.
+    """
+    root = Path(path)
+    manifest = read_manifest(root)
+    listed = manifest["files"]
+    for name, entry in listed.items():
+        target = root / name
+        if Path(name).is_absolute() or ".." in Path(name).parts:
+            raise BundleError(f"{root / MANIFEST_FILE}: file entry {name!r} leaves the bundle folder")
+        if target.is_symlink() or not target.is_file():
+            raise BundleError(f"{target}: listed in the manifest but missing or not a plain file")
+        if not isinstance(entry, dict) or target.stat().st_size != entry.get("bytes"):
+            raise BundleError(f"{target}: size differs from the manifest")
+        if sha256_file(target) != entry.get("sha256"):
+            raise BundleError(f"{target}: sha256 differs from the manifest (altered or corrupt file)")
+    present = _listing(root)
+    extra = sorted(set(present) - set(listed))
+    if extra:
+        raise BundleError(f"{root}: files not listed in the manifest: {extra}")
+    expected = content_version(manifest.get("method", ""), listed)
+    if manifest["bundle_version"] != expected:
+        raise BundleError(f"{root / MANIFEST_FILE}: bundle_version {manifest['bundle_version']!r} does not match "
+                          f"the content ({expected!r})")
+    return manifest
+
+
+def read_runtime(path: str | Path) -> dict[str, Any]:
+    runtime_path = Path(path) / RUNTIME_FILE
+    try:
+        runtime = json.loads(runtime_path.read_text())
+    except (OSError, json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise BundleError(f"{runtime_path}: unreadable ({exc})") from None
+    if runtime.get("format_version") != RUNTIME_FORMAT_VERSION:
+        raise BundleError(f"{runtime_path}: field 'format_version' is {runtime.get('format_version')!r}, "
+                          f"expected {RUNTIME_FORMAT_VERSION}")
+    return runtime
+
+
+def load_bundle(path: str | Path, device: str = "cpu") -> LoadedBundle:
+    """Verify the bundle folder ``path`` and build its policy and encoder (no pickle is ever read).
+
+    Raises:
+        BundleError: verification fails or a model file does not load (e.g. a crafted pickle
+            in place of a safetensors file is refused by the safetensors reader, never unpickled).
+    """
+    from dexknot.models.checkpoint import CheckpointError, load_policy
+    from dexknot.models.encoder_bundle import load_bundle as load_encoder_bundle
+    from dexknot.models.pointnet2 import CheckpointError as EncoderCheckpointError
+
+    root = Path(path)
+    manifest = verify_bundle(root)
+    runtime = read_runtime(root)
+    try:
+        policy = load_policy(root / POLICY_DIR, device=device)
+        encoder = None
+        if (root / ENCODER_DIR).is_dir():
+            encoder = load_encoder_bundle(root / ENCODER_DIR, map_location=device)
+    except (CheckpointError, EncoderCheckpointError, ValueError) as exc:
+        raise BundleError(f"{root}: {exc}") from exc
+    if policy.config.obs_type == "keypoints" and encoder is None:
+        raise BundleError(f"{root / ENCODER_DIR}: missing, but the policy observes keypoints")
+    return LoadedBundle(root, manifest, runtime, policy, encoder)

@@ -1,0 +1,61 @@
+"""``runtime.json`` of a bundle: everything the runtime needs besides the weights.
+
+Written from the resolved params by :func:`runtime_settings`; read back into the typed
+perception settings by :func:`keypoint_settings` and :func:`cloud_settings`, so the robot
+runs exactly the perception of the demonstrations (``demos`` and ``track`` sections).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, TypeVar
+
+from omegaconf import OmegaConf
+from omegaconf.errors import OmegaConfBaseException
+
+from dexknot.perception.params import CloudParams, KeypointParams, TrackerParams
+from dexknot.policy.online_keypoints import ONLINE_SOURCES, KeypointSettings
+from dexknot.robot.joints import JOINT_LIMITS, JOINT_NAMES
+
+T = TypeVar("T")
+
+
+class SettingsError(ValueError):
+    """A ``runtime.json`` section that does not match its schema."""
+
+
+def runtime_settings(params: Any, method: str) -> dict[str, Any]:
+    """The ``runtime.json`` content for ``method`` from the resolved :class:`dexknot.config.Params`."""
+    demos, track, deploy = params.demos, params.track, params.deploy
+    choice = getattr(params.policy, method)
+    # The runtime always perceives online; the ground-truth oracle has no robot counterpart.
+    source = demos.keypoint_source if demos.keypoint_source in ONLINE_SOURCES else "track"
+    return {
+        "method": method, "obs_type": choice.obs_type, "keypoint_source": source,
+        "similarity_threshold": demos.similarity_threshold,
+        "identify_cloud": dataclasses.asdict(demos.identify_cloud),
+        "policy_cloud": dataclasses.asdict(demos.policy_cloud),
+        "image_size": list(demos.image_size),
+        "tracker": dataclasses.asdict(track.tracker), "keypoints": dataclasses.asdict(track.keypoints),
+        "segmentation": dataclasses.asdict(track.segmentation),
+        "joint_names": list(JOINT_NAMES), "joint_limits": JOINT_LIMITS.tolist(),
+        "safety": dataclasses.asdict(deploy.safety),
+    }
+
+
+def typed(cls: type[T], data: Any, where: str) -> T:
+    """``data`` (a dict) as the frozen params dataclass ``cls``, type-checked by OmegaConf."""
+    try:
+        return OmegaConf.to_object(OmegaConf.merge(OmegaConf.structured(cls), data))
+    except (OmegaConfBaseException, ValueError, TypeError) as exc:
+        raise SettingsError(f"{where}: {exc}") from None
+
+
+def keypoint_settings(runtime: dict[str, Any], where: str = "runtime.json") -> KeypointSettings:
+    return KeypointSettings(runtime["keypoint_source"], typed(CloudParams, runtime["identify_cloud"], where),
+                            typed(TrackerParams, runtime["tracker"], where),
+                            typed(KeypointParams, runtime["keypoints"], where), float(runtime["similarity_threshold"]))
+
+
+def cloud_settings(runtime: dict[str, Any], where: str = "runtime.json") -> CloudParams:
+    return typed(CloudParams, runtime["policy_cloud"], where)

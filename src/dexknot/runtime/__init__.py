@@ -1,0 +1,1 @@
+"""The robot runtime: a policy server speaking the openpi websocket protocol."""

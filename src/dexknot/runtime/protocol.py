@@ -1,0 +1,144 @@
+"""The openpi websocket policy protocol's wire format: msgpack with numpy arrays, and our observation schema.
+
+Arrays travel as maps ``{"__ndarray__": True, "data": bytes, "dtype": dtype.str, "shape": [...]}``
+and numpy scalars as ``{"__npgeneric__": True, "data": value, "dtype": dtype.str}``; the keys are
+msgpack binary strings, as the public ``openpi-client`` writes and expects them (text keys are
+accepted too). Decoding builds arrays from plain bytes only (numeric and bool dtypes), never
+objects, so a frame cannot run code.
+
+Observation (one binary frame, a map):
+    ``state``          (26,) float, joint angles in radians (:mod:`dexknot.robot.joints` order)
+    ``episode_start``  bool; keypoints are identified on this frame, then tracked
+    ``rgb``            (H, W, 3) uint8 head camera image
+    ``depth``          (H, W) uint16 depth units aligned to the colour image (0 = no return)
+    ``intrinsics``     (4,) float fx, fy, cx, cy in pixels
+    ``depth_scale``    float, metres per depth unit
+    ``camera_to_base`` (4, 4) float rigid transform, OpenCV camera frame to robot base
+Reply (binary frame): ``actions`` (n, 26) float32 (row 0 is this step's action; joint limits and
+the per-step change applied), ``bundle_version``, ``hold`` (bool), ``step`` and ``timing`` (ms).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import msgpack
+import numpy as np
+
+ALLOWED_DTYPE_KINDS = "biuf"  # bool, signed, unsigned, float: plain bytes with no object semantics
+_ND, _NG = b"__ndarray__", b"__npgeneric__"
+
+
+class ProtocolError(ValueError):
+    """An observation frame that cannot be used (sent back to the client as the error text)."""
+
+
+def _pack_default(obj: Any) -> Any:
+    if isinstance(obj, np.ndarray):
+        if obj.dtype.kind not in ALLOWED_DTYPE_KINDS:
+            raise TypeError(f"cannot send arrays of dtype {obj.dtype}")
+        return {_ND: True, b"data": np.ascontiguousarray(obj).tobytes(), b"dtype": obj.dtype.str,
+                b"shape": list(obj.shape)}
+    if isinstance(obj, np.generic):
+        return {_NG: True, b"data": obj.item(), b"dtype": obj.dtype.str}
+    raise TypeError(f"cannot send {type(obj).__name__}")
+
+
+def packb(obj: Any) -> bytes:
+    return msgpack.packb(obj, default=_pack_default, use_bin_type=True)
+
+
+def _get(obj: Mapping, key: str) -> Any:
+    return obj.get(key.encode(), obj.get(key))
+
+
+def _dtype(value: Any) -> np.dtype:
+    text = value.decode() if isinstance(value, bytes) else value
+    try:
+        dtype = np.dtype(str(text))
+    except TypeError as exc:
+        raise ProtocolError(f"unknown dtype {text!r}") from exc
+    if dtype.kind not in ALLOWED_DTYPE_KINDS:
+        raise ProtocolError(f"dtype {text!r} is not allowed (numeric or bool only)")
+    return dtype
+
+
+def _object_hook(obj: dict) -> Any:
+    if _get(obj, "__ndarray__") is True:
+        dtype, data, shape = _dtype(_get(obj, "dtype")), _get(obj, "data"), _get(obj, "shape")
+        if not isinstance(data, bytes) or not isinstance(shape, list | tuple) or \
+                not all(isinstance(n, int) and n >= 0 for n in shape):
+            raise ProtocolError("array entry needs bytes 'data' and a list of non-negative ints 'shape'")
+        if int(np.prod(shape, dtype=np.int64)) * dtype.itemsize != len(data):
+            raise ProtocolError(f"array of shape {list(shape)} and dtype {dtype.str} needs "
+                                f"{int(np.prod(shape)) * dtype.itemsize} bytes, got {len(data)}")
+        return np.frombuffer(data, dtype=dtype).reshape(shape)
+    if _get(obj, "__npgeneric__") is True:
+        return _dtype(_get(obj, "dtype")).type(_get(obj, "data"))
+    return obj
+
+
+def unpackb(data: bytes, max_bytes: int | None = None) -> Any:
+    """Decode one frame; raises :class:`ProtocolError` for anything that is not valid msgpack-numpy."""
+    if max_bytes is not None and len(data) > max_bytes:
+        raise ProtocolError(f"frame of {len(data)} bytes exceeds the limit of {max_bytes}")
+    try:
+        return msgpack.unpackb(data, object_hook=_object_hook, raw=False, strict_map_key=False)
+    except ProtocolError:
+        raise
+    except (ValueError, TypeError, msgpack.UnpackException, msgpack.ExtraData) as exc:
+        raise ProtocolError(f"not a msgpack-numpy frame ({type(exc).__name__}: {exc})") from None
+
+
+@dataclass(frozen=True)
+class Observation:
+    """A validated observation; see the module docstring for the fields."""
+
+    state: np.ndarray
+    episode_start: bool
+    rgb: np.ndarray | None
+    depth: np.ndarray | None
+    intrinsics: np.ndarray | None
+    depth_scale: float | None
+    camera_to_base: np.ndarray | None
+
+
+def _array(obs: Mapping, key: str, shape: tuple[int | None, ...], kinds: str) -> np.ndarray:
+    if key not in obs:
+        raise ProtocolError(f"observation: key {key!r} missing")
+    value = obs[key]
+    if not isinstance(value, np.ndarray):
+        value = np.asarray(value) if isinstance(value, list | tuple | int | float | np.generic) else None
+    if value is None or value.dtype.kind not in kinds:
+        raise ProtocolError(f"observation[{key!r}]: expected an array of kind {kinds!r}, got "
+                            f"{getattr(value, 'dtype', type(obs[key]).__name__)}")
+    if value.ndim != len(shape) or any(want is not None and got != want for got, want in zip(value.shape, shape)):
+        want = tuple("*" if n is None else n for n in shape)
+        raise ProtocolError(f"observation[{key!r}]: expected shape {want}, got {value.shape}")
+    if value.dtype.kind == "f" and not np.isfinite(value).all():
+        raise ProtocolError(f"observation[{key!r}]: contains NaN or inf")
+    return value
+
+
+def parse_observation(obs: Any, state_dim: int, needs_camera: bool) -> Observation:
+    """Check keys, shapes, dtypes and finiteness of a decoded observation (``ProtocolError`` names the key)."""
+    if not isinstance(obs, Mapping):
+        raise ProtocolError(f"observation: expected a map, got {type(obs).__name__}")
+    state = _array(obs, "state", (state_dim,), "fiu").astype(np.float64)
+    start = obs.get("episode_start", False)
+    if not isinstance(start, bool | np.bool_):
+        raise ProtocolError(f"observation['episode_start']: expected a bool, got {type(start).__name__}")
+    if not needs_camera:
+        return Observation(state, bool(start), None, None, None, None, None)
+    rgb = _array(obs, "rgb", (None, None, 3), "u")
+    if rgb.dtype != np.uint8:
+        raise ProtocolError(f"observation['rgb']: expected uint8, got {rgb.dtype}")
+    depth = _array(obs, "depth", rgb.shape[:2], "u")
+    intrinsics = _array(obs, "intrinsics", (4,), "fi").astype(np.float64)
+    scale = float(_array(obs, "depth_scale", (), "fi"))
+    if scale <= 0 or (intrinsics[:2] <= 0).any():
+        raise ProtocolError("observation: depth_scale and focal lengths must be positive")
+    pose = _array(obs, "camera_to_base", (4, 4), "fi").astype(np.float64)
+    return Observation(state, bool(start), rgb, depth, intrinsics, scale, pose)

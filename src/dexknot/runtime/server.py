@@ -1,0 +1,363 @@
+"""The robot runtime (``dexknot serve``): one process that loads a verified bundle and serves the policy.
+
+Two listeners, both bound to 127.0.0.1 unless an address is given:
+
+- ``port``: the openpi websocket policy protocol (:mod:`dexknot.runtime.protocol`). On connect
+  the server sends an msgpack metadata map; each binary frame is an observation and gets a
+  binary reply with the action chunk; a bad frame gets a text frame with the reason and the
+  connection is closed with code 1011 (other connections are unaffected). ``GET /healthz``
+  on the same port answers 200 with a JSON status (active version, sessions, holds).
+- ``deploy_port``: HTTP. ``PUT /deploy`` (body: the bundle as a tar) and ``POST /rollback``
+  need ``Authorization: Bearer <token>`` (token from the environment or a token file; 401
+  otherwise); ``GET /status`` is open. An upload is unpacked into ``staging/`` (plain files
+  only), verified (every sha256), loaded and warmed up; only then it becomes ``current`` on
+  disk and the active bundle in memory. Sessions switch at their next episode start. An
+  upload that fails anywhere leaves the active bundle untouched; one cut off (a killed
+  process) stays in ``staging/`` and is discarded at the next start.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import hmac
+import json
+import logging
+import shutil
+import tarfile
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+from http import HTTPStatus
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from websockets.asyncio.server import ServerConnection, serve
+from websockets.exceptions import ConnectionClosed
+from websockets.http11 import Request, Response
+
+from dexknot.deploy.bundle import BundleError, LoadedBundle, load_bundle, verify_bundle
+from dexknot.deploy.releases import ReleaseStore
+from dexknot.robot.joints import N_JOINTS
+from dexknot.runtime.protocol import ProtocolError, packb, parse_observation, unpackb
+from dexknot.runtime.session import ActiveBundle, PolicyPool, PolicySession
+
+log = logging.getLogger(__name__)
+
+ERROR_CLOSE_CODE = 1011  # "internal error" in RFC 6455; the openpi client's error convention
+WARMUP_SEED = 0
+UPLOAD_CHUNK = 1 << 20
+
+
+class RuntimeStartError(RuntimeError):
+    """The runtime has no bundle it can serve (names what failed)."""
+
+
+@dataclass(frozen=True)
+class ServerConfig:
+    host: str = "127.0.0.1"
+    port: int = 8000
+    deploy_port: int = 8001
+    inference_threads: int = 2
+    torch_threads: int = 1
+    max_message_bytes: int = 16 * 1024 * 1024
+    max_upload_bytes: int = 2 * 1024 * 1024 * 1024
+    token: str | None = None
+    seed: int = 0
+
+
+def warm_up(bundle: LoadedBundle) -> float:
+    """One DDIM chunk (and one encoder pass) on neutral inputs; returns seconds. Raises BundleError on non-finite output."""
+    start = time.perf_counter()
+    policy = bundle.policy
+    config = policy.config
+    limits = policy.joint_limits.cpu().numpy()
+    state = torch.as_tensor(limits.mean(axis=1), dtype=torch.float32).expand(1, config.n_obs_steps, -1)
+    obs: dict[str, torch.Tensor] = {"state": state}
+    if config.obs_type == "keypoints":
+        obs["keypoints"] = torch.zeros(1, config.n_obs_steps, config.n_keypoints, 3)
+    elif config.obs_type == "pointcloud":
+        obs["pointcloud"] = torch.zeros(1, config.n_obs_steps, config.n_points, 3)
+    else:
+        obs["image"] = torch.zeros(1, config.n_obs_steps, *config.image_shape, dtype=torch.uint8)
+    steps = int(bundle.runtime["safety"]["num_inference_steps"])
+    with torch.inference_mode():
+        chunk = policy.predict_action_chunk(obs, generator=torch.Generator().manual_seed(WARMUP_SEED),
+                                            num_inference_steps=steps)
+    if tuple(chunk.shape) != (1, config.horizon, N_JOINTS) or not torch.isfinite(chunk).all():
+        raise BundleError(f"{bundle.path}: warm-up chunk has shape {tuple(chunk.shape)} or non-finite values")
+    if bundle.encoder is not None:
+        from dexknot.policy.keypoint_identification import encode_cloud
+
+        cloud = bundle.encoder.reference.cloud
+        features = encode_cloud(bundle.encoder.encoder, cloud,
+                                np.zeros_like(cloud) if bundle.encoder.encoder.config.use_color else None)
+        if not np.isfinite(features).all():
+            raise BundleError(f"{bundle.path}: warm-up encoder features are not finite")
+    return time.perf_counter() - start
+
+
+def prepare(path: str | Path, copies: int) -> ActiveBundle:
+    """Verify, load and warm up the bundle folder ``path``; raises BundleError."""
+    bundle = load_bundle(path)
+    seconds = warm_up(bundle)
+    log.info("bundle %s loaded and warmed up (%.0f ms)", bundle.version, 1e3 * seconds)
+    return ActiveBundle(bundle, PolicyPool(bundle.policy, copies))
+
+
+def safe_extract(tar_path: Path, into: Path) -> None:
+    """Unpack plain files and folders only (no links, devices, absolute or escaping paths)."""
+    try:
+        with tarfile.open(tar_path, mode="r:") as tar:
+            for member in tar.getmembers():
+                if not (member.isfile() or member.isdir()):
+                    raise BundleError(f"upload: entry {member.name!r} is not a plain file or folder")
+            tar.extractall(into, filter="data")
+    except (tarfile.TarError, OSError) as exc:
+        raise BundleError(f"upload: not a readable tar ({exc})") from None
+
+
+class Runtime:
+    """The runtime's state: the bundle store, the active bundle, sessions (see the module docstring)."""
+
+    def __init__(self, bundle_path: str | Path, config: ServerConfig) -> None:
+        self.config = config
+        path = Path(bundle_path)
+        self.store = ReleaseStore(path) if ReleaseStore.is_store(path) else None
+        self._lock = threading.Lock()
+        self.sessions: set[PolicySession] = set()
+        self.deploys = 0
+        self.connections = 0
+        torch.set_num_threads(config.torch_threads)
+        if self.store is not None:
+            removed = self.store.discard_staging()
+            if removed:
+                log.warning("discarded interrupted uploads in %s: %s", self.store.root / "staging", removed)
+            self.active = self._start_from_store()
+        else:
+            try:
+                self.active = prepare(path, config.inference_threads)
+            except BundleError as exc:
+                raise RuntimeStartError(str(exc)) from exc
+
+    def _start_from_store(self) -> ActiveBundle:
+        errors = []
+        for candidate in (self.store.current, self.store.previous):
+            if candidate is None:
+                continue
+            try:
+                active = prepare(candidate, self.config.inference_threads)
+            except BundleError as exc:
+                errors.append(str(exc))
+                log.error("cannot serve %s: %s", candidate, exc)
+                continue
+            if candidate != self.store.current:
+                self.store.activate(candidate)
+            return active
+        raise RuntimeStartError(f"{self.store.root}: no servable bundle (current, previous): {errors or 'none'}")
+
+    def get_active(self) -> ActiveBundle:
+        with self._lock:
+            return self.active
+
+    def metadata(self) -> dict[str, Any]:
+        bundle = self.get_active().bundle
+        config = bundle.policy.config
+        return {"server": "dexknot", "protocol": "openpi-websocket", "bundle_version": bundle.version,
+                "method": bundle.runtime["method"], "obs_type": config.obs_type, "action_dim": config.action_dim,
+                "horizon": config.horizon, "n_action_steps": config.n_action_steps,
+                "joint_names": bundle.runtime["joint_names"],
+                "observation_keys": ["state", "episode_start", "rgb", "depth", "intrinsics", "depth_scale",
+                                     "camera_to_base"]}
+
+    def health(self) -> dict[str, Any]:
+        now = time.monotonic()
+        sessions = list(self.sessions)
+        return {"status": "ok", "bundle_version": self.get_active().version, "sessions": len(sessions),
+                "holding": sum(session.watchdog_expired(now) for session in sessions), "deploys": self.deploys}
+
+    # deploy endpoint -------------------------------------------------------------------------------
+    def authorised(self, header: str | None) -> bool:
+        token = self.config.token
+        if not token or not header or not header.startswith("Bearer "):
+            return False
+        return hmac.compare_digest(header[len("Bearer "):].encode(), token.encode())
+
+    def deploy_upload(self, read_body: Any, length: int) -> dict[str, Any]:
+        """Stage, verify, warm up and activate an uploaded tar; raises BundleError leaving the active bundle."""
+        if self.store is None:
+            raise BundleError("this runtime serves a plain bundle folder; start it on a target folder "
+                              "(one with releases/ and current) to accept deploys")
+        if length <= 0 or length > self.config.max_upload_bytes:
+            raise BundleError(f"upload: Content-Length {length} outside 1..{self.config.max_upload_bytes}")
+        staged = self.store.staging_dir()
+        try:
+            tar_path = staged.with_suffix(".tar")
+            with open(tar_path, "wb") as handle:
+                remaining = length
+                while remaining:
+                    block = read_body(min(UPLOAD_CHUNK, remaining))
+                    if not block:
+                        raise BundleError(f"upload: connection closed with {remaining} bytes missing")
+                    handle.write(block)
+                    remaining -= len(block)
+            safe_extract(tar_path, staged)
+            tar_path.unlink()
+            verify_bundle(staged)
+            candidate = prepare(staged, self.config.inference_threads)
+            release = self.store.add(staged)
+            candidate.bundle.path = release
+            with self._lock:
+                previous = self.active
+                self.store.activate(release)
+                self.active = candidate
+                self.deploys += 1
+        finally:
+            shutil.rmtree(staged, ignore_errors=True)
+            staged.with_suffix(".tar").unlink(missing_ok=True)
+        log.info("deployed %s (previous %s)", candidate.version, previous.version)
+        return {"active_version": candidate.version, "previous_version": previous.version}
+
+    def rollback(self) -> dict[str, Any]:
+        if self.store is None:
+            raise BundleError("rollback needs a target folder (releases/, current, previous)")
+        target = self.store.previous
+        if target is None:
+            raise BundleError(f"{self.store.root}: no previous release")
+        candidate = prepare(target, self.config.inference_threads)
+        with self._lock:
+            previous = self.active
+            self.store.rollback()
+            self.active = candidate
+        return {"active_version": candidate.version, "previous_version": previous.version}
+
+    # websocket protocol ----------------------------------------------------------------------------
+    async def handle(self, connection: ServerConnection, executor: ThreadPoolExecutor) -> None:
+        self.connections += 1
+        session = PolicySession(self.get_active, seed=self.config.seed + self.connections)
+        self.sessions.add(session)
+        loop = asyncio.get_running_loop()
+        try:
+            await connection.send(packb(self.metadata()))
+            async for message in connection:
+                try:
+                    if isinstance(message, str):
+                        raise ProtocolError("expected a binary msgpack frame, got text")
+                    obs = parse_observation(unpackb(message, self.config.max_message_bytes), N_JOINTS, True)
+                    reply = await loop.run_in_executor(executor, session.step, obs)
+                except ProtocolError as exc:
+                    await self._fail(connection, f"observation rejected: {exc}")
+                    return
+                except Exception as exc:  # an unexpected failure ends this connection only
+                    log.exception("inference failed")
+                    await self._fail(connection, f"inference failed: {type(exc).__name__}: {exc}")
+                    return
+                await connection.send(packb(reply))
+        except ConnectionClosed:
+            pass
+        finally:
+            self.sessions.discard(session)
+
+    @staticmethod
+    async def _fail(connection: ServerConnection, text: str) -> None:
+        log.warning("%s: %s", connection.remote_address, text)
+        await connection.send(text)
+        await connection.close(ERROR_CLOSE_CODE, "policy error")
+
+    def process_request(self, connection: ServerConnection, request: Request) -> Response | None:
+        if request.path == "/healthz":
+            response = connection.respond(HTTPStatus.OK, json.dumps(self.health()) + "\n")
+            response.headers["Content-Type"] = "application/json"
+            return response
+        return None
+
+    async def serve(self, ready: threading.Event | None = None) -> None:
+        cfg = self.config
+        deploy_server = self._deploy_server()
+        thread = threading.Thread(target=deploy_server.serve_forever, name="deploy-endpoint", daemon=True)
+        thread.start()
+        with ThreadPoolExecutor(cfg.inference_threads, thread_name_prefix="inference") as executor:
+            async with serve(lambda connection: self.handle(connection, executor), cfg.host, cfg.port,
+                             process_request=self.process_request, max_size=cfg.max_message_bytes,
+                             compression=None) as server:
+                log.info("serving %s on ws://%s:%d (deploy endpoint http://%s:%d)", self.active.version, cfg.host,
+                         cfg.port, cfg.host, cfg.deploy_port)
+                if ready is not None:
+                    ready.set()
+                try:
+                    await server.serve_forever()
+                finally:
+                    deploy_server.shutdown()
+
+    def _deploy_server(self) -> ThreadingHTTPServer:
+        runtime = self
+
+        class DeployHandler(BaseHTTPRequestHandler):
+            def _json(self, status: HTTPStatus, body: dict[str, Any]) -> None:
+                data = (json.dumps(body) + "\n").encode()
+                self.send_response(status)
+                self.send_header("Content-Type", "application/json")
+                self.send_header("Content-Length", str(len(data)))
+                self.end_headers()
+                self.wfile.write(data)
+
+            def _drain(self) -> None:
+                # Read (and drop) a refused upload so the client sees the 401, not a reset connection.
+                length = int(self.headers.get("Content-Length") or 0)
+                if 0 < length <= runtime.config.max_upload_bytes:
+                    while length:
+                        block = self.rfile.read(min(UPLOAD_CHUNK, length))
+                        if not block:
+                            break
+                        length -= len(block)
+
+            def _guarded(self, action: Any) -> None:
+                if not runtime.authorised(self.headers.get("Authorization")):
+                    self._drain()
+                    self._json(HTTPStatus.UNAUTHORIZED, {"error": "missing or wrong deploy token"})
+                    self.close_connection = True
+                    return
+                try:
+                    self._json(HTTPStatus.OK, action())
+                except BundleError as exc:
+                    log.error("deploy refused: %s", exc)
+                    self._json(HTTPStatus.UNPROCESSABLE_ENTITY,
+                               {"error": str(exc), "active_version": runtime.get_active().version})
+
+            def do_GET(self) -> None:  # noqa: N802 (http.server naming)
+                if self.path in ("/status", "/healthz"):
+                    self._json(HTTPStatus.OK, runtime.health())
+                else:
+                    self._json(HTTPStatus.NOT_FOUND, {"error": f"no endpoint {self.path}"})
+
+            def do_PUT(self) -> None:  # noqa: N802
+                if self.path != "/deploy":
+                    self._json(HTTPStatus.NOT_FOUND, {"error": f"no endpoint {self.path}"})
+                    return
+                length = int(self.headers.get("Content-Length") or 0)
+                self._guarded(lambda: runtime.deploy_upload(self.rfile.read, length))
+
+            def do_POST(self) -> None:  # noqa: N802
+                if self.path != "/rollback":
+                    self._json(HTTPStatus.NOT_FOUND, {"error": f"no endpoint {self.path}"})
+                    return
+                self._guarded(runtime.rollback)
+
+            def log_message(self, format: str, *args: Any) -> None:  # noqa: A002 (base-class signature)
+                log.info("deploy endpoint: " + format, *args)
+
+        server = ThreadingHTTPServer((self.config.host, self.config.deploy_port), DeployHandler)
+        server.daemon_threads = True
+        return server
+
+
+def run_server(bundle_path: str | Path, config: ServerConfig) -> None:
+    """Start the runtime and serve until interrupted."""
+    runtime = Runtime(bundle_path, config)
+    try:
+        asyncio.run(runtime.serve())
+    except KeyboardInterrupt:
+        log.info("stopped")

@@ -1,0 +1,215 @@
+"""One robot episode in the runtime: perception, receding-horizon planning and the safety filter.
+
+A :class:`PolicySession` belongs to one websocket connection. Per observation it
+1. checks the joint state against the limits (``safety.state_limit_tolerance``),
+2. perceives the policy's observation field exactly as the demos stage did: keypoints
+   identified at episode start and tracked after (:class:`dexknot.policy.online_keypoints.OnlineKeypoints`),
+   or the DP3 cloud, or the resized head image,
+3. steps the :class:`dexknot.policy.controller.RecedingHorizonController` (a new chunk every
+   ``n_action_steps`` steps, DDIM with ``safety.num_inference_steps``),
+4. filters the remaining chunk: joint limits, then at most ``safety.max_joint_step`` change
+   per step, starting from the measured state.
+A gap between observations longer than ``safety.watchdog_s`` answers with a hold (the state
+itself, so the robot stays put) and re-plans from the next observation.
+"""
+
+from __future__ import annotations
+
+import queue
+import time
+import zlib
+from collections.abc import Iterator
+from contextlib import contextmanager
+from copy import deepcopy
+from dataclasses import dataclass
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+
+from dexknot.deploy.bundle import LoadedBundle
+from dexknot.deploy.settings import cloud_settings, keypoint_settings
+from dexknot.perception.geometry import build_cloud
+from dexknot.policy.controller import RecedingHorizonController, policy_chunk_fn
+from dexknot.policy.online_keypoints import Camera, KeypointPerceptionError, OnlineKeypoints
+from dexknot.robot.joints import JOINT_LIMITS
+from dexknot.runtime.protocol import Observation, ProtocolError
+
+_KEYPOINT_PURPOSE, _CLOUD_PURPOSE = 0, 1  # SeedSequence keys of the two clouds' random fills
+
+
+@dataclass(frozen=True)
+class Pinhole:
+    """Intrinsics of an observation (pixels)."""
+
+    fx: float
+    fy: float
+    cx: float
+    cy: float
+    width: int
+    height: int
+
+
+def limit_actions(actions: np.ndarray, state: np.ndarray, limits: np.ndarray, max_step: float) -> np.ndarray:
+    """``(n, A)`` actions within ``limits`` ``(A, 2)`` and within ``max_step`` rad of the previous row
+    (row 0 of ``state``); float32."""
+    out = np.empty_like(actions, dtype=np.float64)
+    previous = np.clip(np.asarray(state, np.float64), limits[:, 0], limits[:, 1])
+    for i, row in enumerate(np.clip(actions, limits[:, 0], limits[:, 1])):
+        previous = np.clip(row, previous - max_step, previous + max_step)
+        out[i] = previous
+    return out.astype(np.float32)
+
+
+class PolicyPool:
+    """Independent copies of a bundle's policy, one per inference thread (the DDIM scheduler holds state)."""
+
+    def __init__(self, policy: torch.nn.Module, copies: int) -> None:
+        self._free: queue.Queue = queue.Queue()
+        for i in range(copies):
+            self._free.put(policy if i == 0 else deepcopy(policy))
+
+    @contextmanager
+    def borrow(self) -> Iterator[torch.nn.Module]:
+        policy = self._free.get()
+        try:
+            yield policy
+        finally:
+            self._free.put(policy)
+
+
+@dataclass
+class ActiveBundle:
+    """A loaded bundle with its policy pool: what sessions run."""
+
+    bundle: LoadedBundle
+    pool: PolicyPool
+
+    @property
+    def version(self) -> str:
+        return self.bundle.version
+
+
+class PolicySession:
+    """Closed-loop state of one connection (see the module docstring).
+
+    ``active`` is called at each episode start to pick up the bundle active then, so a newly
+    deployed bundle takes over between episodes, never inside one.
+    """
+
+    def __init__(self, active: Any, seed: int, clock: Any = time.monotonic) -> None:
+        self._active_source = active
+        self.seed = seed
+        self.clock = clock
+        self.active: ActiveBundle | None = None
+        self.controller: RecedingHorizonController | None = None
+        self.keypoints: OnlineKeypoints | None = None
+        self.last_seen: float | None = None
+        self.hold = False
+        self.episode = 0
+
+    def _rng(self, purpose: int) -> np.random.Generator:
+        step = self.controller.t if self.controller is not None else 0
+        return np.random.default_rng(np.random.SeedSequence([self.seed, self.episode, step, purpose]))
+
+    def _start_episode(self, obs: Observation) -> None:
+        self.active = self._active_source()
+        self.episode += 1
+        bundle = self.active.bundle
+        config = bundle.policy.config
+        safety = bundle.runtime["safety"]
+        generator = torch.Generator().manual_seed(zlib.crc32(f"{self.seed}/{self.episode}".encode()))
+
+        def predict(history: dict[str, np.ndarray]) -> np.ndarray:
+            with self.active.pool.borrow() as policy, torch.inference_mode():
+                return policy_chunk_fn(policy, generator, int(safety["num_inference_steps"]))(history)
+
+        self.controller = RecedingHorizonController(predict, lambda _t: self._observation, config.horizon,
+                                                    config.n_action_steps, config.n_obs_steps)
+        self.keypoints = None
+        if config.obs_type == "keypoints":
+            encoder = bundle.encoder
+            settings = keypoint_settings(bundle.runtime)
+            self.keypoints = OnlineKeypoints(encoder.encoder, encoder.reference, self._camera(obs), settings)
+
+    @staticmethod
+    def _camera(obs: Observation) -> Camera:
+        fx, fy, cx, cy = obs.intrinsics
+        height, width = obs.depth.shape
+        return Camera(Pinhole(fx, fy, cx, cy, width, height), obs.depth_scale, obs.camera_to_base)
+
+    def _perceive(self, obs: Observation) -> dict[str, np.ndarray]:
+        bundle = self.active.bundle
+        config = bundle.policy.config
+        field: dict[str, np.ndarray] = {"state": obs.state.astype(np.float32)}
+        if config.obs_type == "keypoints":
+            try:
+                found = self.keypoints.step(obs.rgb, obs.depth, self._rng(_KEYPOINT_PURPOSE))
+            except KeypointPerceptionError as exc:
+                raise ProtocolError(f"episode start: {exc}") from exc
+            field["keypoints"] = found.positions.astype(np.float32)
+        elif config.obs_type == "pointcloud":
+            camera = self._camera(obs)
+            cloud = build_cloud(obs.depth, None, camera.intrinsics, camera.depth_scale, camera.camera_to_base,
+                                cloud_settings(bundle.runtime), self._rng(_CLOUD_PURPOSE))
+            field["pointcloud"] = cloud.points.astype(np.float32)
+        else:
+            height, width = bundle.runtime["image_size"]
+            field["image"] = cv2.resize(obs.rgb, (width, height), interpolation=cv2.INTER_AREA).transpose(2, 0, 1)
+        return field
+
+    def state_violation(self, state: np.ndarray) -> str | None:
+        tolerance = float(self.active_runtime()["safety"]["state_limit_tolerance"])
+        bad = np.flatnonzero((state < JOINT_LIMITS[:, 0] - tolerance) | (state > JOINT_LIMITS[:, 1] + tolerance))
+        if bad.size:
+            return f"joint state out of range at indices {bad.tolist()} (limits +- {tolerance} rad)"
+        return None
+
+    def active_runtime(self) -> dict[str, Any]:
+        return (self.active or self._active_source()).bundle.runtime
+
+    def watchdog_expired(self, now: float | None = None) -> bool:
+        """True when the session has an episode and no observation arrived for ``safety.watchdog_s``."""
+        if self.last_seen is None or self.active is None:
+            return False
+        now = self.clock() if now is None else now
+        return now - self.last_seen > float(self.active.bundle.runtime["safety"]["watchdog_s"])
+
+    def step(self, obs: Observation) -> dict[str, Any]:
+        """The reply to one observation (see :mod:`dexknot.runtime.protocol`); raises ``ProtocolError``."""
+        start = time.perf_counter()
+        violation = self.state_violation(obs.state)
+        if violation:
+            raise ProtocolError(violation)
+        if obs.episode_start or self.controller is None:
+            self._start_episode(obs)
+            self.hold = False
+        elif self.watchdog_expired():
+            # Too long without observations: the plan is stale. Hold here, re-plan from the next one.
+            self.hold = True
+        runtime = self.active.bundle.runtime
+        safety = runtime["safety"]
+        limits = np.asarray(runtime["joint_limits"], np.float64)
+        if self.hold:
+            self.controller.reset()
+            self.hold = False
+            actions = limit_actions(obs.state[None], obs.state, limits, float(safety["max_joint_step"]))
+            return self._reply(actions, True, start, 0.0, 0.0)
+        t0 = time.perf_counter()
+        self._observation = self._perceive(obs)
+        t1 = time.perf_counter()
+        self.controller.step()
+        planned = self.controller.planned_actions()
+        t2 = time.perf_counter()
+        actions = limit_actions(planned, obs.state, limits, float(safety["max_joint_step"]))
+        return self._reply(actions, False, start, t1 - t0, t2 - t1)
+
+    def _reply(self, actions: np.ndarray, hold: bool, start: float, perception_s: float,
+               policy_s: float) -> dict[str, Any]:
+        # The watchdog counts from the reply: the client cannot send the next observation before it.
+        self.last_seen = self.clock()
+        return {"actions": actions, "bundle_version": self.active.version, "hold": hold,
+                "step": int(self.controller.t), "episode": self.episode,
+                "timing": {"perception_ms": 1e3 * perception_s, "policy_ms": 1e3 * policy_s,
+                           "server_ms": 1e3 * (time.perf_counter() - start)}}

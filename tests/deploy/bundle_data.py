@@ -1,0 +1,67 @@
+"""Real bundles for the deploy and runtime tests: freshly initialised models saved through the project's
+own save paths (``save_policy``, ``encoder_bundle.save_bundle``), exported by ``export_bundle``, and
+observations of the small demo scene of :mod:`tests.policy.demo_data`."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from dexknot.config import load_params
+from dexknot.deploy.bundle import export_bundle
+from dexknot.deploy.settings import runtime_settings
+from dexknot.models.checkpoint import save_policy
+from dexknot.models.diffusion_policy import DiffusionPolicy, DiffusionPolicyConfig
+from dexknot.models.encoder_bundle import save_bundle
+from dexknot.models.pointnet2 import PointNet2Encoder
+from dexknot.perception.geometry import build_cloud
+from dexknot.policy.keypoint_identification import ReferenceObservation
+from dexknot.robot.joints import JOINT_LIMITS
+from tests.policy.demo_data import (CAMERA_TO_BASE, INTRINSICS, SMALL_IDENTIFY_CLOUD, TINY_ENCODER, make_episode)
+
+REPO = Path(__file__).resolve().parents[2]
+TINY_POLICY = DiffusionPolicyConfig(d_model=32, n_layers=2, n_heads=2, keypoint_hidden=(32,), state_hidden=(32,),
+                                    horizon=8, n_action_steps=4, num_inference_steps=4)
+
+
+def _policy(config: DiffusionPolicyConfig, seed: int) -> DiffusionPolicy:
+    torch.manual_seed(seed)
+    policy = DiffusionPolicy(config, JOINT_LIMITS)
+    low, high = JOINT_LIMITS[:, 0], JOINT_LIMITS[:, 1]
+    mid = (low + high) / 2
+    policy.set_normalizer_stats({
+        "action": {"min": mid - 0.3, "max": mid + 0.3}, "state": {"min": low, "max": high},
+        "keypoints": {"min": np.full((10, 3), -1.0), "max": np.full((10, 3), 2.0)}})
+    return policy
+
+
+def make_bundle(root: Path, seed: int = 0, policy_config: DiffusionPolicyConfig = TINY_POLICY,
+                safety: dict[str, Any] | None = None) -> Path:
+    """Export a keypoint (DexKnot) bundle into ``root/bundle``; ``seed`` changes the weights (and the version)."""
+    episode = make_episode(4, seed=0)
+    save_policy(_policy(policy_config, seed), root / "policy_export", metadata={"method": "dexknot", "seed": seed})
+    torch.manual_seed(seed)
+    encoder = PointNet2Encoder(TINY_ENCODER).eval()
+    cloud = build_cloud(episode.head_depth[0], None, INTRINSICS, 0.001, CAMERA_TO_BASE, SMALL_IDENTIFY_CLOUD,
+                        np.random.default_rng(0))
+    reference = ReferenceObservation.from_encoder(encoder, cloud.points, np.arange(0, 100, 10))
+    save_bundle(root / "encoder", encoder, reference, {"encoder": {}, "reference": {}, "training": {}})
+    runtime = runtime_settings(load_params(REPO / "params.yaml"), "dexknot")
+    runtime["identify_cloud"] = dataclasses.asdict(SMALL_IDENTIFY_CLOUD)
+    runtime["safety"].update(safety or {})
+    export_bundle(root / "bundle", root / "policy_export", root / "encoder", runtime,
+                  {"git_commit": None, "dvc_exp_name": None, "mlflow_run_ids": {}})
+    return root / "bundle"
+
+
+def observations(n_steps: int, seed: int = 0) -> list[dict[str, Any]]:
+    """``n_steps`` protocol observations of one episode of the small scene (first one starts the episode)."""
+    episode = make_episode(n_steps, seed=seed)
+    intrinsics = np.array([INTRINSICS.fx, INTRINSICS.fy, INTRINSICS.cx, INTRINSICS.cy])
+    return [{"state": episode.qpos[t].astype(np.float32), "episode_start": t == 0, "rgb": episode.head_rgb[t],
+             "depth": episode.head_depth[t], "intrinsics": intrinsics, "depth_scale": 0.001,
+             "camera_to_base": CAMERA_TO_BASE} for t in range(n_steps)]
