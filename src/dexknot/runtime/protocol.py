@@ -29,6 +29,7 @@ import numpy as np
 
 ALLOWED_DTYPE_KINDS = "biuf"  # bool, signed, unsigned, float: plain bytes with no object semantics
 _ND, _NG = b"__ndarray__", b"__npgeneric__"
+_KIND_NAMES = {"b": "bool", "i": "int", "u": "unsigned int", "f": "float"}
 
 
 class ProtocolError(ValueError):
@@ -112,7 +113,8 @@ def _array(obs: Mapping, key: str, shape: tuple[int | None, ...], kinds: str) ->
     if not isinstance(value, np.ndarray):
         value = np.asarray(value) if isinstance(value, list | tuple | int | float | np.generic) else None
     if value is None or value.dtype.kind not in kinds:
-        raise ProtocolError(f"observation[{key!r}]: expected an array of kind {kinds!r}, got "
+        names = "/".join(_KIND_NAMES[kind] for kind in kinds)
+        raise ProtocolError(f"observation[{key!r}]: expected an array of {names}, got "
                             f"{getattr(value, 'dtype', type(obs[key]).__name__)}")
     if value.ndim != len(shape) or any(want is not None and got != want for got, want in zip(value.shape, shape)):
         want = tuple("*" if n is None else n for n in shape)

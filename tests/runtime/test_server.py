@@ -1,0 +1,226 @@
+"""The runtime as a real process on loopback: the unmodified openpi client, faults, deploys, restarts."""
+
+from __future__ import annotations
+
+import http.client
+import json
+import math
+import shutil
+import socket
+import time
+import urllib.error
+import urllib.request
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+from openpi_client import msgpack_numpy
+from openpi_client.websocket_client_policy import WebsocketClientPolicy
+from websockets.sync.client import connect
+
+from dexknot.deploy.bundle import read_manifest
+from dexknot.deploy.releases import ReleaseStore
+from dexknot.deploy.targets import LocalTarget, bundle_tar, push
+from dexknot.robot.joints import JOINT_LIMITS
+from tests.deploy.bundle_data import make_bundle, observations
+from tests.runtime.server_process import TOKEN, ServerProcess
+
+MAX_STEP = 0.05  # deploy.safety.max_joint_step of the test bundles
+
+
+@pytest.fixture(scope="module")
+def bundles(tmp_path_factory) -> list[Path]:
+    root = tmp_path_factory.mktemp("bundles")
+    return [make_bundle(root / str(seed), seed=seed) for seed in range(2)]
+
+
+@pytest.fixture(scope="module")
+def served(bundles, tmp_path_factory):
+    """A target folder holding bundle 0, served; yields (server, target root)."""
+    root = tmp_path_factory.mktemp("served")
+    push(LocalTarget(root / "deployed"), bundles[0])
+    server = ServerProcess(root / "deployed", root / "server.log")
+    try:
+        server.wait_ready()
+        yield server, root / "deployed"
+    finally:
+        server.kill()
+
+
+def _version(bundle: Path) -> str:
+    return read_manifest(bundle)["bundle_version"]
+
+
+def _put(url: str, body: bytes, token: str | None) -> tuple[int, dict]:
+    headers = {"Content-Type": "application/x-tar"}
+    if token is not None:
+        headers["Authorization"] = f"Bearer {token}"
+    request = urllib.request.Request(f"{url}/deploy", data=body, method="PUT", headers=headers)
+    try:
+        with urllib.request.urlopen(request, timeout=300) as response:
+            return response.status, json.loads(response.read())
+    except urllib.error.HTTPError as exc:
+        return exc.code, json.loads(exc.read())
+
+
+def _assert_safe(actions: np.ndarray, state: np.ndarray) -> None:
+    assert actions.ndim == 2 and actions.shape[1] == 26 and actions.dtype == np.float32
+    assert np.isfinite(actions).all()
+    assert ((actions >= JOINT_LIMITS[:, 0] - 1e-6) & (actions <= JOINT_LIMITS[:, 1] + 1e-6)).all()
+    steps = np.diff(np.concatenate([state[None], actions]), axis=0)
+    assert np.abs(steps).max() <= MAX_STEP + 1e-5
+
+
+def test_openpi_client_metadata_and_inference(served, bundles) -> None:
+    server, _ = served
+    client = WebsocketClientPolicy(host="127.0.0.1", port=server.port)
+    metadata = client.get_server_metadata()
+    assert metadata["bundle_version"] == _version(bundles[0])
+    assert metadata["action_dim"] == 26 and metadata["protocol"] == "openpi-websocket"
+    for t, obs in enumerate(observations(5)):
+        reply = client.infer(obs)
+        _assert_safe(reply["actions"], obs["state"])
+        assert reply["bundle_version"] == _version(bundles[0]) and reply["step"] == t + 1
+        assert len(reply["actions"]) == 8 - t % 4  # the rest of the chunk planned every n_action_steps = 4
+        assert reply["hold"] is False and reply["timing"]["server_ms"] > 0
+    assert len(client.infer(observations(1)[0])["actions"]) == 8  # a new episode plans a full chunk (H = 8)
+    assert server.health()["status"] == "ok"
+
+
+def test_openpi_client_error_path(served) -> None:
+    server, _ = served
+    client = WebsocketClientPolicy(host="127.0.0.1", port=server.port)
+    obs = observations(1)[0]
+    obs["state"] = obs["state"].copy()
+    obs["state"][3] = np.nan
+    with pytest.raises(RuntimeError, match="(?s)Error in inference server.*state.*NaN"):
+        client.infer(obs)
+
+
+def _raw_frame_reply(server: ServerProcess, frame: bytes | str) -> tuple[str, int]:
+    with connect(server.ws_url, compression=None, max_size=None) as ws:
+        msgpack_numpy.unpackb(ws.recv())  # metadata
+        ws.send(frame)
+        reply = ws.recv()
+        assert isinstance(reply, str), "an error must be a text frame"
+        with pytest.raises(Exception):
+            ws.recv(timeout=30)
+        return reply, ws.close_code
+
+
+def _obs_without(key: str) -> dict:
+    obs = observations(1)[0]
+    del obs[key]
+    return obs
+
+
+def _obs_with(key: str, value) -> dict:
+    obs = observations(1)[0]
+    obs[key] = value
+    return obs
+
+
+BAD_FRAMES = {
+    "malformed msgpack": (b"\xc1\xff\x00garbage", "not a msgpack-numpy frame"),
+    "text frame": ("hello", "expected a binary msgpack frame"),
+    "not a map": (msgpack_numpy.packb([1, 2, 3]), "expected a map"),
+    "missing state": (msgpack_numpy.packb(_obs_without("state")), "'state' missing"),
+    "missing depth": (msgpack_numpy.packb(_obs_without("depth")), "'depth' missing"),
+    "wrong state shape": (msgpack_numpy.packb(_obs_with("state", np.zeros(25, np.float32))), "shape"),
+    "wrong depth shape": (msgpack_numpy.packb(_obs_with("depth", np.zeros((5, 5), np.uint16))), "shape"),
+    "wrong rgb dtype": (msgpack_numpy.packb(_obs_with("rgb", np.zeros((48, 64, 3), np.float32))),
+                        "expected an array of unsigned int, got float32"),
+    "complex dtype": (msgpack.packb({b"__ndarray__": True, b"data": b"\0" * 16, b"dtype": "<c16", b"shape": [1]}),
+                      "not allowed"),
+    "object dtype": (msgpack.packb({b"__ndarray__": True, b"data": b"\0" * 8, b"dtype": "|O", b"shape": [1]}),
+                     "not allowed"),
+    "short buffer": (msgpack.packb({b"__ndarray__": True, b"data": b"\0" * 3, b"dtype": "<f4", b"shape": [26]}),
+                     "needs 104 bytes"),
+    "inf intrinsics": (msgpack_numpy.packb(_obs_with("intrinsics", np.array([np.inf, 60, 32, 24]))), "NaN or inf"),
+    "state out of range": (msgpack_numpy.packb(_obs_with("state", np.full(26, 9.0, np.float32))),
+                           "out of range"),
+}
+
+
+def test_bad_frames_get_an_error_and_the_server_keeps_serving_others(served) -> None:
+    server, _ = served
+    healthy = WebsocketClientPolicy(host="127.0.0.1", port=server.port)
+    episode = observations(len(BAD_FRAMES) + 1)
+    healthy.infer(episode[0])
+    for i, (name, (frame, expected)) in enumerate(BAD_FRAMES.items()):
+        reply, code = _raw_frame_reply(server, frame)
+        assert expected in reply, f"{name}: {reply}"
+        assert code == 1011, name
+        _assert_safe(healthy.infer(episode[i + 1])["actions"], episode[i + 1]["state"])
+
+
+def test_deploy_needs_the_token_and_never_activates_a_bad_bundle(served, bundles, tmp_path: Path) -> None:
+    server, root = served
+    store = ReleaseStore(root)
+    before = server.health()["bundle_version"]
+    body = bundle_tar(bundles[1])
+    for token in (None, "wrong-token", TOKEN + "x"):
+        status, reply = _put(server.deploy_url, body, token)
+        assert status == 401, reply
+        assert server.health()["bundle_version"] == before and store.current.name == before
+    flipped = Path(shutil.copytree(bundles[1], tmp_path / "flipped"))
+    data = bytearray((flipped / "policy" / "model.safetensors").read_bytes())
+    data[len(data) // 3] ^= 0x10
+    (flipped / "policy" / "model.safetensors").write_bytes(bytes(data))
+    status, reply = _put(server.deploy_url, bundle_tar(flipped), TOKEN)
+    assert status == 422 and "sha256 differs" in reply["error"] and reply["active_version"] == before
+    assert store.current.name == before and not any((root / "staging").iterdir())
+    # A session that started an episode keeps its bundle until its next episode start.
+    running = WebsocketClientPolicy(host="127.0.0.1", port=server.port)
+    episode = observations(3)
+    assert running.infer(episode[0])["bundle_version"] == before
+    status, reply = _put(server.deploy_url, body, TOKEN)
+    assert status == 200 and reply == {"active_version": _version(bundles[1]), "previous_version": before}
+    assert store.current.name == _version(bundles[1]) and store.previous.name == before
+    assert running.infer(episode[1])["bundle_version"] == before
+    assert running.infer(episode[0])["bundle_version"] == _version(bundles[1])
+    fresh = WebsocketClientPolicy(host="127.0.0.1", port=server.port)
+    assert fresh.get_server_metadata()["bundle_version"] == _version(bundles[1])
+    request = urllib.request.Request(f"{server.deploy_url}/rollback", data=b"", method="POST",
+                                     headers={"Authorization": f"Bearer {TOKEN}"})
+    with urllib.request.urlopen(request, timeout=300) as response:
+        assert json.loads(response.read())["active_version"] == before
+    assert server.health()["bundle_version"] == before and store.current.name == before
+
+
+def test_killed_during_upload_restarts_on_the_previous_bundle(bundles, tmp_path: Path) -> None:
+    push(LocalTarget(tmp_path / "deployed"), bundles[0])
+    server = ServerProcess(tmp_path / "deployed", tmp_path / "server.log")
+    try:
+        server.wait_ready()
+        body = bundle_tar(bundles[1])
+        with socket.create_connection(("127.0.0.1", server.deploy_port)) as sock:
+            sock.sendall(f"PUT /deploy HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {TOKEN}\r\n"
+                         f"Content-Length: {len(body)}\r\n\r\n".encode() + body[: len(body) // 2])
+            staging = tmp_path / "deployed" / "staging"
+            deadline = time.monotonic() + 60
+            while not any(staging.glob("*.tar")) and time.monotonic() < deadline:
+                time.sleep(0.05)
+            assert any(staging.glob("*.tar")), "the upload should be in progress"
+            server.kill()
+    finally:
+        server.kill()
+    restarted = ServerProcess(tmp_path / "deployed", tmp_path / "server2.log")
+    try:
+        assert restarted.wait_ready()["bundle_version"] == _version(bundles[0])
+        assert not any((tmp_path / "deployed" / "staging").iterdir())
+        assert "discarded interrupted uploads" in (tmp_path / "server2.log").read_text()
+        client = WebsocketClientPolicy(host="127.0.0.1", port=restarted.port)
+        assert client.infer(observations(1)[0])["bundle_version"] == _version(bundles[0])
+    finally:
+        restarted.kill()
+
+
+def test_healthz_and_unknown_paths(served) -> None:
+    server, _ = served
+    assert server.health()["status"] == "ok"
+    connection = http.client.HTTPConnection("127.0.0.1", server.deploy_port, timeout=10)
+    connection.request("GET", "/nothing")
+    assert connection.getresponse().status == 404
+    assert not math.isnan(server.health()["sessions"])
