@@ -20,6 +20,8 @@ $(INSTALLED): pyproject.toml scripts/install_system_packages.sh
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade "pip>=24"
 	$(BIN)/python -m pip install --quiet -e '.[dev]'
+	# openpi's client (runtime tests) pins numpy<2 but works with numpy 2: install it without its pins.
+	$(BIN)/python -m pip install --quiet --no-deps 'openpi-client==0.1.2'
 	touch $@
 
 repro: install

@@ -424,4 +424,5 @@ deploy:
     max_upload_bytes: 2147483648
     token_env: DEXKNOT_DEPLOY_TOKEN
     token_file_env: DEXKNOT_DEPLOY_TOKEN_FILE
+  report: reports/deploy.json
   metrics: reports/metrics/deploy.json

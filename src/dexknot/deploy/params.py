@@ -59,4 +59,5 @@ class DeployParams:
     timeout_s: float = param(120.0, min=1.0, max=86400.0, help="push and runtime request timeout (s)")
     safety: RuntimeSafetyParams = field(default_factory=RuntimeSafetyParams)
     server: DeployServerParams = field(default_factory=DeployServerParams)
+    report: str = param("reports/deploy.json", help="what was deployed where: version, target, registry version")
     metrics: str = param("reports/metrics/deploy.json", help="DVC metrics file of the stage")

@@ -1,0 +1,142 @@
+"""The ``deploy`` stage's work: bundle, check, push, register, and confirm with a running runtime.
+
+1. :func:`dexknot.deploy.bundle.export_bundle` of ``deploy.method``'s policy export
+   (``deploy.policy_dir/<method>/``, EMA weights) and, for keypoint methods, the encoder bundle,
+   with the provenance (git commit, DVC experiment, MLflow run ids of this run and of the
+   training stages read from their DVC metrics files);
+2. the bundle is loaded and warmed up exactly as the runtime does (a bundle that would not
+   serve is never pushed);
+3. push to ``deploy.target``;
+4. the bundle goes to the MLflow run's artifacts (``bundle/``) and becomes a version of the
+   registered model ``deploy.registered_model`` (source ``runs:/<id>/bundle``, no pickle),
+   tagged with its bundle version, and gets the alias ``deploy.alias``;
+5. with ``deploy.runtime_url`` set, the runtime's ``/status`` must report the new version active
+   (after an http target pushed it there, or after a push to the folder it serves and a
+   restart); otherwise the stage fails.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from pathlib import Path
+from typing import Any
+
+from dexknot.deploy.bundle import BundleError, load_bundle
+from dexknot.deploy.settings import runtime_settings
+from dexknot.deploy.targets import HttpTarget, TargetError, parse_target, push
+from dexknot.io.atomic import atomic_write_json
+
+log = logging.getLogger(__name__)
+
+BUNDLE_ARTIFACT = "bundle"
+TAG_BUNDLE_VERSION = "dexknot.bundle_version"
+
+
+class DeployError(RuntimeError):
+    """The deploy cannot complete (names the file, target or runtime)."""
+
+
+def training_run_ids(params: Any, method: str) -> dict[str, str]:
+    """MLflow run ids of the stages that made the bundle's models, from their DVC metrics files."""
+    sources = {f"train_policy@{method}": Path(params.policy.metrics_dir) / f"train_policy_{method}.json",
+               "train_encoder": Path(params.encoder.metrics)}
+    ids = {}
+    for stage, path in sources.items():
+        try:
+            run_id = json.loads(path.read_text()).get("mlflow_run_id")
+        except (OSError, json.JSONDecodeError):
+            run_id = None
+        if run_id:
+            ids[stage] = run_id
+    return ids
+
+
+def provenance(params: Any, run: Any, method: str) -> dict[str, Any]:
+    from dexknot.tracking import TAG_DVC_EXP_NAME, TAG_GIT_COMMIT
+
+    tags = run.client.get_run(run.run_id).data.tags
+    return {"git_commit": tags.get(TAG_GIT_COMMIT), "dvc_exp_name": tags.get(TAG_DVC_EXP_NAME),
+            "mlflow_run_ids": {"deploy": run.run_id, **training_run_ids(params, method)}}
+
+
+def register(run: Any, bundle_dir: Path, name: str, alias: str, version: str) -> str:
+    """Log the bundle to the run, add a registered model version and point ``alias`` at it; returns the version."""
+    from mlflow.exceptions import MlflowException
+
+    run.log_artifact(bundle_dir, BUNDLE_ARTIFACT)
+    client = run.client
+    try:
+        client.get_registered_model(name)
+    except MlflowException:
+        client.create_registered_model(name, description="DexKnot policy bundles deployed to the robot "
+                                                         "(safetensors + JSON, verified by manifest.json)")
+    model_version = client.create_model_version(name, f"runs:/{run.run_id}/{BUNDLE_ARTIFACT}", run_id=run.run_id,
+                                                tags={TAG_BUNDLE_VERSION: version})
+    client.set_registered_model_alias(name, alias, model_version.version)
+    return str(model_version.version)
+
+
+def confirm_runtime(url: str, version: str, token_env: str, token_file_env: str, timeout_s: float) -> dict[str, Any]:
+    """Ask the runtime at ``url`` for its status until it reports ``version`` active (or ``timeout_s`` passes)."""
+    runtime = HttpTarget(url, token_env, token_file_env)
+    deadline = time.monotonic() + timeout_s
+    status: dict[str, Any] = {}
+    while True:
+        try:
+            status = runtime.status(timeout_s=min(10.0, timeout_s))
+        except TargetError as exc:
+            status = {"error": str(exc)}
+        if status.get("bundle_version") == version or time.monotonic() > deadline:
+            break
+        time.sleep(1.0)
+    if status.get("bundle_version") != version:
+        raise DeployError(f"runtime {url}: active bundle is {status.get('bundle_version')!r}, expected {version!r} "
+                          f"({status.get('error', 'status ' + json.dumps(status))})")
+    return status
+
+
+def deploy(params: Any, run: Any) -> dict[str, Any]:
+    """The stage body (see the module docstring); writes ``deploy.report``, returns the stage metrics."""
+    from dexknot.deploy.bundle import export_bundle
+    from dexknot.runtime.server import warm_up
+
+    cfg = params.deploy
+    method = cfg.method
+    obs_type = getattr(params.policy, method).obs_type
+    start = time.perf_counter()
+    manifest = export_bundle(cfg.bundle_dir, Path(cfg.policy_dir) / method,
+                             cfg.encoder_dir if obs_type == "keypoints" else None,
+                             runtime_settings(params, method), provenance(params, run, method))
+    version = manifest["bundle_version"]
+    export_s = time.perf_counter() - start
+    bundle = load_bundle(cfg.bundle_dir)
+    warm_up_s = warm_up(bundle)
+    target = parse_target(cfg.target, cfg.keep_releases, cfg.server.token_env, cfg.server.token_file_env)
+    start = time.perf_counter()
+    result = push(target, cfg.bundle_dir, cfg.timeout_s)
+    push_s = time.perf_counter() - start
+    if result.active_version is not None and result.active_version != version:
+        raise DeployError(f"target {cfg.target}: active version is {result.active_version}, expected {version}")
+    model_version = register(run, Path(cfg.bundle_dir), cfg.registered_model, cfg.alias, version)
+    run.set_tags({TAG_BUNDLE_VERSION: version, "dexknot.deploy_target": cfg.target,
+                  "dexknot.registered_model": f"{cfg.registered_model}/{model_version}@{cfg.alias}"})
+    runtime_confirmed = False
+    if cfg.runtime_url:
+        confirm_runtime(cfg.runtime_url, version, cfg.server.token_env, cfg.server.token_file_env, cfg.timeout_s)
+        runtime_confirmed = True
+    log.info("deployed %s to %s; registered %s version %s as @%s", version, cfg.target, cfg.registered_model,
+             model_version, cfg.alias)
+    atomic_write_json(cfg.report, {"bundle_version": version, "method": method, "target": cfg.target,
+                                   "active_version": result.active_version, "previous_version": result.previous_version,
+                                   "registered_model": cfg.registered_model, "model_version": int(model_version),
+                                   "alias": cfg.alias, "runtime_url": cfg.runtime_url,
+                                   "runtime_confirmed": runtime_confirmed, "provenance": manifest["provenance"]})
+    return {"files": len(manifest["files"]),
+            "bundle_bytes": sum(entry["bytes"] for entry in manifest["files"].values()),
+            "export_s": round(export_s, 3), "warm_up_s": round(warm_up_s, 3), "push_s": round(push_s, 3),
+            "registered_model_version": int(model_version), "runtime_confirmed": runtime_confirmed}
+
+
+__all__ = ["BundleError", "DeployError", "deploy"]

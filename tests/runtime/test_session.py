@@ -1,0 +1,76 @@
+"""The runtime's per-connection loop: safety filter, watchdog hold, episode starts, same perception as demos."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from dexknot.deploy.bundle import load_bundle
+from dexknot.robot.joints import JOINT_LIMITS
+from dexknot.runtime.protocol import ProtocolError, packb, parse_observation, unpackb
+from dexknot.runtime.session import ActiveBundle, PolicyPool, PolicySession, limit_actions
+from tests.deploy.bundle_data import make_bundle, observations
+
+
+class FakeClock:
+    def __init__(self) -> None:
+        self.now = 0.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+@pytest.fixture(scope="module")
+def active(tmp_path_factory) -> ActiveBundle:
+    bundle = load_bundle(make_bundle(tmp_path_factory.mktemp("b"), safety={"watchdog_s": 0.5}))
+    return ActiveBundle(bundle, PolicyPool(bundle.policy, 1))
+
+
+def _obs(raw: dict):
+    return parse_observation(unpackb(packb(raw)), 26, True)
+
+
+def test_limit_actions_clamps_to_limits_and_step() -> None:
+    state = np.clip(np.zeros(26), JOINT_LIMITS[:, 0], JOINT_LIMITS[:, 1])
+    wild = np.stack([np.full(26, 100.0), np.full(26, -100.0), state])
+    out = limit_actions(wild, state, JOINT_LIMITS, 0.1)
+    assert ((out >= JOINT_LIMITS[:, 0]) & (out <= JOINT_LIMITS[:, 1])).all()
+    np.testing.assert_allclose(out[0], np.minimum(state + 0.1, JOINT_LIMITS[:, 1]), atol=1e-6)
+    np.testing.assert_allclose(np.abs(np.diff(np.concatenate([state[None], out]), axis=0)).max(), 0.1, atol=1e-6)
+
+
+def test_watchdog_holds_then_replans(active: ActiveBundle) -> None:
+    clock = FakeClock()
+    session = PolicySession(lambda: active, seed=0, clock=clock)
+    episode = observations(4)
+    first = session.step(_obs(episode[0]))
+    assert first["hold"] is False and first["step"] == 1
+    clock.now += 0.2
+    assert session.step(_obs(episode[1]))["step"] == 2
+    clock.now += 0.6  # > watchdog_s: observations stopped for too long
+    assert session.watchdog_expired()
+    held = session.step(_obs(episode[2]))
+    assert held["hold"] is True
+    np.testing.assert_allclose(held["actions"], episode[2]["state"][None], atol=1e-6)
+    after = session.step(_obs(episode[3]))
+    assert after["hold"] is False and after["step"] == 1 and len(after["actions"]) == 8  # re-planned
+
+
+def test_out_of_range_state_is_rejected(active: ActiveBundle) -> None:
+    session = PolicySession(lambda: active, seed=0)
+    raw = observations(1)[0]
+    raw["state"] = raw["state"].copy()
+    raw["state"][0] = JOINT_LIMITS[0, 1] + 0.2
+    with pytest.raises(ProtocolError, match=r"out of range at indices \[0\]"):
+        session.step(_obs(raw))
+
+
+def test_same_seed_same_actions(active: ActiveBundle) -> None:
+    replies = []
+    for _ in range(2):
+        session = PolicySession(lambda: active, seed=7)
+        replies.append([session.step(_obs(raw))["actions"] for raw in observations(3)])
+    for a, b in zip(*replies):
+        np.testing.assert_array_equal(a, b)

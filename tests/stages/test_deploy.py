@@ -1,0 +1,87 @@
+"""The `deploy` stage on freshly initialised real models saved through the project's save paths:
+bundle, local target, MLflow registry alias; and an http target confirmed by a running runtime."""
+
+from __future__ import annotations
+
+import os
+import shutil
+from pathlib import Path
+
+import pytest
+from mlflow import MlflowClient
+from mlflow.artifacts import download_artifacts
+
+from dexknot.deploy.bundle import verify_bundle
+from dexknot.deploy.releases import ReleaseStore
+from dexknot.deploy.targets import LocalTarget, push
+from dexknot.pipeline import run_stage
+from tests.deploy.bundle_data import make_bundle
+from tests.runtime.server_process import TOKEN, ServerProcess
+from tests.stages.stage_runner import load_stage, prepare_workspace, read_json
+
+
+def _models(root: Path, seed: int = 0) -> Path:
+    """models/policy/dexknot and models/encoder in ``root`` as train_policy and train_encoder write them."""
+    source = make_bundle(root / f"src{seed}", seed=seed)
+    shutil.copytree(root / f"src{seed}" / "policy_export", root / "models" / "policy" / "dexknot", dirs_exist_ok=True)
+    shutil.copytree(root / f"src{seed}" / "encoder", root / "models" / "encoder", dirs_exist_ok=True)
+    return source
+
+
+def _run(stage) -> None:
+    run_stage("deploy", stage.deploy_stage, sections=("policy",))
+
+
+def test_deploy_stage_local_target_and_registry(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    prepare_workspace(tmp_path, [], monkeypatch)
+    _models(tmp_path)
+    stage = load_stage("deploy")
+    _run(stage)
+    report = read_json(tmp_path / "reports" / "deploy.json")
+    metrics = read_json(tmp_path / "reports" / "metrics" / "deploy.json")
+    version = report["bundle_version"]
+    assert verify_bundle(tmp_path / "models" / "bundle")["bundle_version"] == version
+    store = ReleaseStore(tmp_path / "models" / "deployed")
+    assert store.current.name == version and report["active_version"] == version
+    assert metrics["registered_model_version"] == 1 and metrics["files"] == 7
+    assert report["provenance"]["mlflow_run_ids"]["deploy"] == metrics["mlflow_run_id"]
+    client = MlflowClient(tracking_uri=f"sqlite:///{tmp_path}/mlflow.db")
+    production = client.get_model_version_by_alias("dexknot-policy", "production")
+    assert int(production.version) == 1 and production.tags["dexknot.bundle_version"] == version
+    assert client.get_run(metrics["mlflow_run_id"]).data.tags["dexknot.bundle_version"] == version
+    downloaded = download_artifacts(artifact_uri="models:/dexknot-policy@production",
+                                    dst_path=str(tmp_path / "from_registry"))
+    assert verify_bundle(downloaded)["bundle_version"] == version
+    # New weights: a new version, the alias moves, the target keeps the old one as previous.
+    _models(tmp_path, seed=1)
+    _run(stage)
+    second = read_json(tmp_path / "reports" / "deploy.json")
+    assert second["bundle_version"] != version and second["previous_version"] == version
+    assert int(client.get_model_version_by_alias("dexknot-policy", "production").version) == 2
+
+
+def test_deploy_stage_http_target_is_confirmed_by_the_runtime(tmp_path: Path,
+                                                               monkeypatch: pytest.MonkeyPatch) -> None:
+    first = _models(tmp_path / "old")
+    push(LocalTarget(tmp_path / "robot"), first)
+    server = ServerProcess(tmp_path / "robot", tmp_path / "server.log")
+    try:
+        server.wait_ready()
+        prepare_workspace(tmp_path, [f"deploy.target={server.deploy_url}", f"deploy.runtime_url={server.deploy_url}"],
+                          monkeypatch)
+        _models(tmp_path, seed=1)
+        monkeypatch.setenv("DEXKNOT_DEPLOY_TOKEN", TOKEN)
+        stage = load_stage("deploy")
+        _run(stage)
+        report = read_json(tmp_path / "reports" / "deploy.json")
+        assert report["runtime_confirmed"] is True
+        assert server.health()["bundle_version"] == report["bundle_version"]
+        assert ReleaseStore(tmp_path / "robot").current.name == report["bundle_version"]
+        monkeypatch.setenv("DEXKNOT_DEPLOY_TOKEN", "not-the-token")
+        with pytest.raises(SystemExit) as exit_info:
+            _run(stage)
+        assert exit_info.value.code == 1
+        assert server.health()["bundle_version"] == report["bundle_version"]
+    finally:
+        server.kill()
+    assert os.environ.get("DEXKNOT_DEPLOY_TOKEN") == "not-the-token"
