@@ -8,6 +8,7 @@ import dataclasses
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 import torch
 
@@ -17,8 +18,9 @@ from dexknot.deploy.settings import runtime_settings
 from dexknot.models.checkpoint import save_policy
 from dexknot.models.diffusion_policy import DiffusionPolicy, DiffusionPolicyConfig
 from dexknot.models.encoder_bundle import save_bundle
-from dexknot.models.pointnet2 import PointNet2Encoder
+from dexknot.models.pointnet2 import PointNet2Config, PointNet2Encoder
 from dexknot.perception.geometry import build_cloud
+from dexknot.perception.params import CloudParams
 from dexknot.policy.keypoint_identification import ReferenceObservation
 from dexknot.robot.joints import JOINT_LIMITS
 from tests.policy.demo_data import (CAMERA_TO_BASE, INTRINSICS, SMALL_IDENTIFY_CLOUD, TINY_ENCODER, make_episode)
@@ -39,29 +41,47 @@ def _policy(config: DiffusionPolicyConfig, seed: int) -> DiffusionPolicy:
     return policy
 
 
+def _frames(episode: Any, scale: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """RGB (T, H, W, 3), depth (T, H, W) and intrinsics (fx, fy, cx, cy) of the scene upscaled ``scale`` times."""
+    def up(image: np.ndarray) -> np.ndarray:
+        return cv2.resize(image, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST) if scale > 1 else image
+
+    rgb = np.stack([up(frame) for frame in episode.head_rgb])
+    depth = np.stack([up(frame) for frame in episode.head_depth])
+    intrinsics = scale * np.array([INTRINSICS.fx, INTRINSICS.fy, INTRINSICS.cx, INTRINSICS.cy])
+    return rgb, depth, intrinsics
+
+
 def make_bundle(root: Path, seed: int = 0, policy_config: DiffusionPolicyConfig = TINY_POLICY,
-                safety: dict[str, Any] | None = None) -> Path:
-    """Export a keypoint (DexKnot) bundle into ``root/bundle``; ``seed`` changes the weights (and the version)."""
+                safety: dict[str, Any] | None = None, encoder_config: PointNet2Config = TINY_ENCODER,
+                identify_cloud: CloudParams = SMALL_IDENTIFY_CLOUD, scale: int = 1) -> Path:
+    """Export a keypoint (DexKnot) bundle into ``root/bundle``; ``seed`` changes the weights (and the version).
+
+    The reference observation is frame 0 of the small scene upscaled ``scale`` times (see :func:`observations`).
+    """
     episode = make_episode(4, seed=0)
     save_policy(_policy(policy_config, seed), root / "policy_export", metadata={"method": "dexknot", "seed": seed})
     torch.manual_seed(seed)
-    encoder = PointNet2Encoder(TINY_ENCODER).eval()
-    cloud = build_cloud(episode.head_depth[0], None, INTRINSICS, 0.001, CAMERA_TO_BASE, SMALL_IDENTIFY_CLOUD,
-                        np.random.default_rng(0))
+    encoder = PointNet2Encoder(encoder_config).eval()
+    _, depth, (fx, fy, cx, cy) = _frames(episode, scale)
+    intrinsics = dataclasses.replace(INTRINSICS, fx=fx, fy=fy, cx=cx, cy=cy, width=depth.shape[2],
+                                     height=depth.shape[1])
+    cloud = build_cloud(depth[0], None, intrinsics, 0.001, CAMERA_TO_BASE, identify_cloud, np.random.default_rng(0))
     reference = ReferenceObservation.from_encoder(encoder, cloud.points, np.arange(0, 100, 10))
     save_bundle(root / "encoder", encoder, reference, {"encoder": {}, "reference": {}, "training": {}})
     runtime = runtime_settings(load_params(REPO / "params.yaml"), "dexknot")
-    runtime["identify_cloud"] = dataclasses.asdict(SMALL_IDENTIFY_CLOUD)
+    runtime["identify_cloud"] = dataclasses.asdict(identify_cloud)
     runtime["safety"].update(safety or {})
     export_bundle(root / "bundle", root / "policy_export", root / "encoder", runtime,
                   {"git_commit": None, "dvc_exp_name": None, "mlflow_run_ids": {}})
     return root / "bundle"
 
 
-def observations(n_steps: int, seed: int = 0) -> list[dict[str, Any]]:
-    """``n_steps`` protocol observations of one episode of the small scene (first one starts the episode)."""
+def observations(n_steps: int, seed: int = 0, scale: int = 1) -> list[dict[str, Any]]:
+    """``n_steps`` protocol observations of one episode of the small scene (first one starts the episode),
+    upscaled ``scale`` times (``scale=10``: 640 x 480, f = 600 px, like the head camera)."""
     episode = make_episode(n_steps, seed=seed)
-    intrinsics = np.array([INTRINSICS.fx, INTRINSICS.fy, INTRINSICS.cx, INTRINSICS.cy])
-    return [{"state": episode.qpos[t].astype(np.float32), "episode_start": t == 0, "rgb": episode.head_rgb[t],
-             "depth": episode.head_depth[t], "intrinsics": intrinsics, "depth_scale": 0.001,
+    rgb, depth, intrinsics = _frames(episode, scale)
+    return [{"state": episode.qpos[t].astype(np.float32), "episode_start": t == 0, "rgb": rgb[t],
+             "depth": depth[t], "intrinsics": intrinsics, "depth_scale": 0.001,
              "camera_to_base": CAMERA_TO_BASE} for t in range(n_steps)]

@@ -27,7 +27,8 @@ class ServerProcess:
     """``python -m dexknot.cli serve --bundle DIR`` in its own process group; stopped with the group."""
 
     def __init__(self, bundle: Path, log_path: Path, extra_args: tuple[str, ...] = (),
-                 token: str | None = TOKEN) -> None:
+                 token: str | None = TOKEN, prefix: tuple[str, ...] = ()) -> None:
+        """``prefix``: a command the server runs under (e.g. ``("taskset", "-c", "0,1")``)."""
         self.port, self.deploy_port = free_port(), free_port()
         env = {**os.environ, "PYTHONPATH": f"{REPO / 'src'}{os.pathsep}{REPO}"}
         env.pop("DEXKNOT_DEPLOY_TOKEN_FILE", None)
@@ -38,7 +39,7 @@ class ServerProcess:
         self.log_path = log_path
         self._log = open(log_path, "ab")
         self.process = subprocess.Popen(
-            [sys.executable, "-m", "dexknot.cli", "--params", str(REPO / "params.yaml"), "serve", "--bundle",
+            [*prefix, sys.executable, "-m", "dexknot.cli", "--params", str(REPO / "params.yaml"), "serve", "--bundle",
              str(bundle), "--port", str(self.port), "--deploy-port", str(self.deploy_port), *extra_args],
             stdout=self._log, stderr=subprocess.STDOUT, env=env, start_new_session=True)
 
