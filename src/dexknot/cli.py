@@ -84,8 +84,15 @@ def _serve(args: argparse.Namespace) -> int:
                           torch_threads=args.torch_threads or server.torch_threads,
                           max_message_bytes=server.max_message_bytes, max_upload_bytes=server.max_upload_bytes,
                           token=token)
+    bundle = args.bundle
+    if args.registry:
+        import tempfile
+
+        from dexknot.deploy.deploy_stage import download_registered
+
+        bundle = download_registered(args.registry, tempfile.mkdtemp(prefix="dexknot-registry."))
     try:
-        run_server(args.bundle, config)
+        run_server(bundle, config)
     except RuntimeStartError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
@@ -141,8 +148,11 @@ def build_parser() -> argparse.ArgumentParser:
     doctor.set_defaults(func=_doctor)
 
     serve = commands.add_parser("serve", help="the robot runtime: serve a bundle over the openpi websocket protocol")
-    serve.add_argument("--bundle", required=True,
-                       help="a bundle folder, or a target folder (releases/, current) which also accepts deploys")
+    source = serve.add_mutually_exclusive_group(required=True)
+    source.add_argument("--bundle", help="a bundle folder, or a target folder (releases/, current) which also accepts "
+                                         "deploys")
+    source.add_argument("--registry", help="a registered bundle, e.g. models:/dexknot-policy@production "
+                                           "(MLFLOW_TRACKING_URI says which store)")
     serve.add_argument("--host", help="bind address (default deploy.server.host = 127.0.0.1)")
     serve.add_argument("--port", type=int, help="websocket port (default deploy.server.port)")
     serve.add_argument("--deploy-port", type=int, help="HTTP deploy endpoint port (default deploy.server.deploy_port)")

@@ -117,3 +117,16 @@ def test_token_from_env_or_file(tmp_path: Path, monkeypatch: pytest.MonkeyPatch)
         monkeypatch.delenv("DEXKNOT_DEPLOY_TOKEN")
         monkeypatch.setenv("DEXKNOT_DEPLOY_TOKEN_FILE", "")
         HttpTarget("http://127.0.0.1:1").status()
+
+
+def test_cli_push_and_rollback_local(bundles: list[Path], tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    from dexknot.cli import main
+
+    target = tmp_path / "deployed"
+    assert main(["--params", str(tmp_path / "none.yaml"), "push", str(bundles[0]), "--target", str(target)]) == 0
+    assert main(["--params", str(tmp_path / "none.yaml"), "push", str(bundles[1]), "--target", str(target)]) == 0
+    assert f"active: {_version(bundles[1])}" in capsys.readouterr().out
+    assert main(["--params", str(tmp_path / "none.yaml"), "rollback", "--target", str(target)]) == 0
+    assert capsys.readouterr().out.strip() == f"active: {_version(bundles[0])}"
+    assert main(["--params", str(tmp_path / "none.yaml"), "push", str(tmp_path), "--target", str(target)]) == 1
+    assert "manifest.json: missing" in capsys.readouterr().err

@@ -9,9 +9,8 @@ from pathlib import Path
 
 import pytest
 from mlflow import MlflowClient
-from mlflow.artifacts import download_artifacts
-
-from dexknot.deploy.bundle import verify_bundle
+from dexknot.deploy.bundle import BundleError, verify_bundle
+from dexknot.deploy.deploy_stage import download_registered
 from dexknot.deploy.releases import ReleaseStore
 from dexknot.deploy.targets import LocalTarget, push
 from dexknot.pipeline import run_stage
@@ -49,9 +48,10 @@ def test_deploy_stage_local_target_and_registry(tmp_path: Path, monkeypatch: pyt
     production = client.get_model_version_by_alias("dexknot-policy", "production")
     assert int(production.version) == 1 and production.tags["dexknot.bundle_version"] == version
     assert client.get_run(metrics["mlflow_run_id"]).data.tags["dexknot.bundle_version"] == version
-    downloaded = download_artifacts(artifact_uri="models:/dexknot-policy@production",
-                                    dst_path=str(tmp_path / "from_registry"))
+    downloaded = download_registered("models:/dexknot-policy@production", tmp_path / "from_registry")
     assert verify_bundle(downloaded)["bundle_version"] == version
+    with pytest.raises(BundleError, match="dexknot-policy@staging"):
+        download_registered("models:/dexknot-policy@staging", tmp_path / "none")
     # New weights: a new version, the alias moves, the target keeps the old one as previous.
     _models(tmp_path, seed=1)
     _run(stage)

@@ -78,6 +78,21 @@ def register(run: Any, bundle_dir: Path, name: str, alias: str, version: str) ->
     return str(model_version.version)
 
 
+def download_registered(uri: str, dst: str | Path) -> Path:
+    """The bundle of a registry URI (``models:/dexknot-policy@production``) in ``dst``, verified; raises BundleError."""
+    from mlflow.artifacts import download_artifacts
+    from mlflow.exceptions import MlflowException
+
+    from dexknot.deploy.bundle import verify_bundle
+
+    try:
+        path = Path(download_artifacts(artifact_uri=uri, dst_path=str(dst)))
+    except MlflowException as exc:
+        raise BundleError(f"{uri}: cannot download from the MLflow registry ({exc.message})") from None
+    verify_bundle(path)
+    return path
+
+
 def confirm_runtime(url: str, version: str, token_env: str, token_file_env: str, timeout_s: float) -> dict[str, Any]:
     """Ask the runtime at ``url`` for its status until it reports ``version`` active (or ``timeout_s`` passes)."""
     runtime = HttpTarget(url, token_env, token_file_env)
