@@ -189,6 +189,22 @@ def test_deploy_needs_the_token_and_never_activates_a_bad_bundle(served, bundles
     assert server.health()["bundle_version"] == before and store.current.name == before
 
 
+def test_reload_serves_a_release_pushed_to_the_folder(served, bundles) -> None:
+    server, root = served
+    before = server.health()["bundle_version"]
+    other = bundles[1] if before == _version(bundles[0]) else bundles[0]
+    push(LocalTarget(root), other)
+    assert server.health()["bundle_version"] == before  # a file copy alone changes nothing in memory
+    request = urllib.request.Request(f"{server.deploy_url}/reload", data=b"", method="POST",
+                                     headers={"Authorization": "Bearer wrong"})
+    with pytest.raises(urllib.error.HTTPError, match="401"):
+        urllib.request.urlopen(request, timeout=60)
+    request.headers["Authorization"] = f"Bearer {TOKEN}"
+    with urllib.request.urlopen(request, timeout=300) as response:
+        assert json.loads(response.read())["active_version"] == _version(other)
+    assert server.health()["bundle_version"] == _version(other)
+
+
 def test_killed_during_upload_restarts_on_the_previous_bundle(bundles, tmp_path: Path) -> None:
     push(LocalTarget(tmp_path / "deployed"), bundles[0])
     server = ServerProcess(tmp_path / "deployed", tmp_path / "server.log")

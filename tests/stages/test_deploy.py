@@ -77,6 +77,15 @@ def test_deploy_stage_http_target_is_confirmed_by_the_runtime(tmp_path: Path,
         assert report["runtime_confirmed"] is True
         assert server.health()["bundle_version"] == report["bundle_version"]
         assert ReleaseStore(tmp_path / "robot").current.name == report["bundle_version"]
+        # A local push into the folder the runtime serves, then the stage asks it to reload.
+        prepare_workspace(tmp_path, [f"deploy.target={tmp_path / 'robot'}", f"deploy.runtime_url={server.deploy_url}"],
+                          monkeypatch)
+        _models(tmp_path, seed=2)
+        _run(stage)
+        reloaded = read_json(tmp_path / "reports" / "deploy.json")
+        assert reloaded["runtime_confirmed"] is True and reloaded["bundle_version"] != report["bundle_version"]
+        assert server.health()["bundle_version"] == reloaded["bundle_version"]
+        report = reloaded
         monkeypatch.setenv("DEXKNOT_DEPLOY_TOKEN", "not-the-token")
         with pytest.raises(SystemExit) as exit_info:
             _run(stage)

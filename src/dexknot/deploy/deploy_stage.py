@@ -11,8 +11,8 @@
    registered model ``deploy.registered_model`` (source ``runs:/<id>/bundle``, no pickle),
    tagged with its bundle version, and gets the alias ``deploy.alias``;
 5. with ``deploy.runtime_url`` set, the runtime's ``/status`` must report the new version active
-   (after an http target pushed it there, or after a push to the folder it serves and a
-   restart); otherwise the stage fails.
+   (an http target pushed it there; after a local or ssh push to the folder the runtime serves,
+   the stage first asks it to ``POST /reload``); otherwise the stage fails.
 """
 
 from __future__ import annotations
@@ -139,6 +139,12 @@ def deploy(params: Any, run: Any) -> dict[str, Any]:
                   "dexknot.registered_model": f"{cfg.registered_model}/{model_version}@{cfg.alias}"})
     runtime_confirmed = False
     if cfg.runtime_url:
+        if not isinstance(target, HttpTarget):
+            # The bundle reached the runtime's folder by file copy: ask it to verify and load it.
+            try:
+                HttpTarget(cfg.runtime_url, cfg.server.token_env, cfg.server.token_file_env).reload(cfg.timeout_s)
+            except TargetError as exc:
+                raise DeployError(f"runtime {cfg.runtime_url}: reload refused: {exc}") from exc
         confirm_runtime(cfg.runtime_url, version, cfg.server.token_env, cfg.server.token_file_env, cfg.timeout_s)
         runtime_confirmed = True
     log.info("deployed %s to %s; registered %s version %s as @%s", version, cfg.target, cfg.registered_model,

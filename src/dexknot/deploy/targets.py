@@ -193,6 +193,10 @@ class HttpTarget:
     def rollback(self, timeout_s: float = 120.0) -> dict[str, Any]:
         return self._request("POST", "/rollback", b"", timeout_s)
 
+    def reload(self, timeout_s: float = 120.0) -> dict[str, Any]:
+        """Ask the runtime to serve its folder's ``current`` (after a local or ssh push)."""
+        return self._request("POST", "/reload", b"", timeout_s)
+
 
 Target = LocalTarget | SshTarget | HttpTarget
 

@@ -7,8 +7,8 @@ Two listeners, both bound to 127.0.0.1 unless an address is given:
   binary reply with the action chunk; a bad frame gets a text frame with the reason and the
   connection is closed with code 1011 (other connections are unaffected). ``GET /healthz``
   on the same port answers 200 with a JSON status (active version, sessions, holds).
-- ``deploy_port``: HTTP. ``PUT /deploy`` (body: the bundle as a tar) and ``POST /rollback``
-  need ``Authorization: Bearer <token>`` (token from the environment or a token file; 401
+- ``deploy_port``: HTTP. ``PUT /deploy`` (body: the bundle as a tar), ``POST /rollback`` and
+  ``POST /reload`` (serve the folder's ``current``, after a local or ssh push) need ``Authorization: Bearer <token>`` (token from the environment or a token file; 401
   otherwise); ``GET /status`` is open. An upload is unpacked into ``staging/`` (plain files
   only), verified (every sha256), loaded and warmed up; only then it becomes ``current`` on
   disk and the active bundle in memory. Sessions switch at their next episode start. An
@@ -221,6 +221,20 @@ class Runtime:
         log.info("deployed %s (previous %s)", candidate.version, previous.version)
         return {"active_version": candidate.version, "previous_version": previous.version}
 
+    def reload(self) -> dict[str, Any]:
+        """Serve the store's ``current`` (pushed there by a local or ssh target): verify, warm up, switch."""
+        if self.store is None or self.store.current is None:
+            raise BundleError("reload needs a target folder with a current release")
+        current = self.store.current
+        with self._lock:
+            previous = self.active
+        if current.name != previous.version:
+            candidate = prepare(current, self.config.inference_threads)
+            with self._lock:
+                self.active = candidate
+                self.deploys += 1
+        return {"active_version": self.get_active().version, "previous_version": previous.version}
+
     def rollback(self) -> dict[str, Any]:
         if self.store is None:
             raise BundleError("rollback needs a target folder (releases/, current, previous)")
@@ -341,10 +355,11 @@ class Runtime:
                 self._guarded(lambda: runtime.deploy_upload(self.rfile.read, length))
 
             def do_POST(self) -> None:  # noqa: N802
-                if self.path != "/rollback":
+                actions = {"/rollback": runtime.rollback, "/reload": runtime.reload}
+                if self.path not in actions:
                     self._json(HTTPStatus.NOT_FOUND, {"error": f"no endpoint {self.path}"})
                     return
-                self._guarded(runtime.rollback)
+                self._guarded(actions[self.path])
 
             def log_message(self, format: str, *args: Any) -> None:  # noqa: A002 (base-class signature)
                 log.info("deploy endpoint: " + format, *args)
