@@ -169,3 +169,32 @@ stages:
       metrics:
         - ${policy.metrics_dir}/train_policy_${item}.json:
             cache: false
+  deploy:
+    cmd: python stages/deploy.py
+    deps:
+      - stages/deploy.py
+      - src/dexknot/deploy
+      - src/dexknot/runtime
+      - src/dexknot/models/checkpoint.py
+      - src/dexknot/models/encoder_bundle.py
+      - models/policy/dexknot
+      - models/encoder
+    params:
+      - seed
+      - deploy
+      - policy
+      - demos.keypoint_source
+      - demos.similarity_threshold
+      - demos.identify_cloud
+      - demos.policy_cloud
+      - demos.image_size
+      - track.tracker
+      - track.keypoints
+      - track.segmentation
+    outs:
+      - models/bundle
+      - reports/deploy.json:
+          cache: false
+    metrics:
+      - reports/metrics/deploy.json:
+          cache: false
