@@ -46,8 +46,9 @@ def pipeline_repo(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def _data_outs(root: Path) -> dict[str, str]:
     """Hashes of the data and model outputs in dvc.lock (metrics hold run ids and timings)."""
     lock = yaml.safe_load((root / "dvc.lock").read_text())
+    # The deploy bundle's manifest records run provenance (git commit, MLflow run ids) by design.
     return {o["path"]: o["md5"] for stage in lock["stages"].values() for o in stage.get("outs", [])
-            if o["path"].startswith(("data/", "models/"))}
+            if o["path"].startswith(("data/", "models/")) and o["path"] != "models/bundle"}
 
 
 def test_repro_writes_every_stage_output(pipeline_repo: Path) -> None:
@@ -126,6 +127,21 @@ def test_repro_preprocesses_demonstrations_and_trains_every_method(pipeline_repo
     with sqlite3.connect(pipeline_repo / "mlflow.db") as db:
         names = {row[0] for row in db.execute("select name from runs where run_uuid in (?, ?, ?)", tuple(runs))}
     assert names == {"train_policy@dexknot", "train_policy@dp3", "train_policy@dp"}
+
+
+def test_repro_deploys_a_verified_bundle_registered_as_production(pipeline_repo: Path) -> None:
+    import mlflow
+
+    from dexknot.deploy.bundle import verify_bundle
+    from dexknot.deploy.releases import ReleaseStore
+
+    metrics = json.loads((pipeline_repo / "reports" / "metrics" / "deploy.json").read_text())
+    version = verify_bundle(pipeline_repo / "models" / "bundle")["bundle_version"]
+    assert ReleaseStore(pipeline_repo / "models" / "deployed").current.name == version
+    client = mlflow.MlflowClient(tracking_uri=f"sqlite:///{pipeline_repo / 'mlflow.db'}")
+    production = client.get_model_version_by_alias("dexknot-policy", "production")
+    assert production.tags["dexknot.bundle_version"] == version
+    assert int(production.version) == metrics["registered_model_version"]
 
 
 def test_forced_rerun_reproduces_identical_outputs(pipeline_repo: Path) -> None:
