@@ -169,3 +169,57 @@ stages:
       metrics:
         - ${policy.metrics_dir}/train_policy_${item}.json:
             cache: false
+  evaluate:
+    cmd: python stages/evaluate.py
+    deps:
+      - stages/evaluate.py
+      - src/dexknot/evaluation/closed_loop.py
+      - src/dexknot/evaluation/eval_report.py
+      - src/dexknot/sim
+      - src/dexknot/robot
+      - src/dexknot/perception
+      - src/dexknot/models
+      - src/dexknot/policy/controller.py
+      - src/dexknot/policy/demo_preprocess.py
+      - src/dexknot/policy/online_keypoints.py
+      - src/dexknot/policy/keypoint_identification.py
+      - ${evaluate.catalog}
+      - ${evaluate.policy_dir}/dexknot
+      - ${evaluate.policy_dir}/dp3
+      - ${evaluate.policy_dir}/dp
+      - ${demos.encoder_checkpoint}
+      - ${demos.reference}
+    params:
+      - seed
+      - evaluate
+      - synth
+      - robot
+      - knot
+      - demos
+      - track.tracker
+      - track.keypoints
+    outs:
+      - ${evaluate.report}:
+          cache: false
+      - ${evaluate.tables_dir}/seen.md:
+          cache: false
+      - ${evaluate.tables_dir}/unseen.md:
+          cache: false
+      - ${evaluate.figures_dir}/eval_rollouts.gif
+    metrics:
+      - ${evaluate.metrics}:
+          cache: false
+    plots:
+      - ${evaluate.plots_dir}/eval_success.json:
+          cache: false
+          x: state
+          y: success_rate
+          template: bar_horizontal
+      - ${evaluate.plots_dir}/eval_stage_reach.json:
+          cache: false
+          x: stage
+          y: reach_rate
+      - ${evaluate.figures_dir}/eval_success.png:
+          cache: false
+      - ${evaluate.figures_dir}/eval_stage_reach.png:
+          cache: false

@@ -440,3 +440,28 @@ annotate:
   move_threshold_px: 5.0
   device: cpu
   metrics: reports/metrics/annotate.json
+
+# Closed-loop evaluation in the simulated world (stage `evaluate`). Default scale: the first
+# bag of each set, every state, 1 trial (minutes on 2 CPU cores); paper scale:
+# bags_per_set: 0 (3 seen + 3 unseen bags) and trials: 3 (see README, "Evaluation").
+evaluate:
+  methods: [dexknot, dp3, dp]
+  catalog: configs/bags.yaml
+  seen_set: demonstration
+  unseen_set: evaluation
+  bags_per_set: 1
+  deformations: [VC, HC, DC, TF, IF]
+  trials: 1
+  steps: 160
+  keypoint_source: track
+  policy_dir: models/policy
+  num_inference_steps: 0
+  temporal_ensemble: false
+  workers: 0
+  rollout_size: [120, 160]
+  rollout_stride: 4
+  report: reports/eval.json
+  tables_dir: reports/tables
+  plots_dir: reports/plots
+  figures_dir: reports/figures
+  metrics: reports/metrics/eval.json

@@ -23,6 +23,7 @@ pytestmark = pytest.mark.slow
 # Demonstrations: 60-step expert attempts, at most 3 per cell, on 2 bags x 2 states; with
 # the root seed 0 exactly two succeed (bag04 VC attempt 2, bag06 HC attempt 0: measured),
 # so the demos store has a training and a validation episode; tiny policies train 1 epoch.
+# Evaluation: every method on the first seen (bag04) and unseen (bag08) bag, HC, 1 trial of 20 steps.
 TINY = ["synth.bags=[bag01,bag04]", "synth.deformations=[VC,TF]", "synth.frames_per_video=4", "synth.workers=2",
         "ingest.workers=2", "track.workers=2", "pairs.p_m=0.3", "encoder.max_epochs=1", "encoder.model.n_points=256",
         "encoder.model.sa_npoints=[64,16,8,4]", "encoder.model.feature_dim=64", "encoder.report_frames_per_video=2",
@@ -32,7 +33,8 @@ TINY = ["synth.bags=[bag01,bag04]", "synth.deformations=[VC,TF]", "synth.frames_
         "demos.identify_cloud.n_points=256", "demos.policy_cloud.n_points=128", "policy.train.epochs=1",
         "policy.train.batch_size=16", "policy.network.n_layers=1", "policy.network.d_model=64",
         "policy.network.unet_down_dims=[32,64,128]", "policy.network.image_base_width=16",
-        "policy.train.max_val_batches=1"]
+        "policy.train.max_val_batches=1", "evaluate.bags_per_set=1", "evaluate.deformations=[HC]",
+        "evaluate.trials=1", "evaluate.steps=20", "evaluate.workers=2"]
 
 
 @pytest.fixture(scope="module")
@@ -127,6 +129,26 @@ def test_repro_preprocesses_demonstrations_and_trains_every_method(pipeline_repo
     assert names == {"train_policy@dexknot", "train_policy@dp3", "train_policy@dp"}
 
 
+def test_repro_evaluates_every_method_closed_loop(pipeline_repo: Path) -> None:
+    metrics = json.loads((pipeline_repo / "reports" / "metrics" / "eval.json").read_text())
+    assert metrics["trials"] == 6
+    for method in ("dexknot", "dp3", "dp"):
+        for split in ("seen", "unseen"):
+            cell = metrics["methods"][method][split]["HC"]
+            assert cell["trials"] == 1 and cell["ci95_low"] <= cell["success_rate"] <= cell["ci95_high"]
+    assert metrics["methods"]["dexknot"]["seen"]["all"]["keypoint_error_m"] > 0
+    trials = json.loads((pipeline_repo / "reports" / "eval.json").read_text())["trials"]
+    assert {(t["bag_id"], t["split"]) for t in trials} == {("bag04", "seen"), ("bag08", "unseen")}
+    for split in ("seen", "unseen"):
+        table = (pipeline_repo / "reports" / "tables" / f"{split}.md").read_text()
+        assert "| DexKnot |" in table and "| DP3 |" in table and "| DP |" in table
+    for name in ("eval_success.png", "eval_stage_reach.png", "eval_rollouts.gif"):
+        assert (pipeline_repo / "reports" / "figures" / name).stat().st_size > 1000
+    assert "reports/metrics/eval.json" in run(pipeline_repo, "dvc", "metrics", "show", "--json").stdout
+    plots = run(pipeline_repo, "dvc", "plots", "show", "--json").stdout
+    assert "eval_success.json" in plots and "eval_stage_reach.png" in plots
+
+
 def test_forced_rerun_reproduces_identical_outputs(pipeline_repo: Path) -> None:
     before = _data_outs(pipeline_repo)
     assert {"data/tracks", "data/pairs"} <= set(before)
@@ -151,3 +173,7 @@ def test_queued_experiment_logs_into_main_store(pipeline_repo: Path) -> None:
     stages = [stage for _, stage in rows]
     assert "ingest" in stages and len(stages) == len(set(stages))
     assert {name for name, _ in rows} == {"zstd9"}
+    # The experiment reran the evaluation: the ablation table lists it next to the baseline.
+    run(pipeline_repo, "python", "-m", "dexknot.cli", "report", "ablation")
+    ablation = (pipeline_repo / "reports" / "tables" / "ablation.md").read_text()
+    assert "| zstd9 |" in ablation and "| HC |" in ablation.splitlines()[4]

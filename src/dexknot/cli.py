@@ -1,4 +1,4 @@
-"""The `dexknot` command: params, ingest, doctor (and more as stages arrive)."""
+"""The `dexknot` command: params, ingest, annotate, report, doctor."""
 
 from __future__ import annotations
 
@@ -123,6 +123,21 @@ def _doctor(args: argparse.Namespace) -> int:
     return 0 if all(c.ok for c in results) else 1
 
 
+def _report_ablation(args: argparse.Namespace) -> int:
+    from dexknot.config import load_params
+    from dexknot.evaluation.ablation import AblationError, collect_ablation
+
+    cfg = load_params(args.params).evaluate
+    out = args.out or str(Path(cfg.tables_dir) / "ablation.md")
+    try:
+        path = collect_ablation(out, args.method, cfg.deformations)
+    except AblationError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    print(f"wrote {path}")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="dexknot", description=__doc__)
     parser.add_argument("--params", default="params.yaml", help="params file (default: params.yaml)")
@@ -155,6 +170,14 @@ def build_parser() -> argparse.ArgumentParser:
     annotate.add_argument("--names", help="the export's 10 keypoint names, comma-separated, in our order "
                                           "(default: the export uses our names)")
     annotate.set_defaults(func=_annotate)
+
+    report = commands.add_parser("report", help="reports collected across DVC experiments")
+    report_cmds = report.add_subparsers(dest="report_command", required=True)
+    ablation = report_cmds.add_parser("ablation", help="the ablation table from `dvc exp show --json` "
+                                                       "(default: evaluate.tables_dir/ablation.md)")
+    ablation.add_argument("--method", default="dexknot", help="method whose successes are tabled (default: dexknot)")
+    ablation.add_argument("--out", help="Markdown file to write")
+    ablation.set_defaults(func=_report_ablation)
 
     doctor = commands.add_parser("doctor", help="check this machine: packages, EGL, open3d, MLflow, disk")
     doctor.set_defaults(func=_doctor)

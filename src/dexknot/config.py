@@ -353,6 +353,44 @@ class AnnotateParams:
                          help="proposal accuracy on recordings with ground truth (--measure)")
 
 
+EVALUATION_METHODS = ("dexknot", "dp3", "dp", "oracle", "random")
+
+
+@dataclass(frozen=True)
+class EvaluateParams:
+    """Closed-loop evaluation in the simulated world (``evaluate`` stage), the paper's protocol.
+
+    Each trial starts from a fresh seeded start state of a (bag, deformation) cell; the
+    same cells and seeds are used for every method (paired comparison). Paper scale:
+    ``bags_per_set: 0`` (all 3 seen and 3 unseen bags) and ``trials: 3``.
+    """
+
+    methods: list[str] = _spec(["dexknot", "dp3", "dp"], choices=EVALUATION_METHODS,
+                               help="policies to evaluate (trained ones read policy_dir/<method>; oracle = "
+                                    "the scripted expert, random = uniform random joint targets)")
+    catalog: str = _spec("configs/bags.yaml", help="bag catalog the seen and unseen bags are read from")
+    seen_set: str = _spec("demonstration", help="catalog set of the seen bags (the demonstration bags)")
+    unseen_set: str = _spec("evaluation", help="catalog set of the unseen (novel) bags")
+    bags_per_set: int = _spec(1, min=0, help="first bags of each set evaluated; 0 = every bag (paper)")
+    deformations: list[str] = _spec(list(DEFORMATION_LABELS), choices=DEFORMATION_LABELS,
+                                    help="start states evaluated")
+    trials: int = _spec(1, min=1, help="trials per (bag, state); paper: 3")
+    steps: int = _spec(160, min=1, help="control steps per trial (10 Hz: synth.demos.fps)")
+    keypoint_source: str = _spec("track", choices=("track", "reidentify"),
+                                 help="DexKnot keypoints at run time: track (paper) or reidentify (w/o TAP)")
+    policy_dir: str = _spec("models/policy", help="trained policies, one folder per method")
+    num_inference_steps: int = _spec(0, min=0, help="DDIM steps per chunk; 0 = the policy's own setting")
+    temporal_ensemble: bool = _spec(False, help="average overlapping chunks (ACT) instead of executing the latest")
+    workers: int = _spec(0, min=0, help="parallel trial processes; 0 = one per core")
+    rollout_size: list[int] = _spec([120, 160], min=16, max=1024, help="rollout GIF frame size [height, width] px")
+    rollout_stride: int = _spec(4, min=1, help="rollout GIFs keep every n-th control step")
+    report: str = _spec("reports/eval.json", help="per-trial results")
+    tables_dir: str = _spec("reports/tables", help="seen.md, unseen.md (and ablation.md from the CLI)")
+    plots_dir: str = _spec("reports/plots", help="data files of the DVC plots")
+    figures_dir: str = _spec("reports/figures", help="static PNG plots and rollout GIF")
+    metrics: str = _spec("reports/metrics/eval.json", help="success tables (DVC metrics)")
+
+
 @dataclass(frozen=True)
 class TrackingParams:
     """MLflow tracking (shared by every stage)."""
@@ -376,6 +414,7 @@ class Params:
     demos: DemosParams = field(default_factory=DemosParams)
     policy: PolicyParams = field(default_factory=PolicyParams)
     annotate: AnnotateParams = field(default_factory=AnnotateParams)
+    evaluate: EvaluateParams = field(default_factory=EvaluateParams)
 
 
 def load_params(path: str | Path = "params.yaml", overrides: list[str] | None = None) -> Params:

@@ -110,6 +110,32 @@ def _rng(seed: int, episode_id: str, step: int, purpose: int) -> np.random.Gener
     return np.random.default_rng(np.random.SeedSequence([seed, zlib.crc32(episode_id.encode()), step, purpose]))
 
 
+def make_online_keypoints(inputs: EpisodeInputs, intrinsics: Any, depth_scale: float, camera_to_base: np.ndarray,
+                          episode_id: str) -> OnlineKeypoints:
+    """The online keypoint provider of one episode (``inputs.keypoint_source`` track or reidentify).
+
+    Shared by the demos stage and the closed-loop evaluation, so both see the same keypoints.
+    """
+    encoder, reference = load_identifier(inputs.encoder_checkpoint, inputs.reference)
+    return OnlineKeypoints(inputs.keypoint_source, encoder, reference, intrinsics, depth_scale, camera_to_base,
+                           inputs.identify_cloud, inputs.tracker, inputs.keypoints, inputs.similarity_threshold,
+                           lambda step: _rng(inputs.seed, episode_id, step, _IDENTIFY_PURPOSE))
+
+
+def policy_step_inputs(rgb: np.ndarray, depth: np.ndarray, intrinsics: Any, depth_scale: float,
+                       camera_to_base: np.ndarray, inputs: EpisodeInputs, episode_id: str,
+                       step: int) -> tuple[Any, np.ndarray]:
+    """The DP3 cloud (``inputs.policy_cloud``) and the DP image of one step.
+
+    Returns the cloud (``.points`` (n_points, 3) float32 metres, base frame; ``.valid``) and the
+    RGB resized to ``inputs.image_size`` ((h, w, 3) uint8, area interpolation).
+    """
+    cloud = build_cloud(depth, None, intrinsics, depth_scale, camera_to_base, inputs.policy_cloud,
+                        _rng(inputs.seed, episode_id, step, _POLICY_PURPOSE))
+    height, width = inputs.image_size
+    return cloud, cv2.resize(rgb, (width, height), interpolation=cv2.INTER_AREA)
+
+
 def _online_keypoints(episode: DemoEpisodeFile, inputs: EpisodeInputs, episode_id: str) -> OnlineKeypoints | None:
     """The online keypoint provider of the episode, or None for the ground-truth source."""
     if inputs.keypoint_source == "ground_truth":
@@ -117,12 +143,8 @@ def _online_keypoints(episode: DemoEpisodeFile, inputs: EpisodeInputs, episode_i
             raise DemoPreprocessError(f"{episode.path}: /ground_truth/keypoints_3d: missing, but "
                                       "demos.keypoint_source=ground_truth needs it (synthetic episodes only)")
         return None
-    encoder, reference = load_identifier(inputs.encoder_checkpoint, inputs.reference)
     meta = episode.meta
-    return OnlineKeypoints(inputs.keypoint_source, encoder, reference, meta.intrinsics, meta.depth_scale,
-                           meta.camera_to_base, inputs.identify_cloud, inputs.tracker, inputs.keypoints,
-                           inputs.similarity_threshold,
-                           lambda step: _rng(inputs.seed, episode_id, step, _IDENTIFY_PURPOSE))
+    return make_online_keypoints(inputs, meta.intrinsics, meta.depth_scale, meta.camera_to_base, episode_id)
 
 
 def preprocess_episode(path: str | Path, inputs: EpisodeInputs) -> EpisodeResult:
@@ -154,12 +176,11 @@ def preprocess_episode(path: str | Path, inputs: EpisodeInputs) -> EpisodeResult
                     arrays["keypoints"][t], arrays["keypoints_valid"][t] = online.step(rgb, depth)
                 except IdentificationError as exc:
                     raise DemoPreprocessError(f"{path}: frame {t}: {exc} (demos.identify_cloud)") from exc
-            cloud = build_cloud(depth, None, meta.intrinsics, meta.depth_scale, meta.camera_to_base,
-                                inputs.policy_cloud, _rng(inputs.seed, episode_id, t, _POLICY_PURPOSE))
+            cloud, arrays["image"][t] = policy_step_inputs(rgb, depth, meta.intrinsics, meta.depth_scale,
+                                                           meta.camera_to_base, inputs, episode_id, t)
             arrays["pointcloud"][t] = cloud.points
             if not cloud.valid:
                 bad_clouds.append(t)
-            arrays["image"][t] = cv2.resize(rgb, (width, height), interpolation=cv2.INTER_AREA)
         truth = episode.keypoints_3d_gt
     warnings = list(online.warnings) if online is not None else []
     if bad_clouds:

@@ -1,0 +1,122 @@
+"""The ablation table: DVC experiments' evaluation metrics side by side (``dexknot report ablation``).
+
+Every experiment (``dvc exp run [--queue] -n NAME -S key=value``) stores its
+``reports/metrics/eval.json``; ``dvc exp show --json`` lists them with their params.
+:func:`experiments_from_exp_show` walks that JSON (the workspace, each baseline commit and
+the experiments of each), :func:`render_ablation` writes one row per experiment with the
+params that distinguish the ablations and the method's successes/trials per state.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+from collections.abc import Iterator, Mapping, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from dexknot.evaluation.eval_report import ALL, SPLIT_TITLES, wilson_interval
+from dexknot.io.atomic import atomic_write_bytes
+
+EVAL_METRICS = "reports/metrics/eval.json"
+# The params that define the paper's ablations, shown in the table.
+ABLATION_PARAMS = ("pairs.exclude_deformations", "demos.keypoint_source", "evaluate.keypoint_source")
+
+
+class AblationError(RuntimeError):
+    """``dvc exp show`` failed or gave no experiment with evaluation metrics."""
+
+
+@dataclass(frozen=True)
+class Experiment:
+    """One row: a label (experiment name or short rev), its params (dotted keys) and eval metrics."""
+
+    label: str
+    params: dict[str, Any]
+    metrics: dict[str, Any]
+
+
+def _flatten(tree: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for key, value in tree.items():
+        if isinstance(value, Mapping):
+            out.update(_flatten(value, f"{prefix}{key}."))
+        else:
+            out[f"{prefix}{key}"] = value
+    return out
+
+
+def _walk(entries: Sequence[Mapping[str, Any]]) -> Iterator[Mapping[str, Any]]:
+    for entry in entries or ():
+        yield entry
+        for group in entry.get("experiments") or ():
+            yield from _walk(group.get("revs") or ())
+
+
+def experiments_from_exp_show(shown: Sequence[Mapping[str, Any]], metrics_file: str = EVAL_METRICS) -> list[Experiment]:
+    """The experiments of ``dvc exp show --json`` output that have ``metrics_file``, in listed order."""
+    found = []
+    for entry in _walk(shown):
+        data = entry.get("data") or {}
+        metrics = ((data.get("metrics") or {}).get(metrics_file) or {}).get("data")
+        if not metrics or "methods" not in metrics:
+            continue
+        params = _flatten(((data.get("params") or {}).get("params.yaml") or {}).get("data") or {})
+        rev = str(entry.get("rev", "?"))
+        label = entry.get("name") or (rev if rev == "workspace" else rev[:7])
+        found.append(Experiment(str(label), params, metrics))
+    return found
+
+
+def _cell(table: Mapping[str, Any], state: str) -> str:
+    cell = table.get(state)
+    if cell is None:
+        return "–"
+    low, high = wilson_interval(cell["successes"], cell["trials"])
+    return f"{cell['successes']}/{cell['trials']} [{100 * low:.0f}–{100 * high:.0f}%]"
+
+
+def render_ablation(experiments: Sequence[Experiment], method: str, deformations: Sequence[str]) -> str:
+    """Markdown: per split, one row per experiment (ablation params, then ``method``'s successes per state)."""
+    lines = [f"# Ablations of {method} (simulated)", ""]
+    for split in ("seen", "unseen"):
+        rows = [e for e in experiments if split in e.metrics["methods"].get(method, {})]
+        if not rows:
+            continue
+        states = [s for s in deformations if any(s in e.metrics["methods"][method][split] for e in rows)] + [ALL]
+        lines += [f"## {SPLIT_TITLES[split]}", "",
+                  "| Experiment | " + " | ".join(ABLATION_PARAMS) + " | "
+                  + " | ".join("All" if s == ALL else s for s in states) + " |",
+                  "|---|" + "---|" * (len(ABLATION_PARAMS) + len(states))]
+        for e in rows:
+            table = e.metrics["methods"][method][split]
+            values = [json.dumps(e.params.get(key)) if isinstance(e.params.get(key), list) else str(e.params.get(key))
+                      for key in ABLATION_PARAMS]
+            lines.append(f"| {e.label} | " + " | ".join(values) + " | "
+                         + " | ".join(_cell(table, s) for s in states) + " |")
+        lines.append("")
+    lines += ["Successes/trials of the staged knot check; brackets: Wilson 95% interval. Rows: "
+              "`dvc exp show` experiments with evaluation metrics.", ""]
+    return "\n".join(lines)
+
+
+def collect_ablation(out: str | Path, method: str, deformations: Sequence[str], repo: str | Path = ".") -> Path:
+    """Run ``dvc exp show --json`` in ``repo`` and write the ablation table to ``out``.
+
+    Raises:
+        AblationError: dvc failed, or no experiment has evaluation metrics.
+    """
+    try:
+        completed = subprocess.run(["dvc", "exp", "show", "--json"], cwd=repo, capture_output=True, text=True,
+                                   check=True)
+    except (OSError, subprocess.CalledProcessError) as exc:
+        detail = getattr(exc, "stderr", "") or str(exc)
+        raise AblationError(f"dvc exp show --json failed in {repo}: {detail.strip()}") from exc
+    experiments = experiments_from_exp_show(json.loads(completed.stdout))
+    if not experiments:
+        raise AblationError(f"no experiment in {repo} has {EVAL_METRICS}; run the evaluate stage "
+                            "(dvc repro, dvc exp run) first")
+    path = Path(out)
+    atomic_write_bytes(path, render_ablation(experiments, method, deformations).encode("utf-8"))
+    return path

@@ -1,0 +1,44 @@
+"""The ablation table from `dvc exp show --json` output."""
+
+from __future__ import annotations
+
+from dexknot.evaluation.ablation import experiments_from_exp_show, render_ablation
+
+
+def _metrics(k: int) -> dict:
+    cell = {"successes": k, "trials": 3}
+    return {"methods": {"dexknot": {"seen": {"TF": cell, "all": cell}}}}
+
+
+def _data(keypoint_source: str, exclude: list[str], k: int | None) -> dict:
+    metrics = {} if k is None else {"reports/metrics/eval.json": {"data": _metrics(k)}}
+    params = {"params.yaml": {"data": {"pairs": {"exclude_deformations": exclude},
+                                       "demos": {"keypoint_source": keypoint_source},
+                                       "evaluate": {"keypoint_source": keypoint_source}}}}
+    return {"metrics": metrics, "params": params}
+
+
+# The layout of DVC 3's `dvc exp show --json`: workspace, baseline commit, its experiments.
+SHOWN = [
+    {"rev": "workspace", "name": None, "data": _data("track", [], None), "experiments": None},
+    {"rev": "0123456789abcdef", "name": "main", "data": _data("track", [], 3), "experiments": [
+        {"name": "wo-tap", "revs": [{"rev": "fedcba98", "name": "wo-tap", "data": _data("reidentify", [], 1),
+                                     "experiments": None}]},
+        {"name": "wo-tf-if", "revs": [{"rev": "aaaabbbb", "name": "wo-tf-if", "data": _data("track", ["TF", "IF"], 0),
+                                       "experiments": None}]}]}]
+
+
+def test_experiments_with_eval_metrics_are_collected_in_order() -> None:
+    experiments = experiments_from_exp_show(SHOWN)
+    assert [e.label for e in experiments] == ["main", "wo-tap", "wo-tf-if"]
+    assert experiments[1].params["demos.keypoint_source"] == "reidentify"
+
+
+def test_ablation_table_lists_params_and_successes() -> None:
+    table = render_ablation(experiments_from_exp_show(SHOWN), "dexknot", ["VC", "TF"])
+    lines = table.splitlines()
+    header = "| Experiment | pairs.exclude_deformations | demos.keypoint_source | evaluate.keypoint_source | TF | All |"
+    assert header in lines
+    assert '| wo-tf-if | ["TF", "IF"] | track | track | 0/3 [0–56%] | 0/3 [0–56%] |' in lines
+    assert "| main | [] | track | track | 3/3 [44–100%] | 3/3 [44–100%] |" in lines
+    assert "Unseen" not in table

@@ -1,0 +1,47 @@
+"""Closed-loop trials through the shared episode loop: the oracle succeeds, random actions fail."""
+
+from __future__ import annotations
+
+import pytest
+
+from dexknot.config import load_params
+from dexknot.evaluation.closed_loop import TrialSpec, eval_context, plan_trials, run_trial, run_trials
+from dexknot.pipeline import stage_seed
+from dexknot.policy.demo_preprocess import episode_inputs
+
+# The e2e test's expert cell: bag06 HC, 60 steps, demo seed of root seed 0, attempt 0 succeeds.
+ORACLE_OVERRIDES = ["synth.demos.steps=60", "evaluate.steps=60"]
+
+
+@pytest.fixture(scope="module")
+def context():
+    params = load_params("params.yaml", ORACLE_OVERRIDES)
+    inputs = episode_inputs(params.demos, params.track.tracker, params.track.keypoints, 0)
+    return eval_context(params.evaluate, params.synth, params.robot, params.knot, inputs,
+                        stage_seed(0, "synth.demos"), record_rollouts=False)
+
+
+def test_oracle_succeeds_and_random_fails_through_the_same_loop(context) -> None:
+    specs = [TrialSpec("oracle", "seen", "bag06", "HC", 0), TrialSpec("random", "seen", "bag06", "HC", 0)]
+    oracle, random = run_trials(specs, context, workers=1, progress=False)
+    assert oracle["success"] and oracle["stage_reached"] == 4, oracle
+    assert oracle["reached"] == {"S1": True, "S2": True, "S3": True, "S4": True}
+    assert not random["success"] and random["stage_reached"] == 0, random
+    assert random["controller"]["policy_calls"] >= 1
+
+
+def test_trials_are_reproducible(context) -> None:
+    spec = TrialSpec("random", "unseen", "bag08", "TF", 0)
+    first, second = run_trial(spec, context), run_trial(spec, context)
+    for key in ("success", "stage_reached", "unstable", "steps"):
+        assert first[key] == second[key]
+
+
+def test_plan_covers_methods_splits_bags_states_and_trials() -> None:
+    params = load_params("params.yaml", ["evaluate.methods=[oracle,random]", "evaluate.bags_per_set=2",
+                                         "evaluate.deformations=[VC,TF]", "evaluate.trials=3"])
+    specs = plan_trials(params.evaluate)
+    assert len(specs) == 2 * 2 * 2 * 2 * 3
+    assert {s.bag_id for s in specs if s.split == "seen"} == {"bag04", "bag06"}
+    assert {s.bag_id for s in specs if s.split == "unseen"} == {"bag08", "bag09"}
+    assert len({(s.method, s.cell, s.trial) for s in specs}) == len(specs)
