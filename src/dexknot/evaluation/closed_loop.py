@@ -36,10 +36,10 @@ import numpy as np
 from tqdm import tqdm
 
 from dexknot.config import EvaluateParams, KnotParams, RobotParams, SynthParams
-from dexknot.policy.demo_preprocess import EpisodeInputs, make_online_keypoints, policy_step_inputs
+from dexknot.policy.demo_preprocess import EpisodeInputs, make_online_keypoints, policy_cloud, policy_image
 from dexknot.robot.joints import JOINT_LIMITS
 from dexknot.sim.catalog import CatalogError, load_catalog
-from dexknot.sim.demonstration import (ExpertCommander, HeadCameraInfo, StepObservation, simulate_episode)
+from dexknot.sim.demonstration import ExpertCommander, HeadCameraInfo, StepObservation, simulate_episode
 from dexknot.sim.demos import attempt_seed
 from dexknot.sim.knot_check import STAGES
 
@@ -169,13 +169,13 @@ class PolicyCommander:
             keypoints, _ = self.online.step(observation.rgb, observation.depth)
             self.keypoint_errors.append(float(np.linalg.norm(keypoints - observation.keypoints_gt, axis=1).mean()))
             obs["keypoints"] = keypoints.astype(np.float32)
-        else:
+        elif self.obs_type == "pointcloud":
             camera = self.camera
-            cloud, image = policy_step_inputs(observation.rgb, observation.depth, camera.intrinsics,
-                                              camera.depth_scale, camera.camera_to_base, self.perception,
-                                              self.trial_id, observation.step)
-            obs[self.obs_type] = (cloud.points.astype(np.float32) if self.obs_type == "pointcloud"
-                                  else np.ascontiguousarray(image.transpose(2, 0, 1)))
+            cloud = policy_cloud(observation.depth, camera.intrinsics, camera.depth_scale, camera.camera_to_base,
+                                 self.perception, self.trial_id, observation.step)
+            obs["pointcloud"] = cloud.points.astype(np.float32)
+        else:
+            obs["image"] = np.ascontiguousarray(policy_image(observation.rgb, self.perception).transpose(2, 0, 1))
         return obs
 
     def command(self, observation: StepObservation) -> np.ndarray:

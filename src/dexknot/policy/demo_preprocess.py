@@ -122,18 +122,18 @@ def make_online_keypoints(inputs: EpisodeInputs, intrinsics: Any, depth_scale: f
                            lambda step: _rng(inputs.seed, episode_id, step, _IDENTIFY_PURPOSE))
 
 
-def policy_step_inputs(rgb: np.ndarray, depth: np.ndarray, intrinsics: Any, depth_scale: float,
-                       camera_to_base: np.ndarray, inputs: EpisodeInputs, episode_id: str,
-                       step: int) -> tuple[Any, np.ndarray]:
-    """The DP3 cloud (``inputs.policy_cloud``) and the DP image of one step.
+def policy_cloud(depth: np.ndarray, intrinsics: Any, depth_scale: float, camera_to_base: np.ndarray,
+                 inputs: EpisodeInputs, episode_id: str, step: int) -> Any:
+    """The DP3 cloud of one step (``inputs.policy_cloud``): ``.points`` (n_points, 3) float32 metres, base
+    frame, and ``.valid``; the small-cloud fill is drawn from the episode's and step's own seed."""
+    return build_cloud(depth, None, intrinsics, depth_scale, camera_to_base, inputs.policy_cloud,
+                       _rng(inputs.seed, episode_id, step, _POLICY_PURPOSE))
 
-    Returns the cloud (``.points`` (n_points, 3) float32 metres, base frame; ``.valid``) and the
-    RGB resized to ``inputs.image_size`` ((h, w, 3) uint8, area interpolation).
-    """
-    cloud = build_cloud(depth, None, intrinsics, depth_scale, camera_to_base, inputs.policy_cloud,
-                        _rng(inputs.seed, episode_id, step, _POLICY_PURPOSE))
+
+def policy_image(rgb: np.ndarray, inputs: EpisodeInputs) -> np.ndarray:
+    """The DP image of one step: the RGB resized to ``inputs.image_size`` ((h, w, 3) uint8, area interpolation)."""
     height, width = inputs.image_size
-    return cloud, cv2.resize(rgb, (width, height), interpolation=cv2.INTER_AREA)
+    return cv2.resize(rgb, (width, height), interpolation=cv2.INTER_AREA)
 
 
 def _online_keypoints(episode: DemoEpisodeFile, inputs: EpisodeInputs, episode_id: str) -> OnlineKeypoints | None:
@@ -176,8 +176,8 @@ def preprocess_episode(path: str | Path, inputs: EpisodeInputs) -> EpisodeResult
                     arrays["keypoints"][t], arrays["keypoints_valid"][t] = online.step(rgb, depth)
                 except IdentificationError as exc:
                     raise DemoPreprocessError(f"{path}: frame {t}: {exc} (demos.identify_cloud)") from exc
-            cloud, arrays["image"][t] = policy_step_inputs(rgb, depth, meta.intrinsics, meta.depth_scale,
-                                                           meta.camera_to_base, inputs, episode_id, t)
+            cloud = policy_cloud(depth, meta.intrinsics, meta.depth_scale, meta.camera_to_base, inputs, episode_id, t)
+            arrays["image"][t] = policy_image(rgb, inputs)
             arrays["pointcloud"][t] = cloud.points
             if not cloud.valid:
                 bad_clouds.append(t)
