@@ -30,7 +30,8 @@ TINY = ["synth.bags=[bag01,bag04]", "synth.deformations=[VC,TF]", "synth.frames_
         "synth.demos.bags=[bag04,bag06]", "synth.demos.deformations=[HC,VC]",
         "synth.demos.episodes_per_bag_deformation=1", "synth.demos.max_attempts_per_bag_deformation=3",
         "synth.demos.probe_episodes=0", "synth.demos.steps=60", "demos.workers=2", "demos.val_fraction=0.5",
-        "demos.identify_cloud.n_points=256", "demos.policy_cloud.n_points=128", "policy.train.epochs=1",
+        "demos.identify_cloud.n_points=256", "demos.identify_cloud.min_points=64",
+        "demos.policy_cloud.n_points=128", "demos.policy_cloud.min_points=32", "policy.train.epochs=1",
         "policy.train.batch_size=16", "policy.network.n_layers=1", "policy.network.d_model=64",
         "policy.network.unet_down_dims=[32,64,128]", "policy.network.image_base_width=16",
         "policy.train.max_val_batches=1", "evaluate.bags_per_set=1", "evaluate.deformations=[HC]",
@@ -47,8 +48,9 @@ def pipeline_repo(tmp_path_factory: pytest.TempPathFactory) -> Path:
 def _data_outs(root: Path) -> dict[str, str]:
     """Hashes of the data and model outputs in dvc.lock (metrics hold run ids and timings)."""
     lock = yaml.safe_load((root / "dvc.lock").read_text())
+    # The deploy bundle's manifest records run provenance (git commit, MLflow run ids) by design.
     return {o["path"]: o["md5"] for stage in lock["stages"].values() for o in stage.get("outs", [])
-            if o["path"].startswith(("data/", "models/"))}
+            if o["path"].startswith(("data/", "models/")) and o["path"] != "models/bundle"}
 
 
 def test_repro_writes_every_stage_output(pipeline_repo: Path) -> None:
@@ -147,6 +149,21 @@ def test_repro_evaluates_every_method_closed_loop(pipeline_repo: Path) -> None:
     assert "reports/metrics/eval.json" in run(pipeline_repo, "dvc", "metrics", "show", "--json").stdout
     plots = run(pipeline_repo, "dvc", "plots", "show", "--json").stdout
     assert "eval_success.json" in plots and "eval_stage_reach.png" in plots
+
+
+def test_repro_deploys_a_verified_bundle_registered_as_production(pipeline_repo: Path) -> None:
+    import mlflow
+
+    from dexknot.deploy.bundle import verify_bundle
+    from dexknot.deploy.releases import ReleaseStore
+
+    metrics = json.loads((pipeline_repo / "reports" / "metrics" / "deploy.json").read_text())
+    version = verify_bundle(pipeline_repo / "models" / "bundle")["bundle_version"]
+    assert ReleaseStore(pipeline_repo / "models" / "deployed").current.name == version
+    client = mlflow.MlflowClient(tracking_uri=f"sqlite:///{pipeline_repo / 'mlflow.db'}")
+    production = client.get_model_version_by_alias("dexknot-policy", "production")
+    assert production.tags["dexknot.bundle_version"] == version
+    assert int(production.version) == metrics["registered_model_version"]
 
 
 def test_forced_rerun_reproduces_identical_outputs(pipeline_repo: Path) -> None:

@@ -36,7 +36,8 @@ import numpy as np
 from tqdm import tqdm
 
 from dexknot.config import EvaluateParams, KnotParams, RobotParams, SynthParams
-from dexknot.policy.demo_preprocess import EpisodeInputs, make_online_keypoints, policy_cloud, policy_image
+from dexknot.policy.demo_preprocess import EpisodeInputs, identify_rng, load_identifier, policy_cloud, policy_image
+from dexknot.policy.online_keypoints import Camera, KeypointPerceptionError, KeypointSettings, OnlineKeypoints
 from dexknot.robot.joints import JOINT_LIMITS
 from dexknot.sim.catalog import CatalogError, load_catalog
 from dexknot.sim.demonstration import ExpertCommander, HeadCameraInfo, StepObservation, simulate_episode
@@ -151,8 +152,13 @@ class PolicyCommander:
 
         self.obs_type, self.perception, self.camera, self.trial_id = obs_type, perception, camera, trial_id
         self.recorder = recorder
-        self.online = (make_online_keypoints(perception, camera.intrinsics, camera.depth_scale,
-                                             camera.camera_to_base, trial_id) if obs_type == "keypoints" else None)
+        self.online = None
+        if obs_type == "keypoints":
+            encoder, reference = load_identifier(perception.encoder_checkpoint, perception.reference)
+            settings = KeypointSettings(perception.keypoint_source, perception.identify_cloud, perception.tracker,
+                                        perception.keypoints, perception.similarity_threshold)
+            self.online = OnlineKeypoints(encoder, reference, Camera(camera.intrinsics, camera.depth_scale,
+                                                                     camera.camera_to_base), settings)
         self.keypoint_errors: list[float] = []
         self._observation: dict[str, np.ndarray] = {}
         self.controller = RecedingHorizonController(chunk_policy, lambda step: self._observation, horizon=horizon,
@@ -166,7 +172,12 @@ class PolicyCommander:
         if observation.rgb is None:
             raise EvaluationError(f"{self.trial_id}: the policy needs rendered observations")
         if self.obs_type == "keypoints":
-            keypoints, _ = self.online.step(observation.rgb, observation.depth)
+            try:
+                found = self.online.step(observation.rgb, observation.depth,
+                                         identify_rng(self.perception.seed, self.trial_id, observation.step))
+            except KeypointPerceptionError as exc:
+                raise EvaluationError(f"{self.trial_id}: {exc} (demos.identify_cloud)") from exc
+            keypoints = found.positions
             self.keypoint_errors.append(float(np.linalg.norm(keypoints - observation.keypoints_gt, axis=1).mean()))
             obs["keypoints"] = keypoints.astype(np.float32)
         elif self.obs_type == "pointcloud":

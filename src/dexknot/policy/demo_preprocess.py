@@ -40,7 +40,8 @@ from dexknot.io.demo_episode import DemoEpisodeFile
 from dexknot.io.demo_store import normalizer_stats, write_demo_store
 from dexknot.perception.geometry import build_cloud
 from dexknot.perception.params import CloudParams, KeypointParams, TrackerParams
-from dexknot.policy.online_keypoints import N_KEYPOINTS, IdentificationError, OnlineKeypoints
+from dexknot.policy.online_keypoints import (N_KEYPOINTS, Camera, KeypointPerceptionError, KeypointSettings,
+                                              OnlineKeypoints)
 from dexknot.policy.params import DemosParams
 
 log = logging.getLogger(__name__)
@@ -110,18 +111,6 @@ def _rng(seed: int, episode_id: str, step: int, purpose: int) -> np.random.Gener
     return np.random.default_rng(np.random.SeedSequence([seed, zlib.crc32(episode_id.encode()), step, purpose]))
 
 
-def make_online_keypoints(inputs: EpisodeInputs, intrinsics: Any, depth_scale: float, camera_to_base: np.ndarray,
-                          episode_id: str) -> OnlineKeypoints:
-    """The online keypoint provider of one episode (``inputs.keypoint_source`` track or reidentify).
-
-    Shared by the demos stage and the closed-loop evaluation, so both see the same keypoints.
-    """
-    encoder, reference = load_identifier(inputs.encoder_checkpoint, inputs.reference)
-    return OnlineKeypoints(inputs.keypoint_source, encoder, reference, intrinsics, depth_scale, camera_to_base,
-                           inputs.identify_cloud, inputs.tracker, inputs.keypoints, inputs.similarity_threshold,
-                           lambda step: _rng(inputs.seed, episode_id, step, _IDENTIFY_PURPOSE))
-
-
 def policy_cloud(depth: np.ndarray, intrinsics: Any, depth_scale: float, camera_to_base: np.ndarray,
                  inputs: EpisodeInputs, episode_id: str, step: int) -> Any:
     """The DP3 cloud of one step (``inputs.policy_cloud``): ``.points`` (n_points, 3) float32 metres, base
@@ -136,15 +125,44 @@ def policy_image(rgb: np.ndarray, inputs: EpisodeInputs) -> np.ndarray:
     return cv2.resize(rgb, (width, height), interpolation=cv2.INTER_AREA)
 
 
-def _online_keypoints(episode: DemoEpisodeFile, inputs: EpisodeInputs, episode_id: str) -> OnlineKeypoints | None:
-    """The online keypoint provider of the episode, or None for the ground-truth source."""
-    if inputs.keypoint_source == "ground_truth":
-        if episode.keypoints_3d_gt is None:
-            raise DemoPreprocessError(f"{episode.path}: /ground_truth/keypoints_3d: missing, but "
-                                      "demos.keypoint_source=ground_truth needs it (synthetic episodes only)")
-        return None
-    meta = episode.meta
-    return make_online_keypoints(inputs, meta.intrinsics, meta.depth_scale, meta.camera_to_base, episode_id)
+def identify_rng(seed: int, episode_id: str, step: int) -> np.random.Generator:
+    """The generator of the identification cloud's small-cloud fill at one step (demos and evaluation alike)."""
+    return _rng(seed, episode_id, step, _IDENTIFY_PURPOSE)
+
+
+class _KeypointSource:
+    """Keypoints x_t of one episode, step by step (see the module docstring)."""
+
+    def __init__(self, episode: DemoEpisodeFile, inputs: EpisodeInputs, episode_id: str):
+        self.episode, self.inputs, self.episode_id = episode, inputs, episode_id
+        self.warnings: list[str] = []
+        self.online: OnlineKeypoints | None = None
+        if inputs.keypoint_source == "ground_truth":
+            if episode.keypoints_3d_gt is None:
+                raise DemoPreprocessError(f"{episode.path}: /ground_truth/keypoints_3d: missing, but "
+                                          "demos.keypoint_source=ground_truth needs it (synthetic episodes only)")
+        else:
+            meta = episode.meta
+            encoder, reference = load_identifier(inputs.encoder_checkpoint, inputs.reference)
+            camera = Camera(meta.intrinsics, meta.depth_scale, np.asarray(meta.camera_to_base, np.float64))
+            settings = KeypointSettings(inputs.keypoint_source, inputs.identify_cloud, inputs.tracker,
+                                        inputs.keypoints, inputs.similarity_threshold)
+            self.online = OnlineKeypoints(encoder, reference, camera, settings)
+
+    def step(self, step: int, rgb: np.ndarray, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(10, 3) float64 keypoints (last value held where invalid) and (10,) bool valid."""
+        if self.online is None:
+            return self.episode.keypoints_3d_gt[step], np.ones(N_KEYPOINTS, bool)
+        try:
+            found = self.online.step(rgb, depth, identify_rng(self.inputs.seed, self.episode_id, step))
+        except KeypointPerceptionError as exc:
+            raise DemoPreprocessError(f"{self.episode.path}: {exc} (demos.identify_cloud)") from exc
+        if step == 0:
+            weak = np.flatnonzero(~found.reliable).tolist()
+            if weak:
+                self.warnings.append(f"keypoints {weak} identified on frame 0 with similarity below "
+                                     f"demos.similarity_threshold={self.inputs.similarity_threshold}")
+        return found.positions, found.valid
 
 
 def preprocess_episode(path: str | Path, inputs: EpisodeInputs) -> EpisodeResult:
@@ -165,24 +183,18 @@ def preprocess_episode(path: str | Path, inputs: EpisodeInputs) -> EpisodeResult
                   "state": episode.qpos.astype(np.float32), "action": episode.action.astype(np.float32),
                   "pointcloud": np.zeros((n, inputs.policy_cloud.n_points, 3), np.float32),
                   "image": np.zeros((n, height, width, 3), np.uint8)}
-        online = _online_keypoints(episode, inputs, episode_id)
+        source = _KeypointSource(episode, inputs, episode_id)
         bad_clouds = []
         for t in range(n):
             rgb, depth = episode.rgb(t), episode.depth(t)
-            if online is None:
-                arrays["keypoints"][t], arrays["keypoints_valid"][t] = episode.keypoints_3d_gt[t], True
-            else:
-                try:
-                    arrays["keypoints"][t], arrays["keypoints_valid"][t] = online.step(rgb, depth)
-                except IdentificationError as exc:
-                    raise DemoPreprocessError(f"{path}: frame {t}: {exc} (demos.identify_cloud)") from exc
+            arrays["keypoints"][t], arrays["keypoints_valid"][t] = source.step(t, rgb, depth)
             cloud = policy_cloud(depth, meta.intrinsics, meta.depth_scale, meta.camera_to_base, inputs, episode_id, t)
-            arrays["image"][t] = policy_image(rgb, inputs)
             arrays["pointcloud"][t] = cloud.points
             if not cloud.valid:
                 bad_clouds.append(t)
+            arrays["image"][t] = policy_image(rgb, inputs)
         truth = episode.keypoints_3d_gt
-    warnings = list(online.warnings) if online is not None else []
+    warnings = list(source.warnings)
     if bad_clouds:
         warnings.append(f"DP3 cloud below demos.policy_cloud.min_points in {len(bad_clouds)} of {n} steps "
                         f"(first {bad_clouds[:10]})")
