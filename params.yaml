@@ -442,15 +442,16 @@ annotate:
   metrics: reports/metrics/annotate.json
 
 # Closed-loop evaluation in the simulated world (stage `evaluate`). Default scale: the first
-# bag of each set, every state, 1 trial (minutes on 2 CPU cores); paper scale:
-# bags_per_set: 0 (3 seen + 3 unseen bags) and trials: 3 (see README, "Evaluation").
+# bag of each set, VC (a demonstration state) and the two flattened states TF and IF, 1 trial
+# (18 trials, about 10 minutes on 2 CPU cores); paper scale: bags_per_set: 0 (3 seen + 3
+# unseen bags), all five states and trials: 3 (see README, "Evaluation").
 evaluate:
   methods: [dexknot, dp3, dp]
   catalog: configs/bags.yaml
   seen_set: demonstration
   unseen_set: evaluation
   bags_per_set: 1
-  deformations: [VC, HC, DC, TF, IF]
+  deformations: [VC, TF, IF]
   trials: 1
   steps: 160
   keypoint_source: track

@@ -373,8 +373,8 @@ class EvaluateParams:
     seen_set: str = _spec("demonstration", help="catalog set of the seen bags (the demonstration bags)")
     unseen_set: str = _spec("evaluation", help="catalog set of the unseen (novel) bags")
     bags_per_set: int = _spec(1, min=0, help="first bags of each set evaluated; 0 = every bag (paper)")
-    deformations: list[str] = _spec(list(DEFORMATION_LABELS), choices=DEFORMATION_LABELS,
-                                    help="start states evaluated")
+    deformations: list[str] = _spec(["VC", "TF", "IF"], choices=DEFORMATION_LABELS,
+                                    help="start states evaluated; paper: all five")
     trials: int = _spec(1, min=1, help="trials per (bag, state); paper: 3")
     steps: int = _spec(160, min=1, help="control steps per trial (10 Hz: synth.demos.fps)")
     keypoint_source: str = _spec("track", choices=("track", "reidentify"),

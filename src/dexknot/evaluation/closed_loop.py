@@ -251,15 +251,20 @@ def _commander_factory(spec: TrialSpec, ctx: EvalContext, recorder: FrameRecorde
         ctx.temporal_ensemble, budget_s, ctx.perception, camera, spec.trial_id, recorder)
 
 
-def run_trial(spec: TrialSpec, ctx: EvalContext) -> dict[str, Any]:
+def run_trial(spec: TrialSpec, ctx: EvalContext, record: bool | None = None) -> dict[str, Any]:
     """Run one trial; returns its result (``success``, ``stage_reached``, ``reached`` per stage,
-    ``unstable``, ``steps``, ``keypoint_error_m`` (DexKnot), controller timing, ``frames``)."""
+    ``unstable``, ``steps``, ``keypoint_error_m`` (DexKnot), controller timing, ``frames``).
+
+    ``record`` (default ``ctx.record_rollouts``) keeps rollout frames; oracle and random trials
+    are rendered only then (their commands do not need the camera).
+    """
     start = time.perf_counter()
     catalog = load_catalog(ctx.catalog)
     if spec.bag_id not in catalog.bags:
         raise EvaluationError(f"{ctx.catalog}: bag {spec.bag_id!r} not in the catalog")
-    recorder = FrameRecorder(ctx.rollout_size, ctx.rollout_stride) if ctx.record_rollouts else None
-    render = spec.method in TRAINED_METHODS or ctx.record_rollouts
+    record = ctx.record_rollouts if record is None else record
+    recorder = FrameRecorder(ctx.rollout_size, ctx.rollout_stride) if record else None
+    render = spec.method in TRAINED_METHODS or record
     episode = simulate_episode(catalog.bags[spec.bag_id], spec.deformation, ctx.synth, ctx.robot, ctx.knot,
                                attempt_seed(ctx.seed, spec.cell, spec.trial), _commander_factory(spec, ctx, recorder),
                                ctx.steps, render=render, record_images=False, stop_on_success=True)
@@ -293,17 +298,24 @@ def run_trials(specs: Sequence[TrialSpec], ctx: EvalContext, workers: int = 0,
     """Run every trial (spawn pool of ``workers`` processes, 0 = one per core); results in ``specs`` order."""
     n_workers = max(1, min(workers or os.cpu_count() or 1, len(specs)))
     results: dict[int, dict[str, Any]] = {}
+    # Trained methods render anyway, so all their rollouts are kept; oracle and random are rendered
+    # for their first trial only (rendering is most of a trial's cost without a policy).
+    first = {}
+    for index, spec in enumerate(specs):
+        first.setdefault(spec.method, index)
+    record = [ctx.record_rollouts and (spec.method in TRAINED_METHODS or first[spec.method] == index)
+              for index, spec in enumerate(specs)]
     with tqdm(total=len(specs), desc="evaluate", unit="trial", disable=not progress) as bar:
         if n_workers == 1:
             _init_worker()
             for index, spec in enumerate(specs):
-                results[index] = run_trial(spec, ctx)
+                results[index] = run_trial(spec, ctx, record[index])
                 bar.update()
         else:
             # spawn: a fresh interpreter per worker, so no GL or MuJoCo state is inherited by fork.
             context = multiprocessing.get_context("spawn")
             with ProcessPoolExecutor(max_workers=n_workers, mp_context=context, initializer=_init_worker) as pool:
-                futures = {pool.submit(run_trial, spec, ctx): index for index, spec in enumerate(specs)}
+                futures = {pool.submit(run_trial, spec, ctx, record[index]): index for index, spec in enumerate(specs)}
                 for future in as_completed(futures):
                     results[futures[future]] = future.result()
                     bar.update()
