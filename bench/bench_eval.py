@@ -7,7 +7,7 @@ controller and DDIM sampling of a chunk every ``n_action_steps`` steps. Policies
 encoder have the default params' architecture; their weights are untrained (the speed does
 not depend on them) unless ``--policy-dir`` and the demos encoder files point at trained
 ones. Measured on one core (one trial per method) and with every core (one trial per core
-and method); the default evaluation's wall time is extrapolated from the all-core rate.
+and method); the default evaluation's wall time is estimated from the one-core rates.
 """
 
 from __future__ import annotations
@@ -103,12 +103,16 @@ def main() -> None:
             per_method[method] = {"one_core": measure(params, one, policy_dir, checkpoint, reference, args.steps, 1),
                                   "all_cores": measure(params, every, policy_dir, checkpoint, reference, args.steps,
                                                        cores)}
-    n_default = len(plan_trials(params.evaluate))
-    rate = float(np.mean([m["all_cores"]["control_steps_per_second"] for m in per_method.values()]))
+    default = plan_trials(params.evaluate)
+    # Core-seconds of the default evaluation at each method's one-core rate, spread over the cores.
+    core_seconds = sum(params.evaluate.steps / per_method[s.method]["one_core"]["control_steps_per_second"]
+                       for s in default if s.method in per_method)
     result = {"steps_per_trial": args.steps, "trained_weights": bool(args.policy_dir), "methods": per_method,
-              "default_evaluation": {"trials": n_default, "steps": params.evaluate.steps,
-                                     "wall_seconds_estimate": round(n_default * params.evaluate.steps / rate, 1),
-                                     "note": "upper bound: failing trials may stop early on instability"}}
+              "default_evaluation": {"trials": len(default), "steps": params.evaluate.steps,
+                                     "core_seconds_estimate": round(core_seconds, 1),
+                                     "wall_seconds_estimate": round(core_seconds / min(cores, len(default)), 1),
+                                     "note": "full-length trials (failing ones may stop early on instability), "
+                                             "one-core rates, no process start-up"}}
     print(write_result("eval", result))
 
 
