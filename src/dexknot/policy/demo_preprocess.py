@@ -111,6 +111,25 @@ def _rng(seed: int, episode_id: str, step: int, purpose: int) -> np.random.Gener
     return np.random.default_rng(np.random.SeedSequence([seed, zlib.crc32(episode_id.encode()), step, purpose]))
 
 
+def policy_cloud(depth: np.ndarray, intrinsics: Any, depth_scale: float, camera_to_base: np.ndarray,
+                 inputs: EpisodeInputs, episode_id: str, step: int) -> Any:
+    """The DP3 cloud of one step (``inputs.policy_cloud``): ``.points`` (n_points, 3) float32 metres, base
+    frame, and ``.valid``; the small-cloud fill is drawn from the episode's and step's own seed."""
+    return build_cloud(depth, None, intrinsics, depth_scale, camera_to_base, inputs.policy_cloud,
+                       _rng(inputs.seed, episode_id, step, _POLICY_PURPOSE))
+
+
+def policy_image(rgb: np.ndarray, inputs: EpisodeInputs) -> np.ndarray:
+    """The DP image of one step: the RGB resized to ``inputs.image_size`` ((h, w, 3) uint8, area interpolation)."""
+    height, width = inputs.image_size
+    return cv2.resize(rgb, (width, height), interpolation=cv2.INTER_AREA)
+
+
+def identify_rng(seed: int, episode_id: str, step: int) -> np.random.Generator:
+    """The generator of the identification cloud's small-cloud fill at one step (demos and evaluation alike)."""
+    return _rng(seed, episode_id, step, _IDENTIFY_PURPOSE)
+
+
 class _KeypointSource:
     """Keypoints x_t of one episode, step by step (see the module docstring)."""
 
@@ -135,7 +154,7 @@ class _KeypointSource:
         if self.online is None:
             return self.episode.keypoints_3d_gt[step], np.ones(N_KEYPOINTS, bool)
         try:
-            found = self.online.step(rgb, depth, _rng(self.inputs.seed, self.episode_id, step, _IDENTIFY_PURPOSE))
+            found = self.online.step(rgb, depth, identify_rng(self.inputs.seed, self.episode_id, step))
         except KeypointPerceptionError as exc:
             raise DemoPreprocessError(f"{self.episode.path}: {exc} (demos.identify_cloud)") from exc
         if step == 0:
@@ -169,12 +188,11 @@ def preprocess_episode(path: str | Path, inputs: EpisodeInputs) -> EpisodeResult
         for t in range(n):
             rgb, depth = episode.rgb(t), episode.depth(t)
             arrays["keypoints"][t], arrays["keypoints_valid"][t] = source.step(t, rgb, depth)
-            cloud = build_cloud(depth, None, meta.intrinsics, meta.depth_scale, meta.camera_to_base,
-                                inputs.policy_cloud, _rng(inputs.seed, episode_id, t, _POLICY_PURPOSE))
+            cloud = policy_cloud(depth, meta.intrinsics, meta.depth_scale, meta.camera_to_base, inputs, episode_id, t)
             arrays["pointcloud"][t] = cloud.points
             if not cloud.valid:
                 bad_clouds.append(t)
-            arrays["image"][t] = cv2.resize(rgb, (width, height), interpolation=cv2.INTER_AREA)
+            arrays["image"][t] = policy_image(rgb, inputs)
         truth = episode.keypoints_3d_gt
     warnings = list(source.warnings)
     if bad_clouds:
