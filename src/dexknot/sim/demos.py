@@ -99,7 +99,7 @@ def run_cell(cell: DemoCell, synth: SynthParams, robot: RobotParams, knot: KnotP
         # attempt; the replay is bitwise identical, which is checked).
         result = run_expert_episode(bag, cell.deformation, synth, robot, knot,
                                     attempt_seed(seed, cell.name, attempt), render=False)
-        if result.episode.meta.success and cell.keep and cell.render and len(kept) < cell.keep:
+        if result.episode.meta.success and cell.keep and cell.render:
             rendered = run_expert_episode(bag, cell.deformation, synth, robot, knot,
                                           attempt_seed(seed, cell.name, attempt), render=True)
             if not np.array_equal(rendered.episode.qpos, result.episode.qpos):
