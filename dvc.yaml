@@ -129,6 +129,8 @@ stages:
       - src/dexknot/perception
       - src/dexknot/policy/keypoint_identification.py
       - src/dexknot/models/pointnet2.py
+      - src/dexknot/robot
+      - src/dexknot/sim/robot_model.py
       - ${demos.demos_dir}
       - ${demos.encoder_checkpoint}
       - ${demos.reference}
@@ -137,6 +139,7 @@ stages:
       - demos
       - track.tracker
       - track.keypoints
+      - robot
     outs:
       - ${demos.out_dir}
       - ${demos.figures_dir}/demos_keypoint_error.png

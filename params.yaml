@@ -315,7 +315,7 @@ encoder:
     symmetric: true
   augmentation:
     enabled: true
-    max_rotation_deg: 180.0
+    max_rotation_deg: 20.0       # beyond the bag yaw jitter, well below 90: a half turn swaps the handles
     scale_min: 0.85
     scale_max: 1.15
     jitter_std: 0.002
@@ -327,7 +327,7 @@ encoder:
     warmup_steps: 0
     min_lr_ratio: 0.01
   batch_size: 4
-  max_epochs: 3
+  max_epochs: 8
   max_train_pairs: 0
   early_stopping_patience: 5
   val_videos_per_deformation: 1
@@ -366,6 +366,8 @@ demos:
     outlier_std_ratio: 2.0
     fps_bucket_height: 7
     min_points: 512
+  robot_self_filter_margin_m: 0.02   # arms and hands out of the identification cloud (the encoder saw bags only)
+  identify_min_component_px: 100     # depth speckle on the table top out of it too
   policy_cloud:
     n_points: 1024
     workspace_min: [0.15, -0.6, 0.755]

@@ -14,7 +14,8 @@ FIGURE = "demos_keypoint_error.png"
 def demos_stage(params: Params, run) -> dict:
     cfg = params.demos
     try:
-        report = preprocess_demos(cfg, params.track.tracker, params.track.keypoints, stage_seed(params.seed, "demos"))
+        report = preprocess_demos(cfg, params.track.tracker, params.track.keypoints, stage_seed(params.seed, "demos"),
+                                  params.robot)
     except (DemoPreprocessError, DemoStoreError) as exc:
         raise UserFacingError(str(exc)) from exc
     atomic_write_json(cfg.report, report)

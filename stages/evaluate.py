@@ -17,7 +17,7 @@ SUCCESS_PLOT, FUNNEL_PLOT = "eval_success.json", "eval_stage_reach.json"
 def evaluate_stage(params: Params, run) -> dict:
     cfg = params.evaluate
     perception = episode_inputs(params.demos, params.track.tracker, params.track.keypoints,
-                                stage_seed(params.seed, "evaluate.perception"))
+                                stage_seed(params.seed, "evaluate.perception"), params.robot)
     try:
         specs = plan_trials(cfg)
         ctx = eval_context(cfg, params.synth, params.robot, params.knot, perception, stage_seed(params.seed, "evaluate"))

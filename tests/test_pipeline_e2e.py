@@ -173,24 +173,28 @@ def test_forced_rerun_reproduces_identical_outputs(pipeline_repo: Path) -> None:
     assert _data_outs(pipeline_repo) == before
 
 
-def test_queued_experiment_logs_into_main_store(pipeline_repo: Path) -> None:
+def test_queued_ablation_logs_into_main_store(pipeline_repo: Path) -> None:
     run(pipeline_repo, "git", "add", "-A")
     run(pipeline_repo, "git", "commit", "-qm", "baseline results")
-    run(pipeline_repo, "dvc", "exp", "run", "--queue", "-n", "zstd9", "-S", "ingest.compression_level=9")
+    # The README's "w/o TAP" ablation, queued as documented.
+    run(pipeline_repo, "dvc", "exp", "run", "--queue", "-n", "wo-tap", "-S", "demos.keypoint_source=reidentify",
+        "-S", "evaluate.keypoint_source=reidentify")
+    # `--run-all` runs the queue in the foreground (`dvc queue start` would start a background worker).
     run(pipeline_repo, "dvc", "exp", "run", "--run-all")
     assert "Success" in run(pipeline_repo, "dvc", "queue", "status").stdout
     shown = json.loads(run(pipeline_repo, "dvc", "exp", "show", "--json").stdout)
-    assert "zstd9" in json.dumps(shown)
+    assert "wo-tap" in json.dumps(shown)
     with sqlite3.connect(pipeline_repo / "mlflow.db") as db:
         rows = list(db.execute(
             "select r.name, s.value from runs r join tags t on t.run_uuid = r.run_uuid "
             "join tags s on s.run_uuid = r.run_uuid and s.key = 'dexknot.stage' "
-            "where t.key = 'dvc.exp_name' and t.value = 'zstd9'"))
-    # Every stage the changed param reran logged one run, named after the experiment.
+            "where t.key = 'dvc.exp_name' and t.value = 'wo-tap'"))
+    # Every stage the changed params reran logged one run, named after the experiment; upstream stages did not rerun.
     stages = [stage for _, stage in rows]
-    assert "ingest" in stages and len(stages) == len(set(stages))
-    assert {name for name, _ in rows} == {"zstd9"}
+    assert {"demos", "evaluate"} <= set(stages) and "train_encoder" not in stages
+    assert len(stages) == len(set(stages))
+    assert {name for name, _ in rows} == {"wo-tap"}
     # The experiment reran the evaluation: the ablation table lists it next to the baseline.
     run(pipeline_repo, "python", "-m", "dexknot.cli", "report", "ablation")
     ablation = (pipeline_repo / "reports" / "tables" / "ablation.md").read_text()
-    assert "| zstd9 |" in ablation and "| HC |" in ablation.splitlines()[4]
+    assert "| wo-tap |" in ablation and "| HC |" in ablation.splitlines()[4]

@@ -16,7 +16,7 @@ ORACLE_OVERRIDES = ["synth.demos.steps=60", "evaluate.steps=60"]
 @pytest.fixture(scope="module")
 def context():
     params = load_params("params.yaml", ORACLE_OVERRIDES)
-    inputs = episode_inputs(params.demos, params.track.tracker, params.track.keypoints, 0)
+    inputs = episode_inputs(params.demos, params.track.tracker, params.track.keypoints, 0, params.robot)
     return eval_context(params.evaluate, params.synth, params.robot, params.knot, inputs,
                         stage_seed(0, "synth.demos"), record_rollouts=False)
 

@@ -14,6 +14,7 @@ from dexknot.perception.geometry import (
     attach_to_cloud,
     back_project,
     build_cloud,
+    drop_small_components,
     farthest_point_sample,
     lift_keypoints,
     lookup_depth,
@@ -154,3 +155,16 @@ def test_lift_keypoints_and_attach_to_cloud():
     assert index[3] == -1
     far = attach_to_cloud(kp, ok, cloud[2:], max_distance=0.01)[0]
     assert np.all(far == -1)
+
+
+def test_drop_small_components_keeps_large_areas_and_thin_long_ones() -> None:
+    mask = np.zeros((40, 60), np.uint8)
+    mask[5:25, 5:25] = 1      # the bag: 400 px
+    mask[30, 5:55] = 1        # a thin handle seen end to end: 50 px, one pixel wide
+    mask[2, 50:52] = 1        # speckle: 2 px
+    mask[36:38, 40:42] = 1    # speckle: 4 px, diagonal neighbour of nothing
+    kept = drop_small_components(mask, 20)
+    assert kept.dtype == np.uint8
+    assert kept[5:25, 5:25].all() and kept[30, 5:55].all()
+    assert kept.sum() == 400 + 50
+    np.testing.assert_array_equal(drop_small_components(mask, 0), mask)

@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from dexknot.config import RobotParams
 from dexknot.models.pointnet2 import load_encoder
 from dexknot.perception.params import KeypointParams, TrackerParams
 from dexknot.policy.keypoint_identification import ReferenceObservation
@@ -15,9 +16,10 @@ from tests.policy.demo_data import (CAMERA_TO_BASE, INTRINSICS, SHIFT_PX, SMALL_
                                     make_episode, write_encoder)
 
 
-def provider(tmp_path: Path, source: str) -> OnlineKeypoints:
+def provider(tmp_path: Path, source: str, robot: RobotParams | None = None) -> OnlineKeypoints:
     encoder_path, reference_path = write_encoder(tmp_path, make_episode(4, seed=0))
-    settings = KeypointSettings(source, SMALL_IDENTIFY_CLOUD, TrackerParams(), KeypointParams(), 0.5)
+    settings = KeypointSettings(source, SMALL_IDENTIFY_CLOUD, TrackerParams(), KeypointParams(), 0.5, robot,
+                                0.02 if robot is not None else 0.0)
     return OnlineKeypoints(load_encoder(encoder_path), ReferenceObservation.load(reference_path),
                            Camera(INTRINSICS, 0.001, np.asarray(CAMERA_TO_BASE, np.float64)), settings)
 
@@ -45,3 +47,15 @@ def test_first_step_needs_a_cloud_and_source_is_checked(tmp_path: Path) -> None:
         online.step(episode.head_rgb[0], np.zeros_like(episode.head_depth[0]), np.random.default_rng(0))
     with pytest.raises(ValueError, match="must be one of"):
         provider(tmp_path, "ground_truth")
+
+
+def test_the_self_filter_needs_the_joint_state_and_keeps_a_bag_away_from_the_robot(tmp_path: Path) -> None:
+    episode = make_episode(2, seed=0)
+    plain = provider(tmp_path, "reidentify").step(episode.head_rgb[0], episode.head_depth[0],
+                                                  np.random.default_rng(0))
+    online = provider(tmp_path, "reidentify", RobotParams())
+    with pytest.raises(ValueError, match="needs the joint state"):
+        online.step(episode.head_rgb[0], episode.head_depth[0], np.random.default_rng(0))
+    far = np.zeros(26)  # zero joint angles: the arms are nowhere near the synthetic scene
+    filtered = online.step(episode.head_rgb[0], episode.head_depth[0], np.random.default_rng(0), far)
+    np.testing.assert_array_equal(filtered.positions, plain.positions)

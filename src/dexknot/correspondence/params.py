@@ -41,7 +41,11 @@ class AugmentationConfig:
     """Per-cloud augmentation; lengths in metres."""
 
     enabled: bool = param(True, help="augment at all (always off for validation)")
-    max_rotation_deg: float = param(180.0, min=0.0, max=180.0, help="uniform rotation about z within +-this")
+    # A two-handled bag is symmetric under a half turn about the vertical: full rotation
+    # invariance would make its left and right handles indistinguishable (held-out error
+    # 11.3 cm at 180 deg vs 6.0 cm at 20 deg, same data and epochs).
+    max_rotation_deg: float = param(20.0, min=0.0, max=180.0,
+                                    help="uniform rotation about z within +-this (deg); keep it well below 90")
     scale_min: float = param(0.85, min=0.1, max=1.0, help="isotropic scale lower bound")
     scale_max: float = param(1.15, min=1.0, max=10.0, help="isotropic scale upper bound")
     jitter_std: float = param(0.002, min=0.0, max=0.1, help="Gaussian jitter per coordinate (m)")

@@ -13,6 +13,7 @@ from typing import Any, TypeVar
 from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
+from dexknot.config import RobotParams
 from dexknot.perception.params import CloudParams, KeypointParams, TrackerParams
 from dexknot.policy.online_keypoints import ONLINE_SOURCES, KeypointSettings
 from dexknot.robot.joints import JOINT_LIMITS, JOINT_NAMES
@@ -38,6 +39,8 @@ def runtime_settings(params: Any, method: str) -> dict[str, Any]:
         "image_size": list(demos.image_size),
         "tracker": dataclasses.asdict(track.tracker), "keypoints": dataclasses.asdict(track.keypoints),
         "segmentation": dataclasses.asdict(track.segmentation),
+        "robot": dataclasses.asdict(params.robot), "robot_self_filter_margin_m": demos.robot_self_filter_margin_m,
+        "identify_min_component_px": demos.identify_min_component_px,
         "joint_names": list(JOINT_NAMES), "joint_limits": JOINT_LIMITS.tolist(),
         "safety": dataclasses.asdict(deploy.safety),
     }
@@ -52,9 +55,13 @@ def typed(cls: type[T], data: Any, where: str) -> T:
 
 
 def keypoint_settings(runtime: dict[str, Any], where: str = "runtime.json") -> KeypointSettings:
+    # Bundles written before the robot self-filter have neither key: no self-filter.
+    margin = float(runtime.get("robot_self_filter_margin_m", 0.0))
+    robot = typed(RobotParams, runtime["robot"], where) if margin > 0 and "robot" in runtime else None
     return KeypointSettings(runtime["keypoint_source"], typed(CloudParams, runtime["identify_cloud"], where),
                             typed(TrackerParams, runtime["tracker"], where),
-                            typed(KeypointParams, runtime["keypoints"], where), float(runtime["similarity_threshold"]))
+                            typed(KeypointParams, runtime["keypoints"], where), float(runtime["similarity_threshold"]),
+                            robot, margin, int(runtime.get("identify_min_component_px", 0)))
 
 
 def cloud_settings(runtime: dict[str, Any], where: str = "runtime.json") -> CloudParams:

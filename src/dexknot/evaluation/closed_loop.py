@@ -37,7 +37,7 @@ from tqdm import tqdm
 
 from dexknot.config import EvaluateParams, KnotParams, RobotParams, SynthParams
 from dexknot.policy.demo_preprocess import EpisodeInputs, identify_rng, load_identifier, policy_cloud, policy_image
-from dexknot.policy.online_keypoints import Camera, KeypointPerceptionError, KeypointSettings, OnlineKeypoints
+from dexknot.policy.online_keypoints import Camera, KeypointPerceptionError, OnlineKeypoints
 from dexknot.robot.joints import JOINT_LIMITS
 from dexknot.sim.catalog import CatalogError, load_catalog
 from dexknot.sim.demonstration import ExpertCommander, HeadCameraInfo, StepObservation, simulate_episode
@@ -155,10 +155,9 @@ class PolicyCommander:
         self.online = None
         if obs_type == "keypoints":
             encoder, reference = load_identifier(perception.encoder_checkpoint, perception.reference)
-            settings = KeypointSettings(perception.keypoint_source, perception.identify_cloud, perception.tracker,
-                                        perception.keypoints, perception.similarity_threshold)
             self.online = OnlineKeypoints(encoder, reference, Camera(camera.intrinsics, camera.depth_scale,
-                                                                     camera.camera_to_base), settings)
+                                                                     camera.camera_to_base),
+                                          perception.keypoint_settings())
         self.keypoint_errors: list[float] = []
         self._observation: dict[str, np.ndarray] = {}
         self.controller = RecedingHorizonController(chunk_policy, lambda step: self._observation, horizon=horizon,
@@ -174,7 +173,8 @@ class PolicyCommander:
         if self.obs_type == "keypoints":
             try:
                 found = self.online.step(observation.rgb, observation.depth,
-                                         identify_rng(self.perception.seed, self.trial_id, observation.step))
+                                         identify_rng(self.perception.seed, self.trial_id, observation.step),
+                                         observation.qpos)
             except KeypointPerceptionError as exc:
                 raise EvaluationError(f"{self.trial_id}: {exc} (demos.identify_cloud)") from exc
             keypoints = found.positions

@@ -19,6 +19,7 @@ import logging
 from dataclasses import dataclass
 from typing import Protocol
 
+import cv2
 import fpsample
 import numpy as np
 import open3d as o3d
@@ -105,6 +106,21 @@ def crop_to_box(points: np.ndarray, box_min: np.ndarray, box_max: np.ndarray) ->
     if np.any(hi < lo):
         raise ValueError(f"workspace box: expected box_min <= box_max, got {lo.tolist()} and {hi.tolist()}")
     return np.all((points >= lo) & (points <= hi), axis=1)
+
+
+def drop_small_components(mask: np.ndarray, min_area_px: int) -> np.ndarray:
+    """(H, W) uint8 copy of ``mask`` without its 8-connected components smaller than ``min_area_px``.
+
+    Depth speckle on a table top survives a height threshold in clumps of a few pixels;
+    a bag, and even a thin handle seen over a few centimetres, is one large component.
+    """
+    mask = (np.asarray(mask) != 0).astype(np.uint8)
+    if min_area_px <= 1:
+        return mask
+    count, labels, stats, _ = cv2.connectedComponentsWithStats(mask, connectivity=8)
+    large = stats[:, cv2.CC_STAT_AREA] >= min_area_px
+    large[0] = False  # label 0 is the background
+    return large[labels].astype(np.uint8)
 
 
 def remove_statistical_outliers(points: np.ndarray, nb_neighbors: int, std_ratio: float) -> np.ndarray:

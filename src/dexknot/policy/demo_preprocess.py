@@ -36,6 +36,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from dexknot.config import RobotParams
 from dexknot.io.demo_episode import DemoEpisodeFile
 from dexknot.io.demo_store import normalizer_stats, write_demo_store
 from dexknot.perception.geometry import build_cloud
@@ -70,6 +71,15 @@ class EpisodeInputs:
     limit_tolerance: float
     skip_failed: bool
     seed: int
+    robot: RobotParams | None = None
+    self_filter_margin_m: float = 0.0
+    min_component_px: int = 0
+
+    def keypoint_settings(self) -> KeypointSettings:
+        """The online keypoint settings (self-filter on when a robot model and a margin > 0 are given)."""
+        robot = self.robot if self.self_filter_margin_m > 0 else None
+        return KeypointSettings(self.keypoint_source, self.identify_cloud, self.tracker, self.keypoints,
+                                self.similarity_threshold, robot, self.self_filter_margin_m, self.min_component_px)
 
 
 @dataclass
@@ -145,16 +155,15 @@ class _KeypointSource:
             meta = episode.meta
             encoder, reference = load_identifier(inputs.encoder_checkpoint, inputs.reference)
             camera = Camera(meta.intrinsics, meta.depth_scale, np.asarray(meta.camera_to_base, np.float64))
-            settings = KeypointSettings(inputs.keypoint_source, inputs.identify_cloud, inputs.tracker,
-                                        inputs.keypoints, inputs.similarity_threshold)
-            self.online = OnlineKeypoints(encoder, reference, camera, settings)
+            self.online = OnlineKeypoints(encoder, reference, camera, inputs.keypoint_settings())
 
     def step(self, step: int, rgb: np.ndarray, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(10, 3) float64 keypoints (last value held where invalid) and (10,) bool valid."""
         if self.online is None:
             return self.episode.keypoints_3d_gt[step], np.ones(N_KEYPOINTS, bool)
         try:
-            found = self.online.step(rgb, depth, identify_rng(self.inputs.seed, self.episode_id, step))
+            found = self.online.step(rgb, depth, identify_rng(self.inputs.seed, self.episode_id, step),
+                                     self.episode.qpos[step])
         except KeypointPerceptionError as exc:
             raise DemoPreprocessError(f"{self.episode.path}: {exc} (demos.identify_cloud)") from exc
         if step == 0:
@@ -281,13 +290,17 @@ def plot_keypoint_error(report: dict[str, Any], keypoint_source: str, path: str 
     atomic_write_bytes(path, buffer.getvalue())
 
 
-def episode_inputs(params: DemosParams, tracker: TrackerParams, keypoints: KeypointParams, seed: int) -> EpisodeInputs:
-    """The worker inputs from the ``demos`` params and ``track.tracker`` / ``track.keypoints``."""
+def episode_inputs(params: DemosParams, tracker: TrackerParams, keypoints: KeypointParams, seed: int,
+                   robot: RobotParams | None) -> EpisodeInputs:
+    """The worker inputs from the ``demos`` params, ``track.tracker`` / ``track.keypoints`` and the
+    ``robot`` model of the self-filter (None: no self-filter, e.g. a lab's own robot without a model)."""
     return EpisodeInputs(keypoint_source=params.keypoint_source, encoder_checkpoint=params.encoder_checkpoint,
                          reference=params.reference, similarity_threshold=params.similarity_threshold,
                          identify_cloud=params.identify_cloud, policy_cloud=params.policy_cloud, tracker=tracker,
                          keypoints=keypoints, image_size=(int(params.image_size[0]), int(params.image_size[1])),
-                         limit_tolerance=params.limit_tolerance, skip_failed=params.skip_failed, seed=seed)
+                         limit_tolerance=params.limit_tolerance, skip_failed=params.skip_failed, seed=seed,
+                         robot=robot, self_filter_margin_m=params.robot_self_filter_margin_m,
+                         min_component_px=params.identify_min_component_px)
 
 
 def discover_episodes(demos_dir: str | Path) -> list[Path]:
@@ -302,7 +315,7 @@ def discover_episodes(demos_dir: str | Path) -> list[Path]:
 
 
 def preprocess_demos(params: DemosParams, tracker: TrackerParams, keypoints: KeypointParams, seed: int,
-                     progress: bool = True) -> dict[str, Any]:
+                     robot: RobotParams | None = None, progress: bool = True) -> dict[str, Any]:
     """Preprocess every episode of ``params.demos_dir`` and write the store at ``params.out_dir``.
 
     Returns the report: ``{"episodes": [info + warnings + seconds], "skipped": [...],
@@ -310,7 +323,7 @@ def preprocess_demos(params: DemosParams, tracker: TrackerParams, keypoints: Key
     ``DemoEpisodeError`` for bad input.
     """
     paths = discover_episodes(params.demos_dir)
-    inputs = episode_inputs(params, tracker, keypoints, seed)
+    inputs = episode_inputs(params, tracker, keypoints, seed, robot)
     n_workers = max(1, min(params.workers or os.cpu_count() or 1, len(paths)))
     start = time.perf_counter()
     results: list[EpisodeResult] = []

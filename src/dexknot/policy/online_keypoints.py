@@ -6,6 +6,9 @@ follow their pixels with the online point tracker and lift them to 3-D with dept
 ``reidentify`` (the "w/o TAP" ablation): identify on every step's cloud.
 A keypoint that cannot be found at a step (occluded, no depth) keeps its last value and is
 marked invalid, so the policy always gets finite input.
+With ``robot`` settings the identification cloud leaves out the robot's own arms and hands
+(:class:`dexknot.robot.self_filter.RobotSelfFilter` at the step's joint state): the
+encoder only ever saw bags.
 """
 
 from __future__ import annotations
@@ -15,8 +18,10 @@ from typing import Any
 
 import numpy as np
 
+from dexknot.config import RobotParams
 from dexknot.perception.backends import make_point_tracker
-from dexknot.perception.geometry import PinholeIntrinsics, build_cloud, lift_keypoints
+from dexknot.perception.geometry import (PinholeIntrinsics, back_project, build_cloud, crop_to_box,
+                                        drop_small_components, lift_keypoints, transform_points)
 from dexknot.perception.params import CloudParams, KeypointParams, TrackerParams
 
 N_KEYPOINTS = 10
@@ -38,13 +43,18 @@ class Camera:
 
 @dataclass(frozen=True)
 class KeypointSettings:
-    """How keypoints are found: source, identification cloud, tracker, lifting, similarity threshold."""
+    """How keypoints are found: source, identification cloud, tracker, lifting, similarity threshold,
+    the robot model of the self-filter (``None``: no self-filter) with its margin (m), and the
+    smallest connected pixel area kept in the identification cloud (0: all)."""
 
     source: str
     identify_cloud: CloudParams
     tracker: TrackerParams
     keypoints: KeypointParams
     similarity_threshold: float
+    robot: RobotParams | None = None
+    self_filter_margin_m: float = 0.0
+    min_component_px: int = 0
 
 
 @dataclass
@@ -66,17 +76,41 @@ class OnlineKeypoints:
             raise ValueError(f"keypoint source must be one of {ONLINE_SOURCES}, got {settings.source!r}")
         self.encoder, self.reference, self.camera, self.settings = encoder, reference, camera, settings
         self.tracker = make_point_tracker(settings.tracker, camera.depth_scale) if settings.source == "track" else None
+        self.self_filter = None
+        if settings.robot is not None:
+            from dexknot.robot.self_filter import RobotSelfFilter
+
+            self.self_filter = RobotSelfFilter(settings.robot, settings.self_filter_margin_m)
         self.last = np.full((N_KEYPOINTS, 3), np.nan)
         self.started = False
 
-    def identify(self, rgb: np.ndarray, depth: np.ndarray,
-                 rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def identification_mask(self, depth: np.ndarray, state: np.ndarray | None) -> np.ndarray | None:
+        """(H, W) uint8 mask of the workspace-box pixels off the robot, in components of at least
+        ``min_component_px``; None when neither filter is on (the box alone crops the cloud)."""
+        settings, cam = self.settings, self.camera
+        if self.self_filter is None and settings.min_component_px <= 1:
+            return None
+        box_min, box_max = np.asarray(settings.identify_cloud.workspace_min), np.asarray(settings.identify_cloud.workspace_max)
+        if self.self_filter is not None:
+            if state is None:
+                raise ValueError("OnlineKeypoints: the robot self-filter needs the joint state (26,) of the frame")
+            mask = self.self_filter.background_mask(depth, cam.intrinsics, cam.depth_scale, cam.camera_to_base,
+                                                    state, box_min, box_max)
+        else:
+            points, pixel_index = back_project(depth, cam.intrinsics, cam.depth_scale)
+            mask = np.zeros(depth.size, np.uint8)
+            mask[pixel_index[crop_to_box(transform_points(cam.camera_to_base, points), box_min, box_max)]] = 1
+            mask = mask.reshape(depth.shape)
+        return drop_small_components(mask, settings.min_component_px)
+
+    def identify(self, rgb: np.ndarray, depth: np.ndarray, rng: np.random.Generator,
+                 state: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(10, 3) positions, (10,) reliable, (10, 2) pixels identified on this frame's cloud (NaN without a cloud)."""
         from dexknot.policy.keypoint_identification import identify_keypoints
 
         cam = self.camera
-        cloud = build_cloud(depth, None, cam.intrinsics, cam.depth_scale, cam.camera_to_base,
-                            self.settings.identify_cloud, rng)
+        cloud = build_cloud(depth, self.identification_mask(depth, state), cam.intrinsics, cam.depth_scale,
+                            cam.camera_to_base, self.settings.identify_cloud, rng)
         if not cloud.valid:
             return np.full((N_KEYPOINTS, 3), np.nan), np.zeros(N_KEYPOINTS, bool), np.full((N_KEYPOINTS, 2), np.nan)
         color = None
@@ -89,22 +123,25 @@ class OnlineKeypoints:
         pixels = np.stack([pixel % width, pixel // width], axis=1).astype(np.float32)
         return found.positions.astype(np.float64), found.reliable, pixels
 
-    def step(self, rgb: np.ndarray, depth: np.ndarray, rng: np.random.Generator) -> KeypointStep:
-        """Keypoints of the next frame ((H, W, 3) uint8 RGB, (H, W) depth units); ``rng`` fills small clouds.
+    def step(self, rgb: np.ndarray, depth: np.ndarray, rng: np.random.Generator,
+             state: np.ndarray | None = None) -> KeypointStep:
+        """Keypoints of the next frame ((H, W, 3) uint8 RGB, (H, W) depth units); ``rng`` fills small clouds;
+        ``state`` (26,) rad is the frame's joint state (needed with the robot self-filter).
 
         Raises:
             KeypointPerceptionError: the first frame has no valid identification cloud.
         """
         reliable = None
         if self.settings.source == "reidentify" or not self.started:
-            positions, reliable, pixels = self.identify(rgb, depth, rng)
+            positions, reliable, pixels = self.identify(rgb, depth, rng, state)
             valid = np.isfinite(positions).all(axis=1)
             if not self.started:
                 if not valid.all():
                     cloud = self.settings.identify_cloud
                     raise KeypointPerceptionError(
                         f"first frame: the identification cloud has fewer than min_points={cloud.min_points} "
-                        f"points inside the workspace box {cloud.workspace_min}..{cloud.workspace_max} (base frame); "
+                        f"points inside the workspace box {cloud.workspace_min}..{cloud.workspace_max} (base frame)"
+                        f"{' off the robot' if self.self_filter is not None else ''}; "
                         "check the camera_to_base transform and the box")
                 if self.tracker is not None:
                     self.tracker.init(rgb, pixels, depth, None)

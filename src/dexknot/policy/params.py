@@ -49,6 +49,12 @@ class DemosParams:
                                         help="identified keypoints below this feature similarity are reported")
     identify_cloud: CloudParams = field(default_factory=_identify_cloud)
     policy_cloud: CloudParams = field(default_factory=_policy_cloud)
+    robot_self_filter_margin_m: float = param(
+        0.02, min=0.0, max=0.5, help="identification cloud: drop points this close to the robot model posed at the "
+                                     "frame's joint state (m; covers depth noise); 0 = no self-filter")
+    identify_min_component_px: int = param(
+        100, min=0, max=1000000, help="identification cloud: drop connected pixel areas smaller than this "
+                                      "(depth speckle above the table); 0 = keep all")
     image_size: list[int] = param([96, 128], min=8, max=1024, help="RGB stored for DP: [height, width] px")
     val_fraction: float = param(0.1, min=0.0, max=0.9,
                                 help="share of episodes held out for validation (at least one when > 0)")

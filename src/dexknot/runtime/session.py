@@ -145,7 +145,7 @@ class PolicySession:
         field: dict[str, np.ndarray] = {"state": obs.state.astype(np.float32)}
         if config.obs_type == "keypoints":
             try:
-                found = self.keypoints.step(obs.rgb, obs.depth, self._rng(_KEYPOINT_PURPOSE))
+                found = self.keypoints.step(obs.rgb, obs.depth, self._rng(_KEYPOINT_PURPOSE), obs.state)
             except KeypointPerceptionError as exc:
                 raise ProtocolError(f"episode start: {exc}") from exc
             field["keypoints"] = found.positions.astype(np.float32)

@@ -189,17 +189,22 @@ def _hand_xml(params: RobotParams) -> str:
       </body>"""
 
 
+def attach_arms(spec: mujoco.MjSpec, params: RobotParams) -> None:
+    """Attach both arms with their hands at their mount poses, names prefixed ``left_`` / ``right_``."""
+    for side in SIDES:
+        pos, quat = mount_pose(params, side)
+        arm = mujoco.MjSpec.from_string(arm_xml(params))
+        frame = spec.worldbody.add_frame(pos=pos, quat=quat)
+        frame.attach_body(arm.body("base"), f"{side}_", "")
+
+
 def add_robot(spec: mujoco.MjSpec, params: RobotParams) -> None:
     """Attach both arms to a world spec (from :func:`dexknot.sim.bag_model.build_world_spec`) in place.
 
     Also lets handle flexes collide with fingers (adds contact bit 2 to every flex) and adds one
     inactive grasp weld per hand, palm to a handle vertex (retargeted at grasp time).
     """
-    for side in SIDES:
-        pos, quat = mount_pose(params, side)
-        arm = mujoco.MjSpec.from_string(arm_xml(params))
-        frame = spec.worldbody.add_frame(pos=pos, quat=quat)
-        frame.attach_body(arm.body("base"), f"{side}_", "")
+    attach_arms(spec, params)
     for flex in spec.flexes:
         flex.conaffinity = int(flex.conaffinity) | 2
     for side in SIDES:
