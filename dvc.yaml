@@ -180,6 +180,7 @@ stages:
       - src/dexknot/perception
       - src/dexknot/models
       - src/dexknot/policy/controller.py
+      - src/dexknot/policy/closed_loop_inputs.py
       - src/dexknot/policy/demo_preprocess.py
       - src/dexknot/policy/online_keypoints.py
       - src/dexknot/policy/keypoint_identification.py
@@ -229,6 +230,7 @@ stages:
       - stages/deploy.py
       - src/dexknot/deploy
       - src/dexknot/runtime
+      - src/dexknot/policy/closed_loop_inputs.py
       - src/dexknot/models/checkpoint.py
       - src/dexknot/models/encoder_bundle.py
       - models/policy/dexknot

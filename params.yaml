@@ -458,6 +458,7 @@ evaluate:
   policy_dir: models/policy
   num_inference_steps: 0
   temporal_ensemble: false
+  max_joint_step: 0.0
   workers: 0
   rollout_size: [120, 160]
   rollout_stride: 4
@@ -497,3 +498,15 @@ deploy:
     token_file_env: DEXKNOT_DEPLOY_TOKEN_FILE
   report: reports/deploy.json
   metrics: reports/metrics/deploy.json
+
+# Robot client example (`dexknot robot-client --sim`, no stage): one simulated episode through a running
+# `dexknot serve`; start state and policy seed of the evaluate trial (bag_id, deformation, trial).
+robot_client:
+  host: 127.0.0.1
+  port: 8000
+  steps: 160
+  rate_hz: 10.0
+  bag_id: bag04
+  deformation: VC
+  trial: 0
+  result: reports/robot_client.json

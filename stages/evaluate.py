@@ -3,11 +3,11 @@
 from pathlib import Path
 
 from dexknot.config import Params
-from dexknot.evaluation.closed_loop import EvaluationError, eval_context, plan_trials, run_trials
+from dexknot.evaluation.closed_loop import EvaluationError, params_context, plan_trials, run_trials
 from dexknot.evaluation.eval_report import plot_funnel, plot_rows, plot_success, rollout_gif, summarise, write_tables
 from dexknot.io.atomic import atomic_write_json
-from dexknot.pipeline import UserFacingError, run_stage, stage_seed
-from dexknot.policy.demo_preprocess import DemoPreprocessError, episode_inputs
+from dexknot.pipeline import UserFacingError, run_stage
+from dexknot.policy.demo_preprocess import DemoPreprocessError
 from dexknot.sim.catalog import CatalogError
 
 SUCCESS_FIGURE, FUNNEL_FIGURE, ROLLOUT_GIF = "eval_success.png", "eval_stage_reach.png", "eval_rollouts.gif"
@@ -16,11 +16,9 @@ SUCCESS_PLOT, FUNNEL_PLOT = "eval_success.json", "eval_stage_reach.json"
 
 def evaluate_stage(params: Params, run) -> dict:
     cfg = params.evaluate
-    perception = episode_inputs(params.demos, params.track.tracker, params.track.keypoints,
-                                stage_seed(params.seed, "evaluate.perception"))
     try:
         specs = plan_trials(cfg)
-        ctx = eval_context(cfg, params.synth, params.robot, params.knot, perception, stage_seed(params.seed, "evaluate"))
+        ctx = params_context(params)
         results = run_trials(specs, ctx, cfg.workers)
     except (EvaluationError, CatalogError, DemoPreprocessError) as exc:
         raise UserFacingError(str(exc)) from exc

@@ -1,4 +1,5 @@
-"""The `dexknot` command: params, ingest, annotate, report, doctor, serve (the robot runtime), push and rollback of bundles."""
+"""The `dexknot` command: params, ingest, annotate, report, doctor, serve (the robot runtime), robot-client
+(the simulated robot through the runtime), push and rollback of bundles."""
 
 from __future__ import annotations
 
@@ -178,6 +179,40 @@ def _serve(args: argparse.Namespace) -> int:
     return 0
 
 
+def _robot_client(args: argparse.Namespace) -> int:
+    import json
+
+    from openpi_client.websocket_client_policy import WebsocketClientPolicy
+
+    from dexknot.config import load_params
+    from dexknot.evaluation.closed_loop import EvaluationError
+    from dexknot.io.atomic import atomic_write_json
+    from dexknot.runtime.robot_client import RobotClientError, compare_in_process, run_sim_episode
+
+    configure_logging(logging.INFO)
+    flags = {"host": args.host, "port": args.port, "steps": args.steps, "rate_hz": 0.0 if args.fast else args.rate,
+             "bag_id": args.bag, "deformation": args.deformation, "trial": args.trial, "result": args.out}
+    params = load_params(args.params, [f"robot_client.{k}={v}" for k, v in flags.items() if v is not None])
+    client = params.robot_client
+    try:
+        policy = WebsocketClientPolicy(host=client.host, port=client.port)
+    except OSError as exc:
+        print(f"error: no runtime at ws://{client.host}:{client.port} ({exc}); start `dexknot serve --bundle DIR`",
+              file=sys.stderr)
+        return 1
+    try:
+        result, episode = run_sim_episode(params, client, policy)
+        if args.compare:
+            metadata = policy.get_server_metadata()
+            result["compare"] = compare_in_process(params, client, metadata["safety"], episode, metadata["method"])
+    except (RobotClientError, EvaluationError, RuntimeError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    atomic_write_json(client.result, result)
+    print(json.dumps(result, indent=2, sort_keys=True))
+    return 0
+
+
 def _push(args: argparse.Namespace) -> int:
     from dexknot.deploy.targets import parse_target, push
 
@@ -261,6 +296,24 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--inference-threads", type=int, help="observations processed in parallel")
     serve.add_argument("--torch-threads", type=int, help="intra-op threads per inference")
     serve.set_defaults(func=_serve)
+
+    client = commands.add_parser("robot-client", help="drive the simulated robot through a running `dexknot serve` "
+                                                      "(one evaluation trial over the openpi protocol)")
+    client.add_argument("--sim", action="store_true", required=True,
+                        help="the simulated robot (the only one built in; a real robot's driver replaces it)")
+    client.add_argument("--host", help="runtime address (default robot_client.host)")
+    client.add_argument("--port", type=int, help="runtime websocket port (default robot_client.port)")
+    client.add_argument("--steps", type=int, help="control steps (default robot_client.steps)")
+    client.add_argument("--rate", type=float, help="control rate in Hz (default robot_client.rate_hz)")
+    client.add_argument("--fast", action="store_true", help="run as fast as the runtime answers (tests)")
+    client.add_argument("--bag", help="catalog bag (default robot_client.bag_id)")
+    client.add_argument("--deformation", help="start-state deformation (default robot_client.deformation)")
+    client.add_argument("--trial", type=int, help="evaluation trial index (default robot_client.trial)")
+    client.add_argument("--out", help="result JSON (default robot_client.result)")
+    client.add_argument("--compare", action="store_true",
+                        help="also run the trial in process (evaluate.policy_dir, the runtime's safety settings) "
+                             "and report whether actions, joint trajectory and knot result are the same")
+    client.set_defaults(func=_robot_client)
 
     push_cmd = commands.add_parser("push", help="push a bundle to a target (local folder, ssh://, http(s)://)")
     push_cmd.add_argument("bundle", help="the bundle folder (deploy.bundle_dir)")

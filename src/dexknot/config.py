@@ -382,6 +382,9 @@ class EvaluateParams:
     policy_dir: str = _spec("models/policy", help="trained policies, one folder per method")
     num_inference_steps: int = _spec(0, min=0, help="DDIM steps per chunk; 0 = the policy's own setting")
     temporal_ensemble: bool = _spec(False, help="average overlapping chunks (ACT) instead of executing the latest")
+    max_joint_step: float = _spec(0.0, min=0.0, max=10.0,
+                                  help="the runtime's safety filter on each command (rad per step, as "
+                                       "deploy.safety.max_joint_step); 0 = off")
     workers: int = _spec(0, min=0, help="parallel trial processes; 0 = one per core")
     rollout_size: list[int] = _spec([120, 160], min=16, max=1024, help="rollout GIF frame size [height, width] px")
     rollout_stride: int = _spec(4, min=1, help="rollout GIFs keep every n-th control step")
@@ -390,6 +393,26 @@ class EvaluateParams:
     plots_dir: str = _spec("reports/plots", help="data files of the DVC plots")
     figures_dir: str = _spec("reports/figures", help="static PNG plots and rollout GIF")
     metrics: str = _spec("reports/metrics/eval.json", help="success tables (DVC metrics)")
+
+
+@dataclass(frozen=True)
+class RobotClientParams:
+    """The robot client example: one simulated episode driven through a running ``dexknot serve``.
+
+    No stage reads them; ``dexknot robot-client --sim`` does (its flags override them). The
+    start state and the policy's seed are the ``evaluate`` trial ``trial`` of (``bag_id``,
+    ``deformation``), so the run repeats that in-process trial.
+    """
+
+    host: str = _spec("127.0.0.1", help="the runtime's address (dexknot serve)")
+    port: int = _spec(8000, min=1, max=65535, help="the runtime's websocket port (deploy.server.port)")
+    steps: int = _spec(160, min=1, help="control steps of the episode (it ends earlier at success or instability)")
+    rate_hz: float = _spec(10.0, min=0.0, max=1000.0,
+                           help="control rate the client keeps (synth.demos.fps); 0 = as fast as possible")
+    bag_id: str = _spec("bag04", help="catalog bag of the episode (evaluate.catalog)")
+    deformation: str = _spec("VC", choices=DEFORMATION_LABELS, help="start-state deformation of the episode")
+    trial: int = _spec(0, min=0, help="evaluation trial index: the start state and the policy's seed")
+    result: str = _spec("reports/robot_client.json", help="the episode's JSON result")
 
 
 @dataclass(frozen=True)
@@ -417,6 +440,7 @@ class Params:
     annotate: AnnotateParams = field(default_factory=AnnotateParams)
     evaluate: EvaluateParams = field(default_factory=EvaluateParams)
     deploy: DeployParams = field(default_factory=DeployParams)
+    robot_client: RobotClientParams = field(default_factory=RobotClientParams)
 
 
 def load_params(path: str | Path = "params.yaml", overrides: list[str] | None = None) -> Params:

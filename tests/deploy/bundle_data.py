@@ -54,20 +54,25 @@ def _frames(episode: Any, scale: int) -> tuple[np.ndarray, np.ndarray, np.ndarra
 
 def make_bundle(root: Path, seed: int = 0, policy_config: DiffusionPolicyConfig = TINY_POLICY,
                 safety: dict[str, Any] | None = None, encoder_config: PointNet2Config = TINY_ENCODER,
-                identify_cloud: CloudParams = SMALL_IDENTIFY_CLOUD, scale: int = 1) -> Path:
+                identify_cloud: CloudParams = SMALL_IDENTIFY_CLOUD, scale: int = 1,
+                reference_cloud: np.ndarray | None = None) -> Path:
     """Export a keypoint (DexKnot) bundle into ``root/bundle``; ``seed`` changes the weights (and the version).
 
-    The reference observation is frame 0 of the small scene upscaled ``scale`` times (see :func:`observations`).
+    The reference observation is ``reference_cloud`` ((n, 3) metres, base frame) or else frame 0 of the small
+    scene upscaled ``scale`` times (see :func:`observations`). The policy and encoder exports stay in
+    ``root/policy_export`` and ``root/encoder``.
     """
     episode = make_episode(4, seed=0)
     save_policy(_policy(policy_config, seed), root / "policy_export", metadata={"method": "dexknot", "seed": seed})
     torch.manual_seed(seed)
     encoder = PointNet2Encoder(encoder_config).eval()
-    _, depth, (fx, fy, cx, cy) = _frames(episode, scale)
-    intrinsics = dataclasses.replace(INTRINSICS, fx=fx, fy=fy, cx=cx, cy=cy, width=depth.shape[2],
-                                     height=depth.shape[1])
-    cloud = build_cloud(depth[0], None, intrinsics, 0.001, CAMERA_TO_BASE, identify_cloud, np.random.default_rng(0))
-    reference = ReferenceObservation.from_encoder(encoder, cloud.points, np.arange(0, 100, 10))
+    if reference_cloud is None:
+        _, depth, (fx, fy, cx, cy) = _frames(episode, scale)
+        intrinsics = dataclasses.replace(INTRINSICS, fx=fx, fy=fy, cx=cx, cy=cy, width=depth.shape[2],
+                                         height=depth.shape[1])
+        reference_cloud = build_cloud(depth[0], None, intrinsics, 0.001, CAMERA_TO_BASE, identify_cloud,
+                                      np.random.default_rng(0)).points
+    reference = ReferenceObservation.from_encoder(encoder, reference_cloud, np.arange(0, 100, 10))
     save_bundle(root / "encoder", encoder, reference, {"encoder": {}, "reference": {}, "training": {}})
     runtime = runtime_settings(load_params(REPO / "params.yaml"), "dexknot")
     runtime["identify_cloud"] = dataclasses.asdict(identify_cloud)

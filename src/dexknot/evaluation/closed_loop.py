@@ -7,8 +7,12 @@ the same trial index gives every method the same start state), then runs
 (:func:`dexknot.sim.demonstration.simulate_episode`). A trained policy is driven by the
 :class:`~dexknot.policy.controller.RecedingHorizonController` from the rendered head
 camera through the demos stage's perception code: online keypoints (DexKnot), the DP3
-cloud, the DP image (:mod:`dexknot.policy.demo_preprocess`). ``oracle`` is the scripted
-expert (true state) and ``random`` a policy of uniform random joint targets, both through
+cloud, the DP image, with the robot runtime's per-step code
+(:mod:`dexknot.policy.closed_loop_inputs`: the same observation and, from the trial's
+:func:`episode_seed`, the same random draws, so the robot client's run of a trial through
+the runtime repeats it; ``evaluate.max_joint_step`` adds the runtime's safety filter).
+:func:`simulate_trial` is that episode with any commander (the robot client passes the
+runtime's). ``oracle`` is the scripted expert (true state) and ``random`` a policy of uniform random joint targets, both through
 the same loop. Success = the staged knot check reached S4 with stable physics; the trial
 ends at success or instability.
 
@@ -35,12 +39,15 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from dexknot.config import EvaluateParams, KnotParams, RobotParams, SynthParams
-from dexknot.policy.demo_preprocess import EpisodeInputs, identify_rng, load_identifier, policy_cloud, policy_image
+from dexknot.config import EvaluateParams, KnotParams, Params, RobotParams, SynthParams
+from dexknot.policy.closed_loop_inputs import diffusion_generator, limit_actions, policy_field
+from dexknot.pipeline import stage_seed
+from dexknot.policy.demo_preprocess import EpisodeInputs, episode_inputs, load_identifier
 from dexknot.policy.online_keypoints import Camera, KeypointPerceptionError, KeypointSettings, OnlineKeypoints
 from dexknot.robot.joints import JOINT_LIMITS
 from dexknot.sim.catalog import CatalogError, load_catalog
-from dexknot.sim.demonstration import ExpertCommander, HeadCameraInfo, StepObservation, simulate_episode
+from dexknot.sim.demonstration import (CommanderFactory, ExpertCommander, HeadCameraInfo, SimulatedEpisode,
+                                       StepObservation, simulate_episode)
 from dexknot.sim.demos import attempt_seed
 from dexknot.sim.knot_check import STAGES
 
@@ -90,6 +97,7 @@ class EvalContext:
     rollout_size: tuple[int, int]
     rollout_stride: int
     record_rollouts: bool = True
+    max_joint_step: float = 0.0
 
 
 def plan_trials(params: EvaluateParams) -> list[TrialSpec]:
@@ -140,25 +148,29 @@ class FrameRecorder:
 class PolicyCommander:
     """A chunking policy driven by the receding-horizon controller from the head camera.
 
-    Builds the policy's observation of each step the way the demos stage stored it:
-    ``state`` (26,) float32 and one of ``keypoints`` (10, 3) float32 from the online
-    provider, ``pointcloud`` (n, 3) float32, ``image`` (3, h, w) uint8.
+    Builds the policy's observation of each step the way the demos stage stored it, with the
+    runtime's own code (:func:`dexknot.policy.closed_loop_inputs.policy_field`): ``state`` (26,)
+    float32 and one of ``keypoints`` (10, 3) float32 from the online provider, ``pointcloud``
+    (n, 3) float32, ``image`` (3, h, w) uint8; the random cloud fills come from ``episode_seed``.
+    ``max_joint_step`` > 0 applies the runtime's safety filter to each command (joint limits, at
+    most that change from the measured state, rad), as a deployed bundle does.
     """
 
     def __init__(self, chunk_policy, obs_type: str | None, horizon: int, n_action_steps: int, n_obs_steps: int,
                  temporal_ensemble: bool, budget_s: float, perception: EpisodeInputs | None = None,
-                 camera: HeadCameraInfo | None = None, trial_id: str = "", recorder: FrameRecorder | None = None):
+                 camera: HeadCameraInfo | None = None, trial_id: str = "", recorder: FrameRecorder | None = None,
+                 episode_seed: int = 0, max_joint_step: float = 0.0):
         from dexknot.policy.controller import RecedingHorizonController
 
-        self.obs_type, self.perception, self.camera, self.trial_id = obs_type, perception, camera, trial_id
-        self.recorder = recorder
+        self.obs_type, self.perception, self.trial_id = obs_type, perception, trial_id
+        self.recorder, self.episode_seed, self.max_joint_step = recorder, episode_seed, max_joint_step
+        self.camera = None if camera is None else Camera(camera.intrinsics, camera.depth_scale, camera.camera_to_base)
         self.online = None
         if obs_type == "keypoints":
             encoder, reference = load_identifier(perception.encoder_checkpoint, perception.reference)
             settings = KeypointSettings(perception.keypoint_source, perception.identify_cloud, perception.tracker,
                                         perception.keypoints, perception.similarity_threshold)
-            self.online = OnlineKeypoints(encoder, reference, Camera(camera.intrinsics, camera.depth_scale,
-                                                                     camera.camera_to_base), settings)
+            self.online = OnlineKeypoints(encoder, reference, self.camera, settings)
         self.keypoint_errors: list[float] = []
         self._observation: dict[str, np.ndarray] = {}
         self.controller = RecedingHorizonController(chunk_policy, lambda step: self._observation, horizon=horizon,
@@ -166,34 +178,28 @@ class PolicyCommander:
                                                     temporal_ensemble=temporal_ensemble, budget_s=budget_s)
 
     def _observe(self, observation: StepObservation) -> dict[str, np.ndarray]:
-        obs = {"state": observation.qpos.astype(np.float32)}
-        if self.obs_type is None:
-            return obs
-        if observation.rgb is None:
+        if self.obs_type is not None and observation.rgb is None:
             raise EvaluationError(f"{self.trial_id}: the policy needs rendered observations")
-        if self.obs_type == "keypoints":
-            try:
-                found = self.online.step(observation.rgb, observation.depth,
-                                         identify_rng(self.perception.seed, self.trial_id, observation.step))
-            except KeypointPerceptionError as exc:
-                raise EvaluationError(f"{self.trial_id}: {exc} (demos.identify_cloud)") from exc
-            keypoints = found.positions
-            self.keypoint_errors.append(float(np.linalg.norm(keypoints - observation.keypoints_gt, axis=1).mean()))
-            obs["keypoints"] = keypoints.astype(np.float32)
-        elif self.obs_type == "pointcloud":
-            camera = self.camera
-            cloud = policy_cloud(observation.depth, camera.intrinsics, camera.depth_scale, camera.camera_to_base,
-                                 self.perception, self.trial_id, observation.step)
-            obs["pointcloud"] = cloud.points.astype(np.float32)
-        else:
-            obs["image"] = np.ascontiguousarray(policy_image(observation.rgb, self.perception).transpose(2, 0, 1))
+        perception = self.perception
+        try:
+            obs = policy_field(self.obs_type, observation.qpos, observation.rgb, observation.depth, self.camera,
+                               self.online, perception.policy_cloud if perception else None,
+                               perception.image_size if perception else None, self.episode_seed, observation.step)
+        except KeypointPerceptionError as exc:
+            raise EvaluationError(f"{self.trial_id}: {exc} (demos.identify_cloud)") from exc
+        if "keypoints" in obs:
+            self.keypoint_errors.append(float(np.linalg.norm(obs["keypoints"] - observation.keypoints_gt,
+                                                             axis=1).mean()))
         return obs
 
     def command(self, observation: StepObservation) -> np.ndarray:
         if self.recorder is not None:
             self.recorder.add(observation)
         self._observation = self._observe(observation)
-        return np.asarray(self.controller.step(), np.float64)
+        action = self.controller.step()
+        if self.max_joint_step > 0:
+            action = limit_actions(np.asarray(action)[None], observation.qpos, JOINT_LIMITS, self.max_joint_step)[0]
+        return np.asarray(action, np.float64)
 
     def after_step(self, world) -> None:
         """Nothing to record after the physics (the policy only sees observations)."""
@@ -222,13 +228,15 @@ def random_chunk_policy(horizon: int, rng: np.random.Generator):
     return predict
 
 
-def _policy_seed(ctx: EvalContext, spec: TrialSpec) -> int:
+def episode_seed(ctx: EvalContext, spec: TrialSpec) -> int:
+    """The trial's policy seed (DDIM noise, cloud fills; random actions): per root seed, cell, trial, method."""
     sequence = np.random.SeedSequence([ctx.seed, zlib.crc32(spec.cell.encode()), spec.trial,
                                        zlib.crc32(spec.method.encode())])
     return int(sequence.generate_state(1)[0])
 
 
-def _commander_factory(spec: TrialSpec, ctx: EvalContext, recorder: FrameRecorder | None):
+def commander_factory(spec: TrialSpec, ctx: EvalContext, recorder: FrameRecorder | None) -> CommanderFactory:
+    """The in-process commander of ``spec.method``: the oracle, random targets or a trained policy."""
     budget_s = 1.0 / ctx.synth.demos.fps
     if spec.method == "oracle":
         return lambda world, rng, camera: RecordingExpert(world, ctx.synth.demos.expert, ctx.steps, rng,
@@ -236,46 +244,56 @@ def _commander_factory(spec: TrialSpec, ctx: EvalContext, recorder: FrameRecorde
     if spec.method == "random":
         horizon = 16  # any chunk length: the actions are independent draws
         return lambda world, rng, camera: PolicyCommander(
-            random_chunk_policy(horizon, np.random.default_rng(_policy_seed(ctx, spec))), None, horizon, horizon,
+            random_chunk_policy(horizon, np.random.default_rng(episode_seed(ctx, spec))), None, horizon, horizon,
             1, False, budget_s, recorder=recorder)
-    import torch
-
     from dexknot.policy.controller import policy_chunk_fn
 
     policy = _load_policy(str(Path(ctx.policy_dir) / spec.method))
     config = policy.config
-    generator = torch.Generator().manual_seed(_policy_seed(ctx, spec))
-    chunk_policy = policy_chunk_fn(policy, generator, ctx.num_inference_steps or None)
+    seed = episode_seed(ctx, spec)
+    chunk_policy = policy_chunk_fn(policy, diffusion_generator(seed), ctx.num_inference_steps or None)
     return lambda world, rng, camera: PolicyCommander(
         chunk_policy, config.obs_type, config.horizon, config.n_action_steps, config.n_obs_steps,
-        ctx.temporal_ensemble, budget_s, ctx.perception, camera, spec.trial_id, recorder)
+        ctx.temporal_ensemble, budget_s, ctx.perception, camera, spec.trial_id, recorder, seed, ctx.max_joint_step)
+
+
+def simulate_trial(spec: TrialSpec, ctx: EvalContext, make_commander: CommanderFactory,
+                   render: bool) -> SimulatedEpisode:
+    """The trial's episode through the shared loop, from its start state (``attempt_seed(ctx.seed, cell, trial)``),
+    commanded by ``make_commander``: an in-process policy here, the runtime in :mod:`dexknot.runtime.robot_client`."""
+    catalog = load_catalog(ctx.catalog)
+    if spec.bag_id not in catalog.bags:
+        raise EvaluationError(f"{ctx.catalog}: bag {spec.bag_id!r} not in the catalog")
+    return simulate_episode(catalog.bags[spec.bag_id], spec.deformation, ctx.synth, ctx.robot, ctx.knot,
+                            attempt_seed(ctx.seed, spec.cell, spec.trial), make_commander, ctx.steps, render=render,
+                            record_images=False, stop_on_success=True)
+
+
+def trial_result(spec: TrialSpec, episode: SimulatedEpisode, keypoint_errors: Sequence[float],
+                 seconds: float) -> dict[str, Any]:
+    """A trial's result: ``success``, ``stage_reached``, ``reached`` per stage, ``unstable``, ``steps``,
+    ``keypoint_error_m`` (mean, or None), ``seconds``."""
+    knot = episode.knot
+    return {**dataclasses.asdict(spec), "trial_id": spec.trial_id,
+            "success": bool(episode.unstable is None and knot.success), "stage_reached": knot.stage_reached,
+            "reached": {s: knot.reached[s] is not None for s in STAGES}, "unstable": episode.unstable,
+            "steps": len(episode.action), "keypoint_error_m": float(np.mean(keypoint_errors)) if keypoint_errors else None,
+            "seconds": seconds}
 
 
 def run_trial(spec: TrialSpec, ctx: EvalContext, record: bool | None = None) -> dict[str, Any]:
-    """Run one trial; returns its result (``success``, ``stage_reached``, ``reached`` per stage,
-    ``unstable``, ``steps``, ``keypoint_error_m`` (DexKnot), controller timing, ``frames``).
+    """Run one trial; returns its :func:`trial_result` with the controller timing and ``frames``.
 
     ``record`` (default ``ctx.record_rollouts``) keeps rollout frames; oracle and random trials
     are rendered only then (their commands do not need the camera).
     """
     start = time.perf_counter()
-    catalog = load_catalog(ctx.catalog)
-    if spec.bag_id not in catalog.bags:
-        raise EvaluationError(f"{ctx.catalog}: bag {spec.bag_id!r} not in the catalog")
     record = ctx.record_rollouts if record is None else record
     recorder = FrameRecorder(ctx.rollout_size, ctx.rollout_stride) if record else None
-    render = spec.method in TRAINED_METHODS or record
-    episode = simulate_episode(catalog.bags[spec.bag_id], spec.deformation, ctx.synth, ctx.robot, ctx.knot,
-                               attempt_seed(ctx.seed, spec.cell, spec.trial), _commander_factory(spec, ctx, recorder),
-                               ctx.steps, render=render, record_images=False, stop_on_success=True)
-    knot = episode.knot
+    episode = simulate_trial(spec, ctx, commander_factory(spec, ctx, recorder),
+                             render=spec.method in TRAINED_METHODS or record)
     commander = episode.commander
-    errors = commander.keypoint_errors
-    result = {**dataclasses.asdict(spec), "trial_id": spec.trial_id,
-              "success": bool(episode.unstable is None and knot.success), "stage_reached": knot.stage_reached,
-              "reached": {s: knot.reached[s] is not None for s in STAGES}, "unstable": episode.unstable,
-              "steps": len(episode.action), "keypoint_error_m": float(np.mean(errors)) if errors else None,
-              "seconds": time.perf_counter() - start}
+    result = trial_result(spec, episode, commander.keypoint_errors, time.perf_counter() - start)
     if isinstance(commander, PolicyCommander):
         result["controller"] = {k: v for k, v in commander.controller.report.summary().items()
                                 if k != "over_budget_steps"}
@@ -283,8 +301,13 @@ def run_trial(spec: TrialSpec, ctx: EvalContext, record: bool | None = None) -> 
     return result
 
 
-def _init_worker() -> None:
-    # One process per core: library thread pools would only oversubscribe the cores.
+def init_worker() -> None:
+    """One thread per library, as every evaluation worker runs (and the runtime, ``deploy.server.torch_threads``).
+
+    One process per core: library thread pools would only oversubscribe the cores; and torch's
+    CPU kernels reduce in a thread-count-dependent order, so only equal thread counts give
+    bitwise equal actions in process and in the runtime.
+    """
     import torch
 
     cv2.setNumThreads(1)
@@ -307,14 +330,14 @@ def run_trials(specs: Sequence[TrialSpec], ctx: EvalContext, workers: int = 0,
               for index, spec in enumerate(specs)]
     with tqdm(total=len(specs), desc="evaluate", unit="trial", disable=not progress) as bar:
         if n_workers == 1:
-            _init_worker()
+            init_worker()
             for index, spec in enumerate(specs):
                 results[index] = run_trial(spec, ctx, record[index])
                 bar.update()
         else:
             # spawn: a fresh interpreter per worker, so no GL or MuJoCo state is inherited by fork.
             context = multiprocessing.get_context("spawn")
-            with ProcessPoolExecutor(max_workers=n_workers, mp_context=context, initializer=_init_worker) as pool:
+            with ProcessPoolExecutor(max_workers=n_workers, mp_context=context, initializer=init_worker) as pool:
                 futures = {pool.submit(run_trial, spec, ctx, record[index]): index for index, spec in enumerate(specs)}
                 for future in as_completed(futures):
                     results[futures[future]] = future.result()
@@ -334,4 +357,13 @@ def eval_context(params: EvaluateParams, synth: SynthParams, robot: RobotParams,
                        policy_dir=params.policy_dir, num_inference_steps=params.num_inference_steps,
                        temporal_ensemble=params.temporal_ensemble,
                        rollout_size=(int(params.rollout_size[0]), int(params.rollout_size[1])),
-                       rollout_stride=params.rollout_stride, record_rollouts=record_rollouts)
+                       rollout_stride=params.rollout_stride, record_rollouts=record_rollouts,
+                       max_joint_step=params.max_joint_step)
+
+
+def params_context(params: Params, record_rollouts: bool = True) -> EvalContext:
+    """The ``evaluate`` stage's context from the root params (the stage's seeds; raises EvaluationError)."""
+    perception = episode_inputs(params.demos, params.track.tracker, params.track.keypoints,
+                                stage_seed(params.seed, "evaluate.perception"))
+    return eval_context(params.evaluate, params.synth, params.robot, params.knot, perception,
+                        stage_seed(params.seed, "evaluate"), record_rollouts)

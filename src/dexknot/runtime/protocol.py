@@ -14,6 +14,10 @@ Observation (one binary frame, a map):
     ``intrinsics``     (4,) float fx, fy, cx, cy in pixels
     ``depth_scale``    float, metres per depth unit
     ``camera_to_base`` (4, 4) float rigid transform, OpenCV camera frame to robot base
+    ``episode_seed``   optional int in 0..2**63-1, read on the episode-start frame: seeds the
+                       episode's DDIM noise and cloud fills (:mod:`dexknot.policy.closed_loop_inputs`),
+                       so an episode repeats an in-process evaluation trial; absent = the
+                       runtime's own seed per session and episode
 Reply (binary frame): ``actions`` (n, 26) float32 (row 0 is this step's action; joint limits and
 the per-step change applied), ``bundle_version``, ``hold`` (bool), ``step`` and ``timing`` (ms).
 """
@@ -29,6 +33,7 @@ import numpy as np
 
 ALLOWED_DTYPE_KINDS = "biuf"  # bool, signed, unsigned, float: plain bytes with no object semantics
 _ND, _NG = b"__ndarray__", b"__npgeneric__"
+MAX_EPISODE_SEED = 2**63 - 1  # torch.Generator.manual_seed takes a signed 64-bit seed
 _KIND_NAMES = {"b": "bool", "i": "int", "u": "unsigned int", "f": "float"}
 
 
@@ -104,6 +109,7 @@ class Observation:
     intrinsics: np.ndarray | None
     depth_scale: float | None
     camera_to_base: np.ndarray | None
+    episode_seed: int | None = None
 
 
 def _array(obs: Mapping, key: str, shape: tuple[int | None, ...], kinds: str) -> np.ndarray:
@@ -124,6 +130,16 @@ def _array(obs: Mapping, key: str, shape: tuple[int | None, ...], kinds: str) ->
     return value
 
 
+def _episode_seed(obs: Mapping) -> int | None:
+    seed = obs.get("episode_seed")
+    if seed is None:
+        return None
+    if isinstance(seed, bool | np.bool_) or not isinstance(seed, int | np.integer) or \
+            not 0 <= int(seed) <= MAX_EPISODE_SEED:
+        raise ProtocolError(f"observation['episode_seed']: expected an int in 0..{MAX_EPISODE_SEED}, got {seed!r}")
+    return int(seed)
+
+
 def parse_observation(obs: Any, state_dim: int, needs_camera: bool) -> Observation:
     """Check keys, shapes, dtypes and finiteness of a decoded observation (``ProtocolError`` names the key)."""
     if not isinstance(obs, Mapping):
@@ -132,8 +148,9 @@ def parse_observation(obs: Any, state_dim: int, needs_camera: bool) -> Observati
     start = obs.get("episode_start", False)
     if not isinstance(start, bool | np.bool_):
         raise ProtocolError(f"observation['episode_start']: expected a bool, got {type(start).__name__}")
+    seed = _episode_seed(obs)
     if not needs_camera:
-        return Observation(state, bool(start), None, None, None, None, None)
+        return Observation(state, bool(start), None, None, None, None, None, seed)
     rgb = _array(obs, "rgb", (None, None, 3), "u")
     if rgb.dtype != np.uint8:
         raise ProtocolError(f"observation['rgb']: expected uint8, got {rgb.dtype}")
@@ -143,4 +160,4 @@ def parse_observation(obs: Any, state_dim: int, needs_camera: bool) -> Observati
     if scale <= 0 or (intrinsics[:2] <= 0).any():
         raise ProtocolError("observation: depth_scale and focal lengths must be positive")
     pose = _array(obs, "camera_to_base", (4, 4), "fi").astype(np.float64)
-    return Observation(state, bool(start), rgb, depth, intrinsics, scale, pose)
+    return Observation(state, bool(start), rgb, depth, intrinsics, scale, pose, seed)

@@ -169,9 +169,9 @@ class Runtime:
         return {"server": "dexknot", "protocol": "openpi-websocket", "bundle_version": bundle.version,
                 "method": bundle.runtime["method"], "obs_type": config.obs_type, "action_dim": config.action_dim,
                 "horizon": config.horizon, "n_action_steps": config.n_action_steps,
-                "joint_names": bundle.runtime["joint_names"],
+                "joint_names": bundle.runtime["joint_names"], "safety": bundle.runtime["safety"],
                 "observation_keys": ["state", "episode_start", "rgb", "depth", "intrinsics", "depth_scale",
-                                     "camera_to_base"]}
+                                     "camera_to_base", "episode_seed"]}
 
     def health(self) -> dict[str, Any]:
         now = time.monotonic()

@@ -2,9 +2,10 @@
 
 A :class:`PolicySession` belongs to one websocket connection. Per observation it
 1. checks the joint state against the limits (``safety.state_limit_tolerance``),
-2. perceives the policy's observation field exactly as the demos stage did: keypoints
-   identified at episode start and tracked after (:class:`dexknot.policy.online_keypoints.OnlineKeypoints`),
-   or the DP3 cloud, or the resized head image,
+2. perceives the policy's observation field exactly as the in-process evaluation does
+   (:func:`dexknot.policy.closed_loop_inputs.policy_field`, random draws from the episode seed):
+   keypoints identified at episode start and tracked after
+   (:class:`dexknot.policy.online_keypoints.OnlineKeypoints`), or the DP3 cloud, or the resized head image,
 3. steps the :class:`dexknot.policy.controller.RecedingHorizonController` (a new chunk every
    ``n_action_steps`` steps, DDIM with ``safety.num_inference_steps``),
 4. filters the remaining chunk: joint limits, then at most ``safety.max_joint_step`` change
@@ -24,19 +25,18 @@ from copy import deepcopy
 from dataclasses import dataclass
 from typing import Any
 
-import cv2
 import numpy as np
 import torch
 
 from dexknot.deploy.bundle import LoadedBundle
 from dexknot.deploy.settings import cloud_settings, keypoint_settings
-from dexknot.perception.geometry import build_cloud
+from dexknot.policy.closed_loop_inputs import diffusion_generator, limit_actions, policy_field
 from dexknot.policy.controller import RecedingHorizonController, policy_chunk_fn
 from dexknot.policy.online_keypoints import Camera, KeypointPerceptionError, OnlineKeypoints
 from dexknot.robot.joints import JOINT_LIMITS
-from dexknot.runtime.protocol import Observation, ProtocolError
+from dexknot.runtime.protocol import MAX_EPISODE_SEED, Observation, ProtocolError
 
-_KEYPOINT_PURPOSE, _CLOUD_PURPOSE = 0, 1  # SeedSequence keys of the two clouds' random fills
+__all__ = ["ActiveBundle", "Pinhole", "PolicyPool", "PolicySession", "limit_actions"]
 
 
 @dataclass(frozen=True)
@@ -49,17 +49,6 @@ class Pinhole:
     cy: float
     width: int
     height: int
-
-
-def limit_actions(actions: np.ndarray, state: np.ndarray, limits: np.ndarray, max_step: float) -> np.ndarray:
-    """``(n, A)`` actions within ``limits`` ``(A, 2)`` and within ``max_step`` rad of the previous row
-    (row 0 of ``state``); float32."""
-    out = np.empty_like(actions, dtype=np.float64)
-    previous = np.clip(np.asarray(state, np.float64), limits[:, 0], limits[:, 1])
-    for i, row in enumerate(np.clip(actions, limits[:, 0], limits[:, 1])):
-        previous = np.clip(row, previous - max_step, previous + max_step)
-        out[i] = previous
-    return out.astype(np.float32)
 
 
 class PolicyPool:
@@ -108,10 +97,7 @@ class PolicySession:
         self.last_seen: float | None = None
         self.hold = False
         self.episode = 0
-
-    def _rng(self, purpose: int) -> np.random.Generator:
-        step = self.controller.t if self.controller is not None else 0
-        return np.random.default_rng(np.random.SeedSequence([self.seed, self.episode, step, purpose]))
+        self.episode_seed = 0
 
     def _start_episode(self, obs: Observation) -> None:
         self.active = self._active_source()
@@ -119,7 +105,10 @@ class PolicySession:
         bundle = self.active.bundle
         config = bundle.policy.config
         safety = bundle.runtime["safety"]
-        generator = torch.Generator().manual_seed(zlib.crc32(f"{self.seed}/{self.episode}".encode()))
+        # The client's seed makes the episode repeat an in-process one; else one per session and episode.
+        self.episode_seed = (obs.episode_seed if obs.episode_seed is not None
+                             else zlib.crc32(f"{self.seed}/{self.episode}".encode()) % MAX_EPISODE_SEED)
+        generator = diffusion_generator(self.episode_seed)
 
         def predict(history: dict[str, np.ndarray]) -> np.ndarray:
             with self.active.pool.borrow() as policy, torch.inference_mode():
@@ -140,24 +129,15 @@ class PolicySession:
         return Camera(Pinhole(fx, fy, cx, cy, width, height), obs.depth_scale, obs.camera_to_base)
 
     def _perceive(self, obs: Observation) -> dict[str, np.ndarray]:
-        bundle = self.active.bundle
-        config = bundle.policy.config
-        field: dict[str, np.ndarray] = {"state": obs.state.astype(np.float32)}
-        if config.obs_type == "keypoints":
-            try:
-                found = self.keypoints.step(obs.rgb, obs.depth, self._rng(_KEYPOINT_PURPOSE))
-            except KeypointPerceptionError as exc:
-                raise ProtocolError(f"episode start: {exc}") from exc
-            field["keypoints"] = found.positions.astype(np.float32)
-        elif config.obs_type == "pointcloud":
-            camera = self._camera(obs)
-            cloud = build_cloud(obs.depth, None, camera.intrinsics, camera.depth_scale, camera.camera_to_base,
-                                cloud_settings(bundle.runtime), self._rng(_CLOUD_PURPOSE))
-            field["pointcloud"] = cloud.points.astype(np.float32)
-        else:
-            height, width = bundle.runtime["image_size"]
-            field["image"] = cv2.resize(obs.rgb, (width, height), interpolation=cv2.INTER_AREA).transpose(2, 0, 1)
-        return field
+        runtime = self.active.bundle.runtime
+        obs_type = self.active.bundle.policy.config.obs_type
+        camera = self._camera(obs)
+        try:
+            return policy_field(obs_type, obs.state, obs.rgb, obs.depth, camera, self.keypoints,
+                                cloud_settings(runtime) if obs_type == "pointcloud" else None,
+                                tuple(runtime["image_size"]), self.episode_seed, self.controller.t)
+        except KeypointPerceptionError as exc:
+            raise ProtocolError(f"episode start: {exc}") from exc
 
     def state_violation(self, state: np.ndarray) -> str | None:
         tolerance = float(self.active_runtime()["safety"]["state_limit_tolerance"])
