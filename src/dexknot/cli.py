@@ -183,6 +183,7 @@ def _robot_client(args: argparse.Namespace) -> int:
     import json
 
     from openpi_client.websocket_client_policy import WebsocketClientPolicy
+    from websockets.exceptions import ConnectionClosed
 
     from dexknot.config import load_params
     from dexknot.evaluation.closed_loop import EvaluationError
@@ -205,7 +206,8 @@ def _robot_client(args: argparse.Namespace) -> int:
         if args.compare:
             metadata = policy.get_server_metadata()
             result["compare"] = compare_in_process(params, client, metadata["safety"], episode, metadata["method"])
-    except (RobotClientError, EvaluationError, RuntimeError) as exc:
+    except (RobotClientError, EvaluationError, RuntimeError, ConnectionClosed) as exc:
+        # RuntimeError: openpi-client's form of the runtime's error text frame
         print(f"error: {exc}", file=sys.stderr)
         return 1
     atomic_write_json(client.result, result)

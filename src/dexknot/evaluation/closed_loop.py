@@ -12,8 +12,8 @@ cloud, the DP image, with the robot runtime's per-step code
 :func:`episode_seed`, the same random draws, so the robot client's run of a trial through
 the runtime repeats it; ``evaluate.max_joint_step`` adds the runtime's safety filter).
 :func:`simulate_trial` is that episode with any commander (the robot client passes the
-runtime's). ``oracle`` is the scripted expert (true state) and ``random`` a policy of uniform random joint targets, both through
-the same loop. Success = the staged knot check reached S4 with stable physics; the trial
+runtime's). ``oracle`` is the scripted expert (true state) and ``random`` a policy of
+uniform random joint targets, both through the same loop. Success = the staged knot check reached S4 with stable physics; the trial
 ends at success or instability.
 
 :func:`run_trials` runs the trials in a spawn process pool (progress bar); results are
@@ -40,8 +40,8 @@ import numpy as np
 from tqdm import tqdm
 
 from dexknot.config import EvaluateParams, KnotParams, Params, RobotParams, SynthParams
-from dexknot.policy.closed_loop_inputs import diffusion_generator, limit_actions, policy_field
 from dexknot.pipeline import stage_seed
+from dexknot.policy.closed_loop_inputs import diffusion_generator, limit_actions, policy_field
 from dexknot.policy.demo_preprocess import EpisodeInputs, episode_inputs, load_identifier
 from dexknot.policy.online_keypoints import Camera, KeypointPerceptionError, KeypointSettings, OnlineKeypoints
 from dexknot.robot.joints import JOINT_LIMITS
@@ -274,11 +274,11 @@ def trial_result(spec: TrialSpec, episode: SimulatedEpisode, keypoint_errors: Se
     """A trial's result: ``success``, ``stage_reached``, ``reached`` per stage, ``unstable``, ``steps``,
     ``keypoint_error_m`` (mean, or None), ``seconds``."""
     knot = episode.knot
+    error = float(np.mean(keypoint_errors)) if keypoint_errors else None
     return {**dataclasses.asdict(spec), "trial_id": spec.trial_id,
             "success": bool(episode.unstable is None and knot.success), "stage_reached": knot.stage_reached,
             "reached": {s: knot.reached[s] is not None for s in STAGES}, "unstable": episode.unstable,
-            "steps": len(episode.action), "keypoint_error_m": float(np.mean(keypoint_errors)) if keypoint_errors else None,
-            "seconds": seconds}
+            "steps": len(episode.action), "keypoint_error_m": error, "seconds": seconds}
 
 
 def run_trial(spec: TrialSpec, ctx: EvalContext, record: bool | None = None) -> dict[str, Any]:

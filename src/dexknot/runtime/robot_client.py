@@ -113,8 +113,8 @@ class RuntimeCommander:
         latencies = 1e3 * np.asarray(self.latencies_s or [np.nan])
         return {"latency_ms_p50": float(np.percentile(latencies, 50)),
                 "latency_ms_p99": float(np.percentile(latencies, 99)), "latency_ms_max": float(latencies.max()),
-                "holds": self.holds, "late_steps": self.late_steps, "rate_hz": 1.0 / self.period if self.period else 0.0,
-                "bundle_versions": self.versions}
+                "holds": self.holds, "late_steps": self.late_steps,
+                "rate_hz": 1.0 / self.period if self.period else 0.0, "bundle_versions": self.versions}
 
 
 def client_trial(params: Params, client: RobotClientParams, method: str) -> tuple[TrialSpec, EvalContext]:
@@ -182,6 +182,7 @@ def compare_in_process(params: Params, client: RobotClientParams, safety: dict[s
     return {"in_process": result, "actions_equal": bool(np.array_equal(local.action[:n], remote.action[:n])),
             "qpos_equal": bool(np.array_equal(local.qpos[:n], remote.qpos[:n])),
             "actions_max_abs_diff": max_diff(local.action, remote.action),
-            "qpos_max_abs_diff": max_diff(local.qpos, remote.qpos), "same_steps": len(local.action) == len(remote.action),
+            "qpos_max_abs_diff": max_diff(local.qpos, remote.qpos),
+            "same_steps": len(local.action) == len(remote.action),
             "same_success": result["success"] == bool(remote_success),
             "same_stage": result["stage_reached"] == remote.knot.stage_reached}
