@@ -132,13 +132,15 @@ synth:
     metrics: reports/metrics/expert.json
     figure: reports/figures/expert_episode.gif
     expert:
-      right_grasp_fraction: 0.6
+      right_grasp_fraction: 0.7
       present_height: 0.7
       eye_inset: 0.03
       eye_height: 0.04
       eye_depth: 0.05
       approach: [-0.04, 0.0, 0.04]
       hook_offset: 0.012
+      left_grasp_fraction: 0.2
+      pull_stretch_limit: 0.1
       pull_left: [-0.02, -0.1, 0.06]
       pull_right: [0.01, 0.0, 0.01]
       randomisation: 0.006
@@ -176,6 +178,7 @@ robot:
   ik_rotation_weight: 0.05
   ik_posture_gain: 0.1
   ik_max_step: 0.3
+  ik_restart_error: 0.01
   rgb: [0.7, 0.72, 0.75]
   hand_rgb: [0.25, 0.25, 0.28]
 
@@ -189,6 +192,7 @@ knot:
   hook_tolerance: 0.025
   separation: 0.15
   max_stretch: 0.15
+  crossing_substeps: 8
   crossing_height: 0.12
 
 ingest:

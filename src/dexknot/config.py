@@ -143,7 +143,7 @@ class SynthHandParams:
 class SynthExpertParams:
     """The scripted knotting expert (``dexknot.sim.expert``); offsets in the bag frame (m), times as episode fractions."""
 
-    right_grasp_fraction: float = _spec(0.6, min=0.05, max=0.95,
+    right_grasp_fraction: float = _spec(0.7, min=0.05, max=0.95,
                                         help="right-handle vertex (arc fraction from its outer pin) the right hand threads")
     present_height: float = _spec(0.7, min=0.1, max=0.95,
                                   help="left apex lifted to this fraction of its slack height above the rim")
@@ -152,6 +152,10 @@ class SynthExpertParams:
     eye_depth: float = _spec(0.05, min=0.01, max=0.2, help="the bight starts/ends this far in front of/behind the eye (m)")
     approach: list[float] = _spec([-0.04, 0.0, 0.04], help="pre-grasp offset from a grasp target (m, bag frame)")
     hook_offset: float = _spec(0.012, min=0.0, max=0.1, help="hook: pinch this far behind the left inner keypoint (m)")
+    left_grasp_fraction: float = _spec(0.2, min=0.05, max=0.5,
+                                       help="right-handle vertex (arc fraction from its outer pin) the left hand pinches")
+    pull_stretch_limit: float = _spec(0.1, min=0.0, max=1.0,
+                                      help="the tightening pull pauses while a handle is stretched past this fraction")
     pull_left: list[float] = _spec([-0.02, -0.1, 0.06], help="tightening move of the left hand (m, bag frame)")
     pull_right: list[float] = _spec([0.01, 0.0, 0.01], help="tightening move of the right hand (m, bag frame)")
     randomisation: float = _spec(0.006, min=0.0, max=0.05,
@@ -262,6 +266,9 @@ class RobotParams:
     ik_posture_gain: float = _spec(0.1, min=0.0, max=1.0,
                                    help="null-space pull of the IK towards the home posture per iteration")
     ik_max_step: float = _spec(0.3, min=0.001, max=3.0, help="largest joint change per IK iteration (rad)")
+    ik_restart_error: float = _spec(0.01, min=0.0, max=1.0,
+                                    help="an IK ending this far off (m) is solved again for the position alone (the "
+                                         "closer solve is kept): the orientation term can jam joints at their limits")
     rgb: list[float] = _spec([0.7, 0.72, 0.75], min=0.0, max=1.0, help="arm colour")
     hand_rgb: list[float] = _spec([0.25, 0.25, 0.28], min=0.0, max=1.0, help="hand colour")
 
@@ -281,6 +288,9 @@ class KnotParams:
                                   help="geometric hook: closed fingertips within this of the handle part (m)")
     separation: float = _spec(0.15, min=0.0, max=2.0, help="S4: fingertips of the two hands at least this apart (m)")
     max_stretch: float = _spec(0.15, min=0.0, max=1.0, help="S4: no handle stretched by more than this fraction")
+    crossing_substeps: int = _spec(8, min=1, max=1000,
+                                   help="geometric S1: sub-moves per control step when counting eye crossings "
+                                        "(resolution of the solid-angle jump test)")
     crossing_height: float = _spec(0.12, min=0.0, max=1.0,
                                    help="S4 (physical): closest approach of the handles within this above the rim (m)")
 

@@ -87,6 +87,31 @@ def test_eye_crossings_count_a_move_through_the_loop_with_its_sign() -> None:
     assert eye_crossings(end, start, loop)[0] == -crossings[0]
 
 
+def test_eye_crossings_count_the_loop_sweeping_over_a_resting_point() -> None:
+    # The eye moving over a vertex is a crossing as much as the vertex moving through the eye;
+    # an eye that sweeps over a point and back leaves no net crossing.
+    loop = close_through_rim(LEFT, 0.05)
+    point = np.array([[0.05, 0.08, RIM + 0.05]])
+    moved = loop + np.array([0.1, 0.0, 0.0])
+    there = eye_crossings(point, point, loop, moved)
+    assert abs(there[0]) == 1
+    assert there[0] + eye_crossings(point, point, moved, loop)[0] == 0
+    assert eye_crossings(point, point, loop, loop + np.array([0.0, 0.0, 0.5]))[0] == 0
+
+
+def test_geometric_threading_ignores_an_eye_passing_over_a_vertex_and_the_vertex_following() -> None:
+    # The eye moves over a right-handle vertex, then the vertex follows it back through: no net
+    # crossing in the relative motion, so no S1 (counting only the vertex's own move through the
+    # current eye would report one).
+    right = RIGHT.copy()
+    right[12] = [0.03, 0.08, RIM + 0.05]
+    shifted = LEFT + np.array([0.06, 0.0, 0.0])
+    followed = right.copy()
+    followed[12] = [0.09, 0.08, RIM + 0.05]
+    episode = [_obs(LEFT, right)] + [_obs(shifted, right)] * 2 + [_obs(shifted, followed)] * 6
+    assert check_episode(episode, KnotParams(mode="geometric", hold_steps=3)).reached["S1"] is None
+
+
 def _obs(left, right, tips=None, closed=(False, False), loops=None, stretch=0.0) -> KnotObservation:
     tips = tips or {"left": np.array([[0.3, 0.5, 1.3]] * 2), "right": np.array([[0.3, -0.5, 1.3]] * 2)}
     loops = loops or {s: circle(tips[s][0] + [0.0, 0.0, 0.3], [0, 0, 1], 0.02, n=8) for s in ("left", "right")}

@@ -12,8 +12,9 @@ fractions of the episode, each jittered by ``timing_jitter``):
    left handle's inner part (``hook_offset`` behind keypoint 4) so the bight wraps it, and
    from then on follows that keypoint as it moves; the left hand lets the left apex go.
 3. *Left hook* (to ``t_regrasp``). The left hand pinches the right handle's outer part
-   (keypoint 8).
-4. *Tighten* (to ``t_pull``). Both hands pull (``pull_left``, ``pull_right``) and hold.
+   (``left_grasp_fraction`` of its arc from the outer pin).
+4. *Tighten* (to ``t_pull``). Both hands pull (``pull_left``, ``pull_right``) and hold; the
+   pull pauses while a handle is stretched past ``pull_stretch_limit``.
 
 Every target is computed when its phase starts, from the current true handle vertices
 and keypoints (so it follows the bag as it moves), plus a uniform jitter of
@@ -43,13 +44,16 @@ class Segment:
     """Move one hand's pinch to ``target()`` by step ``end``, closure ramping to ``closure``.
 
     The target is computed when the segment starts, or every step if ``track`` (the hand then
-    follows a handle part that moves, e.g. the hooked left inner part).
+    follows a handle part that moves, e.g. the hooked left inner part). A ``yield_to_stretch``
+    segment (the tightening pull) pauses while a handle is stretched past
+    ``pull_stretch_limit``, as a person stops pulling when the rope goes taut.
     """
 
     end: int
     target: Target | None
     closure: float
     track: bool = False
+    yield_to_stretch: bool = False
 
 
 def _smoothstep(x: float) -> float:
@@ -85,6 +89,7 @@ class ScriptedExpert:
         self._target = {s: world.site(s, "pinch") for s in SIDES}
         self._closure = {s: 0.0 for s in SIDES}
         self._goal = {s: world.site(s, "pinch") for s in SIDES}
+        self._paused = {s: 0 for s in SIDES}  # steps the current segment was paused (taut handle)
 
     # ----- state read-outs -----
     def _bag(self, offset) -> np.ndarray:
@@ -136,7 +141,7 @@ class ScriptedExpert:
         eye_depth = self._bag([p.eye_depth, 0.0, 0.0])
         grasp_apex: Target = lambda: self._keypoints()[2] + jit["apex"]
         grasp_bight: Target = lambda: self._vertex("right", p.right_grasp_fraction) + jit["bight"]
-        grasp_outer: Target = lambda: self._keypoints()[8] + jit["outer"]
+        grasp_outer: Target = lambda: self._vertex("right", p.left_grasp_fraction) + jit["outer"]
         hold: dict[str, Target] = {s: (lambda s=s: self.world.site(s, "pinch")) for s in SIDES}
         hook: Target = lambda: self._keypoints()[4] + self._bag([p.hook_offset, 0.0, 0.0]) + jit["hook"]
         left = [
@@ -149,8 +154,9 @@ class ScriptedExpert:
             Segment(t_regrasp - close - 2, lambda: grasp_outer() + self._bag(approach), 0.0),
             Segment(t_regrasp - close, grasp_outer, 0.0),
             Segment(t_regrasp, None, 1.0),
-            Segment(t_pull, lambda: hold["left"]() + self._bag(p.pull_left) + jit["pull_l"], 1.0),
-            Segment(n, None, 1.0),
+            Segment(t_pull, lambda: hold["left"]() + self._bag(p.pull_left) + jit["pull_l"], 1.0,
+                    yield_to_stretch=True),
+            Segment(n, None, 1.0, yield_to_stretch=True),
         ]
         right = [
             Segment(t_grasp - close - 2, lambda: grasp_bight() + self._bag(approach), 0.0),
@@ -160,8 +166,10 @@ class ScriptedExpert:
             Segment(t_thread, lambda: self._eye_point() + eye_depth + jit["eye"], 1.0),
             Segment(t_hook, hook, 1.0),
             Segment(t_regrasp, hook, 1.0, track=True),
-            Segment(t_pull, lambda: hook() + self._bag(p.pull_right) + jit["pull_r"], 1.0, track=True),
-            Segment(n, lambda: hook() + self._bag(p.pull_right) + jit["pull_r"], 1.0, track=True),
+            Segment(t_pull, lambda: hook() + self._bag(p.pull_right) + jit["pull_r"], 1.0, track=True,
+                    yield_to_stretch=True),
+            Segment(n, lambda: hook() + self._bag(p.pull_right) + jit["pull_r"], 1.0, track=True,
+                    yield_to_stretch=True),
         ]
         return {"left": left, "right": right}
 
@@ -174,6 +182,7 @@ class ScriptedExpert:
             segment = plan[self._index[side]]
             self._start_pos[side] = self._target[side].copy()
             self._start_closure[side] = self._closure[side]
+            self._paused[side] = 0
             self._goal[side] = segment.target() if segment.target is not None else self._start_pos[side]
         return plan[self._index[side]]
 
@@ -185,14 +194,19 @@ class ScriptedExpert:
         """(26,) joint command (rad) for control step ``step`` (0-based)."""
         out = np.zeros(N_JOINTS)
         sim_qpos = self.world.data.qpos.copy()
+        taut = float(np.abs(self.world.stretch()).max()) > self.params.pull_stretch_limit
         for side in SIDES:
             segment = self._advance(side, step)
-            if segment.track:
-                self._goal[side] = segment.target()
-            start = self._segment_start[side]
-            frac = _smoothstep((step + 1 - start) / max(segment.end - start, 1))
-            self._target[side] = (1 - frac) * self._start_pos[side] + frac * self._goal[side]
-            self._closure[side] = (1 - frac) * self._start_closure[side] + frac * segment.closure
+            if segment.yield_to_stretch and taut:
+                # Hold where the hand is commanded now (a tracked target would keep pulling).
+                self._paused[side] += 1
+            else:
+                if segment.track:
+                    self._goal[side] = segment.target()
+                start = self._segment_start[side] + self._paused[side]
+                frac = _smoothstep((step + 1 - start) / max(segment.end - start, 1))
+                self._target[side] = (1 - frac) * self._start_pos[side] + frac * self._goal[side]
+                self._closure[side] = (1 - frac) * self._start_closure[side] + frac * segment.closure
             result = self.world.ik[side].solve(self._target[side], self.home_rot[side], self.q_arm[side], sim_qpos,
                                                q_rest=self.q_home[side])
             self.q_arm[side] = result.q

@@ -78,10 +78,26 @@ class ArmIK:
             sim_qpos: full qpos of the simulation (the rest of the world; only arm joints change).
             q_rest: (7,) preferred posture; the redundant (null-space) motion pulls towards it with
                 gain ``robot.ik_posture_gain``, which keeps the elbow where the rest posture has it.
+                A solve that ends more than ``robot.ik_restart_error`` off is run again for the
+                position alone, from ``q_init`` and then from ``q_rest``, and the closest is
+                returned: the orientation term can pin joints at their limits (measured: the left
+                arm jammed 11 cm off a grasp target that it reaches to 2 mm without it).
         """
-        p = self.params
         if sim_qpos is not None:
             self.data.qpos[:] = sim_qpos
+        result = self._solve_from(target_pos, target_rot, q_init, q_rest)
+        for start in (q_init, q_rest):
+            if result.position_error <= self.params.ik_restart_error or start is None or target_rot is None:
+                break
+            restart = self._solve_from(target_pos, None, start, q_rest)
+            if restart.position_error < result.position_error:
+                result = restart
+        return result
+
+    def _solve_from(self, target_pos: np.ndarray, target_rot: np.ndarray | None, q_init: np.ndarray,
+                    q_rest: np.ndarray | None) -> IKResult:
+        """Damped-least-squares iterations from ``q_init`` (the rest of ``self.data.qpos`` as set)."""
+        p = self.params
         q = np.clip(np.asarray(q_init, float).copy(), ARM_LIMITS[:, 0], ARM_LIMITS[:, 1])
         w = p.ik_rotation_weight
         pos_err = rot_err = np.inf

@@ -11,7 +11,8 @@ consecutive control steps, and a stage only counts once the previous one was rea
 
 - S1 threaded. ``physical``: ``|Lk(left loop, right loop)| > knot.link_threshold``.
   ``geometric``: a vertex of one handle has crossed the other handle's eye (the
-  surface its closed loop spans) a net nonzero number of times.
+  surface its closed loop spans) a net nonzero number of times, counted in their relative
+  motion (:func:`eye_crossings`: the eye moving over a vertex crosses it as well).
 - S2 right hook on the left handle's inner part, S1 still holding. ``physical``: the
   right finger loop links the left handle loop and the left-handle vertex nearest the
   loop lies on its inner part; ``geometric``: the right hand is closed and its
@@ -84,37 +85,61 @@ def close_through_rim(handle: np.ndarray, depth: float, down: np.ndarray | None 
     return np.vstack([handle, handle[-1] + depth * down, handle[0] + depth * down])
 
 
-def _fan(loop: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Triangles (centroid, v_i, v_i+1) spanning a closed loop: three (K, 3) corner arrays."""
+def solid_angle(points: np.ndarray, loop: np.ndarray) -> np.ndarray:
+    """Solid angle (sr) a closed loop subtends at each point, through its centroid fan of triangles.
+
+    Summed per triangle (Van Oosterom & Strackee 1983). The value is continuous in the point
+    and the loop except across the fan surface, where it jumps by 4 pi.
+
+    Args:
+        points: (P, 3) positions (m).
+        loop: (K, 3) closed loop.
+    Returns:
+        (P,) solid angles.
+    """
+    loop = np.asarray(loop, float)
     centre = loop.mean(axis=0)
-    return np.broadcast_to(centre, loop.shape), loop, np.roll(loop, -1, axis=0)
+    a = (centre - points)[:, None, :]  # (P, 1, 3)
+    b = loop[None] - points[:, None, :]  # (P, K, 3)
+    c = np.roll(b, -1, axis=1)
+    la, lb, lc = (np.linalg.norm(v, axis=-1) for v in (a, b, c))
+    numerator = np.sum(a * np.cross(b, c), axis=-1)
+    denominator = (la * lb * lc + np.sum(a * b, axis=-1) * lc + np.sum(a * c, axis=-1) * lb
+                   + np.sum(b * c, axis=-1) * la)
+    return np.sum(2.0 * np.arctan2(numerator, denominator), axis=1)
 
 
-def eye_crossings(start: np.ndarray, end: np.ndarray, loop: np.ndarray) -> np.ndarray:
-    """Signed crossings of the moves ``start -> end`` through the surface spanned by a closed loop.
+def eye_crossings(start: np.ndarray, end: np.ndarray, loop: np.ndarray, loop_end: np.ndarray | None = None,
+                  substeps: int = 8) -> np.ndarray:
+    """Signed crossings of P points through the surface spanned by a closed loop over one step.
+
+    The points move ``start -> end`` while the loop moves ``loop -> loop_end`` (default: it
+    stays), both linearly over ``substeps`` sub-moves. A crossing is a 4 pi jump of the loop's
+    :func:`solid_angle` at a point within a sub-move, so the loop sweeping over a resting point
+    counts exactly like the point passing through the loop. The continuous change of the solid
+    angle within one sub-move must stay below 2 pi (near the middle of a loop of radius R it
+    changes by about 2 pi / R per metre of travel; faster moves need more substeps).
 
     Args:
         start, end: (P, 3) positions of P points at two consecutive steps (m).
-        loop: (K, 3) closed loop (its spanning fan of triangles around the centroid).
+        loop, loop_end: (K, 3) the closed loop at the same two steps.
+        substeps: sub-moves the step is split into.
     Returns:
-        (P,) int: +1 crossing along the fan normal, -1 against it, 0 none.
+        (P,) int: net crossings, signed (+1 one way, -1 the other, 0 none).
     """
-    c, v1, v2 = _fan(np.asarray(loop, float))
-    e1, e2 = v1 - c, v2 - c  # (K, 3)
-    d = (end - start)[:, None, :]  # (P, 1, 3)
-    h = np.cross(d, e2[None])  # (P, K, 3)
-    det = np.sum(e1[None] * h, axis=-1)
-    ok = np.abs(det) > 1e-14
-    inv = np.divide(1.0, det, out=np.zeros_like(det), where=ok)
-    s = start[:, None, :] - c[None]
-    u = np.sum(s * h, axis=-1) * inv
-    q = np.cross(s, e1[None])
-    v = np.sum(d * q, axis=-1) * inv
-    t = np.sum(e2[None] * q, axis=-1) * inv
-    hit = ok & (u >= 0) & (v >= 0) & (u + v <= 1) & (t >= 0) & (t < 1)
-    normal = np.cross(e1, e2)
-    direction = np.sign(np.sum(d * normal[None], axis=-1))
-    return np.sum(np.where(hit, direction, 0.0), axis=1).astype(int)
+    start, end = np.asarray(start, float), np.asarray(end, float)
+    loop = np.asarray(loop, float)
+    loop_end = loop if loop_end is None else np.asarray(loop_end, float)
+    total = np.zeros(len(start), dtype=int)
+    previous = solid_angle(start, loop)
+    for k in range(1, substeps + 1):
+        w = k / substeps
+        current = solid_angle((1.0 - w) * start + w * end, (1.0 - w) * loop + w * loop_end)
+        change = current - previous
+        continuous = (change + 2.0 * np.pi) % (4.0 * np.pi) - 2.0 * np.pi
+        total += np.rint((change - continuous) / (4.0 * np.pi)).astype(int)
+        previous = current
+    return total
 
 
 def _polyline_distance(point: np.ndarray, polyline: np.ndarray) -> np.ndarray:
@@ -208,8 +233,10 @@ class StagedKnotCheck:
 
     def _threaded_geometric(self, obs: KnotObservation, loops: dict[str, np.ndarray]) -> bool:
         if self._previous is not None:
+            previous_loops = {h: close_through_rim(self._previous[h], self.params.rim_closure_depth) for h in SIDES}
             for handle, other in (("left", "right"), ("right", "left")):
-                crossings = eye_crossings(self._previous[handle], obs.handles[handle], loops[other])
+                crossings = eye_crossings(self._previous[handle], obs.handles[handle], previous_loops[other],
+                                          loops[other], self.params.crossing_substeps)
                 self._net_crossings[handle] = (crossings if self._net_crossings[handle] is None
                                                else self._net_crossings[handle] + crossings)
         self._previous = {h: np.asarray(obs.handles[h], float).copy() for h in SIDES}
