@@ -20,8 +20,8 @@ pytestmark = pytest.mark.slow
 # The tiny scale: 2 bags x 2 deformation states x 4 frames, every stage on 2 processes.
 # With about 16 valid frames there are about 120 possible pairs, so p_m is raised from
 # the paper's 0.001 to keep the pair set non-empty; a small encoder trains for 1 epoch.
-# Demonstrations: 60-step expert attempts, at most 3 per cell, on 2 bags x 2 states; with
-# the root seed 0 exactly two succeed (bag04 VC attempt 2, bag06 HC attempt 0: measured),
+# Demonstrations: 80-step expert attempts, at most 3 per cell, on 2 bags x 2 states; with
+# the root seed 0 exactly two succeed (bag04 VC attempt 0, bag06 VC attempt 1: measured),
 # so the demos store has a training and a validation episode; tiny policies train 1 epoch.
 # Evaluation: every method on the first seen (bag04) and unseen (bag08) bag, HC, 1 trial of 20 steps.
 TINY = ["synth.bags=[bag01,bag04]", "synth.deformations=[VC,TF]", "synth.frames_per_video=4", "synth.workers=2",
@@ -29,7 +29,7 @@ TINY = ["synth.bags=[bag01,bag04]", "synth.deformations=[VC,TF]", "synth.frames_
         "encoder.model.sa_npoints=[64,16,8,4]", "encoder.model.feature_dim=64", "encoder.report_frames_per_video=2",
         "synth.demos.bags=[bag04,bag06]", "synth.demos.deformations=[HC,VC]",
         "synth.demos.episodes_per_bag_deformation=1", "synth.demos.max_attempts_per_bag_deformation=3",
-        "synth.demos.probe_episodes=0", "synth.demos.steps=60", "demos.workers=2", "demos.val_fraction=0.5",
+        "synth.demos.probe_episodes=0", "synth.demos.steps=80", "demos.workers=2", "demos.val_fraction=0.5",
         "demos.identify_cloud.n_points=256", "demos.identify_cloud.min_points=64",
         "demos.policy_cloud.n_points=128", "demos.policy_cloud.min_points=32", "policy.train.epochs=1",
         "policy.train.batch_size=16", "policy.network.n_layers=1", "policy.network.d_model=64",
@@ -117,7 +117,7 @@ def test_repro_trains_the_encoder_and_reports_identification(pipeline_repo: Path
 
 def test_repro_preprocesses_demonstrations_and_trains_every_method(pipeline_repo: Path) -> None:
     demos = json.loads((pipeline_repo / "reports" / "metrics" / "demos.json").read_text())
-    assert demos["episodes"] == 2 and demos["val_episodes"] == 1 and demos["steps"] == 120
+    assert demos["episodes"] == 2 and demos["val_episodes"] == 1 and demos["steps"] == 160
     assert demos["keypoint_error_mean_m"] > 0
     assert (pipeline_repo / "reports" / "figures" / "demos_keypoint_error.png").stat().st_size > 1000
     runs = {}
