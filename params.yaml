@@ -415,9 +415,9 @@ policy:
     num_train_timesteps: 100
     num_inference_steps: 10
   train:
-    epochs: 3
+    epochs: 15
     batch_size: 32
-    lr: 0.0001
+    lr: 0.0003
     weight_decay: 1.0e-06
     warmup_steps: 50
     ema: true
@@ -464,7 +464,7 @@ evaluate:
   policy_dir: models/policy
   num_inference_steps: 0
   temporal_ensemble: false
-  max_joint_step: 0.05           # the runtime's safety filter (deploy.safety.max_joint_step): score what the robot runs
+  max_joint_step: 0.4            # the runtime's safety filter (deploy.safety.max_joint_step): score what the robot runs
   workers: 0
   rollout_size: [120, 160]
   rollout_stride: 4
@@ -488,7 +488,7 @@ deploy:
   keep_releases: 3
   timeout_s: 120.0
   safety:
-    max_joint_step: 0.05
+    max_joint_step: 0.4            # above 99.97 % of the demonstrated |action - state| (0.05 stalled the policy)
     state_limit_tolerance: 0.05
     watchdog_s: 0.5
     num_inference_steps: 10

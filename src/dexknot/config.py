@@ -392,7 +392,7 @@ class EvaluateParams:
     policy_dir: str = _spec("models/policy", help="trained policies, one folder per method")
     num_inference_steps: int = _spec(0, min=0, help="DDIM steps per chunk; 0 = the policy's own setting")
     temporal_ensemble: bool = _spec(False, help="average overlapping chunks (ACT) instead of executing the latest")
-    max_joint_step: float = _spec(0.05, min=0.0, max=10.0,
+    max_joint_step: float = _spec(0.4, min=0.0, max=10.0,
                                   help="the runtime's safety filter on each command (rad per step, as "
                                        "deploy.safety.max_joint_step); 0 = off")
     workers: int = _spec(0, min=0, help="parallel trial processes; 0 = one per core")

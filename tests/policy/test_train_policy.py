@@ -95,7 +95,7 @@ def test_resume_continues_the_same_run_only(store_dir: Path, tmp_path: Path) -> 
     assert not first["resumed"] and first["global_step"] == 1
     longer = train_policy(tiny_policy_params(tmp_path, epochs=2), "dexknot", store_dir, seed=0, progress=False)
     assert longer["resumed"] and longer["global_step"] == 2
-    changed = train_policy(tiny_policy_params(tmp_path, epochs=2, lr=3e-4), "dexknot", store_dir, seed=0,
+    changed = train_policy(tiny_policy_params(tmp_path, epochs=2, lr=5e-4), "dexknot", store_dir, seed=0,
                            progress=False)
     assert not changed["resumed"] and changed["global_step"] == 2
 

@@ -20,7 +20,8 @@ from tests.sim.conftest import CATALOG
 def test_primitive_signed_distances_against_closed_forms() -> None:
     points = np.array([[0.05, 0.0, 0.0], [0.0, 0.0, 0.3], [0.0, 0.0, 0.0], [0.03, 0.04, 0.25]])
     # Capsule radius 0.02, half-length 0.2 along z.
-    np.testing.assert_allclose(_capsule_sdf(points, 0.02, 0.2), [0.03, 0.08, -0.02, np.linalg.norm([0.03, 0.04, 0.05]) - 0.02], atol=1e-12)
+    np.testing.assert_allclose(_capsule_sdf(points, 0.02, 0.2),
+                               [0.03, 0.08, -0.02, np.linalg.norm([0.03, 0.04, 0.05]) - 0.02], atol=1e-12)
     # Cylinder: the flat cap is a plane, its rim a circle.
     np.testing.assert_allclose(_cylinder_sdf(points, 0.02, 0.2), [0.03, 0.1, -0.02, np.hypot(0.03, 0.05)],
                                atol=1e-12)

@@ -26,13 +26,13 @@ from dexknot.robot.joints import JOINT_LIMITS
 from tests.deploy.bundle_data import make_bundle, observations
 from tests.runtime.server_process import TOKEN, ServerProcess
 
-MAX_STEP = 0.05  # deploy.safety.max_joint_step of the test bundles
+MAX_STEP = 0.05  # deploy.safety.max_joint_step of the test bundles (tight, so that it binds)
 
 
 @pytest.fixture(scope="module")
 def bundles(tmp_path_factory) -> list[Path]:
     root = tmp_path_factory.mktemp("bundles")
-    return [make_bundle(root / str(seed), seed=seed) for seed in range(2)]
+    return [make_bundle(root / str(seed), seed=seed, safety={"max_joint_step": MAX_STEP}) for seed in range(2)]
 
 
 @pytest.fixture(scope="module")

@@ -18,7 +18,9 @@ from dexknot.schema import param
 class RuntimeSafetyParams:
     """Safety in the runtime's loop (``deploy.safety``), written into the bundle."""
 
-    max_joint_step: float = param(0.05, min=1e-6, max=10.0,
+    # The expert's commands lead the measured state by up to 0.73 rad (hand closing), 0.32 rad
+    # at the 99.9th percentile; a limit below that makes the robot lag its own demonstrations.
+    max_joint_step: float = param(0.4, min=1e-6, max=10.0,
                                   help="largest change of any joint between consecutive actions (rad per step)")
     state_limit_tolerance: float = param(0.05, min=0.0, max=1.0,
                                          help="a joint state this far beyond its limit is rejected (rad)")

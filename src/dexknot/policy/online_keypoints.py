@@ -90,7 +90,8 @@ class OnlineKeypoints:
         settings, cam = self.settings, self.camera
         if self.self_filter is None and settings.min_component_px <= 1:
             return None
-        box_min, box_max = np.asarray(settings.identify_cloud.workspace_min), np.asarray(settings.identify_cloud.workspace_max)
+        box = settings.identify_cloud
+        box_min, box_max = np.asarray(box.workspace_min), np.asarray(box.workspace_max)
         if self.self_filter is not None:
             if state is None:
                 raise ValueError("OnlineKeypoints: the robot self-filter needs the joint state (26,) of the frame")

@@ -106,9 +106,9 @@ class PolicyNetworkParams:
 class PolicyTrainParams:
     """Optimisation, shared by the three methods so the comparison is fair (``policy.train``)."""
 
-    epochs: int = param(3, min=1, max=100000, help="training epochs (small default for a 2-core CPU)")
+    epochs: int = param(15, min=1, max=100000, help="training epochs (645 steps on the 11 default episodes)")
     batch_size: int = param(32, min=1, max=65536, help="windows per batch")
-    lr: float = param(1e-4, min=1e-8, max=1.0, help="AdamW peak learning rate")
+    lr: float = param(3e-4, min=1e-8, max=1.0, help="AdamW peak learning rate")
     weight_decay: float = param(1e-6, min=0.0, max=1.0, help="AdamW weight decay")
     warmup_steps: int = param(50, min=0, max=1000000, help="linear warm-up steps before the cosine decay")
     ema: bool = param(True, help="keep an EMA of the weights for validation and export")
