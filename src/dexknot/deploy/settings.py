@@ -57,7 +57,7 @@ def typed(cls: type[T], data: Any, where: str) -> T:
 def keypoint_settings(runtime: dict[str, Any], where: str = "runtime.json") -> KeypointSettings:
     # Bundles written before the robot self-filter have neither key: no self-filter.
     margin = float(runtime.get("robot_self_filter_margin_m", 0.0))
-    robot = typed(RobotParams, runtime["robot"], where) if margin > 0 and "robot" in runtime else None
+    robot = typed(RobotParams, runtime["robot"], where) if "robot" in runtime else None
     return KeypointSettings(runtime["keypoint_source"], typed(CloudParams, runtime["identify_cloud"], where),
                             typed(TrackerParams, runtime["tracker"], where),
                             typed(KeypointParams, runtime["keypoints"], where), float(runtime["similarity_threshold"]),

@@ -108,6 +108,22 @@ def crop_to_box(points: np.ndarray, box_min: np.ndarray, box_max: np.ndarray) ->
     return np.all((points >= lo) & (points <= hi), axis=1)
 
 
+def box_pixels(depth: np.ndarray, intrinsics: PinholeIntrinsics, depth_scale: float, camera_to_base: np.ndarray,
+               box_min: np.ndarray, box_max: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Base-frame points (N, 3) metres and flat pixel indices (N,) of the valid depth pixels inside the box."""
+    points, pixel_index = back_project(depth, intrinsics, depth_scale)
+    points = transform_points(camera_to_base, points)
+    inside = crop_to_box(points, box_min, box_max)
+    return points[inside], pixel_index[inside]
+
+
+def pixel_mask(pixel_index: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """(H, W) uint8 mask, 1 at the flat pixel indices ``v * W + u``."""
+    mask = np.zeros(int(np.prod(shape)), np.uint8)
+    mask[pixel_index] = 1
+    return mask.reshape(shape)
+
+
 def drop_small_components(mask: np.ndarray, min_area_px: int) -> np.ndarray:
     """(H, W) uint8 copy of ``mask`` without its 8-connected components smaller than ``min_area_px``.
 

@@ -76,10 +76,9 @@ class EpisodeInputs:
     min_component_px: int = 0
 
     def keypoint_settings(self) -> KeypointSettings:
-        """The online keypoint settings (self-filter on when a robot model and a margin > 0 are given)."""
-        robot = self.robot if self.self_filter_margin_m > 0 else None
+        """The online keypoint settings of these inputs."""
         return KeypointSettings(self.keypoint_source, self.identify_cloud, self.tracker, self.keypoints,
-                                self.similarity_threshold, robot, self.self_filter_margin_m, self.min_component_px)
+                                self.similarity_threshold, self.robot, self.self_filter_margin_m, self.min_component_px)
 
 
 @dataclass

@@ -20,8 +20,8 @@ import numpy as np
 
 from dexknot.config import RobotParams
 from dexknot.perception.backends import make_point_tracker
-from dexknot.perception.geometry import (PinholeIntrinsics, back_project, build_cloud, crop_to_box,
-                                        drop_small_components, lift_keypoints, transform_points)
+from dexknot.perception.geometry import (PinholeIntrinsics, box_pixels, build_cloud, drop_small_components,
+                                        lift_keypoints, pixel_mask)
 from dexknot.perception.params import CloudParams, KeypointParams, TrackerParams
 
 N_KEYPOINTS = 10
@@ -44,7 +44,7 @@ class Camera:
 @dataclass(frozen=True)
 class KeypointSettings:
     """How keypoints are found: source, identification cloud, tracker, lifting, similarity threshold,
-    the robot model of the self-filter (``None``: no self-filter) with its margin (m), and the
+    the robot model of the self-filter with its margin (m; ``None`` or 0: no self-filter), and the
     smallest connected pixel area kept in the identification cloud (0: all)."""
 
     source: str
@@ -77,7 +77,7 @@ class OnlineKeypoints:
         self.encoder, self.reference, self.camera, self.settings = encoder, reference, camera, settings
         self.tracker = make_point_tracker(settings.tracker, camera.depth_scale) if settings.source == "track" else None
         self.self_filter = None
-        if settings.robot is not None:
+        if settings.robot is not None and settings.self_filter_margin_m > 0:
             from dexknot.robot.self_filter import RobotSelfFilter
 
             self.self_filter = RobotSelfFilter(settings.robot, settings.self_filter_margin_m)
@@ -98,10 +98,8 @@ class OnlineKeypoints:
             mask = self.self_filter.background_mask(depth, cam.intrinsics, cam.depth_scale, cam.camera_to_base,
                                                     state, box_min, box_max)
         else:
-            points, pixel_index = back_project(depth, cam.intrinsics, cam.depth_scale)
-            mask = np.zeros(depth.size, np.uint8)
-            mask[pixel_index[crop_to_box(transform_points(cam.camera_to_base, points), box_min, box_max)]] = 1
-            mask = mask.reshape(depth.shape)
+            _, pixel_index = box_pixels(depth, cam.intrinsics, cam.depth_scale, cam.camera_to_base, box_min, box_max)
+            mask = pixel_mask(pixel_index, depth.shape)
         return drop_small_components(mask, settings.min_component_px)
 
     def identify(self, rgb: np.ndarray, depth: np.ndarray, rng: np.random.Generator,

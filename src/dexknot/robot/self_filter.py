@@ -16,7 +16,7 @@ import mujoco
 import numpy as np
 
 from dexknot.config import RobotParams
-from dexknot.perception.geometry import PinholeIntrinsics, back_project, crop_to_box, transform_points
+from dexknot.perception.geometry import PinholeIntrinsics, box_pixels, pixel_mask
 from dexknot.robot.joints import HAND_JOINTS, JOINT_NAMES, N_JOINTS, SIDES
 from dexknot.sim.robot_model import attach_arms, distal_joint
 
@@ -123,10 +123,5 @@ class RobotSelfFilter:
 
         Only the pixels inside the box are tested against the robot (the box bounds the cost).
         """
-        points, pixel_index = back_project(depth, intrinsics, depth_scale)
-        points = transform_points(camera_to_base, points)
-        inside = crop_to_box(points, box_min, box_max)
-        keep = pixel_index[inside][~self.on_robot(points[inside], state)]
-        mask = np.zeros(depth.size, np.uint8)
-        mask[keep] = 1
-        return mask.reshape(depth.shape)
+        points, pixel_index = box_pixels(depth, intrinsics, depth_scale, camera_to_base, box_min, box_max)
+        return pixel_mask(pixel_index[~self.on_robot(points, state)], depth.shape)
