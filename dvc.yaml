@@ -149,7 +149,7 @@ stages:
       - ${demos.metrics}:
           cache: false
   train_policy:
-    foreach: [dexknot, dp3, dp]
+    foreach: ${trained_methods}
     do:
       cmd: python stages/train_policy.py ${item}
       deps:
@@ -188,9 +188,7 @@ stages:
       - src/dexknot/policy/online_keypoints.py
       - src/dexknot/policy/keypoint_identification.py
       - ${evaluate.catalog}
-      - ${evaluate.policy_dir}/dexknot
-      - ${evaluate.policy_dir}/dp3
-      - ${evaluate.policy_dir}/dp
+      - ${evaluate.policy_dir}
       - ${demos.encoder_checkpoint}
       - ${demos.reference}
     params:

@@ -3,6 +3,8 @@
 # Change a value for one experiment with `dvc exp run -S section.key=value`.
 
 seed: 0
+# Policies the pipeline trains, one stage train_policy@<method> each (the ablations train dexknot only).
+trained_methods: [dexknot, dp3, dp]
 
 tracking:
   experiment: dexknot
@@ -397,7 +399,7 @@ demos:
   figures_dir: reports/figures
   metrics: reports/metrics/demos.json
 
-# Policy training (stages `train_policy@dexknot`, `@dp3`, `@dp`, pending): same network and loop for
+# Policy training (stages `train_policy@<method>`, one per policy.methods): same network and loop for
 # the three methods, which differ only in the observation encoder.
 policy:
   network:
@@ -452,7 +454,7 @@ annotate:
 # (18 trials, about 10 minutes on 2 CPU cores); paper scale: bags_per_set: 0 (3 seen + 3
 # unseen bags), all five states and trials: 3 (see README, "Evaluation").
 evaluate:
-  methods: [dexknot, dp3, dp]
+  methods: [dexknot, dp3, dp, oracle, random]   # oracle (the expert) and random: reference rows
   catalog: configs/bags.yaml
   seen_set: demonstration
   unseen_set: evaluation

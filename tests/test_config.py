@@ -45,3 +45,12 @@ def test_unknown_section_and_missing_file(tmp_path: Path) -> None:
         load_params(bad)
     with pytest.raises(ParamsError, match="not found"):
         load_params(tmp_path / "absent.yaml")
+
+
+def test_evaluated_and_deployed_policies_must_be_trained() -> None:
+    ablation = load_params(REPO_ROOT / "params.yaml", ["trained_methods=[dexknot]", "evaluate.methods=[dexknot]"])
+    assert ablation.trained_methods == ["dexknot"]
+    with pytest.raises(ParamsError, match=r"evaluate.methods: \['dp3', 'dp'\] are not trained"):
+        load_params(REPO_ROOT / "params.yaml", ["trained_methods=[dexknot]"])
+    with pytest.raises(ParamsError, match="deploy.method: 'dexknot' is not trained"):
+        load_params(REPO_ROOT / "params.yaml", ["trained_methods=[dp]", "evaluate.methods=[dp,oracle]"])

@@ -176,9 +176,10 @@ def test_forced_rerun_reproduces_identical_outputs(pipeline_repo: Path) -> None:
 def test_queued_ablation_logs_into_main_store(pipeline_repo: Path) -> None:
     run(pipeline_repo, "git", "add", "-A")
     run(pipeline_repo, "git", "commit", "-qm", "baseline results")
-    # The README's "w/o TAP" ablation, queued as documented.
+    # The README's "w/o TAP" ablation, queued as documented: DexKnot only, up to the evaluation.
     run(pipeline_repo, "dvc", "exp", "run", "--queue", "-n", "wo-tap", "-S", "demos.keypoint_source=reidentify",
-        "-S", "evaluate.keypoint_source=reidentify")
+        "-S", "evaluate.keypoint_source=reidentify", "-S", "trained_methods=[dexknot]",
+        "-S", "evaluate.methods=[dexknot]", "evaluate")
     # `--run-all` runs the queue in the foreground (`dvc queue start` would start a background worker).
     run(pipeline_repo, "dvc", "exp", "run", "--run-all")
     assert "Success" in run(pipeline_repo, "dvc", "queue", "status").stdout
@@ -191,7 +192,8 @@ def test_queued_ablation_logs_into_main_store(pipeline_repo: Path) -> None:
             "where t.key = 'dvc.exp_name' and t.value = 'wo-tap'"))
     # Every stage the changed params reran logged one run, named after the experiment; upstream stages did not rerun.
     stages = [stage for _, stage in rows]
-    assert {"demos", "evaluate"} <= set(stages) and "train_encoder" not in stages
+    assert {"demos", "evaluate"} <= set(stages) and "train_encoder" not in stages and "deploy" not in stages
+    assert [stage for stage in stages if stage.startswith("train_policy")] == ["train_policy@dexknot"]
     assert len(stages) == len(set(stages))
     assert {name for name, _ in rows} == {"wo-tap"}
     # The experiment reran the evaluation: the ablation table lists it next to the baseline.

@@ -21,7 +21,7 @@ from omegaconf.errors import OmegaConfBaseException
 from dexknot.correspondence.params import EncoderParams
 from dexknot.deploy.params import DeployParams
 from dexknot.perception.params import CloudParams, KeypointParams, SegmentationParams, TrackerParams
-from dexknot.policy.params import DemosParams, PolicyParams
+from dexknot.policy.params import METHODS, DemosParams, PolicyParams
 from dexknot.schema import ParamsError, param, validate
 
 __all__ = ["DEFORMATION_LABELS", "Params", "ParamsError", "load_params", "param", "to_container", "to_yaml",
@@ -364,7 +364,7 @@ class AnnotateParams:
                          help="proposal accuracy on recordings with ground truth (--measure)")
 
 
-EVALUATION_METHODS = ("dexknot", "dp3", "dp", "oracle", "random")
+EVALUATION_METHODS = (*METHODS, "oracle", "random")
 
 
 @dataclass(frozen=True)
@@ -376,7 +376,7 @@ class EvaluateParams:
     ``bags_per_set: 0`` (all 3 seen and 3 unseen bags) and ``trials: 3``.
     """
 
-    methods: list[str] = _spec(["dexknot", "dp3", "dp"], choices=EVALUATION_METHODS,
+    methods: list[str] = _spec(["dexknot", "dp3", "dp", "oracle", "random"], choices=EVALUATION_METHODS,
                                help="policies to evaluate (trained ones read policy_dir/<method>; oracle = "
                                     "the scripted expert, random = uniform random joint targets)")
     catalog: str = _spec("configs/bags.yaml", help="bag catalog the seen and unseen bags are read from")
@@ -387,8 +387,10 @@ class EvaluateParams:
                                     help="start states evaluated; paper: all five")
     trials: int = _spec(1, min=1, help="trials per (bag, state); paper: 3")
     steps: int = _spec(160, min=1, help="control steps per trial (10 Hz: synth.demos.fps)")
-    keypoint_source: str = _spec("track", choices=("track", "reidentify"),
-                                 help="DexKnot keypoints at run time: track (paper) or reidentify (w/o TAP)")
+    keypoint_source: str = _spec("track", choices=("track", "reidentify", "ground_truth"),
+                                 help="DexKnot keypoints at run time: track (paper), reidentify (w/o TAP) or "
+                                      "ground_truth (the simulator's true keypoints: a diagnosis of perception, "
+                                      "never a result)")
     policy_dir: str = _spec("models/policy", help="trained policies, one folder per method")
     num_inference_steps: int = _spec(0, min=0, help="DDIM steps per chunk; 0 = the policy's own setting")
     temporal_ensemble: bool = _spec(False, help="average overlapping chunks (ACT) instead of executing the latest")
@@ -437,6 +439,9 @@ class Params:
     """Root of ``params.yaml``."""
 
     seed: int = _spec(0, min=0, max=2**32 - 1, help="root seed; each stage derives its own from it")
+    trained_methods: list[str] = _spec(list(METHODS), choices=METHODS,
+                                       help="policies the pipeline trains, one train_policy@<method> stage "
+                                            "each (the ablation experiments train dexknot only)")
     tracking: TrackingParams = field(default_factory=TrackingParams)
     synth: SynthParams = field(default_factory=SynthParams)
     robot: RobotParams = field(default_factory=RobotParams)
@@ -451,6 +456,17 @@ class Params:
     evaluate: EvaluateParams = field(default_factory=EvaluateParams)
     deploy: DeployParams = field(default_factory=DeployParams)
     robot_client: RobotClientParams = field(default_factory=RobotClientParams)
+
+    def __post_init__(self) -> None:
+        # A method evaluated or deployed but not trained would read a stale folder (or none).
+        trained = set(self.trained_methods)
+        untrained = [m for m in self.evaluate.methods if m in METHODS and m not in trained]
+        if untrained:
+            raise ValueError(f"evaluate.methods: {untrained} are not trained; add them to trained_methods "
+                             f"({self.trained_methods}) or drop them from evaluate.methods")
+        if self.deploy.method not in trained:
+            raise ValueError(f"deploy.method: {self.deploy.method!r} is not trained; expected one of "
+                             f"trained_methods {self.trained_methods}")
 
 
 def load_params(path: str | Path = "params.yaml", overrides: list[str] | None = None) -> Params:

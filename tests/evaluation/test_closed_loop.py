@@ -2,10 +2,15 @@
 
 from __future__ import annotations
 
+import dataclasses
+
+import numpy as np
 import pytest
 
 from dexknot.config import load_params
-from dexknot.evaluation.closed_loop import TrialSpec, eval_context, plan_trials, run_trial, run_trials
+from dexknot.evaluation.closed_loop import (PolicyCommander, TrialSpec, eval_context, plan_trials, run_trial,
+                                            run_trials)
+from dexknot.sim.demonstration import StepObservation
 from dexknot.pipeline import stage_seed
 from dexknot.policy.demo_preprocess import episode_inputs
 
@@ -45,3 +50,21 @@ def test_plan_covers_methods_splits_bags_states_and_trials() -> None:
     assert {s.bag_id for s in specs if s.split == "seen"} == {"bag04", "bag06"}
     assert {s.bag_id for s in specs if s.split == "unseen"} == {"bag08", "bag09"}
     assert len({(s.method, s.cell, s.trial) for s in specs}) == len(specs)
+
+
+def test_ground_truth_keypoints_reach_the_policy_without_the_encoder(context) -> None:
+    seen = []
+
+    def chunk_policy(history):
+        seen.append(history["keypoints"].copy())
+        return np.zeros((4, 26), np.float32)
+
+    # No encoder checkpoint is read: the diagnosis runs even before train_encoder.
+    perception = dataclasses.replace(context.perception, keypoint_source="ground_truth",
+                                     encoder_checkpoint="missing/encoder")
+    commander = PolicyCommander(chunk_policy, "keypoints", 4, 2, 1, False, 10.0, perception=perception)
+    truth = np.random.default_rng(0).normal(size=(10, 3))
+    image = np.zeros((8, 8, 3), np.uint8)
+    commander.command(StepObservation(0, np.zeros(26), truth, image, np.zeros((8, 8), np.uint16)))
+    np.testing.assert_array_equal(seen[0].reshape(-1, 10, 3)[-1], truth.astype(np.float32))
+    assert commander.keypoint_errors == [pytest.approx(0.0, abs=1e-6)]

@@ -44,7 +44,7 @@ EXPECTED_SEEN = """## Seen bags (demonstration set) (simulated)
 | DP3 | **8/9** [56–98%] | 2/9 [6–55%] | 10/18 [34–75%] |
 | DP | 0/9 [0–30%] | 0/9 [0–30%] | 0/18 [0–18%] |
 
-Successes/trials of the staged knot check in the simulated world; brackets: Wilson 95% interval; bold: best rate of the column.
+Successes/trials of the staged knot check in the simulated world; brackets: Wilson 95% interval; bold: best rate of the column among the learned policies.
 """
 
 
@@ -57,6 +57,15 @@ def test_no_bold_when_every_method_fails() -> None:
                            "random": {"unseen": {"IF": _cell(0, 3), "all": _cell(0, 3)}}}}
     table = render_table(metrics, "unseen", ["IF"])
     assert "**" not in table and "| Random | 0/3 [0–56%] | 0/3 [0–56%] |" in table
+
+
+def test_reference_rows_are_shown_but_never_bold() -> None:
+    metrics = {"methods": {"dexknot": {"seen": {"VC": _cell(1, 3), "all": _cell(1, 3)}},
+                           "oracle": {"seen": {"VC": _cell(3, 3), "all": _cell(3, 3)}}}}
+    table = render_table(metrics, "seen", ["VC"])
+    assert "| DexKnot | **1/3** [6–79%] | **1/3** [6–79%] |" in table
+    assert "| Expert (oracle) | 3/3 [44–100%] | 3/3 [44–100%] |" in table
+    assert "the expert and random rows are references" in table
 
 
 def test_summary_counts_successes_stages_and_keypoint_error() -> None:

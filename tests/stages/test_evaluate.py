@@ -52,7 +52,7 @@ def test_evaluate_stage_runs_every_method_and_writes_the_reports(trained: Path, 
                                              f"demos.reference={trained / 'encoder' / 'reference.npz'}"], monkeypatch)
     run_stage("evaluate", load_stage("evaluate").evaluate_stage, sections=("demos", "knot"))
     metrics = read_json(tmp_path / "reports" / "metrics" / "eval.json")
-    assert metrics["trials"] == 6
+    assert metrics["trials"] == 10  # three policies and the two reference rows, 2 bags
     for method in ("dexknot", "dp3", "dp"):
         for split in ("seen", "unseen"):
             cell = metrics["methods"][method][split]["HC"]
@@ -63,9 +63,9 @@ def test_evaluate_stage_runs_every_method_and_writes_the_reports(trained: Path, 
     assert "keypoint_error_m" not in metrics["methods"]["dp3"]["seen"]["HC"]
     trials = read_json(tmp_path / "reports" / "eval.json")["trials"]
     assert [t["trial_id"] for t in trials][:3] == ["dexknot_bag04_HC_000", "dp3_bag04_HC_000", "dp_bag04_HC_000"]
-    assert all(t["controller"]["policy_calls"] >= 1 for t in trials)
+    assert all(t["controller"]["policy_calls"] >= 1 for t in trials if t["method"] != "oracle")
     seen = (tmp_path / "reports" / "tables" / "seen.md").read_text()
-    assert "| DexKnot |" in seen and "| DP3 |" in seen and "(simulated)" in seen
+    assert "| DexKnot |" in seen and "| DP3 |" in seen and "| Expert (oracle) |" in seen and "(simulated)" in seen
     assert (tmp_path / "reports" / "tables" / "unseen.md").is_file()
     for name in ("eval_success.png", "eval_stage_reach.png", "eval_rollouts.gif"):
         assert (tmp_path / "reports" / "figures" / name).stat().st_size > 1000

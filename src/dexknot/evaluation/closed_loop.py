@@ -44,6 +44,7 @@ from dexknot.pipeline import stage_seed
 from dexknot.policy.closed_loop_inputs import diffusion_generator, limit_actions, policy_field
 from dexknot.policy.demo_preprocess import EpisodeInputs, episode_inputs, load_identifier
 from dexknot.policy.online_keypoints import Camera, KeypointPerceptionError, OnlineKeypoints
+from dexknot.policy.params import METHODS
 from dexknot.robot.joints import JOINT_LIMITS
 from dexknot.sim.catalog import CatalogError, load_catalog
 from dexknot.sim.demonstration import (CommanderFactory, ExpertCommander, HeadCameraInfo, SimulatedEpisode,
@@ -53,7 +54,7 @@ from dexknot.sim.knot_check import STAGES
 
 log = logging.getLogger(__name__)
 
-TRAINED_METHODS = ("dexknot", "dp3", "dp")
+TRAINED_METHODS = METHODS
 SPLITS = ("seen", "unseen")
 
 
@@ -166,7 +167,10 @@ class PolicyCommander:
         self.recorder, self.episode_seed, self.max_joint_step = recorder, episode_seed, max_joint_step
         self.camera = None if camera is None else Camera(camera.intrinsics, camera.depth_scale, camera.camera_to_base)
         self.online = None
-        if obs_type == "keypoints":
+        # ground_truth hands the policy the simulator's keypoints: it separates perception errors
+        # from policy errors and is never a reported result.
+        self.true_keypoints = obs_type == "keypoints" and perception.keypoint_source == "ground_truth"
+        if obs_type == "keypoints" and not self.true_keypoints:
             encoder, reference = load_identifier(perception.encoder_checkpoint, perception.reference)
             self.online = OnlineKeypoints(encoder, reference, self.camera, perception.keypoint_settings())
         self.keypoint_errors: list[float] = []
@@ -179,12 +183,17 @@ class PolicyCommander:
         if self.obs_type is not None and observation.rgb is None:
             raise EvaluationError(f"{self.trial_id}: the policy needs rendered observations")
         perception = self.perception
-        try:
-            obs = policy_field(self.obs_type, observation.qpos, observation.rgb, observation.depth, self.camera,
-                               self.online, perception.policy_cloud if perception else None,
-                               perception.image_size if perception else None, self.episode_seed, observation.step)
-        except KeypointPerceptionError as exc:
-            raise EvaluationError(f"{self.trial_id}: {exc} (demos.identify_cloud)") from exc
+        if self.true_keypoints:
+            obs = {"state": np.asarray(observation.qpos).astype(np.float32),
+                   "keypoints": np.asarray(observation.keypoints_gt).astype(np.float32)}
+        else:
+            try:
+                obs = policy_field(self.obs_type, observation.qpos, observation.rgb, observation.depth, self.camera,
+                                   self.online, perception.policy_cloud if perception else None,
+                                   perception.image_size if perception else None, self.episode_seed,
+                                   observation.step)
+            except KeypointPerceptionError as exc:
+                raise EvaluationError(f"{self.trial_id}: {exc} (demos.identify_cloud)") from exc
         if "keypoints" in obs:
             self.keypoint_errors.append(float(np.linalg.norm(obs["keypoints"] - observation.keypoints_gt,
                                                              axis=1).mean()))

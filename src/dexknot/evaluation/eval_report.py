@@ -26,6 +26,8 @@ from dexknot.sim.knot_check import STAGES
 
 Z_95 = 1.959963984540054  # standard normal quantile of 0.975 (two-sided 95%)
 ALL = "all"
+# Reference rows (the scripted expert on true keypoints, uniform random targets): shown, never bold.
+REFERENCE_METHODS = ("oracle", "random")
 METHOD_LABELS = {"dexknot": "DexKnot", "dp3": "DP3", "dp": "DP", "oracle": "Expert (oracle)", "random": "Random"}
 SPLIT_TITLES = {"seen": "Seen bags (demonstration set)", "unseen": "Unseen bags (evaluation set)"}
 
@@ -93,17 +95,20 @@ def render_table(metrics: Mapping[str, Any], split: str, deformations: Sequence[
     lines = [f"## {SPLIT_TITLES.get(split, split)} (simulated)", "",
              "| Method | " + " | ".join("All" if c == ALL else c for c in columns) + " |",
              "|---|" + "---|" * len(columns)]
+    compared = [m for m in methods if m not in REFERENCE_METHODS]
     best = {}
     for column in columns:
-        rates = [metrics["methods"][m][split][column]["success_rate"] for m in methods
+        rates = [metrics["methods"][m][split][column]["success_rate"] for m in compared
                  if column in metrics["methods"][m][split]]
         best[column] = max(rates) if rates and max(rates) > 0 else None
     for method in methods:
         table = metrics["methods"][method][split]
-        cells = [_format_cell(table.get(c), c in table and table[c]["success_rate"] == best[c]) for c in columns]
+        cells = [_format_cell(table.get(c), method in compared and c in table and table[c]["success_rate"] == best[c])
+                 for c in columns]
         lines.append(f"| {METHOD_LABELS.get(method, method)} | " + " | ".join(cells) + " |")
     lines += ["", "Successes/trials of the staged knot check in the simulated world; brackets: Wilson 95% "
-              "interval; bold: best rate of the column.", ""]
+              "interval; bold: best rate of the column among the learned policies"
+              + (" (the expert and random rows are references)" if len(compared) < len(methods) else "") + ".", ""]
     return "\n".join(lines)
 
 
