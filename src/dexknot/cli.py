@@ -131,7 +131,7 @@ def _report_ablation(args: argparse.Namespace) -> int:
     cfg = load_params(args.params).evaluate
     out = args.out or str(Path(cfg.tables_dir) / "ablation.md")
     try:
-        path = collect_ablation(out, args.method, cfg.deformations)
+        path = collect_ablation(out, args.method, cfg.deformations, rev=args.rev)
     except AblationError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
@@ -281,6 +281,7 @@ def build_parser() -> argparse.ArgumentParser:
                                                        "(default: evaluate.tables_dir/ablation.md)")
     ablation.add_argument("--method", default="dexknot", help="method whose successes are tabled (default: dexknot)")
     ablation.add_argument("--out", help="Markdown file to write")
+    ablation.add_argument("--rev", help="baseline commit whose experiments are tabled (default: HEAD)")
     ablation.set_defaults(func=_report_ablation)
 
     doctor = commands.add_parser("doctor", help="check this machine: packages, EGL, open3d, MLflow, disk")

@@ -7,7 +7,9 @@ from dexknot.evaluation.ablation import experiments_from_exp_show, render_ablati
 
 def _metrics(k: int) -> dict:
     cell = {"successes": k, "trials": 3}
-    return {"methods": {"dexknot": {"seen": {"TF": cell, "all": cell}}}}
+    reach = {"S1": 1.0, "S2": 2 / 3, "S3": k / 3, "S4": k / 3}
+    return {"methods": {"dexknot": {"seen": {"TF": cell, "all": {**cell, "stage_reach": reach,
+                                                                   "keypoint_error_m": 0.1234}}}}}
 
 
 def _data(keypoint_source: str, exclude: list[str], k: int | None) -> dict:
@@ -20,7 +22,7 @@ def _data(keypoint_source: str, exclude: list[str], k: int | None) -> dict:
 
 # The layout of DVC 3's `dvc exp show --json`: workspace, baseline commit, its experiments.
 SHOWN = [
-    {"rev": "workspace", "name": None, "data": _data("track", [], None), "experiments": None},
+    {"rev": "workspace", "name": None, "data": _data("track", [], 3), "experiments": None},
     {"rev": "0123456789abcdef", "name": "main", "data": _data("track", [], 3), "experiments": [
         {"name": "wo-tap", "revs": [{"rev": "fedcba98", "name": "wo-tap", "data": _data("reidentify", [], 1),
                                      "experiments": None}]},
@@ -29,16 +31,22 @@ SHOWN = [
 
 
 def test_experiments_with_eval_metrics_are_collected_in_order() -> None:
+    # The unchanged workspace equals its baseline commit and is listed once, as the commit.
     experiments = experiments_from_exp_show(SHOWN)
     assert [e.label for e in experiments] == ["main", "wo-tap", "wo-tf-if"]
+    changed = [dict(SHOWN[0], data=_data("reidentify", [], 2)), *SHOWN[1:]]
+    assert [e.label for e in experiments_from_exp_show(changed)] == ["workspace", "main", "wo-tap", "wo-tf-if"]
     assert experiments[1].params["demos.keypoint_source"] == "reidentify"
 
 
 def test_ablation_table_lists_params_and_successes() -> None:
     table = render_ablation(experiments_from_exp_show(SHOWN), "dexknot", ["VC", "TF"])
     lines = table.splitlines()
-    header = "| Experiment | pairs.exclude_deformations | demos.keypoint_source | evaluate.keypoint_source | TF | All |"
+    header = ("| Experiment | pairs.exclude_deformations | demos.keypoint_source | evaluate.keypoint_source | TF | All "
+              "| S1 / S2 / S3 / S4 reach | keypoint error |")
     assert header in lines
-    assert '| wo-tf-if | ["TF", "IF"] | track | track | 0/3 [0–56%] | 0/3 [0–56%] |' in lines
-    assert "| main | [] | track | track | 3/3 [44–100%] | 3/3 [44–100%] |" in lines
+    assert ('| wo-tf-if | ["TF", "IF"] | track | track | 0/3 [0–56%] | 0/3 [0–56%] | 100 / 67 / 0 / 0 % '
+            '| 12.3 cm |') in lines
+    assert ("| main | [] | track | track | 3/3 [44–100%] | 3/3 [44–100%] | 100 / 67 / 100 / 100 % "
+            "| 12.3 cm |") in lines
     assert "Unseen" not in table

@@ -65,6 +65,9 @@ def experiments_from_exp_show(shown: Sequence[Mapping[str, Any]], metrics_file: 
         params = _flatten(((data.get("params") or {}).get("params.yaml") or {}).get("data") or {})
         rev = str(entry.get("rev", "?"))
         label = entry.get("name") or (rev if rev == "workspace" else rev[:7])
+        # An unchanged workspace repeats its baseline commit: one row is enough.
+        if found and found[-1].label == "workspace" and (found[-1].params, found[-1].metrics) == (params, metrics):
+            found.pop()
         found.append(Experiment(str(label), params, metrics))
     return found
 
@@ -77,6 +80,18 @@ def _cell(table: Mapping[str, Any], state: str) -> str:
     return f"{cell['successes']}/{cell['trials']} [{100 * low:.0f}–{100 * high:.0f}%]"
 
 
+def _reach(table: Mapping[str, Any]) -> str:
+    reach = (table.get(ALL) or {}).get("stage_reach")
+    if not reach:
+        return "–"
+    return " / ".join(f"{100 * reach[stage]:.0f}" for stage in sorted(reach)) + " %"
+
+
+def _keypoint_error(table: Mapping[str, Any]) -> str:
+    error = (table.get(ALL) or {}).get("keypoint_error_m")
+    return "–" if error is None else f"{100 * error:.1f} cm"
+
+
 def render_ablation(experiments: Sequence[Experiment], method: str, deformations: Sequence[str]) -> str:
     """Markdown: per split, one row per experiment (ablation params, then ``method``'s successes per state)."""
     lines = [f"# Ablations of {method} (simulated)", ""]
@@ -85,31 +100,35 @@ def render_ablation(experiments: Sequence[Experiment], method: str, deformations
         if not rows:
             continue
         states = [s for s in deformations if any(s in e.metrics["methods"][method][split] for e in rows)] + [ALL]
-        lines += [f"## {SPLIT_TITLES[split]}", "",
-                  "| Experiment | " + " | ".join(ABLATION_PARAMS) + " | "
-                  + " | ".join("All" if s == ALL else s for s in states) + " |",
-                  "|---|" + "---|" * (len(ABLATION_PARAMS) + len(states))]
+        columns = ["Experiment", *ABLATION_PARAMS, *("All" if s == ALL else s for s in states),
+                   "S1 / S2 / S3 / S4 reach", "keypoint error"]
+        lines += [f"## {SPLIT_TITLES[split]}", "", "| " + " | ".join(columns) + " |",
+                  "|" + "---|" * len(columns)]
         for e in rows:
             table = e.metrics["methods"][method][split]
             values = [json.dumps(e.params.get(key)) if isinstance(e.params.get(key), list) else str(e.params.get(key))
                       for key in ABLATION_PARAMS]
-            lines.append(f"| {e.label} | " + " | ".join(values) + " | "
-                         + " | ".join(_cell(table, s) for s in states) + " |")
+            cells = [e.label, *values, *(_cell(table, s) for s in states), _reach(table), _keypoint_error(table)]
+            lines.append("| " + " | ".join(cells) + " |")
         lines.append("")
-    lines += ["Successes/trials of the staged knot check; brackets: Wilson 95% interval. Rows: "
-              "`dvc exp show` experiments with evaluation metrics.", ""]
+    lines += ["Successes/trials of the staged knot check; brackets: Wilson 95% interval; reach and keypoint "
+              "error (mean distance of the policy's keypoints to the simulator's) over all trials of the split. "
+              "Rows: `dvc exp show` experiments with evaluation metrics.", ""]
     return "\n".join(lines)
 
 
-def collect_ablation(out: str | Path, method: str, deformations: Sequence[str], repo: str | Path = ".") -> Path:
+def collect_ablation(out: str | Path, method: str, deformations: Sequence[str], repo: str | Path = ".",
+                     rev: str | None = None) -> Path:
     """Run ``dvc exp show --json`` in ``repo`` and write the ablation table to ``out``.
+
+    ``rev``: the baseline commit whose experiments are tabled (``dvc exp show --rev``; default HEAD).
 
     Raises:
         AblationError: dvc failed, or no experiment has evaluation metrics.
     """
     try:
-        completed = subprocess.run(["dvc", "exp", "show", "--json"], cwd=repo, capture_output=True, text=True,
-                                   check=True)
+        command = ["dvc", "exp", "show", "--json", *(["--rev", rev] if rev else [])]
+        completed = subprocess.run(command, cwd=repo, capture_output=True, text=True, check=True)
     except (OSError, subprocess.CalledProcessError) as exc:
         detail = getattr(exc, "stderr", "") or str(exc)
         raise AblationError(f"dvc exp show --json failed in {repo}: {detail.strip()}") from exc
