@@ -27,7 +27,10 @@ SHOWN = [
         {"name": "wo-tap", "revs": [{"rev": "fedcba98", "name": "wo-tap", "data": _data("reidentify", [], 1),
                                      "experiments": None}]},
         {"name": "wo-tf-if", "revs": [{"rev": "aaaabbbb", "name": "wo-tf-if", "data": _data("track", ["TF", "IF"], 0),
-                                       "experiments": None}]}]}]
+                                       "experiments": None}], "executor": {"state": "success"}},
+        # A running experiment shows its baseline's metrics until it finishes: never a row.
+        {"name": "running", "revs": [{"rev": "ccccdddd", "name": "running", "data": _data("track", [], 3),
+                                      "experiments": None}], "executor": {"state": "running"}}]}]
 
 
 def test_experiments_with_eval_metrics_are_collected_in_order() -> None:

@@ -47,11 +47,16 @@ def _flatten(tree: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
     return out
 
 
+# Experiments still queued or running show their baseline's files; failed ones have no results.
+UNFINISHED_STATES = ("queued", "running", "failed")
+
+
 def _walk(entries: Sequence[Mapping[str, Any]]) -> Iterator[Mapping[str, Any]]:
     for entry in entries or ():
         yield entry
         for group in entry.get("experiments") or ():
-            yield from _walk(group.get("revs") or ())
+            if (group.get("executor") or {}).get("state") not in UNFINISHED_STATES:
+                yield from _walk(group.get("revs") or ())
 
 
 def experiments_from_exp_show(shown: Sequence[Mapping[str, Any]], metrics_file: str = EVAL_METRICS) -> list[Experiment]:
