@@ -14,6 +14,10 @@ def _metrics(k: int) -> dict:
 
 def _data(keypoint_source: str, exclude: list[str], k: int | None) -> dict:
     metrics = {} if k is None else {"reports/metrics/eval.json": {"data": _metrics(k)}}
+    if exclude:
+        metrics["reports/metrics/encoder.json"] = {"data": {"held_out": {
+            "TF": {"learned": {"mean_error_cm": 10.33}}, "all": {"learned": {"mean_error_cm": 8.0}}}}}
+    metrics["reports/metrics/demos.json"] = {"data": {"keypoint_error_mean_m": 0.1344}}
     params = {"params.yaml": {"data": {"pairs": {"exclude_deformations": exclude},
                                        "demos": {"keypoint_source": keypoint_source},
                                        "evaluate": {"keypoint_source": keypoint_source}}}}
@@ -53,3 +57,10 @@ def test_ablation_table_lists_params_and_successes() -> None:
     assert ("| main | [] | track | track | 3/3 [44–100%] | 3/3 [44–100%] | 100 / 67 / 100 / 100 % "
             "| 12.3 cm |") in lines
     assert "Unseen" not in table
+
+
+def test_component_table_shows_identification_and_demo_keypoint_errors() -> None:
+    lines = render_ablation(experiments_from_exp_show(SHOWN), "dexknot", ["VC", "TF"]).splitlines()
+    assert "| Experiment | TF | All | demos keypoint error |" in lines
+    assert "| wo-tf-if | 10.3 | 8.0 | 13.4 |" in lines
+    assert "| main | – | – | 13.4 |" in lines

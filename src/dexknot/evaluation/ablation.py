@@ -12,14 +12,18 @@ from __future__ import annotations
 import json
 import subprocess
 from collections.abc import Iterator, Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from dexknot.config import DEFORMATION_LABELS
 from dexknot.evaluation.eval_report import ALL, SPLIT_TITLES, wilson_interval
 from dexknot.io.atomic import atomic_write_bytes
 
 EVAL_METRICS = "reports/metrics/eval.json"
+# Where an ablation acts before the closed loop: identification on held-out videos, demo keypoints.
+ENCODER_METRICS = "reports/metrics/encoder.json"
+DEMOS_METRICS = "reports/metrics/demos.json"
 # The params that define the paper's ablations, shown in the table.
 ABLATION_PARAMS = ("pairs.exclude_deformations", "demos.keypoint_source", "evaluate.keypoint_source")
 
@@ -30,11 +34,14 @@ class AblationError(RuntimeError):
 
 @dataclass(frozen=True)
 class Experiment:
-    """One row: a label (experiment name or short rev), its params (dotted keys) and eval metrics."""
+    """One row: a label (experiment name or short rev), its params (dotted keys), eval metrics and the
+    ``train_encoder`` and ``demos`` metrics (empty when the experiment has none)."""
 
     label: str
     params: dict[str, Any]
     metrics: dict[str, Any]
+    encoder: dict[str, Any] = field(default_factory=dict)
+    demos: dict[str, Any] = field(default_factory=dict)
 
 
 def _flatten(tree: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
@@ -64,7 +71,8 @@ def experiments_from_exp_show(shown: Sequence[Mapping[str, Any]], metrics_file: 
     found = []
     for entry in _walk(shown):
         data = entry.get("data") or {}
-        metrics = ((data.get("metrics") or {}).get(metrics_file) or {}).get("data")
+        files = data.get("metrics") or {}
+        metrics = (files.get(metrics_file) or {}).get("data")
         if not metrics or "methods" not in metrics:
             continue
         params = _flatten(((data.get("params") or {}).get("params.yaml") or {}).get("data") or {})
@@ -73,7 +81,8 @@ def experiments_from_exp_show(shown: Sequence[Mapping[str, Any]], metrics_file: 
         # An unchanged workspace repeats its baseline commit: one row is enough.
         if found and found[-1].label == "workspace" and (found[-1].params, found[-1].metrics) == (params, metrics):
             found.pop()
-        found.append(Experiment(str(label), params, metrics))
+        found.append(Experiment(str(label), params, metrics, (files.get(ENCODER_METRICS) or {}).get("data") or {},
+                                (files.get(DEMOS_METRICS) or {}).get("data") or {}))
     return found
 
 
@@ -95,6 +104,30 @@ def _reach(table: Mapping[str, Any]) -> str:
 def _keypoint_error(table: Mapping[str, Any]) -> str:
     error = (table.get(ALL) or {}).get("keypoint_error_m")
     return "–" if error is None else f"{100 * error:.1f} cm"
+
+
+def _component_table(experiments: Sequence[Experiment]) -> list[str]:
+    """Identification error of the encoder on its held-out videos per state, demo keypoint error (cm)."""
+    rows = [e for e in experiments if e.encoder.get("held_out") or e.demos]
+    if not rows:
+        return []
+    states = [s for s in DEFORMATION_LABELS if any(s in e.encoder.get("held_out", {}) for e in rows)] + [ALL]
+
+    def held_out(e: Experiment, state: str) -> str:
+        learned = (e.encoder.get("held_out", {}).get(state) or {}).get("learned") or {}
+        return f"{learned['mean_error_cm']:.1f}" if "mean_error_cm" in learned else "–"
+
+    def demo_error(e: Experiment) -> str:
+        error = e.demos.get("keypoint_error_mean_m")
+        return "–" if error is None else f"{100 * error:.1f}"
+
+    columns = ["Experiment", *("All" if s == ALL else s for s in states), "demos keypoint error"]
+    lines = ["## Where the ablations act: keypoint error (cm)", "",
+             "Identification by the encoder on its held-out videos, per state (`train_encoder`), and the "
+             "keypoints of the demonstrations the policy learns from, mean along the episodes (`demos`).", "",
+             "| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+    lines += ["| " + " | ".join([e.label, *(held_out(e, s) for s in states), demo_error(e)]) + " |" for e in rows]
+    return lines + [""]
 
 
 def render_ablation(experiments: Sequence[Experiment], method: str, deformations: Sequence[str]) -> str:
@@ -119,6 +152,7 @@ def render_ablation(experiments: Sequence[Experiment], method: str, deformations
     lines += ["Successes/trials of the staged knot check; brackets: Wilson 95% interval; reach and keypoint "
               "error (mean distance of the policy's keypoints to the simulator's) over all trials of the split. "
               "Rows: `dvc exp show` experiments with evaluation metrics.", ""]
+    lines += _component_table(experiments)
     return "\n".join(lines)
 
 
