@@ -77,7 +77,8 @@ def experiments_from_exp_show(shown: Sequence[Mapping[str, Any]], metrics_file: 
             continue
         params = _flatten(((data.get("params") or {}).get("params.yaml") or {}).get("data") or {})
         rev = str(entry.get("rev", "?"))
-        label = entry.get("name") or (rev if rev == "workspace" else rev[:7])
+        # Experiments always have names; an unnamed commit is a baseline (HEAD detached from its branch).
+        label = entry.get("name") or (rev if rev == "workspace" else f"baseline {rev[:7]}")
         # An unchanged workspace repeats its baseline commit: one row is enough.
         if found and found[-1].label == "workspace" and (found[-1].params, found[-1].metrics) == (params, metrics):
             found.pop()
