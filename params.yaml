@@ -136,8 +136,7 @@ synth:
     expert:
       right_grasp_fraction: 0.7
       present_height: 0.7
-      eye_inset: 0.03
-      eye_height: 0.04
+      eye_position: 0.8
       eye_depth: 0.05
       approach: [-0.04, 0.0, 0.04]
       hook_offset: 0.012

@@ -147,11 +147,13 @@ class SynthExpertParams:
                                         help="right-handle vertex (arc fraction from its outer pin) the right hand threads")
     present_height: float = _spec(0.7, min=0.1, max=0.95,
                                   help="left apex lifted to this fraction of its slack height above the rim")
-    eye_inset: float = _spec(0.03, min=0.0, max=0.1, help="threading point: this far inside the left inner pin (m)")
-    eye_height: float = _spec(0.04, min=0.0, max=0.2, help="threading point: this high above the rim (m)")
-    eye_depth: float = _spec(0.05, min=0.01, max=0.2, help="the bight starts/ends this far in front of/behind the eye (m)")
+    eye_position: float = _spec(0.8, min=0.0, max=1.0,
+                                help="threading point: this fraction of the way from the left inner pin to the "
+                                     "centroid of the left handle's vertices")
+    eye_depth: float = _spec(0.05, min=0.01, max=0.2,
+                             help="the bight starts/ends this far in front of/behind the eye, along its normal (m)")
     approach: list[float] = _spec([-0.04, 0.0, 0.04], help="pre-grasp offset from a grasp target (m, bag frame)")
-    hook_offset: float = _spec(0.012, min=0.0, max=0.1, help="hook: pinch this far behind the left inner keypoint (m)")
+    hook_offset: float = _spec(0.012, min=0.0, max=0.1, help="hook: pinch this far behind the left inner keypoint, along the eye normal (m)")
     left_grasp_fraction: float = _spec(0.2, min=0.05, max=0.5,
                                        help="right-handle vertex (arc fraction from its outer pin) the left hand pinches")
     pull_stretch_limit: float = _spec(0.1, min=0.0, max=1.0,

@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import mujoco
 import numpy as np
 import pytest
 
 from dexknot.config import RobotParams, SynthParams
 from dexknot.robot.joints import ARM_JOINTS, ARM_LIMITS, JOINT_NAMES, N_JOINTS, joint_slice
-from dexknot.sim.grasp import Grasp, hand_command, pinch_closure
+from dexknot.sim.grasp import Grasp, GraspController, hand_command, pinch_closure
 from dexknot.sim.robot_model import dh_forward, home_posture
 from dexknot.sim.robot_world import build_robot_world
 from tests.sim.conftest import CATALOG
@@ -116,3 +118,29 @@ def test_weld_grasp_moves_the_vertex_with_the_palm_without_a_jump(catalog) -> No
     assert max(errors) < 2.5e-3 and errors[-1] < 1.5e-3
     world.grasps.release(d, "right")
     assert d.eq_active[world.grasps.eq["right"]] == 0
+
+
+def test_intended_handle_grasp_takes_that_handle_even_when_the_other_is_nearer(world) -> None:
+    m, d = world.model, world.data
+    mujoco.mj_forward(m, d)
+    side = "left"
+    nearest, nearest_dist = world.grasps.nearest_vertex(d, side)
+    other = "right" if nearest.handle == "left" else "left"
+    intended, intended_dist = world.grasps.nearest_vertex(d, side, other)
+    assert intended.handle == other and intended_dist > nearest_dist  # the other handle really is farther
+    # A controller whose radius reaches both handles: without an intent the nearer one is pinched...
+    params = dataclasses.replace(RobotParams(), grasp_radius=intended_dist + 0.01)
+    command = np.zeros(N_JOINTS)
+    command[joint_slice(side, "hand")] = hand_command(1.0)
+    plain = GraspController(m, params)
+    plain.update(d, command)
+    assert plain.held[side] == nearest
+    plain.release(d, side)
+    # ...with one, the closing pinch takes the nearest vertex of the intended handle.
+    chooser = GraspController(m, params)
+    chooser.intend(side, other)
+    chooser.update(d, command)
+    assert chooser.held[side] == intended
+    chooser.release(d, side)
+    with pytest.raises(ValueError, match="unknown handle"):
+        chooser.intend(side, "middle")

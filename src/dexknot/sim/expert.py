@@ -5,12 +5,17 @@ fractions of the episode, each jittered by ``timing_jitter``):
 
 1. *Thread* (to ``t_thread``). The left hand pinches the left handle's apex and lifts it
    (``present_height``) so its eye stands open; the right hand pinches the right handle
-   at ``right_grasp_fraction`` of its inner part, carries it in front of the left eye
-   near the left inner pin (``eye_inset``, ``eye_height``) and pushes the bight through
-   the eye, slowly because that is where the ropes touch.
+   at ``right_grasp_fraction`` of its inner part and carries it in front of the left eye
+   (``eye_depth`` before the eye's centre along its normal, following the eye while it is
+   lifted), then pushes the bight through the eye along that normal, slowly because that
+   is where the ropes touch. The eye's centre lies ``eye_position`` of the way from the left
+   inner pin to the centroid of the left handle's vertices; its normal is that of the
+   plane fitted to them, pointing away from the robot (the eye of a lifted handle faces
+   any way the start state left it, so a fixed threading direction often misses it).
 2. *Right hook* (to ``t_hook``). Still holding the bight, the right hand moves behind the
-   left handle's inner part (``hook_offset`` behind keypoint 4) so the bight wraps it, and
-   from then on follows that keypoint as it moves; the left hand lets the left apex go.
+   left handle's inner part (``hook_offset`` behind keypoint 4 along the eye normal of the
+   threading) so the bight wraps it, and from then on follows that keypoint as it moves;
+   the left hand lets the left apex go.
 3. *Left hook* (to ``t_regrasp``). The left hand pinches the right handle's outer part
    (``left_grasp_fraction`` of its arc from the outer pin).
 4. *Tighten* (to ``t_pull``). Both hands pull (``pull_left``, ``pull_right``) and hold; the
@@ -18,9 +23,12 @@ fractions of the episode, each jittered by ``timing_jitter``):
 
 Every target is computed when its phase starts, from the current true handle vertices
 and keypoints (so it follows the bag as it moves), plus a uniform jitter of
-``randomisation`` metres. Targets are interpolated with a smoothstep at the control
-rate and solved to joint angles by :class:`dexknot.sim.ik.ArmIK` from the previous
-solution, keeping each hand's home orientation (soft orientation term).
+``randomisation`` metres; a hand reaching for a vertex to pinch follows that vertex every
+step (fingers brush the ropes on the way), and names the handle it means to pinch to the
+grasp controller (:meth:`dexknot.sim.grasp.GraspController.intend`). Targets are
+interpolated with a smoothstep at the control rate and solved to joint angles by
+:class:`dexknot.sim.ik.ArmIK` from the previous solution, keeping each hand's home
+orientation (soft orientation term).
 """
 
 from __future__ import annotations
@@ -46,7 +54,8 @@ class Segment:
     The target is computed when the segment starts, or every step if ``track`` (the hand then
     follows a handle part that moves, e.g. the hooked left inner part). A ``yield_to_stretch``
     segment (the tightening pull) pauses while a handle is stretched past
-    ``pull_stretch_limit``, as a person stops pulling when the rope goes taut.
+    ``pull_stretch_limit``, as a person stops pulling when the rope goes taut. ``grasp``
+    names the handle the hand means to pinch from this segment on (None: keep the last).
     """
 
     end: int
@@ -54,6 +63,7 @@ class Segment:
     closure: float
     track: bool = False
     yield_to_stretch: bool = False
+    grasp: str | None = None
 
 
 def _smoothstep(x: float) -> float:
@@ -90,6 +100,7 @@ class ScriptedExpert:
         self._closure = {s: 0.0 for s in SIDES}
         self._goal = {s: world.site(s, "pinch") for s in SIDES}
         self._paused = {s: 0 for s in SIDES}  # steps the current segment was paused (taut handle)
+        self._eye_normal = self._bag([1.0, 0.0, 0.0])  # fixed when the bight is pushed through the eye
 
     # ----- state read-outs -----
     def _bag(self, offset) -> np.ndarray:
@@ -105,11 +116,29 @@ class ScriptedExpert:
         verts = self.world.vertices(handle)
         return verts[int(np.clip(round(fraction * (len(verts) - 1)), 1, len(verts) - 2))]
 
-    def _eye_point(self) -> np.ndarray:
-        """Threading point inside the left eye: above the rim, inside the left inner pin (world, m)."""
-        p = self.params
-        inner_pin = self.world.vertices("left")[-1]
-        return inner_pin + self._bag([0.0, p.eye_inset, p.eye_height])
+    def _eye(self) -> tuple[np.ndarray, np.ndarray]:
+        """Threading point (3,) inside the left eye and the eye's unit normal (3,), away from the robot (world, m).
+
+        The point is ``eye_position`` of the way from the left inner pin to the centroid of the
+        left handle's vertices; the normal is the least-variance axis of those vertices (the
+        plane of the arch), signed to point along the bag's +x (away from the robot).
+        """
+        verts = self.world.vertices("left")
+        centroid = verts.mean(axis=0)
+        point = verts[-1] + self.params.eye_position * (centroid - verts[-1])
+        normal = np.linalg.svd(verts - centroid)[2][-1]
+        if normal @ self._bag([1.0, 0.0, 0.0]) < 0:
+            normal = -normal
+        return point, normal
+
+    def _before_eye(self) -> np.ndarray:
+        point, normal = self._eye()
+        return point - self.params.eye_depth * normal
+
+    def _through_eye(self) -> np.ndarray:
+        point, normal = self._eye()
+        self._eye_normal = normal
+        return point + self.params.eye_depth * normal
 
     def _present_point(self) -> np.ndarray:
         verts = self.world.vertices("left")
@@ -138,32 +167,32 @@ class ScriptedExpert:
         t_pull = min(max(t_pull, t_regrasp + close + 1), n)
         approach = np.asarray(p.approach, float)
         jit = {k: self._jitter() for k in ("apex", "bight", "eye", "hook", "outer", "pull_l", "pull_r", "present")}
-        eye_depth = self._bag([p.eye_depth, 0.0, 0.0])
         grasp_apex: Target = lambda: self._keypoints()[2] + jit["apex"]
         grasp_bight: Target = lambda: self._vertex("right", p.right_grasp_fraction) + jit["bight"]
         grasp_outer: Target = lambda: self._vertex("right", p.left_grasp_fraction) + jit["outer"]
         hold: dict[str, Target] = {s: (lambda s=s: self.world.site(s, "pinch")) for s in SIDES}
-        hook: Target = lambda: self._keypoints()[4] + self._bag([p.hook_offset, 0.0, 0.0]) + jit["hook"]
+        hook: Target = lambda: self._keypoints()[4] + p.hook_offset * self._eye_normal + jit["hook"]
         left = [
-            Segment(t_grasp - close - 2, lambda: grasp_apex() + self._bag(approach), 0.0),
-            Segment(t_grasp - close, grasp_apex, 0.0),
+            Segment(t_grasp - close - 2, lambda: grasp_apex() + self._bag(approach), 0.0, track=True, grasp="left"),
+            Segment(t_grasp - close, grasp_apex, 0.0, track=True),
             Segment(t_grasp, None, 1.0),
             Segment(t_present, lambda: self._present_point() + jit["present"], 1.0),
             Segment(t_hook - close, None, 1.0),
             Segment(t_hook, None, 0.0),
-            Segment(t_regrasp - close - 2, lambda: grasp_outer() + self._bag(approach), 0.0),
-            Segment(t_regrasp - close, grasp_outer, 0.0),
+            Segment(t_regrasp - close - 2, lambda: grasp_outer() + self._bag(approach), 0.0, track=True,
+                    grasp="right"),
+            Segment(t_regrasp - close, grasp_outer, 0.0, track=True),
             Segment(t_regrasp, None, 1.0),
             Segment(t_pull, lambda: hold["left"]() + self._bag(p.pull_left) + jit["pull_l"], 1.0,
                     yield_to_stretch=True),
             Segment(n, None, 1.0, yield_to_stretch=True),
         ]
         right = [
-            Segment(t_grasp - close - 2, lambda: grasp_bight() + self._bag(approach), 0.0),
-            Segment(t_grasp - close, grasp_bight, 0.0),
+            Segment(t_grasp - close - 2, lambda: grasp_bight() + self._bag(approach), 0.0, track=True, grasp="right"),
+            Segment(t_grasp - close, grasp_bight, 0.0, track=True),
             Segment(t_grasp, None, 1.0),
-            Segment(t_present, lambda: self._eye_point() - eye_depth + jit["eye"], 1.0),
-            Segment(t_thread, lambda: self._eye_point() + eye_depth + jit["eye"], 1.0),
+            Segment(t_present, lambda: self._before_eye() + jit["eye"], 1.0, track=True),
+            Segment(t_thread, lambda: self._through_eye() + jit["eye"], 1.0),
             Segment(t_hook, hook, 1.0),
             Segment(t_regrasp, hook, 1.0, track=True),
             Segment(t_pull, lambda: hook() + self._bag(p.pull_right) + jit["pull_r"], 1.0, track=True,
@@ -184,6 +213,8 @@ class ScriptedExpert:
             self._start_closure[side] = self._closure[side]
             self._paused[side] = 0
             self._goal[side] = segment.target() if segment.target is not None else self._start_pos[side]
+            if segment.grasp is not None:
+                self.world.grasps.intend(side, segment.grasp)
         return plan[self._index[side]]
 
     def target(self, side: str) -> np.ndarray:

@@ -8,6 +8,12 @@ weld is retargeted to that vertex with the *current* relative pose written into
 ``eq_data`` before it is activated, so the handle does not jump (without it the rope
 jumps ~26 mm, DESIGN.md). Closure falling below ``robot.grasp_open`` releases it.
 Hooking without full closure is plain finger contact, not a weld.
+
+A commander may name the handle a hand means to pinch (:meth:`GraspController.intend`):
+the closing pinch then takes the nearest vertex *of that handle* within the same radius,
+as a person pinching one rope of two that both lie between the fingers (the scripted
+expert does; without an intent, e.g. a learned policy, the nearest vertex of either
+handle is taken). Neither the radius nor the closure threshold changes.
 """
 
 from __future__ import annotations
@@ -71,21 +77,31 @@ class GraspController:
             # Pinned end vertices have no body of their own: only 1..n-2 can be grasped.
             self.vertex_bodies[handle] = np.array([model.body(f"handle_{handle}_{i}").id for i in range(1, n - 1)])
         self.held: dict[str, Grasp | None] = {side: None for side in SIDES}
+        self.intent: dict[str, str | None] = {side: None for side in SIDES}
         # Finger geoms of each hand (the only robot geoms that collide) and their collision bits.
         self.finger_geoms = {side: np.array([g for g in range(model.ngeom) if model.geom_contype[g]
                                              and model.body(int(model.geom_bodyid[g])).name.startswith(f"{side}_")])
                              for side in SIDES}
         self._contype = {side: model.geom_contype[self.finger_geoms[side]].copy() for side in SIDES}
 
-    def nearest_vertex(self, data: mujoco.MjData, side: str) -> tuple[Grasp | None, float]:
-        """The grasp-able vertex nearest the pinch site of ``side`` and its distance (m)."""
+    def intend(self, side: str, handle: str | None) -> None:
+        """The handle (``left``/``right``) the next closing pinch of ``side`` takes, or None for either."""
+        if handle is not None and handle not in self.vertex_bodies:
+            raise ValueError(f"grasp intent of the {side} hand: unknown handle {handle!r}, expected one of "
+                             f"{sorted(self.vertex_bodies)}")
+        self.intent[side] = handle
+
+    def nearest_vertex(self, data: mujoco.MjData, side: str, handle: str | None = None) -> tuple[Grasp | None, float]:
+        """The grasp-able vertex nearest the pinch site of ``side`` (of ``handle`` only, if given) and its distance (m)."""
         pinch = data.site_xpos[self.pinch[side]]
         best, best_dist = None, np.inf
-        for handle, bodies in self.vertex_bodies.items():
+        for name, bodies in self.vertex_bodies.items():
+            if handle is not None and name != handle:
+                continue
             dist = np.linalg.norm(data.xpos[bodies] - pinch, axis=1)
             k = int(np.argmin(dist))
             if dist[k] < best_dist:
-                best, best_dist = Grasp(handle, k + 1), float(dist[k])
+                best, best_dist = Grasp(name, k + 1), float(dist[k])
         return best, best_dist
 
     def attach(self, data: mujoco.MjData, side: str, grasp: Grasp) -> None:
@@ -121,7 +137,7 @@ class GraspController:
         for side in SIDES:
             closure = pinch_closure(command, side)
             if self.held[side] is None and closure >= self.params.grasp_close:
-                grasp, dist = self.nearest_vertex(data, side)
+                grasp, dist = self.nearest_vertex(data, side, self.intent[side])
                 if grasp is not None and dist <= self.params.grasp_radius:
                     self.attach(data, side, grasp)
             elif self.held[side] is not None and closure < self.params.grasp_open:

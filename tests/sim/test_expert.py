@@ -1,0 +1,28 @@
+"""The scripted expert's threading geometry: the planned push passes through the left eye."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dexknot.config import KnotParams, RobotParams, SynthExpertParams, SynthParams
+from dexknot.sim.expert import ScriptedExpert
+from dexknot.sim.knot_check import close_through_rim, eye_crossings
+from dexknot.sim.robot_world import build_robot_world
+from tests.sim.conftest import CATALOG
+
+
+@pytest.mark.parametrize("bag_id,deformation,seed", [("bag07", "HC", 1), ("bag04", "VC", 2), ("bag06", "HC", 3)])
+def test_threading_push_crosses_the_left_eye_along_its_normal(catalog, bag_id, deformation, seed) -> None:
+    world = build_robot_world(catalog.bags[bag_id], deformation, SynthParams(catalog=str(CATALOG)), RobotParams(),
+                              np.random.default_rng(seed))
+    expert = ScriptedExpert(world, SynthExpertParams(), 160, np.random.default_rng(0))
+    before, through = expert._before_eye(), expert._through_eye()
+    point, normal = expert._eye()
+    # The push runs along the eye's normal, away from the robot (bag +x), and through the eye.
+    push = (through - before) / np.linalg.norm(through - before)
+    assert np.allclose(push, normal) and normal @ world.pose.rotation()[:, 0] > 0
+    loop = close_through_rim(world.vertices("left"), KnotParams().rim_closure_depth)
+    assert abs(int(eye_crossings(before[None], through[None], loop, substeps=64)[0])) == 1
+    # The hook then sits behind the eye along the same normal.
+    assert np.allclose(expert._eye_normal, normal)
