@@ -19,9 +19,9 @@ def test_threading_push_crosses_the_left_eye_along_its_normal(catalog, bag_id, d
     expert = ScriptedExpert(world, SynthExpertParams(), 160, np.random.default_rng(0))
     before, through = expert._before_eye(), expert._through_eye()
     point, normal = expert._eye()
-    # The push runs along the eye's normal, away from the robot (bag +x), and through the eye.
+    # The push runs along the eye's normal, from the right hand's side of the eye, and through the eye.
     push = (through - before) / np.linalg.norm(through - before)
-    assert np.allclose(push, normal) and normal @ world.pose.rotation()[:, 0] > 0
+    assert np.allclose(push, normal) and (world.site("right", "pinch") - point) @ normal <= 0
     loop = close_through_rim(world.vertices("left"), KnotParams().rim_closure_depth)
     assert abs(int(eye_crossings(before[None], through[None], loop, substeps=64)[0])) == 1
     # The hook then sits behind the eye along the same normal.

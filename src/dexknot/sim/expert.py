@@ -10,8 +10,11 @@ fractions of the episode, each jittered by ``timing_jitter``):
    lifted), then pushes the bight through the eye along that normal, slowly because that
    is where the ropes touch. The eye's centre lies ``eye_position`` of the way from the left
    inner pin to the centroid of the left handle's vertices; its normal is that of the
-   plane fitted to them, pointing away from the robot (the eye of a lifted handle faces
-   any way the start state left it, so a fixed threading direction often misses it).
+   plane fitted to them, pointing from the side the right hand is on to the other (the
+   eye of a lifted handle faces any way the start state left it, so a fixed threading
+   direction often missed it; measured: a push along the bag's +x crossed the eye in
+   none of 12 HC starts, and one towards a fixed side undid a threading that lifting the
+   eye over the right rope had already made).
 2. *Right hook* (to ``t_hook``). Still holding the bight, the right hand moves behind the
    left handle's inner part (``hook_offset`` behind keypoint 4 along the eye normal of the
    threading) so the bight wraps it, and from then on follows that keypoint as it moves;
@@ -117,17 +120,18 @@ class ScriptedExpert:
         return verts[int(np.clip(round(fraction * (len(verts) - 1)), 1, len(verts) - 2))]
 
     def _eye(self) -> tuple[np.ndarray, np.ndarray]:
-        """Threading point (3,) inside the left eye and the eye's unit normal (3,), away from the robot (world, m).
+        """Threading point (3,) inside the left eye and the eye's unit normal (3,), away from the right hand (world, m).
 
         The point is ``eye_position`` of the way from the left inner pin to the centroid of the
         left handle's vertices; the normal is the least-variance axis of those vertices (the
-        plane of the arch), signed to point along the bag's +x (away from the robot).
+        plane of the arch), signed to point away from the right hand's pinch (the bight it
+        holds is pushed from its own side of the eye to the other).
         """
         verts = self.world.vertices("left")
         centroid = verts.mean(axis=0)
         point = verts[-1] + self.params.eye_position * (centroid - verts[-1])
         normal = np.linalg.svd(verts - centroid)[2][-1]
-        if normal @ self._bag([1.0, 0.0, 0.0]) < 0:
+        if (self.world.site("right", "pinch") - point) @ normal > 0:
             normal = -normal
         return point, normal
 
