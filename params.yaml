@@ -139,6 +139,7 @@ synth:
       eye_position: 0.8
       eye_depth: 0.05
       approach: [-0.04, 0.0, 0.04]
+      hook_fraction: 0.92
       hook_offset: 0.012
       left_grasp_fraction: 0.2
       pull_stretch_limit: 0.1

@@ -153,7 +153,11 @@ class SynthExpertParams:
     eye_depth: float = _spec(0.05, min=0.01, max=0.2,
                              help="the bight starts/ends this far in front of/behind the eye, along its normal (m)")
     approach: list[float] = _spec([-0.04, 0.0, 0.04], help="pre-grasp offset from a grasp target (m, bag frame)")
-    hook_offset: float = _spec(0.012, min=0.0, max=0.1, help="hook: pinch this far behind the left inner keypoint, along the eye normal (m)")
+    hook_fraction: float = _spec(0.92, min=0.5, max=1.0,
+                                 help="hook: the point of the left handle's inner part the right hand holds the bight "
+                                      "behind (arc fraction from its outer pin; nearer the pin, the eye cannot slip "
+                                      "off the bight when the left hand lets the apex go)")
+    hook_offset: float = _spec(0.012, min=0.0, max=0.1, help="hook: pinch this far behind the hook point, along the eye normal (m)")
     left_grasp_fraction: float = _spec(0.2, min=0.05, max=0.5,
                                        help="right-handle vertex (arc fraction from its outer pin) the left hand pinches")
     pull_stretch_limit: float = _spec(0.1, min=0.0, max=1.0,

@@ -1,4 +1,4 @@
-"""The scripted expert's threading geometry: the planned push passes through the left eye."""
+"""The scripted expert's waypoint geometry: the push through the left eye, the hook near the left inner pin."""
 
 from __future__ import annotations
 
@@ -26,3 +26,20 @@ def test_threading_push_crosses_the_left_eye_along_its_normal(catalog, bag_id, d
     assert abs(int(eye_crossings(before[None], through[None], loop, substeps=64)[0])) == 1
     # The hook then sits behind the eye along the same normal.
     assert np.allclose(expert._eye_normal, normal)
+
+
+def test_hook_holds_the_bight_behind_the_left_inner_leg_near_its_pin(catalog) -> None:
+    world = build_robot_world(catalog.bags["bag04"], "VC", SynthParams(catalog=str(CATALOG)), RobotParams(),
+                              np.random.default_rng(5))
+    params = SynthExpertParams()
+    expert = ScriptedExpert(world, params, 160, np.random.default_rng(0))
+    _, normal = expert._eye()
+    expert._through_eye()
+    hook = expert._hook_point()
+    left = world.vertices("left")
+    # hook_offset behind the handle along the threading normal, nearer the inner pin than keypoint 4.
+    on_handle = hook - params.hook_offset * normal
+    edge = np.max(np.linalg.norm(np.diff(left, axis=0), axis=1))
+    assert np.min(np.linalg.norm(left - on_handle, axis=1)) < edge
+    keypoint_4 = expert._keypoints()[4]
+    assert np.linalg.norm(on_handle - left[-1]) < np.linalg.norm(keypoint_4 - left[-1])

@@ -16,9 +16,11 @@ fractions of the episode, each jittered by ``timing_jitter``):
    none of 12 HC starts, and one towards a fixed side undid a threading that lifting the
    eye over the right rope had already made).
 2. *Right hook* (to ``t_hook``). Still holding the bight, the right hand moves behind the
-   left handle's inner part (``hook_offset`` behind keypoint 4 along the eye normal of the
-   threading) so the bight wraps it, and from then on follows that keypoint as it moves;
-   the left hand lets the left apex go.
+   left handle's inner part near its pin (``hook_offset`` behind the point at
+   ``hook_fraction`` of the handle, along the eye normal of the threading) so the bight
+   wraps it, and from then on follows that point as it moves; the left hand lets the left
+   apex go. Near the pin the eye cannot slip off the bight when it falls (measured: hooked
+   at keypoint 4, 12 of 14 stable failures had lost the threading, most as the apex was let go).
 3. *Left hook* (to ``t_regrasp``). The left hand pinches the right handle's outer part
    (``left_grasp_fraction`` of its arc from the outer pin).
 4. *Tighten* (to ``t_pull``). Both hands pull (``pull_left``, ``pull_right``) and hold; the
@@ -44,7 +46,7 @@ import numpy as np
 from dexknot.config import SynthExpertParams
 from dexknot.robot.joints import N_JOINTS, SIDES, joint_slice
 from dexknot.sim.grasp import hand_command
-from dexknot.sim.keypoints import keypoints_from_handles
+from dexknot.sim.keypoints import keypoints_from_handles, point_at_fraction
 from dexknot.sim.robot_world import RobotWorld
 
 Target = Callable[[], np.ndarray]
@@ -135,6 +137,11 @@ class ScriptedExpert:
             normal = -normal
         return point, normal
 
+    def _hook_point(self) -> np.ndarray:
+        """Where the right hand holds the bight: ``hook_offset`` behind the left handle at ``hook_fraction`` (world, m)."""
+        p = self.params
+        return point_at_fraction(self.world.vertices("left"), p.hook_fraction) + p.hook_offset * self._eye_normal
+
     def _before_eye(self) -> np.ndarray:
         point, normal = self._eye()
         return point - self.params.eye_depth * normal
@@ -175,7 +182,7 @@ class ScriptedExpert:
         grasp_bight: Target = lambda: self._vertex("right", p.right_grasp_fraction) + jit["bight"]
         grasp_outer: Target = lambda: self._vertex("right", p.left_grasp_fraction) + jit["outer"]
         hold: dict[str, Target] = {s: (lambda s=s: self.world.site(s, "pinch")) for s in SIDES}
-        hook: Target = lambda: self._keypoints()[4] + p.hook_offset * self._eye_normal + jit["hook"]
+        hook: Target = lambda: self._hook_point() + jit["hook"]
         left = [
             Segment(t_grasp - close - 2, lambda: grasp_apex() + self._bag(approach), 0.0, track=True, grasp="left"),
             Segment(t_grasp - close, grasp_apex, 0.0, track=True),
