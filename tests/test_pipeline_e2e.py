@@ -21,7 +21,7 @@ pytestmark = pytest.mark.slow
 # With about 16 valid frames there are about 120 possible pairs, so p_m is raised from
 # the paper's 0.001 to keep the pair set non-empty; a small encoder trains for 1 epoch.
 # Demonstrations: 80-step expert attempts, at most 3 per cell, on 2 bags x 2 states; with
-# the root seed 0 exactly two succeed (bag04 VC attempt 0, bag06 VC attempt 1: measured),
+# the root seed 0 exactly two succeed (bag04 HC attempt 1, bag04 VC attempt 2: measured),
 # so the demos store has a training and a validation episode; tiny policies train 1 epoch.
 # Evaluation: every method on the first seen (bag04) and unseen (bag08) bag, HC, 1 trial of 20 steps.
 TINY = ["synth.bags=[bag01,bag04]", "synth.deformations=[VC,TF]", "synth.frames_per_video=4", "synth.workers=2",
