@@ -136,10 +136,10 @@ synth:
     expert:
       right_grasp_fraction: 0.7
       present_height: 0.7
-      eye_inset: 0.03
-      eye_height: 0.04
+      eye_position: 0.8
       eye_depth: 0.05
       approach: [-0.04, 0.0, 0.04]
+      hook_fraction: 0.92
       hook_offset: 0.012
       left_grasp_fraction: 0.2
       pull_stretch_limit: 0.1

@@ -1,0 +1,45 @@
+"""The scripted expert's waypoint geometry: the push through the left eye, the hook near the left inner pin."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from dexknot.config import KnotParams, RobotParams, SynthExpertParams, SynthParams
+from dexknot.sim.expert import ScriptedExpert
+from dexknot.sim.knot_check import close_through_rim, eye_crossings
+from dexknot.sim.robot_world import build_robot_world
+from tests.sim.conftest import CATALOG
+
+
+@pytest.mark.parametrize("bag_id,deformation,seed", [("bag07", "HC", 1), ("bag04", "VC", 2), ("bag06", "HC", 3)])
+def test_threading_push_crosses_the_left_eye_along_its_normal(catalog, bag_id, deformation, seed) -> None:
+    world = build_robot_world(catalog.bags[bag_id], deformation, SynthParams(catalog=str(CATALOG)), RobotParams(),
+                              np.random.default_rng(seed))
+    expert = ScriptedExpert(world, SynthExpertParams(), 160, np.random.default_rng(0))
+    before, through = expert._before_eye(), expert._through_eye()
+    point, normal = expert._eye()
+    # The push runs along the eye's normal, from the right hand's side of the eye, and through the eye.
+    push = (through - before) / np.linalg.norm(through - before)
+    assert np.allclose(push, normal) and (world.site("right", "pinch") - point) @ normal <= 0
+    loop = close_through_rim(world.vertices("left"), KnotParams().rim_closure_depth)
+    assert abs(int(eye_crossings(before[None], through[None], loop, substeps=64)[0])) == 1
+    # The hook then sits behind the eye along the same normal.
+    assert np.allclose(expert._eye_normal, normal)
+
+
+def test_hook_holds_the_bight_behind_the_left_inner_leg_near_its_pin(catalog) -> None:
+    world = build_robot_world(catalog.bags["bag04"], "VC", SynthParams(catalog=str(CATALOG)), RobotParams(),
+                              np.random.default_rng(5))
+    params = SynthExpertParams()
+    expert = ScriptedExpert(world, params, 160, np.random.default_rng(0))
+    _, normal = expert._eye()
+    expert._through_eye()
+    hook = expert._hook_point()
+    left = world.vertices("left")
+    # hook_offset behind the handle along the threading normal, nearer the inner pin than keypoint 4.
+    on_handle = hook - params.hook_offset * normal
+    edge = np.max(np.linalg.norm(np.diff(left, axis=0), axis=1))
+    assert np.min(np.linalg.norm(left - on_handle, axis=1)) < edge
+    keypoint_4 = expert._keypoints()[4]
+    assert np.linalg.norm(on_handle - left[-1]) < np.linalg.norm(keypoint_4 - left[-1])
