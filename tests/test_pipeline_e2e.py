@@ -133,8 +133,8 @@ def test_repro_preprocesses_demonstrations_and_trains_every_method(pipeline_repo
 
 def test_repro_evaluates_every_method_closed_loop(pipeline_repo: Path) -> None:
     metrics = json.loads((pipeline_repo / "reports" / "metrics" / "eval.json").read_text())
-    assert metrics["trials"] == 6
-    for method in ("dexknot", "dp3", "dp"):
+    assert metrics["trials"] == 10  # three policies and the expert and random reference rows, 2 bags
+    for method in ("dexknot", "dp3", "dp", "oracle", "random"):
         for split in ("seen", "unseen"):
             cell = metrics["methods"][method][split]["HC"]
             assert cell["trials"] == 1 and cell["ci95_low"] <= cell["success_rate"] <= cell["ci95_high"]
@@ -143,7 +143,7 @@ def test_repro_evaluates_every_method_closed_loop(pipeline_repo: Path) -> None:
     assert {(t["bag_id"], t["split"]) for t in trials} == {("bag04", "seen"), ("bag08", "unseen")}
     for split in ("seen", "unseen"):
         table = (pipeline_repo / "reports" / "tables" / f"{split}.md").read_text()
-        assert "| DexKnot |" in table and "| DP3 |" in table and "| DP |" in table
+        assert "| DexKnot |" in table and "| DP3 |" in table and "| DP |" in table and "| Random |" in table
     for name in ("eval_success.png", "eval_stage_reach.png", "eval_rollouts.gif"):
         assert (pipeline_repo / "reports" / "figures" / name).stat().st_size > 1000
     assert "reports/metrics/eval.json" in run(pipeline_repo, "dvc", "metrics", "show", "--json").stdout
