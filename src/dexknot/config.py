@@ -21,7 +21,7 @@ from omegaconf.errors import OmegaConfBaseException
 from dexknot.correspondence.params import EncoderParams
 from dexknot.deploy.params import DeployParams
 from dexknot.perception.params import CloudParams, KeypointParams, SegmentationParams, TrackerParams
-from dexknot.policy.params import METHODS, DemosParams, PolicyParams
+from dexknot.policy.params import KEYPOINT_SOURCES, METHODS, DemosParams, PolicyParams
 from dexknot.schema import ParamsError, param, validate
 
 __all__ = ["DEFORMATION_LABELS", "Params", "ParamsError", "load_params", "param", "to_container", "to_yaml",
@@ -393,7 +393,7 @@ class EvaluateParams:
                                     help="start states evaluated; paper: all five")
     trials: int = _spec(1, min=1, help="trials per (bag, state); paper: 3")
     steps: int = _spec(160, min=1, help="control steps per trial (10 Hz: synth.demos.fps)")
-    keypoint_source: str = _spec("track", choices=("track", "reidentify", "ground_truth"),
+    keypoint_source: str = _spec("track", choices=KEYPOINT_SOURCES,
                                  help="DexKnot keypoints at run time: track (paper), reidentify (w/o TAP) or "
                                       "ground_truth (the simulator's true keypoints: a diagnosis of perception, "
                                       "never a result)")
