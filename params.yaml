@@ -123,10 +123,10 @@ synth:
     bag_set: demonstration
     bags: []
     deformations: [VC, HC]
-    episodes_per_bag_deformation: 2
-    max_attempts_per_bag_deformation: 8
+    episodes_per_bag_deformation: 9
+    max_attempts_per_bag_deformation: 27
     probe_deformations: [DC, TF, IF]
-    probe_episodes: 1
+    probe_episodes: 2
     steps: 160
     fps: 10.0
     render: true
@@ -143,8 +143,8 @@ synth:
       hook_offset: 0.012
       left_grasp_fraction: 0.2
       pull_stretch_limit: 0.1
-      pull_left: [-0.02, -0.1, 0.06]
-      pull_right: [0.01, 0.0, 0.01]
+      pull_left: [-0.02, -0.1, 0.0]
+      pull_right: [0.01, 0.0, -0.01]
       randomisation: 0.006
       timing_jitter: 0.02
       t_grasp: 0.2
@@ -417,7 +417,7 @@ policy:
     num_train_timesteps: 100
     num_inference_steps: 10
   train:
-    epochs: 15
+    epochs: 4
     batch_size: 32
     lr: 0.0003
     weight_decay: 1.0e-06

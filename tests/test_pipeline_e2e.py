@@ -21,8 +21,8 @@ pytestmark = pytest.mark.slow
 # With about 16 valid frames there are about 120 possible pairs, so p_m is raised from
 # the paper's 0.001 to keep the pair set non-empty; a small encoder trains for 1 epoch.
 # Demonstrations: 80-step expert attempts, at most 3 per cell, on 2 bags x 2 states; with
-# the root seed 0 exactly two succeed (bag04 HC attempt 1, bag04 VC attempt 2: measured),
-# so the demos store has a training and a validation episode; tiny policies train 1 epoch.
+# the root seed 0 exactly three cells succeed (bag04 HC, bag04 VC, one bag06 cell: measured),
+# so the demos store has a training and two validation episodes; tiny policies train 1 epoch.
 # Evaluation: every method on the first seen (bag04) and unseen (bag08) bag, HC, 1 trial of 20 steps.
 TINY = ["synth.bags=[bag01,bag04]", "synth.deformations=[VC,TF]", "synth.frames_per_video=4", "synth.workers=2",
         "ingest.workers=2", "track.workers=2", "pairs.p_m=0.3", "encoder.max_epochs=1", "encoder.model.n_points=256",
@@ -58,7 +58,7 @@ def test_repro_writes_every_stage_output(pipeline_repo: Path) -> None:
     assert synth["videos"] == 4 and synth["frames"] == 16
     assert (pipeline_repo / "reports" / "figures" / "synth_contact_sheet.png").stat().st_size > 10_000
     expert = json.loads((pipeline_repo / "reports" / "metrics" / "expert.json").read_text())
-    assert expert["episodes_kept"] == 2, expert
+    assert expert["episodes_kept"] == 3, expert
     assert len(list((pipeline_repo / "data" / "raw" / "demos").glob("*.hdf5"))) == expert["episodes_kept"]
     assert (pipeline_repo / "reports" / "figures" / "expert_episode.gif").stat().st_size > 10_000
     index = json.loads((pipeline_repo / "data" / "ingested" / "index.json").read_text())
@@ -117,7 +117,7 @@ def test_repro_trains_the_encoder_and_reports_identification(pipeline_repo: Path
 
 def test_repro_preprocesses_demonstrations_and_trains_every_method(pipeline_repo: Path) -> None:
     demos = json.loads((pipeline_repo / "reports" / "metrics" / "demos.json").read_text())
-    assert demos["episodes"] == 2 and demos["val_episodes"] == 1 and demos["steps"] == 160
+    assert demos["episodes"] == 3 and demos["val_episodes"] == 2 and demos["steps"] == 240
     assert demos["keypoint_error_mean_m"] > 0
     assert (pipeline_repo / "reports" / "figures" / "demos_keypoint_error.png").stat().st_size > 1000
     runs = {}

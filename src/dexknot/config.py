@@ -162,8 +162,9 @@ class SynthExpertParams:
                                        help="right-handle vertex (arc fraction from its outer pin) the left hand pinches")
     pull_stretch_limit: float = _spec(0.1, min=0.0, max=1.0,
                                       help="the tightening pull pauses while a handle is stretched past this fraction")
-    pull_left: list[float] = _spec([-0.02, -0.1, 0.06], help="tightening move of the left hand (m, bag frame)")
-    pull_right: list[float] = _spec([0.01, 0.0, 0.01], help="tightening move of the right hand (m, bag frame)")
+    pull_left: list[float] = _spec([-0.02, -0.1, 0.0], help="tightening move of the left hand (m, bag frame; level: "
+                                                            "lifting the right outer part undid threadings)")
+    pull_right: list[float] = _spec([0.01, 0.0, -0.01], help="tightening move of the right hand (m, bag frame)")
     randomisation: float = _spec(0.006, min=0.0, max=0.05,
                                  help="uniform jitter of every waypoint (m), so demonstrations vary like human ones")
     timing_jitter: float = _spec(0.02, min=0.0, max=0.1, help="uniform jitter of every phase boundary (episode fraction)")
