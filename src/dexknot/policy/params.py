@@ -107,7 +107,7 @@ class PolicyTrainParams:
     """Optimisation, shared by the three methods so the comparison is fair (``policy.train``)."""
 
     epochs: int = param(4, min=1, max=100000,
-                        help="training epochs (the default scale: 4 on the 54 default episodes, about 780 gradient "
+                        help="training epochs (the default scale: 4 on the 54 default episodes, 912 gradient "
                              "steps, a CPU budget; raise it on a GPU)")
     batch_size: int = param(32, min=1, max=65536, help="windows per batch")
     lr: float = param(3e-4, min=1e-8, max=1.0, help="AdamW peak learning rate")
