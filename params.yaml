@@ -191,7 +191,7 @@ knot:
   link_threshold: 0.5
   rim_closure_depth: 0.05
   inner_fraction: 0.5
-  hook_tolerance: 0.025
+  hook_tolerance: 0.03
   separation: 0.15
   max_stretch: 0.15
   crossing_substeps: 8

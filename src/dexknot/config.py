@@ -291,8 +291,9 @@ class KnotParams:
     rim_closure_depth: float = _spec(0.05, min=0.0, max=1.0, help="handle loops close this far below the pins (m)")
     inner_fraction: float = _spec(0.5, min=0.0, max=1.0,
                                   help="vertices at this rest fraction from the outer pin or more are the inner part")
-    hook_tolerance: float = _spec(0.025, min=0.0, max=0.2,
-                                  help="geometric hook: closed fingertips within this of the handle part (m)")
+    hook_tolerance: float = _spec(0.03, min=0.0, max=0.2,
+                                  help="geometric hook: closed fingertips within this of the handle part (m); "
+                                       "robot.grasp_radius or more, else a rope the pinch holds does not count")
     separation: float = _spec(0.15, min=0.0, max=2.0, help="S4: fingertips of the two hands at least this apart (m)")
     max_stretch: float = _spec(0.15, min=0.0, max=1.0, help="S4: no handle stretched by more than this fraction")
     crossing_substeps: int = _spec(8, min=1, max=1000,

@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from dexknot.config import KnotParams
+from dexknot.config import KnotParams, RobotParams
 from dexknot.sim.knot_check import (KnotObservation, StagedKnotCheck, check_episode, close_through_rim,
                                     eye_crossings, linking_number)
 
@@ -160,6 +160,20 @@ def test_stages_must_be_held_and_in_order() -> None:
     result = check_episode(episode[:5] + episode[15:], KnotParams(mode="geometric", separation=0.2))
     # Without threading nothing counts, even though the hooks and the pull happen.
     assert result.stage_reached == 0 and not result.success
+
+
+def test_a_rope_held_at_the_grasp_radius_counts_as_hooked() -> None:
+    # A pinch welds the nearest vertex within robot.grasp_radius of the pinch point; the default
+    # hook tolerance must count such a held rope as hooked (0.025 < 0.03 rejected held ropes).
+    reach = 0.95 * RobotParams().grasp_radius
+    episode = []
+    for obs in _geometric_episode():
+        tips = dict(obs.fingertips)
+        if obs.closed["left"]:
+            tips["left"] = tips["left"] + np.array([reach, 0.0, 0.0])  # off the arch's x = 0 plane
+        episode.append(dataclasses.replace(obs, fingertips=tips))
+    assert check_episode(episode, KnotParams(separation=0.2)).reached["S3"] is not None
+    assert check_episode(episode, KnotParams(separation=0.2, hook_tolerance=0.025)).reached["S3"] is None
 
 
 def test_stretch_past_the_limit_blocks_tightening() -> None:
