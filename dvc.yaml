@@ -29,6 +29,28 @@ stages:
           cache: false
       - ${synth.demos.metrics}:
           cache: false
+  check_knots:
+    cmd: python stages/check_knots.py
+    deps:
+      - stages/check_knots.py
+      - src/dexknot/evaluation/knot_validation.py
+      - src/dexknot/sim
+      - src/dexknot/robot
+      - ${synth.catalog}
+    params:
+      - seed
+      - check_knots
+      - synth
+      - robot
+      - knot
+    outs:
+      - ${check_knots.report}:
+          cache: false
+      - ${check_knots.figure}:
+          cache: false
+    metrics:
+      - ${check_knots.metrics}:
+          cache: false
   ingest:
     cmd: python stages/ingest.py
     deps:

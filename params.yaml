@@ -24,7 +24,7 @@ synth:
   handle_bands: 12
   annotation_noise_px: 0.0
   max_handle_stretch: 0.05
-  max_retries: 3
+  max_retries: 20
   workers: 0
   out_dir: data/raw
   figures_dir: reports/figures
@@ -34,7 +34,7 @@ synth:
     n_segments: 24
     contact_margin: 0.005
     rim_clearance: 0.006
-    settle_time: 0.4
+    settle_time: 1.6
     poisson: 0.3
     bag_joint: fixed
     max_velocity: 50.0
@@ -42,6 +42,10 @@ synth:
     taut_slack: 0.03
     grasp_timeconst: 0.01
     friction: 0.8
+  start:                 # every start state is untied and at rest, else redrawn (dexknot.sim.knot_tug)
+    max_penetration: 0.002
+    max_speed: 0.1
+    max_resamples: 50
   world:
     table_height: 0.75
     table_center: [0.6, 0.0]
@@ -105,7 +109,7 @@ synth:
     TF:
       section: ribbon
       tilt_deg: [-60.0, -40.0]
-      lean_deg: [20.0, 35.0]
+      lean_deg: [5.0, 15.0]        # 20-35 deg made the two arches overlap: 13 of 40 starts linked, 14 more through an eye or interpenetrating
       twist_deg: [50.0, 90.0]
       bulge_rad: [0.2, 0.5]
       pair_jitter_deg: 5.0
@@ -124,6 +128,7 @@ synth:
     bags: []
     deformations: [VC, HC]
     episodes_per_bag_deformation: 9
+    keep: completed      # knot = only episodes whose knot held the tug; see docs/knot_check.md
     max_attempts_per_bag_deformation: 27
     probe_deformations: [DC, TF, IF]
     probe_episodes: 2
@@ -186,7 +191,7 @@ robot:
 
 
 knot:
-  mode: geometric
+  # Success = the knot holds under a tug on a copy of the state (see config.KnotParams); S1-S3 are diagnostics.
   hold_steps: 3
   link_threshold: 0.5
   rim_closure_depth: 0.05
@@ -195,7 +200,30 @@ knot:
   separation: 0.15
   max_stretch: 0.15
   crossing_substeps: 8
-  crossing_height: 0.12
+  tug_force: 0.5
+  tug_seconds: 1.0
+  tug_elevation_deg: 45.0
+  tug_fraction: 0.5
+  tug_pin_exclusion: 0.125
+  tug_contact_distance: 0.05
+  tug_every: 5
+
+check_knots:             # the knot check's labelled validation suite (dexknot.evaluation.knot_validation)
+  families: [still, random, threaded_released, threaded_pulled_back, hooks_without_threading, own_handle_holds, expert]
+  bag_set: demonstration
+  deformations: [VC, HC, DC, TF, IF]
+  negatives_per_deformation: 14
+  random_per_deformation: 10
+  random_hold_steps: 5
+  steps: 100
+  positive_deformations: [VC, HC]
+  positives_per_deformation: 15
+  expert_steps: 160
+  sheet_cases: 12
+  workers: 0
+  report: reports/knot_check.json
+  metrics: reports/metrics/knot_check.json
+  figure: reports/figures/knot_check.png
 
 ingest:
   recordings_dir: data/raw/recordings

@@ -30,7 +30,7 @@ from dexknot.sim.robot_world import build_robot_world  # noqa: E402
 
 
 def parts(params, bag) -> dict:
-    world = build_robot_world(bag, "VC", params.synth, params.robot, np.random.default_rng(0))
+    world = build_robot_world(bag, "VC", params.synth, params.robot, params.knot, np.random.default_rng(0))
     m, d = world.model, world.data
     t = time.perf_counter()
     for _ in range(2000):

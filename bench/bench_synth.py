@@ -30,8 +30,8 @@ from dexknot.sim.bag_model import build_world_spec  # noqa: E402
 from dexknot.sim.camera import HeadCamera  # noqa: E402
 from dexknot.sim.catalog import load_catalog  # noqa: E402
 from dexknot.sim.deformation import handle_curves, sample_deformation  # noqa: E402
-from dexknot.sim.manual_video import sample_pose, simulate_video  # noqa: E402
-from dexknot.sim.synth import run_synth, video_seed  # noqa: E402
+from dexknot.sim.manual_video import sample_pose  # noqa: E402
+from dexknot.sim.synth import run_synth, simulate_with_retries  # noqa: E402
 
 GOAL_FPS_PER_CORE = 20.0
 
@@ -77,7 +77,7 @@ def main(argv: list[str] | None = None) -> int:
     for i in range(args.videos):
         bag = catalog.bags[bag_ids[i % len(bag_ids)]]
         label = labels[i % len(labels)]
-        result = simulate_video(bag, label, params, video_seed(0, f"bench_{i}", 0), params.markers)
+        result, _ = simulate_with_retries(bag, label, params, 0, f"bench_{i}", params.markers)
         frames += len(result.rgb)
     single = frames / (time.perf_counter() - t)
 

@@ -34,7 +34,7 @@ def expert_gif(cfg, params: Params, demos: dict, demo_seed: int) -> Path:
 
 def synth_stage(params: Params, run) -> dict:
     cfg = params.synth
-    summary = run_synth(cfg, Path(cfg.out_dir), seed=stage_seed(params.seed, "synth"))
+    summary = run_synth(cfg, Path(cfg.out_dir), seed=stage_seed(params.seed, "synth"), knot=params.knot)
     if summary["n_failed"] > 0:
         raise UserFacingError(f"{summary['n_failed']} videos stayed unstable after {cfg.max_retries} retries: "
                               f"{summary['failed']} (see synth.physics, synth.max_handle_stretch)")

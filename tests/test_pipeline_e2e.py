@@ -20,22 +20,28 @@ pytestmark = pytest.mark.slow
 # The tiny scale: 2 bags x 2 deformation states x 4 frames, every stage on 2 processes.
 # With about 16 valid frames there are about 120 possible pairs, so p_m is raised from
 # the paper's 0.001 to keep the pair set non-empty; a small encoder trains for 1 epoch.
-# Demonstrations: 80-step expert attempts, at most 3 per cell, on 2 bags x 2 states; with
-# the root seed 0 exactly three cells succeed (bag04 HC, bag04 VC, one bag06 cell: measured),
-# so the demos store has a training and two validation episodes; tiny policies train 1 epoch.
+# Demonstrations: 80-step expert attempts, at most 3 per cell, on 2 bags x 2 states. No tiny
+# attempt ties a knot that holds the tug and most let a rope pass under a pin (measured), so the
+# tiny scale keeps the stable ones (synth.demos.keep=stable): two cells (bag06 HC, bag06 VC), a
+# training and a validation episode; tiny policies train 1 epoch.
+# The knot check's validation suite: one case per family and state (VC, TF), 40-step negatives.
 # Evaluation: every method on the first seen (bag04) and unseen (bag08) bag, HC, 1 trial of 20 steps.
 TINY = ["synth.bags=[bag01,bag04]", "synth.deformations=[VC,TF]", "synth.frames_per_video=4", "synth.workers=2",
         "ingest.workers=2", "track.workers=2", "pairs.p_m=0.3", "encoder.max_epochs=1", "encoder.model.n_points=256",
         "encoder.model.sa_npoints=[64,16,8,4]", "encoder.model.feature_dim=64", "encoder.report_frames_per_video=2",
         "synth.demos.bags=[bag04,bag06]", "synth.demos.deformations=[HC,VC]",
         "synth.demos.episodes_per_bag_deformation=1", "synth.demos.max_attempts_per_bag_deformation=3",
-        "synth.demos.probe_episodes=0", "synth.demos.steps=80", "demos.workers=2", "demos.val_fraction=0.5",
+        "synth.demos.probe_episodes=0", "synth.demos.steps=80", "synth.demos.keep=stable", "demos.workers=2", "demos.val_fraction=0.5",
         "demos.identify_cloud.n_points=256", "demos.identify_cloud.min_points=64",
         "demos.policy_cloud.n_points=128", "demos.policy_cloud.min_points=32", "policy.train.epochs=1",
         "policy.train.batch_size=16", "policy.network.n_layers=1", "policy.network.d_model=64",
         "policy.network.unet_down_dims=[32,64,128]", "policy.network.image_base_width=16",
         "policy.train.max_val_batches=1", "evaluate.bags_per_set=1", "evaluate.deformations=[HC]",
-        "evaluate.trials=1", "evaluate.steps=20", "evaluate.workers=2"]
+        "evaluate.trials=1", "evaluate.steps=20", "evaluate.workers=2",
+        "check_knots.deformations=[VC,TF]", "check_knots.negatives_per_deformation=1",
+        "check_knots.random_per_deformation=1", "check_knots.steps=40", "check_knots.positive_deformations=[VC]",
+        "check_knots.positives_per_deformation=1", "check_knots.expert_steps=80", "check_knots.sheet_cases=2",
+        "check_knots.workers=2"]
 
 
 @pytest.fixture(scope="module")
@@ -58,7 +64,12 @@ def test_repro_writes_every_stage_output(pipeline_repo: Path) -> None:
     assert synth["videos"] == 4 and synth["frames"] == 16
     assert (pipeline_repo / "reports" / "figures" / "synth_contact_sheet.png").stat().st_size > 10_000
     expert = json.loads((pipeline_repo / "reports" / "metrics" / "expert.json").read_text())
-    assert expert["episodes_kept"] == 3, expert
+    assert expert["episodes_kept"] == 2 and expert["keep"] == "stable", expert
+    knot_check = json.loads((pipeline_repo / "reports" / "metrics" / "knot_check.json").read_text())
+    assert knot_check["false_positives"] == 0 and knot_check["negatives"] == 12, knot_check
+    assert set(knot_check["families"]) == {"still", "random", "threaded_released", "threaded_pulled_back",
+                                           "hooks_without_threading", "own_handle_holds", "expert"}
+    assert (pipeline_repo / "reports" / "figures" / "knot_check.png").stat().st_size > 10_000
     assert len(list((pipeline_repo / "data" / "raw" / "demos").glob("*.hdf5"))) == expert["episodes_kept"]
     assert (pipeline_repo / "reports" / "figures" / "expert_episode.gif").stat().st_size > 10_000
     index = json.loads((pipeline_repo / "data" / "ingested" / "index.json").read_text())
@@ -117,7 +128,7 @@ def test_repro_trains_the_encoder_and_reports_identification(pipeline_repo: Path
 
 def test_repro_preprocesses_demonstrations_and_trains_every_method(pipeline_repo: Path) -> None:
     demos = json.loads((pipeline_repo / "reports" / "metrics" / "demos.json").read_text())
-    assert demos["episodes"] == 3 and demos["val_episodes"] == 2 and demos["steps"] == 240
+    assert demos["episodes"] == 2 and demos["val_episodes"] == 1 and demos["steps"] == 160
     assert demos["keypoint_error_mean_m"] > 0
     assert (pipeline_repo / "reports" / "figures" / "demos_keypoint_error.png").stat().st_size > 1000
     runs = {}

@@ -139,6 +139,31 @@ def _report_ablation(args: argparse.Namespace) -> int:
     return 0
 
 
+def _check_knots(args: argparse.Namespace) -> int:
+    import dataclasses
+
+    from dexknot.config import load_params
+    from dexknot.evaluation.knot_validation import confusion, contact_sheet, run_suite
+    from dexknot.io.atomic import atomic_write_json
+    from dexknot.pipeline import stage_seed
+
+    params = load_params(args.params)
+    cfg = params.check_knots
+    if args.families:
+        cfg = dataclasses.replace(cfg, families=args.families.split(","))
+    results = run_suite(cfg, params.synth, params.robot, params.knot, stage_seed(params.seed, "check_knots"))
+    atomic_write_json(cfg.report, {"cases": [{k: v for k, v in r.items() if k != "frames"} for r in results]})
+    summary = confusion(results)
+    atomic_write_json(cfg.metrics, summary)
+    sheet = contact_sheet(results, cfg.figure)
+    for family, row in summary["families"].items():
+        print(f"{family:>24}: {row['cases']:4d} cases  tp {row['tp']:3d}  fp {row['fp']:3d}  tn {row['tn']:3d}  "
+              f"fn {row['fn']:3d}  unstable {row['unstable']:3d}")
+    print(f"false positives {summary['false_positives']} of {summary['negatives']} negatives; "
+          f"true positives {summary['overall']['tp']} of {summary['positives']}; wrote {cfg.metrics}, {sheet}")
+    return 1 if summary["false_positives"] else 0
+
+
 def _server_params(path: str):
     """``deploy.server`` of the params file, or its defaults where there is none (on the robot)."""
     from dexknot.config import load_params
@@ -283,6 +308,11 @@ def build_parser() -> argparse.ArgumentParser:
     ablation.add_argument("--out", help="Markdown file to write")
     ablation.add_argument("--rev", help="baseline commit whose experiments are tabled (default: HEAD)")
     ablation.set_defaults(func=_report_ablation)
+
+    check = commands.add_parser("check-knots", help="the knot check's labelled validation suite (check_knots "
+                                                    "params; the same as the check_knots stage, without MLflow)")
+    check.add_argument("--families", help="comma-separated case families (default: check_knots.families)")
+    check.set_defaults(func=_check_knots)
 
     doctor = commands.add_parser("doctor", help="check this machine: packages, EGL, open3d, MLflow, disk")
     doctor.set_defaults(func=_doctor)

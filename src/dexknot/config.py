@@ -60,7 +60,7 @@ class SynthDeformationParams:
     DC: SynthFamilyParams = field(default_factory=lambda: SynthFamilyParams(
         section="rope", tilt_deg=[35.0, 50.0], lean_deg=[-8.0, 8.0], twist_deg=[-10.0, 10.0]))
     TF: SynthFamilyParams = field(default_factory=lambda: SynthFamilyParams(
-        section="ribbon", tilt_deg=[-60.0, -40.0], lean_deg=[20.0, 35.0], twist_deg=[50.0, 90.0]))
+        section="ribbon", tilt_deg=[-60.0, -40.0], lean_deg=[5.0, 15.0], twist_deg=[50.0, 90.0]))
     IF: SynthFamilyParams = field(default_factory=lambda: SynthFamilyParams(
         section="ribbon", tilt_deg=[-55.0, -35.0], lean_deg=[30.0, 50.0], twist_deg=[-10.0, 10.0],
         lean_same_side=True))
@@ -85,6 +85,23 @@ class SynthPhysicsParams:
                               help="hand targets stay this fraction short of pulling the grasped handle taut")
     grasp_timeconst: float = _spec(0.01, min=0.002, max=1.0, help="solref time constant of the hand grasp (s)")
     friction: float = _spec(0.8, min=0.0, max=5.0, help="sliding friction of handles and body")
+
+
+@dataclass(frozen=True)
+class SynthStartParams:
+    """What makes a start state untied and physical (``dexknot.sim.knot_tug.untied_violation``).
+
+    Checked on every settled start (manual videos, demonstrations, evaluation trials, the
+    runtime's simulated client); a start that fails is redrawn from the same generator.
+    """
+
+    max_penetration: float = _spec(0.002, min=0.0, max=0.05,
+                                   help="deepest allowed contact penetration between the two handles (m)")
+    max_speed: float = _spec(0.5, min=0.0, max=50.0,
+                             help="fastest allowed handle vertex after settling (m/s): a start still falling or "
+                                  "springing apart is not at rest")
+    max_resamples: int = _spec(50, min=0, max=10000,
+                               help="redraws of a start that is not untied before the generator gives up")
 
 
 @dataclass(frozen=True)
@@ -186,7 +203,12 @@ class SynthDemosParams:
                          help="catalog set of the demonstration bags")
     bags: list[str] = _spec([], help="bag ids; empty = every bag of bag_set")
     deformations: list[str] = _spec(["VC", "HC"], choices=DEFORMATION_LABELS, help="start states of kept episodes")
-    episodes_per_bag_deformation: int = _spec(9, min=1, help="successful episodes kept per (bag, deformation)")
+    episodes_per_bag_deformation: int = _spec(9, min=1, help="episodes kept per (bag, deformation)")
+    keep: str = _spec("completed", choices=("knot", "completed", "stable"),
+                      help="which expert episodes are kept: knot = the knot held under the tug (the paper's "
+                           "protocol); completed = the plan ran to the end with stable physics and S1-S3 "
+                           "reached; stable = ran to the end with stable physics (the scripted expert does "
+                           "not yet tie a knot that holds: docs/knot_check.md)")
     max_attempts_per_bag_deformation: int = _spec(27, min=1, help="expert attempts per (bag, deformation) at most")
     probe_deformations: list[str] = _spec(["DC", "TF", "IF"], choices=DEFORMATION_LABELS,
                                           help="extra states where the expert's success is only measured")
@@ -222,12 +244,14 @@ class SynthParams:
                                        help="std of Gaussian noise on first-frame annotations (px)")
     max_handle_stretch: float = _spec(0.05, min=0.0, max=1.0,
                                       help="relative handle-length change that marks a video unstable")
-    max_retries: int = _spec(3, min=0, help="regenerations with a new sub-seed before an unstable video fails")
+    max_retries: int = _spec(20, min=0, help="regenerations with a new sub-seed before an unstable (or not untied) "
+                                             "video fails; TF starts are refused about 2 in 3 draws")
     workers: int = _spec(0, min=0, help="parallel processes; 0 = all cores")
     out_dir: str = _spec("data/raw", help="where recordings/ and demos/ are written")
     figures_dir: str = _spec("reports/figures", help="contact sheet and preview GIF")
     metrics: str = _spec("reports/metrics/synth.json", help="DVC metrics file of the stage")
     physics: SynthPhysicsParams = field(default_factory=SynthPhysicsParams)
+    start: SynthStartParams = field(default_factory=SynthStartParams)
     world: SynthWorldParams = field(default_factory=SynthWorldParams)
     depth_noise: SynthDepthNoiseParams = field(default_factory=SynthDepthNoiseParams)
     hand: SynthHandParams = field(default_factory=SynthHandParams)
@@ -282,25 +306,76 @@ class RobotParams:
 
 @dataclass(frozen=True)
 class KnotParams:
-    """The staged knot check (``dexknot.sim.knot_check``), shared by the expert, the evaluation and the tests."""
+    """Success of a knot (``dexknot.sim.knot_check``, ``dexknot.sim.knot_tug``), shared by the expert, the
+    evaluation, the runtime's simulated client and the validation suite.
 
-    mode: str = _spec("geometric", choices=("physical", "geometric"),
-                      help="stage predicates: physical linking numbers, or the documented geometric fallback")
-    hold_steps: int = _spec(3, min=1, max=100, help="control steps a stage must hold to count")
-    link_threshold: float = _spec(0.5, min=0.0, max=1.0, help="|Lk| above this counts as linked")
+    Success = the knot holds: on a copy of the state, both hands are released and taken out of
+    contact, each handle's ``tug_fraction`` vertex is pulled away from the other handle by
+    ``tug_force`` for ``tug_seconds``; the handles are interlocked if they are then still within
+    ``tug_contact_distance`` of each other away from their pins. The staged S1-S3 are diagnostics.
+    """
+
+    hold_steps: int = _spec(3, min=1, max=100, help="control steps a diagnostic stage (S1-S3) must hold to count")
+    link_threshold: float = _spec(0.5, min=0.0, max=1.0,
+                                  help="|Lk| of the rim-closed handle loops above this is a linked (not untied) "
+                                       "state; a change by more than this in an episode is a rope passing through")
     rim_closure_depth: float = _spec(0.05, min=0.0, max=1.0, help="handle loops close this far below the pins (m)")
     inner_fraction: float = _spec(0.5, min=0.0, max=1.0,
                                   help="vertices at this rest fraction from the outer pin or more are the inner part")
     hook_tolerance: float = _spec(0.03, min=0.0, max=0.2,
-                                  help="geometric hook: closed fingertips within this of the handle part (m); "
-                                       "robot.grasp_radius or more, else a rope the pinch holds does not count")
-    separation: float = _spec(0.15, min=0.0, max=2.0, help="S4: fingertips of the two hands at least this apart (m)")
-    max_stretch: float = _spec(0.15, min=0.0, max=1.0, help="S4: no handle stretched by more than this fraction")
+                                  help="S2: the left inner part within this of the right pinch that holds a rope "
+                                       "(m); = robot.grasp_radius, the reach of a pinch")
+    separation: float = _spec(0.15, min=0.0, max=2.0,
+                              help="the hands at least this far apart (m) claim a tightened knot: the tug is tried")
+    max_stretch: float = _spec(0.15, min=0.0, max=1.0,
+                               help="no handle stretched by more than this fraction, in the episode's claim and "
+                                    "after the tug (a torn handle holds nothing)")
     crossing_substeps: int = _spec(8, min=1, max=1000,
-                                   help="geometric S1: sub-moves per control step when counting eye crossings "
+                                   help="S1: sub-moves per control step when counting eye crossings "
                                         "(resolution of the solid-angle jump test)")
-    crossing_height: float = _spec(0.12, min=0.0, max=1.0,
-                                   help="S4 (physical): closest approach of the handles within this above the rim (m)")
+    tug_force: float = _spec(0.5, min=0.0, max=20.0,
+                             help="tug: force on each handle (N); measured: 0.2 N left 2 of 6 linked TF starts "
+                                  "in contact, 0.5 N separates every free pair by > 10 cm")
+    tug_seconds: float = _spec(1.0, min=0.05, max=10.0, help="tug: duration of the pull (s, simulated)")
+    tug_elevation_deg: float = _spec(45.0, min=0.0, max=90.0,
+                                     help="tug: pull direction above the horizontal, outward along the bag's y axis")
+    tug_fraction: float = _spec(0.5, min=0.05, max=0.95,
+                                help="tug: the pulled vertex, as a fraction of the handle from its outer pin")
+    tug_pin_exclusion: float = _spec(0.125, min=0.0, max=0.45,
+                                     help="tug: this fraction of each handle next to each pin is ignored when "
+                                          "measuring contact (the two inner pins sit a rim gap apart)")
+    tug_contact_distance: float = _spec(0.05, min=0.0, max=0.5,
+                                        help="tug: handles closer than this (m) after the pull are interlocked; "
+                                             "measured: knots 1.7-2.0 cm, free handles 11-17 cm")
+    tug_every: int = _spec(5, min=1, max=1000,
+                       help="while the staged check claims a tightened knot, try the tug every this many steps")
+
+
+@dataclass(frozen=True)
+class CheckKnotsParams:
+    """The knot check's labelled validation suite (``check_knots`` stage, ``dexknot.evaluation.knot_validation``)."""
+
+    families: list[str] = _spec(["still", "random", "threaded_released", "threaded_pulled_back",
+                                 "hooks_without_threading", "own_handle_holds", "expert"],
+                                choices=("still", "random", "threaded_released", "threaded_pulled_back",
+                                         "hooks_without_threading", "own_handle_holds", "expert"),
+                                help="case families: the negatives, and expert (the positives)")
+    bag_set: str = _spec("demonstration", help="catalog set whose bags the cases take in turn")
+    deformations: list[str] = _spec(list(DEFORMATION_LABELS), choices=DEFORMATION_LABELS,
+                                    help="states of the negative cases")
+    negatives_per_deformation: int = _spec(14, min=0, help="cases per scripted negative family and state")
+    random_per_deformation: int = _spec(10, min=0, help="random-action cases per state")
+    random_hold_steps: int = _spec(5, min=1, help="control steps each random joint target is held")
+    steps: int = _spec(100, min=10, help="control steps of a negative case")
+    positive_deformations: list[str] = _spec(["VC", "HC"], choices=DEFORMATION_LABELS,
+                                             help="states of the expert cases (the demonstrated ones)")
+    positives_per_deformation: int = _spec(15, min=0, help="expert cases per state")
+    expert_steps: int = _spec(160, min=10, help="control steps of an expert case (synth.demos.steps)")
+    sheet_cases: int = _spec(12, min=0, help="cases pictured on the contact sheet besides one per family")
+    workers: int = _spec(0, min=0, help="parallel processes; 0 = one per core")
+    report: str = _spec("reports/knot_check.json", help="every case with its verdict and diagnostics")
+    metrics: str = _spec("reports/metrics/knot_check.json", help="DVC metrics: confusion matrices per family")
+    figure: str = _spec("reports/figures/knot_check.png", help="contact sheet of verdicts")
 
 
 @dataclass(frozen=True)
@@ -454,6 +529,7 @@ class Params:
     synth: SynthParams = field(default_factory=SynthParams)
     robot: RobotParams = field(default_factory=RobotParams)
     knot: KnotParams = field(default_factory=KnotParams)
+    check_knots: CheckKnotsParams = field(default_factory=CheckKnotsParams)
     ingest: IngestParams = field(default_factory=IngestParams)
     track: TrackParams = field(default_factory=TrackParams)
     pairs: PairsParams = field(default_factory=PairsParams)

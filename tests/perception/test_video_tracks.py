@@ -23,7 +23,8 @@ from dexknot.perception.params import CloudParams
 from dexknot.perception.track_store import TrackedVideo, read_track_index
 from dexknot.perception.video_tracks import TrackError, track_ingested_video, track_videos
 from dexknot.sim.catalog import load_catalog
-from dexknot.sim.manual_video import VideoResult, simulate_video
+from dexknot.sim.manual_video import VideoResult
+from dexknot.sim.synth import simulate_with_retries
 from tests.conftest import REPO_ROOT
 
 N_FRAMES, WIDTH, HEIGHT = 4, 320, 240
@@ -42,10 +43,10 @@ def sim_videos() -> dict[str, VideoResult]:
     params = SynthParams(catalog=str(REPO_ROOT / "configs" / "bags.yaml"), frames_per_video=N_FRAMES, width=WIDTH,
                          height=HEIGHT, workers=1, world=world)
     catalog = load_catalog(params.catalog)
-    return {"bag01_VC_001": simulate_video(catalog.bags["bag01"], "VC", params, np.random.SeedSequence([3, 0]), True),
-            "bag02_TF_001": simulate_video(catalog.bags["bag02"], "TF",
-                                           dataclasses.replace(params, hand=SynthHandParams(render=False)),
-                                           np.random.SeedSequence([3, 1]), True)}
+    return {"bag01_VC_001": simulate_with_retries(catalog.bags["bag01"], "VC", params, 3, "bag01_VC_001", True)[0],
+            "bag02_TF_001": simulate_with_retries(catalog.bags["bag02"], "TF",
+                                                  dataclasses.replace(params, hand=SynthHandParams(render=False)),
+                                                  3, "bag02_TF_001", True)[0]}
 
 
 def _ingest(tmp_path: Path, videos: dict[str, VideoResult]) -> list[Path]:

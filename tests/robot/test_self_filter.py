@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import dexknot.sim  # noqa: F401  (selects MUJOCO_GL=egl before mujoco is imported)
-from dexknot.config import RobotParams, SynthParams
+from dexknot.config import KnotParams, RobotParams, SynthParams
 from dexknot.robot.joints import SIDES, joint_slice
 from dexknot.robot.self_filter import RobotSelfFilter, _box_sdf, _capsule_sdf, _cylinder_sdf
 from dexknot.sim.camera import LABEL_BAG, LABEL_LEFT_HANDLE, LABEL_RIGHT_HANDLE, HeadCamera, camera_to_base
@@ -66,7 +66,7 @@ def test_a_bad_state_is_named(self_filter) -> None:
 
 def test_the_rendered_robot_is_masked_and_the_bag_kept(self_filter) -> None:
     synth = SynthParams(catalog=str(CATALOG))
-    world = build_robot_world(load_catalog(CATALOG).bags["bag01"], "VC", synth, RobotParams(), np.random.default_rng(5))
+    world = build_robot_world(load_catalog(CATALOG).bags["bag01"], "VC", synth, RobotParams(), KnotParams(), np.random.default_rng(5))
     state = home_posture(RobotParams())
     # Bring the right hand over the bag so that it occludes part of it.
     state[joint_slice("right", "arm").start + 1] += 0.5

@@ -5,13 +5,12 @@ from __future__ import annotations
 import dataclasses
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 import dexknot.sim  # noqa: F401  (selects MUJOCO_GL=egl before mujoco is imported)
 from dexknot.config import SynthHandParams, SynthParams
 from dexknot.sim.catalog import load_catalog
-from dexknot.sim.manual_video import simulate_video
+from dexknot.sim.synth import simulate_with_retries
 
 REPO = Path(__file__).resolve().parents[2]
 CATALOG = REPO / "configs" / "bags.yaml"
@@ -32,11 +31,11 @@ def catalog():
 def videos(catalog):
     """One 4-frame video of bag01 per deformation family, hands not rendered (simulated once per session)."""
     params = small_params(hand=SynthHandParams(render=False))
-    return {label: simulate_video(catalog.bags["bag01"], label, params, np.random.SeedSequence([7, i]), True)
+    return {label: simulate_with_retries(catalog.bags["bag01"], label, params, 7, f"video_{i}", True)[0]
             for i, label in enumerate(("VC", "HC", "DC", "TF", "IF"))}
 
 
 @pytest.fixture(scope="session")
 def hand_video(catalog):
     """A 4-frame HC video of bag06 with rendered hands (occlusions)."""
-    return simulate_video(catalog.bags["bag06"], "HC", small_params(), np.random.SeedSequence([7, 9]), True)
+    return simulate_with_retries(catalog.bags["bag06"], "HC", small_params(), 7, "video_9", True)[0]

@@ -58,7 +58,7 @@ def test_family_statistics_differ_as_intended(catalog):
         assert np.sign(lean_l) == np.sign(lean_r) and min(abs(lean_l), abs(lean_r)) > 20
     # TF: both lean inward (mirror) and are twisted (non-planar), unlike VC.
     for _, left, right, _ in stats["TF"]:
-        assert left[1] > 10 and right[1] > 10
+        assert left[1] > 0 and right[1] > 0
     planar_tf = np.mean([s[1][2] for s in stats["TF"]])
     planar_vc = np.mean([s[1][2] for s in stats["VC"]])
     assert planar_tf > 3 * planar_vc

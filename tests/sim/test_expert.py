@@ -14,7 +14,7 @@ from tests.sim.conftest import CATALOG
 
 @pytest.mark.parametrize("bag_id,deformation,seed", [("bag07", "HC", 1), ("bag04", "VC", 2), ("bag06", "HC", 3)])
 def test_threading_push_crosses_the_left_eye_along_its_normal(catalog, bag_id, deformation, seed) -> None:
-    world = build_robot_world(catalog.bags[bag_id], deformation, SynthParams(catalog=str(CATALOG)), RobotParams(),
+    world = build_robot_world(catalog.bags[bag_id], deformation, SynthParams(catalog=str(CATALOG)), RobotParams(), KnotParams(),
                               np.random.default_rng(seed))
     expert = ScriptedExpert(world, SynthExpertParams(), 160, np.random.default_rng(0))
     before, through = expert._before_eye(), expert._through_eye()
@@ -29,7 +29,7 @@ def test_threading_push_crosses_the_left_eye_along_its_normal(catalog, bag_id, d
 
 
 def test_hook_holds_the_bight_behind_the_left_inner_leg_near_its_pin(catalog) -> None:
-    world = build_robot_world(catalog.bags["bag04"], "VC", SynthParams(catalog=str(CATALOG)), RobotParams(),
+    world = build_robot_world(catalog.bags["bag04"], "VC", SynthParams(catalog=str(CATALOG)), RobotParams(), KnotParams(),
                               np.random.default_rng(5))
     params = SynthExpertParams()
     expert = ScriptedExpert(world, params, 160, np.random.default_rng(0))

@@ -109,19 +109,24 @@ def test_geometric_threading_ignores_an_eye_passing_over_a_vertex_and_the_vertex
     followed = right.copy()
     followed[12] = [0.09, 0.08, RIM + 0.05]
     episode = [_obs(LEFT, right)] + [_obs(shifted, right)] * 2 + [_obs(shifted, followed)] * 6
-    assert check_episode(episode, KnotParams(mode="geometric", hold_steps=3)).reached["S1"] is None
+    assert check_episode(episode, KnotParams(hold_steps=3)).reached["S1"] is None
 
 
-def _obs(left, right, tips=None, closed=(False, False), loops=None, stretch=0.0) -> KnotObservation:
+def _obs(left, right, tips=None, closed=(False, False), loops=None, stretch=0.0, held=None) -> KnotObservation:
     tips = tips or {"left": np.array([[0.3, 0.5, 1.3]] * 2), "right": np.array([[0.3, -0.5, 1.3]] * 2)}
     loops = loops or {s: circle(tips[s][0] + [0.0, 0.0, 0.3], [0, 0, 1], 0.02, n=8) for s in ("left", "right")}
     return KnotObservation(handles={"left": left.copy(), "right": right.copy()}, finger_loops=loops,
                            fingertips=tips, closed={"left": closed[0], "right": closed[1]},
-                           stretch=np.full(2, stretch), rim_height=RIM)
+                           held=held or {"left": None, "right": None}, stretch=np.full(2, stretch), rim_height=RIM)
 
 
-def _geometric_episode() -> list[KnotObservation]:
-    """Rest (0-4), right apex through the left eye (5-14), right hook (15-), left hook (20-), pull (25-)."""
+def _staged_episode(left_holds: tuple[str, int] = ("right", 3), right_holds: tuple[str, int] = ("right", 17)
+                    ) -> list[KnotObservation]:
+    """Rest (0-4), right apex through the left eye (5-14), right hook (15-), left hook (20-), pull (25-).
+
+    The right hand holds ``right_holds`` (the expert's bight of its own handle) at the left inner
+    part; the left hand's weld holds ``left_holds`` from step 20.
+    """
     obs = [_obs(LEFT, RIGHT) for _ in range(5)]
     right = RIGHT.copy()
     for x in np.linspace(-0.06, 0.06, 10):
@@ -131,78 +136,105 @@ def _geometric_episode() -> list[KnotObservation]:
     far_left = np.array([[0.3, 0.5, 1.3]] * 2)
     for step in range(15, 35):
         tips = {"right": np.array([left[18], left[18]]), "left": far_left}
-        closed = (False, True)
+        closed, held = (False, True), {"left": None, "right": right_holds}
         if step >= 20:
             tips["left"] = np.array([right[3], right[3]])
-            closed = (True, True)
+            closed, held = (True, True), {"left": left_holds, "right": right_holds}
         if step >= 25:
             left[18] = [0.0, 0.22, RIM + 0.1]
             right[3] = [0.0, -0.22, RIM + 0.1]
             tips = {"right": np.array([left[18]] * 2), "left": np.array([right[3]] * 2)}
-        obs.append(_obs(left, right, tips=tips, closed=closed))
+        obs.append(_obs(left, right, tips=tips, closed=closed, held=held))
     return obs
 
 
-def test_geometric_check_detects_each_stage_in_order_on_a_scripted_episode() -> None:
-    params = KnotParams(mode="geometric", hold_steps=3, separation=0.2)
-    result = check_episode(_geometric_episode(), params)
+def _claims(episode: list[KnotObservation], params: KnotParams) -> list[int]:
+    """Steps at which the check asks for a tug."""
+    check, due = StagedKnotCheck(params), []
+    for step, obs in enumerate(episode):
+        check.update(obs)
+        if check.tug_due():
+            due.append(step)
+            check.record_tug(_Tug(False))
+    return due
+
+
+@dataclasses.dataclass(frozen=True)
+class _Tug:
+    holds: bool
+
+    def to_dict(self) -> dict:
+        return {"holds": self.holds}
+
+
+def test_staged_diagnostics_reach_each_stage_in_order_and_claim_the_pull_for_a_tug() -> None:
+    params = KnotParams(hold_steps=3, separation=0.2, tug_every=4)
+    result = check_episode(_staged_episode(), params)
     reached = result.reached
     assert 10 <= reached["S1"] <= 14
-    assert reached["S2"] == 17 and reached["S3"] == 22 and reached["S4"] == 27
-    assert result.success and result.stage_reached == 4
+    assert reached["S2"] == 17 and reached["S3"] == 22
+    # No tug, no knot: the staged predicates alone never make a success.
+    assert reached["S4"] is None and not result.success and result.stage_reached == 3
+    assert _claims(_staged_episode(), params) == [25, 29, 33]
+
+
+def test_success_is_the_first_step_whose_tug_holds() -> None:
+    check = StagedKnotCheck(KnotParams(hold_steps=3, separation=0.2, tug_every=4))
+    for step, obs in enumerate(_staged_episode()):
+        check.update(obs)
+        if check.tug_due():
+            check.record_tug(_Tug(step >= 29))
+    assert check.result.reached["S4"] == 29 and check.result.success and check.result.stage_reached == 4
+    assert check.result.tugs == 2 and not check.tug_due()
 
 
 def test_stages_must_be_held_and_in_order() -> None:
-    episode = _geometric_episode()
-    # A hold longer than the S3 phase: S3 is never held, so S4 never counts either.
-    result = check_episode(episode, KnotParams(mode="geometric", hold_steps=6, separation=0.2))
+    episode = _staged_episode()
+    # A hold longer than the S3 phase: S3 is never held, so no tug is ever claimed.
+    params = KnotParams(hold_steps=6, separation=0.2)
+    result = check_episode(episode, params)
     assert result.reached["S2"] is not None and result.reached["S3"] is not None
-    result = check_episode(episode[:5] + episode[15:], KnotParams(mode="geometric", separation=0.2))
+    result = check_episode(episode[:5] + episode[15:], KnotParams(separation=0.2))
     # Without threading nothing counts, even though the hooks and the pull happen.
-    assert result.stage_reached == 0 and not result.success
+    assert result.stage_reached == 0 and _claims(episode[:5] + episode[15:], KnotParams(separation=0.2)) == []
 
 
-def test_a_rope_held_at_the_grasp_radius_counts_as_hooked() -> None:
-    # A pinch welds the nearest vertex within robot.grasp_radius of the pinch point; the default
-    # hook tolerance must count such a held rope as hooked (0.025 < 0.03 rejected held ropes).
+def test_a_hook_is_a_held_vertex_of_the_named_part_not_a_closed_hand_nearby() -> None:
+    params = KnotParams(separation=0.2)
+    # The left hand closed on its own handle right next to the right outer part: no S3.
+    assert check_episode(_staged_episode(left_holds=("left", 3)), params).reached["S3"] is None
+    # Holding the right handle, but its inner part: no S3 either.
+    assert check_episode(_staged_episode(left_holds=("right", 20)), params).reached["S3"] is None
+    # A closed hand that holds nothing (no weld) hooks nothing.
+    episode = [dataclasses.replace(o, held={"left": None, "right": None}) for o in _staged_episode()]
+    assert check_episode(episode, params).reached["S2"] is None
+
+
+def test_the_right_hook_counts_a_held_bight_at_the_left_inner_part_within_the_grasp_radius() -> None:
+    # The expert hooks the left inner leg with the bight of the right handle its pinch holds; the
+    # left inner part must lie within hook_tolerance (= robot.grasp_radius) of that pinch.
     reach = 0.95 * RobotParams().grasp_radius
     episode = []
-    for obs in _geometric_episode():
+    for obs in _staged_episode():
         tips = dict(obs.fingertips)
-        if obs.closed["left"]:
-            tips["left"] = tips["left"] + np.array([reach, 0.0, 0.0])  # off the arch's x = 0 plane
+        tips["right"] = tips["right"] + np.array([reach, 0.0, 0.0])  # off the arch's x = 0 plane
         episode.append(dataclasses.replace(obs, fingertips=tips))
-    assert check_episode(episode, KnotParams(separation=0.2)).reached["S3"] is not None
-    assert check_episode(episode, KnotParams(separation=0.2, hook_tolerance=0.025)).reached["S3"] is None
+    assert check_episode(episode, KnotParams(separation=0.2)).reached["S2"] is not None
+    assert check_episode(episode, KnotParams(separation=0.2, hook_tolerance=0.025)).reached["S2"] is None
 
 
-def test_stretch_past_the_limit_blocks_tightening() -> None:
-    episode = [dataclasses.replace(o, stretch=np.full(2, 0.3)) for o in _geometric_episode()]
-    result = check_episode(episode, KnotParams(mode="geometric", separation=0.2))
-    assert result.reached["S3"] is not None and result.reached["S4"] is None
+def test_stretch_past_the_limit_blocks_the_claim() -> None:
+    episode = [dataclasses.replace(o, stretch=np.full(2, 0.3)) for o in _staged_episode()]
+    params = KnotParams(separation=0.2)
+    result = check_episode(episode, params)
+    assert result.reached["S3"] is not None and _claims(episode, params) == []
     assert result.max_stretch == pytest.approx(0.3)
 
 
-def test_physical_check_uses_linking_numbers() -> None:
-    params = KnotParams(mode="physical", hold_steps=2, separation=0.2)
-    threaded = threaded_right()
-    check = StagedKnotCheck(params)
-    assert not check.update(_obs(LEFT, RIGHT))["S1"]
-    flags = {}
-    for _ in range(2):
-        flags = check.update(_obs(LEFT, threaded))
-    assert flags["S1"] and not flags["S2"]
-    left_pulled, right_pulled = LEFT.copy(), threaded.copy()
-    tips = {"right": np.array([LEFT[19]] * 2), "left": np.array([threaded[2]] * 2)}
-    loops = {"right": ring_around(LEFT, 19), "left": ring_around(threaded, 2)}
-    for _ in range(2):
-        flags = check.update(_obs(left_pulled, right_pulled, tips=tips, loops=loops))
-    # Hooks link (right ring on the left inner part, left ring on the right outer part), hands too close for S4.
-    assert flags["S2"] and flags["S3"] and not flags["S4"]
-    assert check.result.max_abs_linking == pytest.approx(1.0, abs=1e-6)
-    # The same rings on the wrong parts do not count.
-    wrong = StagedKnotCheck(params)
-    wrong_loops = {"right": ring_around(LEFT, 4), "left": ring_around(threaded, 22)}
-    for _ in range(3):
-        flags = wrong.update(_obs(LEFT, threaded, tips=tips, loops=wrong_loops))
-    assert flags["S1"] and not flags["S2"] and not flags["S3"]
+def test_a_change_of_the_linking_number_is_a_rope_passing_through() -> None:
+    check = StagedKnotCheck(KnotParams())
+    check.update(_obs(LEFT, RIGHT))
+    check.update(_obs(LEFT, RIGHT))
+    assert check.result.passage is None and check.result.initial_linking == pytest.approx(0.0, abs=1e-9)
+    check.update(_obs(LEFT, threaded_right()))
+    assert check.result.passage is not None and "step 2" in check.result.passage

@@ -8,7 +8,7 @@ import mujoco
 import numpy as np
 import pytest
 
-from dexknot.config import RobotParams, SynthParams
+from dexknot.config import KnotParams, RobotParams, SynthParams
 from dexknot.robot.joints import ARM_JOINTS, ARM_LIMITS, JOINT_NAMES, N_JOINTS, joint_slice
 from dexknot.sim.grasp import Grasp, GraspController, hand_command, pinch_closure
 from dexknot.sim.robot_model import dh_forward, home_posture
@@ -18,7 +18,7 @@ from tests.sim.conftest import CATALOG
 
 @pytest.fixture(scope="module")
 def world(catalog):
-    return build_robot_world(catalog.bags["bag01"], "VC", SynthParams(catalog=str(CATALOG)), RobotParams(),
+    return build_robot_world(catalog.bags["bag01"], "VC", SynthParams(catalog=str(CATALOG)), RobotParams(), KnotParams(),
                              np.random.default_rng(3))
 
 
@@ -88,8 +88,8 @@ def test_pinch_closure_is_the_smaller_of_index_and_thumb_flex() -> None:
 
 
 def test_weld_grasp_moves_the_vertex_with_the_palm_without_a_jump(catalog) -> None:
-    world = build_robot_world(catalog.bags["bag01"], "VC", SynthParams(catalog=str(CATALOG)), RobotParams(),
-                              np.random.default_rng(4))
+    world = build_robot_world(catalog.bags["bag01"], "VC", SynthParams(catalog=str(CATALOG)), RobotParams(), KnotParams(),
+                              np.random.default_rng(5))
     m, d = world.model, world.data
     grasp = Grasp("right", 12)
     body = m.body("handle_right_12").id

@@ -30,6 +30,7 @@ from dexknot.sim.expert import ScriptedExpert
 from dexknot.sim.grasp import pinch_closure
 from dexknot.sim.keypoints import keypoints_from_handles
 from dexknot.sim.knot_check import KnotObservation, KnotResult, StagedKnotCheck
+from dexknot.sim.knot_tug import TugResult, tug_test
 from dexknot.sim.manual_video import DEPTH_SCALE
 from dexknot.sim.robot_world import RobotWorld, build_robot_world
 
@@ -45,6 +46,7 @@ class ExpertEpisode:
     knot: KnotResult
     unstable: str | None
     max_ik_error: float  # largest pinch-to-waypoint distance after a control step (m)
+    start_rejections: int = 0  # start states drawn and refused (not untied) before this one
 
 
 def knot_observation(world: RobotWorld, command: np.ndarray, robot: RobotParams) -> KnotObservation:
@@ -63,8 +65,16 @@ def knot_observation(world: RobotWorld, command: np.ndarray, robot: RobotParams)
         closed[side] = pinch_closure(command, side) >= robot.grasp_close
     handles = {h: world.vertices(h) for h in ("left", "right")}
     rim = float(0.5 * (handles["left"][0, 2] + handles["right"][0, 2]))
-    return KnotObservation(handles=handles, finger_loops=loops, fingertips=tips, closed=closed,
+    held = {side: (None if grasp is None else (grasp.handle, grasp.vertex)) for side, grasp in world.grasps.held.items()}
+    return KnotObservation(handles=handles, finger_loops=loops, fingertips=tips, closed=closed, held=held,
                            stretch=world.stretch(), rim_height=rim)
+
+
+def tug_world(world: RobotWorld, knot: KnotParams, out: mujoco.MjData | None = None) -> TugResult:
+    """The knot check's tug (:func:`dexknot.sim.knot_tug.tug_test`) on a copy of the world's current state
+    (into ``out`` if given)."""
+    hands = [int(world.grasps.eq[side]) for side in SIDES]
+    return tug_test(world.model, world.data, world.rest_length, world.pose.rotation(), hands, knot, out)
 
 
 @dataclass(frozen=True)
@@ -118,6 +128,7 @@ class SimulatedEpisode:
     knot: KnotResult
     unstable: str | None
     commander: Commander
+    start_rejections: int = 0
 
 
 def simulate_episode(bag: BagSpec, deformation: str, synth: SynthParams, robot: RobotParams, knot: KnotParams,
@@ -128,14 +139,17 @@ def simulate_episode(bag: BagSpec, deformation: str, synth: SynthParams, robot: 
 
     At each step the commander sees the observation, its command is applied for one control
     period (``synth.demos.fps``), the physics is checked for instability (NaN, handle vertex
-    speed above ``synth.physics.max_velocity``, handle stretch above ``synth.demos.abort_stretch``:
-    the episode then stops) and the staged knot check sees the new state. ``record_images``
-    keeps every rendered frame in the result (the evaluation only passes them on);
-    ``stop_on_success`` ends the episode once the check reached S4.
+    speed above ``synth.physics.max_velocity``, handle stretch above ``synth.demos.abort_stretch``,
+    a rope passing through a rope, a pin or the bag: the episode then stops) and the knot check
+    sees the new state; while it claims a tightened knot it tugs a copy every ``knot.tug_every``
+    steps, and it tugs once more after the last step (success = a tug held: S4). The start state
+    is untied (:func:`dexknot.sim.robot_world.build_robot_world`). ``record_images`` keeps every
+    rendered frame in the result (the evaluation only passes them on); ``stop_on_success`` ends
+    the episode once the knot held.
     """
     rng = np.random.default_rng(seed)
     world_rng, commander_rng, noise_rng = (np.random.default_rng(s) for s in rng.bit_generator.seed_seq.spawn(3))
-    world = build_robot_world(bag, deformation, synth, robot, world_rng)
+    world = build_robot_world(bag, deformation, synth, robot, knot, world_rng)
     m, d = world.model, world.data
     camera_info = HeadCameraInfo(intrinsics_of(m, "head"), DEPTH_SCALE, camera_to_base(d, "head"))
     commander = make_commander(world, commander_rng, camera_info)
@@ -173,15 +187,22 @@ def simulate_episode(bag: BagSpec, deformation: str, synth: SynthParams, robot: 
                 break
             previous_vertices = _handle_vertices(world)
             check.update(knot_observation(world, command, robot))
+            if check.result.passage is not None:
+                unstable = check.result.passage
+                break
+            if check.tug_due():
+                check.record_tug(tug_world(world, knot))
             if stop_on_success and check.result.success:
                 break
+        if unstable is None and not check.result.success and actions:
+            check.record_tug(tug_world(world, knot))
     finally:
         if camera is not None:
             camera.close()
     n = len(actions)
     return SimulatedEpisode(qpos=np.asarray(qpos[:n]), action=np.asarray(actions), rgb=rgbs[:n], depth=depths[:n],
                             keypoints_gt=np.asarray(keypoints[:n]), camera=camera_info, knot=check.result,
-                            unstable=unstable, commander=commander)
+                            unstable=unstable, commander=commander, start_rejections=world.start_rejections)
 
 
 class ExpertCommander:
@@ -209,7 +230,7 @@ def run_expert_episode(bag: BagSpec, deformation: str, synth: SynthParams, robot
                        seed: np.random.SeedSequence, render: bool = True) -> ExpertEpisode:
     """Simulate one expert episode from a sampled start state of ``deformation``.
 
-    Returns the episode (``success`` = the staged knot check reached S4 and the physics stayed
+    Returns the episode (``success`` = the knot held under the tug and the physics stayed
     stable); ``unstable`` names the first instability (see :func:`simulate_episode`), after which
     the episode stops early (its arrays then have fewer than ``steps`` rows).
     """
@@ -229,7 +250,7 @@ def run_expert_episode(bag: BagSpec, deformation: str, synth: SynthParams, robot
                     else np.zeros((0, height, width), np.uint16)),
         timestamps=np.arange(n, dtype=np.float64) / demos.fps, keypoints_3d_gt=run.keypoints_gt)
     return ExpertEpisode(episode=episode, knot=run.knot, unstable=run.unstable,
-                         max_ik_error=run.commander.max_ik_error)
+                         max_ik_error=run.commander.max_ik_error, start_rejections=run.start_rejections)
 
 
 def _handle_vertices(world: RobotWorld) -> np.ndarray:

@@ -3,33 +3,38 @@
 Topology. The Gauss linking number of two closed polylines is computed with the exact
 per-segment-pair solid-angle formula of Klenin & Langowski (2000), vectorised over all
 segment pairs. Each handle is closed into a loop through the bag rim below it
-(:func:`close_through_rim`); each hand's index finger and thumb form a loop
-(``finger_loop`` of :class:`KnotObservation`, palm side closed).
+(:func:`close_through_rim`). Two handles of one bag closed that way have Lk = 0 in every
+physical state (a knot of them is a tangle that slides, not a link), so the linking number
+is no success test: it is the *passage* test. An untied start has Lk = 0, and a change of
+Lk by more than ``knot.link_threshold`` during an episode means a rope passed through the
+other rope, a pin or the bag: the episode ends as unstable.
 
-Stages (DESIGN.md "Success of a knot"), each must hold for ``knot.hold_steps``
-consecutive control steps, and a stage only counts once the previous one was reached:
+Success (S4) = the knot holds: :func:`dexknot.sim.knot_tug.tug_test` on a copy of the state
+(hands released, handles pulled apart) finds the handles still interlocked. The episode loop
+tries the tug every ``knot.tug_every`` steps while the staged predicates claim a tightened
+knot (S1-S3 reached and holding, hands at least ``knot.separation`` apart, no handle
+stretched past ``knot.max_stretch``), and once more at the end of the episode; the first
+step whose tug holds is S4. The staged S1-S3 are diagnostics (per-stage reach), each held
+for ``knot.hold_steps`` steps and counted only after the previous stage:
 
-- S1 threaded. ``physical``: ``|Lk(left loop, right loop)| > knot.link_threshold``.
-  ``geometric``: a vertex of one handle has crossed the other handle's eye (the
-  surface its closed loop spans) a net nonzero number of times, counted in their relative
-  motion (:func:`eye_crossings`: the eye moving over a vertex crosses it as well).
-- S2 right hook on the left handle's inner part, S1 still holding. ``physical``: the
-  right finger loop links the left handle loop and the left-handle vertex nearest the
-  loop lies on its inner part; ``geometric``: the right hand is closed and its
-  fingertips are within ``knot.hook_tolerance`` of the left handle's inner part.
-- S3 left hook on the right handle's outer part, S1 still holding (same two forms).
-- S4 tightened: S1-S3 still hold, the hands are at least ``knot.separation`` apart,
-  no handle is stretched past ``knot.max_stretch``, and (``physical`` only) the
-  closest approach of the two handles sits within ``knot.crossing_height`` of the rim.
+- S1 threaded: a vertex of one handle has crossed the other handle's eye (the surface its
+  closed loop spans) a net nonzero number of times, counted in their relative motion
+  (:func:`eye_crossings`: the eye moving over a vertex crosses it as well).
+- S2 right hook on the left handle's inner part, S1 still holding: the right pinch holds a
+  rope (its grasp weld is active) and the left handle's inner part is in that grip: a held
+  vertex of it, or within ``knot.hook_tolerance`` of the pinch (the scripted expert hooks the
+  left inner leg with the bight of the right handle it holds).
+- S3 left hook on the right handle's outer part, S1 still holding: the left pinch's weld
+  holds a vertex of the right handle's outer part.
 
-Success = S4 reached within the episode. The physical linking numbers are reported as
-diagnostics in either mode. Inner/outer part: handle vertices are in simulation order
-(outer pin = 0); a vertex at rest fraction >= ``knot.inner_fraction`` is on the inner part.
+Inner/outer part: handle vertices are in simulation order (outer pin = 0); a vertex at rest
+fraction >= ``knot.inner_fraction`` is on the inner part.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Protocol
 
 import numpy as np
 
@@ -159,6 +164,8 @@ class KnotObservation:
         finger_loops: per side, (K, 3) closed polygon through the index finger and thumb.
         fingertips: per side, (2, 3) index tip and thumb tip.
         closed: per side, whether the hand's pinch is closed (command above the grasp threshold).
+        held: per side, the ``(handle, vertex)`` its grasp weld holds (vertex in simulation order,
+            outer pin = 0), or None.
         stretch: (2,) relative length change of the left and right handle.
         rim_height: z of the bag rim (m).
     """
@@ -167,19 +174,28 @@ class KnotObservation:
     finger_loops: dict[str, np.ndarray]
     fingertips: dict[str, np.ndarray]
     closed: dict[str, bool]
+    held: dict[str, tuple[str, int] | None]
     stretch: np.ndarray
     rim_height: float
 
 
 @dataclass
 class KnotResult:
-    """Outcome of an episode: first step each stage was reached (held), or None; diagnostics."""
+    """Outcome of an episode: first step each stage was reached (held), or None; diagnostics.
+
+    ``tug`` is the last tug's measurements (:class:`dexknot.sim.knot_tug.TugResult` as a dict),
+    ``tugs`` how many were tried; ``passage`` names a rope passing through (Lk changed), if any.
+    """
 
     reached: dict[str, int | None] = field(default_factory=lambda: {s: None for s in STAGES})
+    initial_linking: float | None = None
     max_abs_linking: float = 0.0
     final_linking: float = 0.0
     max_stretch: float = 0.0
     steps: int = 0
+    tugs: int = 0
+    tug: dict | None = None
+    passage: str | None = None
 
     @property
     def success(self) -> bool:
@@ -187,20 +203,26 @@ class KnotResult:
 
     @property
     def stage_reached(self) -> int:
-        """Number of stages reached in order (0..4)."""
-        return sum(1 for s in STAGES if self.reached[s] is not None)
+        """4 when the knot held, else the number of diagnostic stages S1-S3 reached in order (0..3)."""
+        if self.success:
+            return len(STAGES)
+        return sum(1 for s in STAGES[:-1] if self.reached[s] is not None)
 
     def to_dict(self) -> dict:
         return {"success": self.success, "stage_reached": self.stage_reached, "reached_step": dict(self.reached),
                 "max_abs_linking": round(self.max_abs_linking, 4), "final_linking": round(self.final_linking, 4),
-                "max_stretch": round(self.max_stretch, 4), "steps": self.steps}
+                "max_stretch": round(self.max_stretch, 4), "steps": self.steps, "tugs": self.tugs,
+                "tug": self.tug, "passage": self.passage}
 
 
 class StagedKnotCheck:
     """Feed one :class:`KnotObservation` per control step with :meth:`update`; read :attr:`result`.
 
+    The tug itself needs the simulator: the episode loop asks :meth:`tug_due` after each update
+    and hands the outcome to :meth:`record_tug`.
+
     Args:
-        params: the ``knot`` params (mode, thresholds, hold steps).
+        params: the ``knot`` params (thresholds, hold steps, tug cadence).
     """
 
     def __init__(self, params: KnotParams):
@@ -209,29 +231,30 @@ class StagedKnotCheck:
         self._run = {s: 0 for s in STAGES}
         self._previous: dict[str, np.ndarray] | None = None
         self._net_crossings = {h: None for h in SIDES}
+        self._claimed = False
+        self._last_tug: int | None = None
 
-    def _part(self, n_vertices: int, inner: bool) -> slice:
-        split = int(np.ceil(self.params.inner_fraction * (n_vertices - 1)))
-        return slice(split, n_vertices) if inner else slice(0, split + 1)
+    def _split(self, n_vertices: int) -> int:
+        """First vertex index of the inner part."""
+        return int(np.ceil(self.params.inner_fraction * (n_vertices - 1)))
 
-    def _hook_geometric(self, obs: KnotObservation, side: str, handle: str, inner: bool) -> bool:
-        if not obs.closed[side]:
+    def _holds_part(self, obs: KnotObservation, side: str, handle: str, inner: bool) -> bool:
+        held = obs.held.get(side)
+        if held is None or held[0] != handle:
             return False
-        verts = obs.handles[handle]
-        part = verts[self._part(len(verts), inner)]
-        tips = obs.fingertips[side].mean(axis=0)
+        return (held[1] >= self._split(len(obs.handles[handle]))) == inner
+
+    def _right_hook(self, obs: KnotObservation) -> bool:
+        if obs.held.get("right") is None:
+            return False
+        if self._holds_part(obs, "right", "left", inner=True):
+            return True
+        verts = obs.handles["left"]
+        part = verts[self._split(len(verts)):]
+        tips = obs.fingertips["right"].mean(axis=0)
         return bool(_polyline_distance(tips, part).min() <= self.params.hook_tolerance)
 
-    def _hook_physical(self, obs: KnotObservation, side: str, handle: str, inner: bool, loop: np.ndarray) -> bool:
-        if abs(linking_number(obs.finger_loops[side], loop)) <= self.params.link_threshold:
-            return False
-        verts = obs.handles[handle]
-        centre = obs.finger_loops[side].mean(axis=0)
-        nearest = int(np.argmin(np.linalg.norm(verts - centre, axis=1)))
-        split = self._part(len(verts), True).start
-        return (nearest >= split) == inner
-
-    def _threaded_geometric(self, obs: KnotObservation, loops: dict[str, np.ndarray]) -> bool:
+    def _threaded(self, obs: KnotObservation, loops: dict[str, np.ndarray]) -> bool:
         if self._previous is not None:
             previous_loops = {h: close_through_rim(self._previous[h], self.params.rim_closure_depth) for h in SIDES}
             for handle, other in (("left", "right"), ("right", "left")):
@@ -243,49 +266,70 @@ class StagedKnotCheck:
         return any(c is not None and bool(np.any(c != 0)) for c in self._net_crossings.values())
 
     def predicates(self, obs: KnotObservation) -> dict[str, bool]:
-        """The four stage predicates at this step (not yet held or ordered); updates crossing history."""
+        """The diagnostic predicates at this step (not yet held or ordered) and ``claim`` (a tightened knot
+        to try the tug on); updates the crossing history and the passage test."""
         p = self.params
         loops = {h: close_through_rim(obs.handles[h], p.rim_closure_depth) for h in SIDES}
         lk = linking_number(loops["left"], loops["right"])
+        if self.result.initial_linking is None:
+            self.result.initial_linking = lk
+        elif self.result.passage is None and abs(lk - self.result.initial_linking) > p.link_threshold:
+            self.result.passage = (f"a rope passed through a rope, pin or the bag at step {self.result.steps} "
+                                   f"(linking number {self.result.initial_linking:+.2f} -> {lk:+.2f})")
         self.result.max_abs_linking = max(self.result.max_abs_linking, abs(lk))
         self.result.final_linking = lk
         stretch = float(np.max(np.abs(obs.stretch)))
         self.result.max_stretch = max(self.result.max_stretch, stretch)
-        if p.mode == "physical":
-            s1 = abs(lk) > p.link_threshold
-            s2 = self._hook_physical(obs, "right", "left", True, loops["left"])
-            s3 = self._hook_physical(obs, "left", "right", False, loops["right"])
-        else:
-            s1 = self._threaded_geometric(obs, loops)
-            s2 = self._hook_geometric(obs, "right", "left", True)
-            s3 = self._hook_geometric(obs, "left", "right", False)
+        s1 = self._threaded(obs, loops)
+        s2 = s1 and self._right_hook(obs)
+        s3 = s1 and self._holds_part(obs, "left", "right", inner=False)
         tips = {s: obs.fingertips[s].mean(axis=0) for s in SIDES}
         separated = float(np.linalg.norm(tips["left"] - tips["right"])) >= p.separation
-        s4 = s1 and s2 and s3 and separated and stretch <= p.max_stretch
-        if p.mode == "physical" and s4:
-            dist = np.linalg.norm(obs.handles["left"][:, None] - obs.handles["right"][None], axis=-1)
-            i, j = np.unravel_index(int(np.argmin(dist)), dist.shape)
-            crossing = 0.5 * (obs.handles["left"][i] + obs.handles["right"][j])
-            s4 = bool(crossing[2] - obs.rim_height <= p.crossing_height)
-        return {"S1": bool(s1), "S2": bool(s1 and s2), "S3": bool(s1 and s3), "S4": bool(s4)}
+        claim = s1 and s2 and s3 and separated and stretch <= p.max_stretch
+        return {"S1": bool(s1), "S2": bool(s2), "S3": bool(s3), "claim": bool(claim)}
 
     def update(self, obs: KnotObservation) -> dict[str, bool]:
         """Advance one control step; returns which stages are reached so far (held and in order)."""
         step = self.result.steps
         flags = self.predicates(obs)
         previous_reached = True
-        for stage in STAGES:
+        for stage in STAGES[:-1]:
             self._run[stage] = self._run[stage] + 1 if flags[stage] else 0
             if (self.result.reached[stage] is None and previous_reached
                     and self._run[stage] >= self.params.hold_steps):
                 self.result.reached[stage] = step
             previous_reached = self.result.reached[stage] is not None
+        self._claimed = previous_reached and flags["claim"]
         self.result.steps = step + 1
         return {s: self.result.reached[s] is not None for s in STAGES}
 
+    def tug_due(self) -> bool:
+        """Whether the episode loop should try the tug on the state just seen (a claim, at the cadence)."""
+        if self.result.success or not self._claimed:
+            return False
+        return self._last_tug is None or self.result.steps - 1 - self._last_tug >= self.params.tug_every
+
+    def record_tug(self, tug: "TugOutcome") -> bool:
+        """Take the outcome of a tug on the state of the last update; S4 is that step if it held."""
+        step = max(self.result.steps - 1, 0)
+        self._last_tug = step
+        self.result.tugs += 1
+        self.result.tug = tug.to_dict()
+        if tug.holds and self.result.reached["S4"] is None:
+            self.result.reached["S4"] = step
+        return bool(tug.holds)
+
+
+class TugOutcome(Protocol):
+    """What :meth:`StagedKnotCheck.record_tug` reads of a tug (:class:`dexknot.sim.knot_tug.TugResult`)."""
+
+    holds: bool
+
+    def to_dict(self) -> dict: ...
+
 
 def check_episode(observations: list[KnotObservation], params: KnotParams) -> KnotResult:
-    """Run the staged check over a whole episode's observations (one per control step)."""
+    """Run the staged diagnostics over a whole episode's observations (one per control step; no tug)."""
     check = StagedKnotCheck(params)
     for obs in observations:
         check.update(obs)

@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from dexknot.config import SynthParams
+from dexknot.config import KnotParams, SynthParams
 from dexknot.io.recording import Annotations, Intrinsics, RecordingMeta
 from dexknot.sim.bag_model import HANDLES, BagPose, build_world_spec
 from dexknot.sim.camera import LABEL_BAG, LABEL_LEFT_HANDLE, LABEL_RIGHT_HANDLE, HeadCamera, camera_to_base, project
@@ -27,6 +27,8 @@ from dexknot.sim.catalog import BagSpec
 from dexknot.sim.deformation import DeformationSample, handle_curves, sample_deformation
 from dexknot.sim.depth_noise import apply_depth_noise, to_depth_units
 from dexknot.sim.keypoints import keypoints_from_handles
+from dexknot.sim.knot_check import close_through_rim, linking_number
+from dexknot.sim.knot_tug import untied_violation
 
 log = logging.getLogger(__name__)
 
@@ -83,6 +85,12 @@ class _World:
         d.mocap_pos[self.mocap[handle]] = pos
         d.eq_active[eq] = 1
         return pos
+
+
+def _linking(world: _World, knot: KnotParams) -> float:
+    """Linking number of the two rim-closed handle loops (0 in every physical state)."""
+    loops = [close_through_rim(world.vertices(h), knot.rim_closure_depth) for h in HANDLES]
+    return linking_number(*loops)
 
 
 def _polyline_length(points: np.ndarray) -> float:
@@ -250,7 +258,7 @@ def visibility(uv: np.ndarray, z: np.ndarray, depth: np.ndarray, labels: np.ndar
 
 
 def simulate_video(bag: BagSpec, deformation: str, params: SynthParams, seed: np.random.SeedSequence,
-                   markers: bool) -> VideoResult:
+                   markers: bool, knot: KnotParams | None = None) -> VideoResult:
     """Simulate and render one video (one attempt).
 
     Args:
@@ -259,14 +267,17 @@ def simulate_video(bag: BagSpec, deformation: str, params: SynthParams, seed: np
         params: the ``synth`` params.
         seed: this attempt's seed sequence (derived from the root seed, video id and attempt).
         markers: draw keypoint markers in RGB.
+        knot: the ``knot`` params whose linking-number test refuses a linked start or a rope passing
+            through during the video (default: their schema defaults).
     Returns:
         The video with ground truth ``keypoints_3d`` (T, 10, 3) float32 m (base frame),
         ``keypoints_2d`` (T, 10, 2) float32 px, ``visible`` (T, 10) bool, ``masks`` (T, H, W) uint8,
         ``depth_clean`` (T, H, W) uint16 mm, ``handle_vertices`` (T, 2, N, 3) float32 m,
         ``handle_stretch`` (T, 2) float32 (length / rest length - 1), ``hand_positions`` (T, 2, 3) m.
     Raises:
-        SimulationUnstable: NaN, a dof faster than ``physics.max_velocity``, or stretch above
-            ``max_handle_stretch``.
+        SimulationUnstable: NaN, a dof faster than ``physics.max_velocity``, stretch above
+            ``max_handle_stretch``, a settled start that is not untied (``synth.start``), or a rope
+            passing through a rope, pin or the bag during the video.
     """
     rng = np.random.default_rng(seed)
     phys = params.physics
@@ -301,6 +312,11 @@ def simulate_video(bag: BagSpec, deformation: str, params: SynthParams, seed: np
         settle_steps = int(round(phys.settle_time / phys.timestep))
         for _ in range(settle_steps):
             mujoco.mj_step(m, d)
+        knot = knot or KnotParams()
+        reason = untied_violation(m, d, knot, params.start)
+        if reason is not None:
+            raise SimulationUnstable(f"start state not untied: {reason}")
+        start_linking = _linking(world, knot)
         t_frames = params.frames_per_video
         shape_img = (t_frames, intr.height, intr.width)
         rgb = np.zeros((*shape_img, 3), dtype=np.uint8)
@@ -329,6 +345,10 @@ def simulate_video(bag: BagSpec, deformation: str, params: SynthParams, seed: np
             if vmax > phys.max_velocity:
                 raise SimulationUnstable(f"velocity {vmax:.3g} > {phys.max_velocity} at frame {f}")
             handles = {hname: world.vertices(hname) for hname in HANDLES}
+            linking = _linking(world, knot)
+            if abs(linking - start_linking) > knot.link_threshold:
+                raise SimulationUnstable(f"a rope passed through a rope, pin or the bag at frame {f} "
+                                         f"(linking number {start_linking:+.2f} -> {linking:+.2f})")
             for i, hname in enumerate(HANDLES):
                 stretch_out[f, i] = _polyline_length(handles[hname]) / rest[hname] - 1.0
             worst = float(np.abs(stretch_out[f]).max())

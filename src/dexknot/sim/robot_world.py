@@ -13,13 +13,14 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from dexknot.config import RobotParams, SynthParams
+from dexknot.config import KnotParams, RobotParams, SynthParams
 from dexknot.robot.joints import ARM_JOINTS, SIDES
 from dexknot.sim.bag_model import HANDLES, BagPose, build_world_spec
 from dexknot.sim.catalog import BagSpec
 from dexknot.sim.deformation import DeformationSample, handle_curves, sample_deformation
 from dexknot.sim.grasp import GraspController
 from dexknot.sim.ik import ArmIK
+from dexknot.sim.knot_tug import untied_violation
 from dexknot.sim.manual_video import sample_pose
 from dexknot.sim.robot_model import RobotHandles, add_robot, calibrate_pinch, home_posture
 
@@ -35,6 +36,7 @@ class RobotWorld:
         ik: per side, IK of the ``pinch`` site.
         sample, pose: the deformation state and bag placement drawn.
         rest_length: per handle, rest arc length (m).
+        start_rejections: start states drawn and refused as not untied before this one.
     """
 
     model: mujoco.MjModel
@@ -45,6 +47,7 @@ class RobotWorld:
     sample: DeformationSample
     pose: BagPose
     rest_length: dict[str, float]
+    start_rejections: int = 0
 
     def vertices(self, handle: str) -> np.ndarray:
         """(N, 3) world positions of a handle's vertices, outer pin first (m)."""
@@ -61,13 +64,38 @@ class RobotWorld:
                          for h in HANDLES])
 
 
-def build_robot_world(bag: BagSpec, deformation: str, synth: SynthParams, robot: RobotParams,
+class StartStateError(RuntimeError):
+    """No untied start state was drawn within ``synth.start.max_resamples`` redraws."""
+
+
+def build_robot_world(bag: BagSpec, deformation: str, synth: SynthParams, robot: RobotParams, knot: KnotParams,
                       rng: np.random.Generator) -> RobotWorld:
-    """Sample a start state of ``deformation`` for ``bag`` and build the robot world around it.
+    """Sample an untied start state of ``deformation`` for ``bag`` and build the robot world around it.
 
     The arms start at ``robot.home_posture`` with open hands, held by their servos while the
-    handles settle for ``synth.physics.settle_time``.
+    handles settle for ``synth.physics.settle_time``. A settled start that is not untied and
+    physical (:func:`dexknot.sim.knot_tug.untied_violation`) is redrawn from the same generator,
+    so a start that passes the first time is the same as without the check; the redraws are
+    counted in ``start_rejections``.
+
+    Raises:
+        StartStateError: ``synth.start.max_resamples`` redraws all failed.
     """
+    reasons = []
+    for rejections in range(synth.start.max_resamples + 1):
+        world = _settled_world(bag, deformation, synth, robot, rng)
+        reason = untied_violation(world.model, world.data, knot, synth.start)
+        if reason is None:
+            world.start_rejections = rejections
+            return world
+        reasons.append(reason)
+    raise StartStateError(f"{bag.bag_id} {deformation}: no untied start in {len(reasons)} draws "
+                          f"(synth.start.max_resamples = {synth.start.max_resamples}); last: {reasons[-1]}")
+
+
+def _settled_world(bag: BagSpec, deformation: str, synth: SynthParams, robot: RobotParams,
+                   rng: np.random.Generator) -> RobotWorld:
+    """One draw of a start state, built and settled (not yet checked)."""
     phys = synth.physics
     sample = sample_deformation(synth.deformation, deformation, rng)
     curves = handle_curves(bag, sample, phys.n_segments, phys.rim_clearance)

@@ -24,11 +24,11 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from dexknot.config import SynthParams
+from dexknot.config import KnotParams, SynthParams
 from dexknot.io.atomic import atomic_write_json
 from dexknot.io.recording import write_folder_recording
-from dexknot.sim.catalog import Catalog, CatalogError, load_catalog
-from dexknot.sim.manual_video import SimulationUnstable, simulate_video
+from dexknot.sim.catalog import BagSpec, Catalog, CatalogError, load_catalog
+from dexknot.sim.manual_video import SimulationUnstable, VideoResult, simulate_video
 
 log = logging.getLogger(__name__)
 
@@ -72,39 +72,50 @@ def plan_videos(params: SynthParams, catalog: Catalog) -> list[VideoJob]:
     return sorted(jobs, key=lambda j: j.video_id)
 
 
-def generate_video(job: VideoJob, params: SynthParams, catalog: Catalog, seed: int, recordings_dir: Path
-                   ) -> dict[str, Any]:
-    """Generate and write one video with bounded retries; returns its summary entry."""
-    bag = catalog.bags[job.bag_id]
-    markers = params.markers
+def simulate_with_retries(bag: BagSpec, deformation: str, params: SynthParams, seed: int, video_id: str,
+                          markers: bool, knot: KnotParams | None = None) -> tuple[VideoResult | None, list[str]]:
+    """Simulate a video, redrawn with the next attempt's sub-seed while unstable or not untied.
+
+    Returns the first good result (None after ``params.max_retries`` redraws) and the reasons of
+    the refused attempts.
+    """
     reasons = []
-    start = time.perf_counter()
     for attempt in range(params.max_retries + 1):
         try:
-            result = simulate_video(bag, job.deformation, params, video_seed(seed, job.video_id, attempt), markers)
+            return simulate_video(bag, deformation, params, video_seed(seed, video_id, attempt), markers, knot), reasons
         except SimulationUnstable as exc:
             reasons.append(f"attempt {attempt}: {exc}")
-            log.warning("%s unstable (%s); regenerating with a new sub-seed", job.video_id, exc)
-            continue
-        write_folder_recording(recordings_dir / job.video_id, result.meta, result.rgb, result.depth,
-                               result.annotations, result.ground_truth)
-        vis = result.ground_truth["visible"]
+            log.warning("%s unstable (%s); regenerating with a new sub-seed", video_id, exc)
+    return None, reasons
+
+
+def generate_video(job: VideoJob, params: SynthParams, catalog: Catalog, seed: int, recordings_dir: Path,
+                   knot: KnotParams | None = None) -> dict[str, Any]:
+    """Generate and write one video with bounded retries; returns its summary entry."""
+    start = time.perf_counter()
+    result, reasons = simulate_with_retries(catalog.bags[job.bag_id], job.deformation, params, seed, job.video_id,
+                                            params.markers, knot)
+    if result is None:
         return {"video_id": job.video_id, "bag_id": job.bag_id, "deformation": job.deformation,
-                "status": "ok", "attempts": attempt + 1, "frames": int(len(result.rgb)),
-                "section": result.sample.section, "max_stretch": round(result.max_stretch, 6),
-                "visible_fraction": round(float(vis.mean()), 6), "unstable": reasons,
+                "status": "failed", "attempts": params.max_retries + 1, "frames": 0, "unstable": reasons,
                 "seconds": time.perf_counter() - start}
+    write_folder_recording(recordings_dir / job.video_id, result.meta, result.rgb, result.depth,
+                           result.annotations, result.ground_truth)
+    vis = result.ground_truth["visible"]
     return {"video_id": job.video_id, "bag_id": job.bag_id, "deformation": job.deformation,
-            "status": "failed", "attempts": params.max_retries + 1, "frames": 0, "unstable": reasons,
+            "status": "ok", "attempts": len(reasons) + 1, "frames": int(len(result.rgb)),
+            "section": result.sample.section, "max_stretch": round(result.max_stretch, 6),
+            "visible_fraction": round(float(vis.mean()), 6), "unstable": reasons,
             "seconds": time.perf_counter() - start}
 
 
 def _worker(args: tuple) -> dict[str, Any]:
-    job, params, catalog_path, seed, recordings_dir = args
-    return generate_video(job, params, load_catalog(catalog_path), seed, Path(recordings_dir))
+    job, params, catalog_path, seed, recordings_dir, knot = args
+    return generate_video(job, params, load_catalog(catalog_path), seed, Path(recordings_dir), knot)
 
 
-def run_synth(params: SynthParams, out_dir: str | Path, seed: int, progress: bool = True) -> dict[str, Any]:
+def run_synth(params: SynthParams, out_dir: str | Path, seed: int, progress: bool = True,
+              knot: KnotParams | None = None) -> dict[str, Any]:
     """Generate every video of ``params`` as folder recordings under ``<out_dir>/recordings/``.
 
     Writes ``<out_dir>/synth_summary.json`` (deterministic: no timings) and returns the summary
@@ -115,6 +126,7 @@ def run_synth(params: SynthParams, out_dir: str | Path, seed: int, progress: boo
         out_dir: output folder; its ``recordings/`` is replaced.
         seed: root seed.
         progress: show a tqdm bar.
+        knot: the ``knot`` params of the untied-start and passage tests (default: schema defaults).
     Raises:
         CatalogError: bad catalog or unknown bag id.
     """
@@ -132,13 +144,14 @@ def run_synth(params: SynthParams, out_dir: str | Path, seed: int, progress: boo
     bar = tqdm(total=len(jobs), desc="synth videos", unit="video", disable=not progress)
     if workers == 1:
         for job in jobs:
-            entries.append(generate_video(job, params, catalog, seed, recordings_dir))
+            entries.append(generate_video(job, params, catalog, seed, recordings_dir, knot))
             bar.update()
     else:
         # spawn: a fresh interpreter per worker, so no GL or MuJoCo state is inherited by fork.
         ctx = multiprocessing.get_context("spawn")
         with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
-            futures = [pool.submit(_worker, (job, params, catalog.path, seed, str(recordings_dir))) for job in jobs]
+            futures = [pool.submit(_worker, (job, params, catalog.path, seed, str(recordings_dir), knot))
+                       for job in jobs]
             for future in as_completed(futures):
                 entries.append(future.result())
                 bar.update()
@@ -153,6 +166,8 @@ def run_synth(params: SynthParams, out_dir: str | Path, seed: int, progress: boo
     n_frames = int(sum(e["frames"] for e in entries))
     summary = {"seed": int(seed), "catalog": str(params.catalog), "bag_set": params.bag_set,
                "n_videos": len(entries) - len(failed), "n_frames": n_frames, "n_failed": len(failed),
+               "start_rejections": sum(reason.split(": ", 1)[-1].startswith("start state not untied")
+                                       for e in entries for reason in e["unstable"]),
                "failed": failed, "videos": entries}
     atomic_write_json(out_dir / SUMMARY_FILE, summary)
     summary = dict(summary)

@@ -1,0 +1,341 @@
+"""A labelled validation suite for the knot check: cases of known truth through the evaluation's episode loop.
+
+Every case is an episode of :func:`dexknot.sim.demonstration.simulate_episode` (the loop the
+expert demonstrations, the evaluation and the runtime's simulated client use, with the same knot
+check and tug), from seeded, untied start states in every deformation state. Families:
+
+Negatives (must never count as a knot):
+
+- ``still``: the robot holds its initial posture.
+- ``random``: uniform random joint targets within the limits, a new one every ``random_hold_steps``,
+  random pinch closures.
+- ``threaded_released``: the expert threads the right bight through the left eye, then both hands let go.
+- ``threaded_pulled_back``: the expert threads, pulls the bight back out the way it came, lets go.
+- ``hooks_without_threading``: the right pinch takes the left inner part and the left pinch the right
+  outer part (both hooks of the task), with no threading, then both pull apart.
+- ``own_handle_holds``: each hand pinches its *own* handle next to the other handle's hook point and
+  pulls, as in the case that fooled the proximity hooks.
+
+Episodes that blow up or let a rope pass through are negatives of every family by construction
+(success needs stable physics); they are counted per family as ``unstable``.
+
+Positives: ``expert``, the scripted expert's full episode in the demonstrated states, labelled a
+knot when its plan ran to the end of the pull with stable physics and the staged S1-S3 reached
+(the expert believes it tied one). The report gives the confusion matrix per family and a contact
+sheet of final frames, each beside the state after its tug, with the verdict written on it.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing
+import os
+import time
+import zlib
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import mujoco
+import numpy as np
+from tqdm import tqdm
+
+from dexknot.config import CheckKnotsParams, KnotParams, RobotParams, SynthParams
+from dexknot.robot.joints import JOINT_LIMITS, SIDES, joint_slice
+from dexknot.sim.camera import HeadCamera
+from dexknot.sim.catalog import load_catalog
+from dexknot.sim.demonstration import ExpertCommander, StepObservation, simulate_episode, tug_world
+from dexknot.sim.expert import ScriptedExpert, Segment
+from dexknot.sim.grasp import hand_command
+from dexknot.sim.keypoints import point_at_fraction
+from dexknot.sim.robot_world import RobotWorld
+
+log = logging.getLogger(__name__)
+
+NEGATIVE_FAMILIES = ("still", "random", "threaded_released", "threaded_pulled_back", "hooks_without_threading",
+                     "own_handle_holds")
+POSITIVE_FAMILIES = ("expert",)
+FAMILIES = NEGATIVE_FAMILIES + POSITIVE_FAMILIES
+# A scripted case's pull: how far each hand moves outward (bag y) and up once it holds (m).
+_PULL_APART = np.array([0.0, 0.12, 0.08])
+
+
+@dataclass(frozen=True)
+class Case:
+    """One labelled episode: family, bag, deformation state, index (seeds), control steps."""
+
+    family: str
+    bag_id: str
+    deformation: str
+    index: int
+    steps: int
+
+    @property
+    def name(self) -> str:
+        return f"{self.family}_{self.bag_id}_{self.deformation}_{self.index:03d}"
+
+    def seed(self, root: int) -> np.random.SeedSequence:
+        return np.random.SeedSequence([int(root), zlib.crc32(self.name.encode("utf-8"))])
+
+
+class HoldStill:
+    """Commands the posture the robot started in, every step."""
+
+    def __init__(self, world: RobotWorld):
+        self.world = world
+        self.q = world.robot.qpos(world.data).copy()
+
+    def command(self, observation: StepObservation) -> np.ndarray:
+        return self.q
+
+    def after_step(self, world: RobotWorld) -> None:
+        pass
+
+
+class RandomTargets:
+    """Uniform random joint targets within the limits, each held for ``hold_steps``; random pinch closures."""
+
+    def __init__(self, world: RobotWorld, rng: np.random.Generator, hold_steps: int):
+        self.world, self.rng, self.hold_steps = world, rng, hold_steps
+        self.target = world.robot.qpos(world.data).copy()
+
+    def command(self, observation: StepObservation) -> np.ndarray:
+        if observation.step % self.hold_steps == 0:
+            self.target = self.rng.uniform(JOINT_LIMITS[:, 0], JOINT_LIMITS[:, 1])
+            for side in SIDES:
+                self.target[joint_slice(side, "hand")] = hand_command(float(self.rng.uniform(0.0, 1.2)))
+        return self.target
+
+    def after_step(self, world: RobotWorld) -> None:
+        pass
+
+
+class ScriptedCase(ScriptedExpert):
+    """The expert's machinery (waypoints, IK, closure ramps, grasp intents) with a negative family's plan."""
+
+    def __init__(self, world: RobotWorld, params, steps: int, rng: np.random.Generator, family: str):
+        self.family = family
+        super().__init__(world, params, steps, rng)
+
+    def _outward(self, side: str) -> np.ndarray:
+        sign = 1.0 if side == "left" else -1.0
+        return self._bag(_PULL_APART * np.array([1.0, sign, 1.0]))
+
+    def _pinch_and_pull(self, side: str, handle: str, fraction: float, t_grasp: int, close: int) -> list[Segment]:
+        approach = np.asarray(self.params.approach, float)
+        target = lambda: point_at_fraction(self.world.vertices(handle), fraction)  # noqa: E731
+        n = self.steps
+        return [Segment(t_grasp - close - 2, lambda: target() + self._bag(approach), 0.0, track=True, grasp=handle),
+                Segment(t_grasp - close, target, 0.0, track=True),
+                Segment(t_grasp, None, 1.0),
+                Segment(min(n, t_grasp + (n - t_grasp) // 2), lambda: self.world.site(side, "pinch") + self._outward(side),
+                        1.0),
+                Segment(n, None, 1.0)]
+
+    def _plan(self) -> dict[str, list[Segment]]:
+        if self.family == "expert":
+            return super()._plan()
+        n = self.steps
+        close = max(1, int(round(self.params.close_fraction * n)))
+        if self.family in ("threaded_released", "threaded_pulled_back"):
+            expert = super()._plan()
+            # The expert's segments up to the push through the eye (right: index 4, left: the lift, index 3).
+            right, left = expert["right"][:5], expert["left"][:4]
+            t_thread = right[-1].end
+            if self.family == "threaded_pulled_back":
+                right.append(Segment(min(n - 2 * close, t_thread + 2 * close + 4), self._before_eye, 1.0))
+            t_open = min(n - 1, right[-1].end + close)
+            right += [Segment(t_open, None, 0.0), Segment(n, None, 0.0)]
+            left += [Segment(t_open, None, 1.0), Segment(min(n, t_open + close), None, 0.0), Segment(n, None, 0.0)]
+            return {"right": right, "left": left}
+        t_grasp = max(close + 3, int(round(self.params.t_grasp * n)))
+        p = self.params
+        if self.family == "hooks_without_threading":
+            return {"right": self._pinch_and_pull("right", "left", p.hook_fraction, t_grasp, close),
+                    "left": self._pinch_and_pull("left", "right", p.left_grasp_fraction, t_grasp, close)}
+        if self.family == "own_handle_holds":
+            # Each pinch on its own handle at the rest fraction nearest the other handle's hook point.
+            return {"right": self._pinch_and_pull("right", "right", p.hook_fraction, t_grasp, close),
+                    "left": self._pinch_and_pull("left", "left", 1.0 - p.left_grasp_fraction, t_grasp, close)}
+        raise ValueError(f"unknown scripted case family {self.family!r}")
+
+
+class CaseCommander(ExpertCommander):
+    """A :class:`ScriptedCase` as a commander (keeps the world for the contact sheet)."""
+
+    def __init__(self, world: RobotWorld, params, steps: int, rng: np.random.Generator, family: str):
+        self.expert = ScriptedCase(world, params, steps, rng, family)
+        self.max_ik_error = 0.0
+        self.world = world
+
+
+def _factory(case: Case, synth: SynthParams, check: CheckKnotsParams):
+    def make(world: RobotWorld, rng: np.random.Generator, camera) -> Any:
+        if case.family == "still":
+            return HoldStill(world)
+        if case.family == "random":
+            commander = RandomTargets(world, rng, check.random_hold_steps)
+        else:
+            commander = CaseCommander(world, synth.demos.expert, case.steps, rng, case.family)
+        commander.world = world
+        return commander
+
+    return make
+
+
+def plan_cases(check: CheckKnotsParams, catalog_path: str) -> list[Case]:
+    """Every case of the suite, bags taken in turn from ``check.bag_set`` within each state."""
+    catalog = load_catalog(catalog_path)
+    bags = list(catalog.bag_ids(check.bag_set))
+    cases = []
+    for family in check.families:
+        positive = family in POSITIVE_FAMILIES
+        states = check.positive_deformations if positive else check.deformations
+        count = (check.positives_per_deformation if positive else
+                 check.random_per_deformation if family == "random" else check.negatives_per_deformation)
+        steps = check.expert_steps if positive else check.steps
+        for state in states:
+            allowed = [b for b in bags if state in catalog.bags[b].deformations]
+            for index in range(count):
+                cases.append(Case(family, allowed[index % len(allowed)], state, index, steps))
+    return cases
+
+
+def _render(model: mujoco.MjModel, data: mujoco.MjData, zfar: float) -> np.ndarray:
+    camera = HeadCamera(model, "head", zfar)
+    try:
+        return camera.render(data).rgb
+    finally:
+        camera.close()
+
+
+def run_case(case: Case, synth: SynthParams, robot: RobotParams, knot: KnotParams, check: CheckKnotsParams,
+             seed: int, picture: bool) -> dict[str, Any]:
+    """Simulate one case; its verdict, label, diagnostics (and, if ``picture``, the final and tugged frames)."""
+    catalog = load_catalog(synth.catalog)
+    start = time.perf_counter()
+    episode = simulate_episode(catalog.bags[case.bag_id], case.deformation, synth, robot, knot, case.seed(seed),
+                               _factory(case, synth, check), case.steps, render=False, record_images=False)
+    knot_result = episode.knot
+    counted = bool(episode.unstable is None and knot_result.success)
+    staged = all(knot_result.reached[s] is not None for s in ("S1", "S2", "S3"))
+    if case.family in POSITIVE_FAMILIES:
+        label = bool(episode.unstable is None and staged and len(episode.action) == case.steps)
+    else:
+        label = False
+    result = {"case": case.name, "family": case.family, "bag_id": case.bag_id, "deformation": case.deformation,
+              "label": label, "counted": counted, "unstable": episode.unstable, "staged": staged,
+              "knot": knot_result.to_dict(), "start_rejections": episode.start_rejections,
+              "steps": len(episode.action), "seconds": round(time.perf_counter() - start, 3)}
+    if picture:
+        world = episode.commander.world
+        tugged = mujoco.MjData(world.model)
+        tug_world(world, knot, out=tugged)
+        result["frames"] = (_render(world.model, world.data, synth.world.zfar),
+                            _render(world.model, tugged, synth.world.zfar))
+    return result
+
+
+def _worker(args: tuple) -> dict[str, Any]:
+    return run_case(*args)
+
+
+def run_suite(check: CheckKnotsParams, synth: SynthParams, robot: RobotParams, knot: KnotParams, seed: int,
+              progress: bool = True) -> list[dict[str, Any]]:
+    """Run every case (a spawn pool of ``check.workers`` processes, 0 = one per core), in plan order."""
+    cases = plan_cases(check, synth.catalog)
+    rng = np.random.default_rng(seed)
+    pictured = set(rng.choice(len(cases), size=min(check.sheet_cases, len(cases)), replace=False).tolist())
+    # The sheet shows every family: the first case of each is always pictured.
+    first = {}
+    for index, case in enumerate(cases):
+        first.setdefault(case.family, index)
+    pictured |= set(first.values())
+    jobs = [(case, synth, robot, knot, check, seed, index in pictured) for index, case in enumerate(cases)]
+    workers = max(1, min(check.workers or os.cpu_count() or 1, len(jobs)))
+    results: dict[int, dict[str, Any]] = {}
+    with tqdm(total=len(jobs), desc="check-knots", unit="case", disable=not progress) as bar:
+        if workers == 1:
+            for index, job in enumerate(jobs):
+                results[index] = _worker(job)
+                bar.update()
+        else:
+            # spawn: a fresh interpreter per worker, so no GL or MuJoCo state is inherited by fork.
+            context = multiprocessing.get_context("spawn")
+            with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
+                futures = {pool.submit(_worker, job): index for index, job in enumerate(jobs)}
+                for future in as_completed(futures):
+                    results[futures[future]] = future.result()
+                    bar.update()
+    return [results[i] for i in range(len(jobs))]
+
+
+def confusion(results: list[dict[str, Any]]) -> dict[str, Any]:
+    """Confusion matrix (tp, fp, tn, fn) per family and over all cases, with rates and the bar's verdict."""
+
+    def matrix(rows: list[dict[str, Any]]) -> dict[str, Any]:
+        tp = sum(r["label"] and r["counted"] for r in rows)
+        fp = sum(not r["label"] and r["counted"] for r in rows)
+        tn = sum(not r["label"] and not r["counted"] for r in rows)
+        fn = sum(r["label"] and not r["counted"] for r in rows)
+        return {"cases": len(rows), "tp": tp, "fp": fp, "tn": tn, "fn": fn,
+                "unstable": sum(r["unstable"] is not None for r in rows),
+                "passages": sum(r["knot"]["passage"] is not None for r in rows),
+                "start_rejections": sum(r["start_rejections"] for r in rows)}
+
+    families = {}
+    for family in dict.fromkeys(r["family"] for r in results):
+        rows = [r for r in results if r["family"] == family]
+        families[family] = matrix(rows)
+        families[family]["by_deformation"] = {
+            state: matrix([r for r in rows if r["deformation"] == state])
+            for state in dict.fromkeys(r["deformation"] for r in rows)}
+    overall = matrix(results)
+    negatives = overall["fp"] + overall["tn"]
+    positives = overall["tp"] + overall["fn"]
+    expert = [r for r in results if r["family"] in POSITIVE_FAMILIES]
+    rate = {"true_positive_rate": round(overall["tp"] / positives, 4)} if positives else {}
+    return {"overall": overall, "negatives": negatives, "false_positives": overall["fp"], "positives": positives, **rate,
+            "expert_episodes": len(expert),
+            "expert_knots": sum(r["counted"] for r in expert),
+            "expert_full_plan": sum(r["label"] for r in expert),
+            "families": families}
+
+
+def contact_sheet(results: list[dict[str, Any]], path: str | Path, columns: int = 4, width: int = 320) -> Path:
+    """PNG of the pictured cases: final frame | after the tug, with family, state, label and verdict."""
+    pictured = [r for r in results if "frames" in r]
+    if not pictured:
+        raise ValueError("no pictured cases for the contact sheet")
+    tiles = []
+    for r in pictured:
+        final, tugged = (cv2.resize(f, (width // 2, int(f.shape[0] * (width // 2) / f.shape[1]))) for f in r["frames"])
+        tile = np.concatenate([final, tugged], axis=1)
+        banner = np.full((44, tile.shape[1], 3), 255, np.uint8)
+        verdict = "KNOT" if r["counted"] else "no knot"
+        wrong = r["counted"] != r["label"]
+        colour = (200, 0, 0) if wrong else (0, 120, 0)
+        cv2.putText(banner, f"{r['family']} {r['bag_id']} {r['deformation']}", (4, 16), cv2.FONT_HERSHEY_SIMPLEX,
+                    0.42, (0, 0, 0), 1, cv2.LINE_AA)
+        truth = "knot" if r["label"] else "not a knot"
+        tug = r["knot"]["tug"] or {}
+        extra = f" gap {tug['min_distance'] * 100:.1f} cm" if tug.get("min_distance") is not None else ""
+        if r["unstable"]:
+            extra = " unstable"
+        cv2.putText(banner, f"truth: {truth} | check: {verdict}{extra}", (4, 36), cv2.FONT_HERSHEY_SIMPLEX, 0.42,
+                    colour, 1, cv2.LINE_AA)
+        tiles.append(np.concatenate([banner, tile], axis=0))
+    h, w = max(t.shape[0] for t in tiles), max(t.shape[1] for t in tiles)
+    tiles = [np.pad(t, ((0, h - t.shape[0]), (0, w - t.shape[1]), (0, 0)), constant_values=255) for t in tiles]
+    while len(tiles) % columns:
+        tiles.append(np.full((h, w, 3), 255, np.uint8))
+    rows = [np.concatenate(tiles[i:i + columns], axis=1) for i in range(0, len(tiles), columns)]
+    sheet = np.concatenate(rows, axis=0)
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp.png")
+    cv2.imwrite(str(tmp), cv2.cvtColor(sheet, cv2.COLOR_RGB2BGR))
+    os.replace(tmp, path)
+    return path
