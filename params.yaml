@@ -128,7 +128,7 @@ synth:
     bags: []
     deformations: [VC, HC]
     episodes_per_bag_deformation: 9
-    keep: completed      # knot = only episodes whose knot held the tug; see docs/knot_check.md
+    keep: stable         # knot = only episodes whose knot held the tug; none does yet, see docs/knot_check.md
     max_attempts_per_bag_deformation: 27
     probe_deformations: [DC, TF, IF]
     probe_episodes: 2
@@ -146,6 +146,7 @@ synth:
       approach: [-0.04, 0.0, 0.04]
       hook_fraction: 0.92
       hook_offset: 0.012
+      hook_min_height: 0.03   # 0 dragged the held bight under the left inner pin in most VC/HC starts (a rope passage)
       left_grasp_fraction: 0.2
       pull_stretch_limit: 0.1
       pull_left: [-0.02, -0.1, 0.0]

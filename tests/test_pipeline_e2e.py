@@ -20,10 +20,10 @@ pytestmark = pytest.mark.slow
 # The tiny scale: 2 bags x 2 deformation states x 4 frames, every stage on 2 processes.
 # With about 16 valid frames there are about 120 possible pairs, so p_m is raised from
 # the paper's 0.001 to keep the pair set non-empty; a small encoder trains for 1 epoch.
-# Demonstrations: 80-step expert attempts, at most 3 per cell, on 2 bags x 2 states. No tiny
-# attempt ties a knot that holds the tug and most let a rope pass under a pin (measured), so the
-# tiny scale keeps the stable ones (synth.demos.keep=stable): two cells (bag06 HC, bag06 VC), a
-# training and a validation episode; tiny policies train 1 epoch.
+# Demonstrations: 80-step expert attempts, at most 3 per cell, on 2 bags x 2 states, kept when
+# stable (synth.demos.keep's default; no attempt ties a knot that holds the tug): with the root
+# seed 0 every cell's first attempt is stable (measured), so the demos store has two training and
+# two validation episodes; tiny policies train 1 epoch.
 # The knot check's validation suite: one case per family and state (VC, TF), 40-step negatives.
 # Evaluation: every method on the first seen (bag04) and unseen (bag08) bag, HC, 1 trial of 20 steps.
 TINY = ["synth.bags=[bag01,bag04]", "synth.deformations=[VC,TF]", "synth.frames_per_video=4", "synth.workers=2",
@@ -31,7 +31,7 @@ TINY = ["synth.bags=[bag01,bag04]", "synth.deformations=[VC,TF]", "synth.frames_
         "encoder.model.sa_npoints=[64,16,8,4]", "encoder.model.feature_dim=64", "encoder.report_frames_per_video=2",
         "synth.demos.bags=[bag04,bag06]", "synth.demos.deformations=[HC,VC]",
         "synth.demos.episodes_per_bag_deformation=1", "synth.demos.max_attempts_per_bag_deformation=3",
-        "synth.demos.probe_episodes=0", "synth.demos.steps=80", "synth.demos.keep=stable", "demos.workers=2", "demos.val_fraction=0.5",
+        "synth.demos.probe_episodes=0", "synth.demos.steps=80", "demos.workers=2", "demos.val_fraction=0.5",
         "demos.identify_cloud.n_points=256", "demos.identify_cloud.min_points=64",
         "demos.policy_cloud.n_points=128", "demos.policy_cloud.min_points=32", "policy.train.epochs=1",
         "policy.train.batch_size=16", "policy.network.n_layers=1", "policy.network.d_model=64",
@@ -64,7 +64,7 @@ def test_repro_writes_every_stage_output(pipeline_repo: Path) -> None:
     assert synth["videos"] == 4 and synth["frames"] == 16
     assert (pipeline_repo / "reports" / "figures" / "synth_contact_sheet.png").stat().st_size > 10_000
     expert = json.loads((pipeline_repo / "reports" / "metrics" / "expert.json").read_text())
-    assert expert["episodes_kept"] == 2 and expert["keep"] == "stable", expert
+    assert expert["episodes_kept"] == 4 and expert["keep"] == "stable", expert
     knot_check = json.loads((pipeline_repo / "reports" / "metrics" / "knot_check.json").read_text())
     assert knot_check["false_positives"] == 0 and knot_check["negatives"] == 12, knot_check
     assert set(knot_check["families"]) == {"still", "random", "threaded_released", "threaded_pulled_back",
@@ -128,7 +128,7 @@ def test_repro_trains_the_encoder_and_reports_identification(pipeline_repo: Path
 
 def test_repro_preprocesses_demonstrations_and_trains_every_method(pipeline_repo: Path) -> None:
     demos = json.loads((pipeline_repo / "reports" / "metrics" / "demos.json").read_text())
-    assert demos["episodes"] == 2 and demos["val_episodes"] == 1 and demos["steps"] == 160
+    assert demos["episodes"] == 4 and demos["val_episodes"] == 2 and demos["steps"] == 320
     assert demos["keypoint_error_mean_m"] > 0
     assert (pipeline_repo / "reports" / "figures" / "demos_keypoint_error.png").stat().st_size > 1000
     runs = {}

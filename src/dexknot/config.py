@@ -175,6 +175,9 @@ class SynthExpertParams:
                                       "behind (arc fraction from its outer pin; nearer the pin, the eye cannot slip "
                                       "off the bight when the left hand lets the apex go)")
     hook_offset: float = _spec(0.012, min=0.0, max=0.1, help="hook: pinch this far behind the hook point, along the eye normal (m)")
+    hook_min_height: float = _spec(0.03, min=0.0, max=0.3,
+                                   help="hook: the pinch stays at least this far above the left inner pin (m), so the "
+                                        "held bight is not dragged under the pin (a passage a real bag does not allow)")
     left_grasp_fraction: float = _spec(0.2, min=0.05, max=0.5,
                                        help="right-handle vertex (arc fraction from its outer pin) the left hand pinches")
     pull_stretch_limit: float = _spec(0.1, min=0.0, max=1.0,
@@ -204,7 +207,7 @@ class SynthDemosParams:
     bags: list[str] = _spec([], help="bag ids; empty = every bag of bag_set")
     deformations: list[str] = _spec(["VC", "HC"], choices=DEFORMATION_LABELS, help="start states of kept episodes")
     episodes_per_bag_deformation: int = _spec(9, min=1, help="episodes kept per (bag, deformation)")
-    keep: str = _spec("completed", choices=("knot", "completed", "stable"),
+    keep: str = _spec("stable", choices=("knot", "completed", "stable"),
                       help="which expert episodes are kept: knot = the knot held under the tug (the paper's "
                            "protocol); completed = the plan ran to the end with stable physics and S1-S3 "
                            "reached; stable = ran to the end with stable physics (the scripted expert does "

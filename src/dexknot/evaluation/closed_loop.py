@@ -13,7 +13,7 @@ cloud, the DP image, with the robot runtime's per-step code
 the runtime repeats it; ``evaluate.max_joint_step`` adds the runtime's safety filter).
 :func:`simulate_trial` is that episode with any commander (the robot client passes the
 runtime's). ``oracle`` is the scripted expert (true state) and ``random`` a policy of
-uniform random joint targets, both through the same loop. Success = the staged knot check reached S4 with stable physics; the trial
+uniform random joint targets, both through the same loop. Success = the knot held the tug (S4) with stable physics; the trial
 ends at success or instability.
 
 :func:`run_trials` runs the trials in a spawn process pool (progress bar); results are
@@ -278,14 +278,16 @@ def simulate_trial(spec: TrialSpec, ctx: EvalContext, make_commander: CommanderF
 
 def trial_result(spec: TrialSpec, episode: SimulatedEpisode, keypoint_errors: Sequence[float],
                  seconds: float) -> dict[str, Any]:
-    """A trial's result: ``success``, ``stage_reached``, ``reached`` per stage, ``unstable``, ``steps``,
+    """A trial's result: ``success`` (the knot held the tug, stable physics), ``stage_reached``, ``reached`` per
+    stage, ``unstable``, ``steps``, ``tug`` (the last tug's measurements), ``start_rejections``,
     ``keypoint_error_m`` (mean, or None), ``seconds``."""
     knot = episode.knot
     error = float(np.mean(keypoint_errors)) if keypoint_errors else None
     return {**dataclasses.asdict(spec), "trial_id": spec.trial_id,
             "success": bool(episode.unstable is None and knot.success), "stage_reached": knot.stage_reached,
             "reached": {s: knot.reached[s] is not None for s in STAGES}, "unstable": episode.unstable,
-            "steps": len(episode.action), "keypoint_error_m": error, "seconds": seconds}
+            "steps": len(episode.action), "tug": knot.tug, "start_rejections": episode.start_rejections,
+            "keypoint_error_m": error, "seconds": seconds}
 
 
 def run_trial(spec: TrialSpec, ctx: EvalContext, record: bool | None = None) -> dict[str, Any]:

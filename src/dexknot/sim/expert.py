@@ -140,7 +140,10 @@ class ScriptedExpert:
     def _hook_point(self) -> np.ndarray:
         """Where the right hand holds the bight: ``hook_offset`` behind the left handle at ``hook_fraction`` (world, m)."""
         p = self.params
-        return point_at_fraction(self.world.vertices("left"), p.hook_fraction) + p.hook_offset * self._eye_normal
+        left = self.world.vertices("left")
+        point = point_at_fraction(left, p.hook_fraction) + p.hook_offset * self._eye_normal
+        point[2] = max(point[2], left[-1, 2] + p.hook_min_height)
+        return point
 
     def _before_eye(self) -> np.ndarray:
         point, normal = self._eye()
