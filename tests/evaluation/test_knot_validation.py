@@ -1,0 +1,76 @@
+"""The knot check's validation suite: each family does what its name says, the matrix counts it right."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from dexknot.config import CheckKnotsParams, KnotParams, RobotParams, SynthParams
+from dexknot.evaluation.knot_validation import FAMILIES, Case, _factory, confusion, plan_cases
+from dexknot.sim.catalog import load_catalog
+from dexknot.sim.demonstration import simulate_episode
+from tests.sim.conftest import CATALOG
+
+SYNTH = SynthParams(catalog=str(CATALOG))
+CHECK = CheckKnotsParams()
+
+
+def _run(family: str, steps: int = 60, seed: int = 0):
+    case = Case(family, "bag04", "VC", 0, steps)
+    episode = simulate_episode(load_catalog(CATALOG).bags["bag04"], "VC", SYNTH, RobotParams(), KnotParams(),
+                               case.seed(seed), _factory(case, SYNTH, CHECK), steps, render=False)
+    return episode, episode.commander.world
+
+
+def _part(world, handle: str, vertex: int) -> str:
+    n = len(world.vertices(handle))
+    return "inner" if vertex >= int(np.ceil(KnotParams().inner_fraction * (n - 1))) else "outer"
+
+
+def test_hooks_without_threading_hold_both_hook_parts_and_never_thread() -> None:
+    episode, world = _run("hooks_without_threading")
+    right, left = world.grasps.held["right"], world.grasps.held["left"]
+    assert right is not None and right.handle == "left" and _part(world, "left", right.vertex) == "inner"
+    assert left is not None and left.handle == "right" and _part(world, "right", left.vertex) == "outer"
+    assert episode.knot.reached["S1"] is None and not episode.knot.success
+
+
+def test_own_handle_holds_pinch_each_hand_on_its_own_handle() -> None:
+    episode, world = _run("own_handle_holds")
+    assert world.grasps.held["right"].handle == "right" and world.grasps.held["left"].handle == "left"
+    assert not episode.knot.success
+
+
+def test_threaded_then_released_ends_with_open_hands_and_is_no_knot() -> None:
+    episode, world = _run("threaded_released", steps=100)
+    assert world.grasps.held == {"left": None, "right": None}
+    assert episode.knot.tug is not None and not episode.knot.success
+
+
+def test_plan_covers_every_family_and_state_with_the_configured_counts() -> None:
+    check = dataclasses.replace(CHECK, negatives_per_deformation=2, random_per_deformation=3,
+                                positives_per_deformation=1)
+    cases = plan_cases(check, str(CATALOG))
+    assert {c.family for c in cases} == set(FAMILIES)
+    assert sum(c.family == "random" for c in cases) == 3 * len(check.deformations)
+    assert sum(c.family == "still" for c in cases) == 2 * len(check.deformations)
+    assert {c.deformation for c in cases if c.family == "expert"} == set(check.positive_deformations)
+    assert len({c.name for c in cases}) == len(cases)
+
+
+def _row(family: str, label: bool, counted: bool, unstable: str | None = None) -> dict:
+    return {"family": family, "deformation": "VC", "label": label, "counted": counted, "unstable": unstable,
+            "knot": {"passage": None}, "start_rejections": 1}
+
+
+def test_confusion_counts_each_cell_of_the_matrix() -> None:
+    rows = [_row("still", False, False), _row("still", False, True), _row("expert", True, True),
+            _row("expert", True, False), _row("random", False, False, "NaN in the state")]
+    summary = confusion(rows)
+    assert summary["overall"] == {"cases": 5, "tp": 1, "fp": 1, "tn": 2, "fn": 1, "unstable": 1, "passages": 0,
+                                  "start_rejections": 5}
+    assert summary["false_positives"] == 1 and summary["negatives"] == 3 and summary["positives"] == 2
+    assert summary["true_positive_rate"] == pytest.approx(0.5)
+    assert summary["families"]["still"]["fp"] == 1 and summary["families"]["expert"]["by_deformation"]["VC"]["tp"] == 1
