@@ -417,7 +417,7 @@ demos:
   image_size: [96, 128]
   val_fraction: 0.1
   normalizer_eps: 0.0001
-  skip_failed: true
+  skip_failed: false     # the default demonstrations are the expert's stable episodes, none ties a knot (docs/knot_check.md)
   limit_tolerance: 0.001
   error_thresholds_m: [0.02, 0.05]
   workers: 0

@@ -74,7 +74,9 @@ class SynthPhysicsParams:
     n_segments: int = _spec(24, min=6, max=96, help="segments per handle (multiples of 6 put keypoints on vertices)")
     contact_margin: float = _spec(0.005, min=0.0, max=0.05, help="flex contact margin (m); 0 lets ropes pass through")
     rim_clearance: float = _spec(0.006, min=0.0, max=0.05, help="height of the handle pins above the rim (m)")
-    settle_time: float = _spec(0.4, min=0.0, max=5.0, help="simulated time before the first frame (s)")
+    settle_time: float = _spec(1.6, min=0.0, max=5.0,
+                               help="simulated time before the first frame (s); VC arches standing up still fall for "
+                                    "about 1.2 s after 0.4 s")
     poisson: float = _spec(0.3, min=0.0, max=0.49, help="Poisson ratio of the handle rods")
     bag_joint: str = _spec("fixed", choices=("fixed", "free"),
                            help="bag body fixed on the table (fast) or free with mass (about 4x slower)")
@@ -97,7 +99,7 @@ class SynthStartParams:
 
     max_penetration: float = _spec(0.002, min=0.0, max=0.05,
                                    help="deepest allowed contact penetration between the two handles (m)")
-    max_speed: float = _spec(0.5, min=0.0, max=50.0,
+    max_speed: float = _spec(0.1, min=0.0, max=50.0,
                              help="fastest allowed handle vertex after settling (m/s): a start still falling or "
                                   "springing apart is not at rest")
     max_resamples: int = _spec(50, min=0, max=10000,

@@ -139,7 +139,7 @@ def test_unsuccessful_episodes_are_left_out(demo_root: Path, tmp_path: Path) -> 
     write_demo_episode(tmp_path / "demos" / "episode_failed.hdf5", failed)
     encoder = {"encoder_checkpoint": str(demo_root / "encoder" / "encoder.safetensors"),
                "reference": str(demo_root / "encoder" / "reference.npz")}
-    report, store = _run(tmp_path, "kept", **encoder)
+    report, store = _run(tmp_path, "kept", skip_failed=True, **encoder)
     assert [e["episode_id"] for e in store.episodes] == [p.stem for p in paths]
     assert [e["episode_id"] for e in report["skipped"]] == ["episode_failed"]
     assert report["stats"]["skipped_episodes"] == 1
