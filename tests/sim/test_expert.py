@@ -31,7 +31,7 @@ def test_threading_push_crosses_the_left_eye_along_its_normal(catalog, bag_id, d
 def test_hook_holds_the_bight_behind_the_left_inner_leg_near_its_pin(catalog) -> None:
     world = build_robot_world(catalog.bags["bag04"], "VC", SynthParams(catalog=str(CATALOG)), RobotParams(), KnotParams(),
                               np.random.default_rng(5))
-    params = SynthExpertParams()
+    params = SynthExpertParams(hook_min_height=0.0)
     expert = ScriptedExpert(world, params, 160, np.random.default_rng(0))
     _, normal = expert._eye()
     expert._through_eye()
@@ -43,3 +43,14 @@ def test_hook_holds_the_bight_behind_the_left_inner_leg_near_its_pin(catalog) ->
     assert np.min(np.linalg.norm(left - on_handle, axis=1)) < edge
     keypoint_4 = expert._keypoints()[4]
     assert np.linalg.norm(on_handle - left[-1]) < np.linalg.norm(keypoint_4 - left[-1])
+
+
+def test_the_hook_stays_above_the_left_inner_pin(catalog) -> None:
+    # Held lower, the bight is dragged under the pin (a rope passage the knot check refuses).
+    world = build_robot_world(catalog.bags["bag04"], "VC", SynthParams(catalog=str(CATALOG)), RobotParams(), KnotParams(),
+                              np.random.default_rng(5))
+    params = SynthExpertParams()
+    expert = ScriptedExpert(world, params, 160, np.random.default_rng(0))
+    expert._through_eye()
+    assert params.hook_min_height > 0
+    assert expert._hook_point()[2] >= world.vertices("left")[-1, 2] + params.hook_min_height - 1e-9
