@@ -207,6 +207,8 @@ knot:
   tug_fraction: 0.5
   tug_pin_exclusion: 0.125
   tug_contact_distance: 0.05
+  tug_confirm_force: 0.2
+  tug_confirm_seconds: 3.0
   tug_every: 5
 
 check_knots:             # the knot check's labelled validation suite (dexknot.evaluation.knot_validation)

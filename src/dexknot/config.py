@@ -352,6 +352,12 @@ class KnotParams:
     tug_contact_distance: float = _spec(0.05, min=0.0, max=0.5,
                                         help="tug: handles closer than this (m) after the pull are interlocked; "
                                              "measured: knots 1.7-2.0 cm, free handles 11-17 cm")
+    tug_confirm_force: float = _spec(0.2, min=0.0, max=20.0,
+                                     help="a tug that held is repeated from the same state with this force (N) ...")
+    tug_confirm_seconds: float = _spec(3.0, min=0.05, max=20.0,
+                                       help="... for this long (s): a knot holds under both, a snag does not (measured: "
+                                            "2 of 429 negatives jammed at 0.5 N x 1 s, 3.2 and 4.8 cm apart, and "
+                                            "came 12-17 cm apart at 0.2 N x 3 s)")
     tug_every: int = _spec(5, min=1, max=1000,
                        help="while the staged check claims a tightened knot, try the tug every this many steps")
 

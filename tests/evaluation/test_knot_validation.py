@@ -74,3 +74,20 @@ def test_confusion_counts_each_cell_of_the_matrix() -> None:
     assert summary["false_positives"] == 1 and summary["negatives"] == 3 and summary["positives"] == 2
     assert summary["true_positive_rate"] == pytest.approx(0.5)
     assert summary["families"]["still"]["fp"] == 1 and summary["families"]["expert"]["by_deformation"]["VC"]["tp"] == 1
+
+
+def test_a_snag_that_jams_the_first_tug_is_freed_by_the_confirming_tug() -> None:
+    # Measured in the default suite: both hooks of the task without threading left two TF ribbons
+    # of bag06 jammed 3.2 cm apart after the 0.5 N x 1 s tug; the 0.2 N x 3 s tug frees them.
+    from dexknot.config import load_params
+    from dexknot.evaluation.knot_validation import run_case
+    from dexknot.pipeline import stage_seed
+
+    params = load_params("params.yaml")
+    case = Case("hooks_without_threading", "bag06", "TF", 1, 100)
+    result = run_case(case, params.synth, params.robot, params.knot, params.check_knots,
+                      stage_seed(params.seed, "check_knots"), False)
+    tug = result["knot"]["tug"]
+    assert tug["min_distance"] <= params.knot.tug_contact_distance  # the first tug alone would count it
+    assert tug["confirm"]["min_distance"] > 2 * params.knot.tug_contact_distance
+    assert not result["counted"]

@@ -16,6 +16,7 @@ interpenetrate, or a handle is still moving.
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import asdict, dataclass
 
 import mujoco
@@ -44,9 +45,13 @@ class TugResult:
     pulled_distance: float
     max_stretch: float
     finite: bool
+    confirm: "TugResult | None" = None  # the repeated, gentler tug when the first one held
 
     def to_dict(self) -> dict:
-        return {k: (round(v, 4) if isinstance(v, float) else v) for k, v in asdict(self).items()}
+        out = {k: (round(v, 4) if isinstance(v, float) else v) for k, v in asdict(self).items() if k != "confirm"}
+        if self.confirm is not None:
+            out["confirm"] = self.confirm.to_dict()
+        return out
 
 
 def flex_vertices(model: mujoco.MjModel, data: mujoco.MjData, handle: str) -> np.ndarray:
@@ -69,7 +74,23 @@ def handle_separation(left: np.ndarray, right: np.ndarray, pin_exclusion: float)
 
 def tug_test(model: mujoco.MjModel, data: mujoco.MjData, rest_length: dict[str, float], bag_rotation: np.ndarray,
              hand_equalities: list[int], knot: KnotParams, out: mujoco.MjData | None = None) -> TugResult:
-    """Release the hands and pull the handles apart on a copy of ``data``; see the module docstring.
+    """Release the hands and pull the handles apart on a copy of ``data``, confirmed by a second tug if it held.
+
+    Arguments as :func:`pull_apart`; ``out`` holds the state after the first tug.
+    """
+    first = pull_apart(model, data, rest_length, bag_rotation, hand_equalities, knot, knot.tug_force, knot.tug_seconds,
+                       out)
+    if not first.holds:
+        return first
+    confirm = pull_apart(model, data, rest_length, bag_rotation, hand_equalities, knot, knot.tug_confirm_force,
+                         knot.tug_confirm_seconds)
+    return dataclasses.replace(first, holds=confirm.holds, confirm=confirm)
+
+
+def pull_apart(model: mujoco.MjModel, data: mujoco.MjData, rest_length: dict[str, float], bag_rotation: np.ndarray,
+               hand_equalities: list[int], knot: KnotParams, force: float, seconds: float,
+               out: mujoco.MjData | None = None) -> TugResult:
+    """One tug: release the hands and pull each handle apart with ``force`` (N) for ``seconds`` on a copy of ``data``.
 
     Args:
         model, data: the world and its current state (``data`` is only read; ``model``'s collision
@@ -97,9 +118,9 @@ def tug_test(model: mujoco.MjModel, data: mujoco.MjData, rest_length: dict[str, 
             vertex = int(np.clip(np.rint(knot.tug_fraction * (n - 1)), 1, n - 2))
             body = model.body(f"handle_{handle}_{vertex}").id
             direction = bag_rotation @ np.array([0.0, outward * np.cos(elevation), np.sin(elevation)])
-            copy.xfrc_applied[body, :3] = knot.tug_force * direction
+            copy.xfrc_applied[body, :3] = force * direction
             pulled[handle] = vertex
-        for _ in range(int(round(knot.tug_seconds / model.opt.timestep))):
+        for _ in range(int(round(seconds / model.opt.timestep))):
             mujoco.mj_step(model, copy)
     finally:
         model.geom_contype[:] = contype
