@@ -7,8 +7,9 @@ import dataclasses
 import numpy as np
 import pytest
 
-from dexknot.config import CheckKnotsParams, KnotParams, RobotParams, SynthParams
-from dexknot.evaluation.knot_validation import FAMILIES, Case, _factory, confusion, plan_cases
+from dexknot.config import CheckKnotsParams, KnotParams, RobotParams, SynthParams, load_params
+from dexknot.evaluation.knot_validation import FAMILIES, Case, _factory, confusion, plan_cases, run_case
+from dexknot.pipeline import stage_seed
 from dexknot.sim.catalog import load_catalog
 from dexknot.sim.demonstration import simulate_episode
 from tests.sim.conftest import CATALOG
@@ -79,10 +80,6 @@ def test_confusion_counts_each_cell_of_the_matrix() -> None:
 def test_a_snag_that_jams_the_first_tug_is_freed_by_the_confirming_tug() -> None:
     # Measured in the default suite: both hooks of the task without threading left two TF ribbons
     # of bag06 jammed 3.2 cm apart after the 0.5 N x 1 s tug; the 0.2 N x 3 s tug frees them.
-    from dexknot.config import load_params
-    from dexknot.evaluation.knot_validation import run_case
-    from dexknot.pipeline import stage_seed
-
     params = load_params("params.yaml")
     case = Case("hooks_without_threading", "bag06", "TF", 1, 100)
     result = run_case(case, params.synth, params.robot, params.knot, params.check_knots,
