@@ -44,7 +44,7 @@ EXPECTED_SEEN = """## Seen bags (demonstration set) (simulated)
 | DP3 | **8/9** [56–98%] | 2/9 [6–55%] | 10/18 [34–75%] |
 | DP | 0/9 [0–30%] | 0/9 [0–30%] | 0/18 [0–18%] |
 
-Successes/trials of the staged knot check in the simulated world; brackets: Wilson 95% interval; bold: best rate of the column among the learned policies.
+Successes/trials in the simulated world (success: the knot held the tug); brackets: Wilson 95% interval; bold: best rate of the column among the learned policies.
 """
 
 

@@ -150,7 +150,7 @@ def render_ablation(experiments: Sequence[Experiment], method: str, deformations
             cells = [e.label, *values, *(_cell(table, s) for s in states), _reach(table), _keypoint_error(table)]
             lines.append("| " + " | ".join(cells) + " |")
         lines.append("")
-    lines += ["Successes/trials of the staged knot check; brackets: Wilson 95% interval; reach and keypoint "
+    lines += ["Successes/trials: the knot held the tug; brackets: Wilson 95% interval; reach and keypoint "
               "error (mean distance of the policy's keypoints to the simulator's) over all trials of the split. "
               "Rows: `dvc exp show` experiments with evaluation metrics.", ""]
     lines += _component_table(experiments)

@@ -106,7 +106,7 @@ def render_table(metrics: Mapping[str, Any], split: str, deformations: Sequence[
         cells = [_format_cell(table.get(c), method in compared and c in table and table[c]["success_rate"] == best[c])
                  for c in columns]
         lines.append(f"| {METHOD_LABELS.get(method, method)} | " + " | ".join(cells) + " |")
-    lines += ["", "Successes/trials of the staged knot check in the simulated world; brackets: Wilson 95% "
+    lines += ["", "Successes/trials in the simulated world (success: the knot held the tug); brackets: Wilson 95% "
               "interval; bold: best rate of the column among the learned policies"
               + (" (the expert and random rows are references)" if len(compared) < len(methods) else "") + ".", ""]
     return "\n".join(lines)

@@ -9,7 +9,7 @@ executes stale rows itself; that is exactly how the in-process evaluation's cont
 applies its chunks. Here the robot and camera are the simulated world of the closed-loop
 evaluation, through the same episode loop (:func:`dexknot.evaluation.closed_loop.simulate_trial`):
 the start state and the policy seed (sent as ``episode_seed`` on the first frame) are those of the
-evaluation trial (bag, deformation, trial index), and the staged knot check scores the episode.
+evaluation trial (bag, deformation, trial index), and the knot check (the tug) scores the episode.
 So :func:`compare_in_process` can run that trial in process, with the runtime's DDIM steps and
 safety filter, and check that both give the same actions, joint trajectory and knot result.
 

@@ -1,4 +1,4 @@
-"""Episodes in the robot world: control at 10 Hz, head RGB-D, staged knot check.
+"""Episodes in the robot world: control at 10 Hz, head RGB-D, the knot check (staged diagnostics and the tug).
 
 :func:`simulate_episode` is the episode loop shared by the expert demonstrations and the
 closed-loop evaluation (:mod:`dexknot.evaluation.closed_loop`): world building, stepping,
