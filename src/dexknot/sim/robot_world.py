@@ -20,7 +20,7 @@ from dexknot.sim.catalog import BagSpec
 from dexknot.sim.deformation import DeformationSample, handle_curves, sample_deformation
 from dexknot.sim.grasp import GraspController
 from dexknot.sim.ik import ArmIK
-from dexknot.sim.knot_tug import untied_violation
+from dexknot.sim.knot_tug import flex_vertices, untied_violation
 from dexknot.sim.manual_video import sample_pose
 from dexknot.sim.robot_model import RobotHandles, add_robot, calibrate_pinch, home_posture
 
@@ -51,9 +51,7 @@ class RobotWorld:
 
     def vertices(self, handle: str) -> np.ndarray:
         """(N, 3) world positions of a handle's vertices, outer pin first (m)."""
-        flex = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_FLEX, f"handle_{handle}")
-        adr, num = int(self.model.flex_vertadr[flex]), int(self.model.flex_vertnum[flex])
-        return self.data.flexvert_xpos[adr:adr + num].copy()
+        return flex_vertices(self.model, self.data, handle)
 
     def site(self, side: str, name: str) -> np.ndarray:
         return self.data.site(f"{side}_{name}").xpos.copy()
