@@ -6,10 +6,17 @@ stages:
     cmd: python stages/synth.py
     deps:
       - stages/synth.py
-      - src/dexknot/sim
-      - src/dexknot/io/recording.py
+      - src/dexknot/__init__.py
+      - src/dexknot/config
+      - src/dexknot/core
+      - src/dexknot/experiment_tracking.py
+      - src/dexknot/io/__init__.py
+      - src/dexknot/io/atomic.py
       - src/dexknot/io/demo_episode.py
+      - src/dexknot/io/recording.py
+      - src/dexknot/pipeline.py
       - src/dexknot/robot
+      - src/dexknot/sim
       - ${synth.catalog}
     params:
       - seed
@@ -33,9 +40,33 @@ stages:
     cmd: python stages/check_knots.py
     deps:
       - stages/check_knots.py
+      - src/dexknot/__init__.py
+      - src/dexknot/config
+      - src/dexknot/core
+      - src/dexknot/evaluation/__init__.py
       - src/dexknot/evaluation/knot_validation.py
-      - src/dexknot/sim
+      - src/dexknot/experiment_tracking.py
+      - src/dexknot/io/__init__.py
+      - src/dexknot/io/atomic.py
+      - src/dexknot/io/demo_episode.py
+      - src/dexknot/io/recording.py
+      - src/dexknot/pipeline.py
       - src/dexknot/robot
+      - src/dexknot/sim/__init__.py
+      - src/dexknot/sim/bag_model.py
+      - src/dexknot/sim/camera.py
+      - src/dexknot/sim/catalog.py
+      - src/dexknot/sim/deformation.py
+      - src/dexknot/sim/depth_noise.py
+      - src/dexknot/sim/episode.py
+      - src/dexknot/sim/expert.py
+      - src/dexknot/sim/grasp.py
+      - src/dexknot/sim/ik.py
+      - src/dexknot/sim/keypoints.py
+      - src/dexknot/sim/knot_check.py
+      - src/dexknot/sim/knot_tug.py
+      - src/dexknot/sim/manual_video.py
+      - src/dexknot/sim/robot_world.py
       - ${synth.catalog}
     params:
       - seed
@@ -55,8 +86,21 @@ stages:
     cmd: python stages/ingest.py
     deps:
       - stages/ingest.py
-      - src/dexknot/ingest.py
-      - src/dexknot/io
+      - src/dexknot/__init__.py
+      - src/dexknot/config
+      - src/dexknot/core/__init__.py
+      - src/dexknot/core/camera.py
+      - src/dexknot/core/errors.py
+      - src/dexknot/core/keypoints.py
+      - src/dexknot/core/labels.py
+      - src/dexknot/experiment_tracking.py
+      - src/dexknot/io/__init__.py
+      - src/dexknot/io/atomic.py
+      - src/dexknot/io/ingest.py
+      - src/dexknot/io/realsense.py
+      - src/dexknot/io/recording.py
+      - src/dexknot/io/store.py
+      - src/dexknot/pipeline.py
       - ${ingest.recordings_dir}
     params:
       - ingest
@@ -71,10 +115,29 @@ stages:
     cmd: python stages/track.py
     deps:
       - stages/track.py
-      - src/dexknot/perception
-      - src/dexknot/evaluation/tracking_metrics.py
-      - src/dexknot/evaluation/tracking_report.py
+      - src/dexknot/__init__.py
+      - src/dexknot/config
+      - src/dexknot/core/__init__.py
+      - src/dexknot/core/camera.py
+      - src/dexknot/core/errors.py
+      - src/dexknot/core/keypoints.py
+      - src/dexknot/core/labels.py
+      - src/dexknot/core/seeds.py
+      - src/dexknot/experiment_tracking.py
+      - src/dexknot/io/__init__.py
+      - src/dexknot/io/atomic.py
+      - src/dexknot/io/recording.py
       - src/dexknot/io/store.py
+      - src/dexknot/io/track_store.py
+      - src/dexknot/perception/__init__.py
+      - src/dexknot/perception/backends.py
+      - src/dexknot/perception/geometry.py
+      - src/dexknot/perception/point_tracking.py
+      - src/dexknot/perception/segmentation.py
+      - src/dexknot/perception/tracking_metrics.py
+      - src/dexknot/perception/tracking_report.py
+      - src/dexknot/perception/video_tracks.py
+      - src/dexknot/pipeline.py
       - ${ingest.out_dir}
     params:
       - seed
@@ -92,9 +155,20 @@ stages:
     cmd: python stages/pairs.py
     deps:
       - stages/pairs.py
+      - src/dexknot/__init__.py
+      - src/dexknot/config
+      - src/dexknot/core/__init__.py
+      - src/dexknot/core/errors.py
+      - src/dexknot/core/labels.py
+      - src/dexknot/core/seeds.py
+      - src/dexknot/correspondence/__init__.py
       - src/dexknot/correspondence/pairs.py
       - src/dexknot/correspondence/pairs_stage.py
-      - src/dexknot/perception/track_store.py
+      - src/dexknot/experiment_tracking.py
+      - src/dexknot/io/__init__.py
+      - src/dexknot/io/atomic.py
+      - src/dexknot/io/track_store.py
+      - src/dexknot/pipeline.py
       - ${track.out_dir}
     params:
       - seed
@@ -109,17 +183,22 @@ stages:
     cmd: python stages/train_encoder.py
     deps:
       - stages/train_encoder.py
-      - src/dexknot/correspondence/params.py
-      - src/dexknot/correspondence/dataset.py
-      - src/dexknot/correspondence/infonce.py
-      - src/dexknot/correspondence/track_pairs.py
-      - src/dexknot/correspondence/encoder_stage.py
-      - src/dexknot/models/pointnet2.py
-      - src/dexknot/models/encoder_module.py
-      - src/dexknot/models/train_encoder.py
-      - src/dexknot/models/encoder_bundle.py
-      - src/dexknot/policy/keypoint_identification.py
-      - src/dexknot/evaluation/correspondence_report.py
+      - src/dexknot/__init__.py
+      - src/dexknot/config
+      - src/dexknot/core/__init__.py
+      - src/dexknot/core/errors.py
+      - src/dexknot/core/labels.py
+      - src/dexknot/core/seeds.py
+      - src/dexknot/correspondence
+      - src/dexknot/experiment_tracking.py
+      - src/dexknot/io/__init__.py
+      - src/dexknot/io/atomic.py
+      - src/dexknot/io/track_store.py
+      - src/dexknot/pipeline.py
+      - src/dexknot/training/__init__.py
+      - src/dexknot/training/encoder_module.py
+      - src/dexknot/training/encoder_stage.py
+      - src/dexknot/training/train_encoder.py
       - ${track.out_dir}
       - ${pairs.out_dir}
     params:
@@ -143,16 +222,29 @@ stages:
     cmd: python stages/demos.py
     deps:
       - stages/demos.py
-      - src/dexknot/policy/demo_preprocess.py
-      - src/dexknot/policy/online_keypoints.py
-      - src/dexknot/policy/params.py
+      - src/dexknot/__init__.py
+      - src/dexknot/config
+      - src/dexknot/core
+      - src/dexknot/correspondence/__init__.py
+      - src/dexknot/correspondence/identification.py
+      - src/dexknot/correspondence/pointnet2.py
+      - src/dexknot/experiment_tracking.py
+      - src/dexknot/io/__init__.py
+      - src/dexknot/io/atomic.py
       - src/dexknot/io/demo_episode.py
       - src/dexknot/io/demo_store.py
-      - src/dexknot/perception
-      - src/dexknot/policy/keypoint_identification.py
-      - src/dexknot/models/pointnet2.py
+      - src/dexknot/io/recording.py
+      - src/dexknot/perception/__init__.py
+      - src/dexknot/perception/backends.py
+      - src/dexknot/perception/geometry.py
+      - src/dexknot/perception/online_keypoints.py
+      - src/dexknot/perception/point_tracking.py
+      - src/dexknot/perception/segmentation.py
+      - src/dexknot/perception/self_filter.py
+      - src/dexknot/pipeline.py
+      - src/dexknot/policy/__init__.py
+      - src/dexknot/policy/demo_preprocess.py
       - src/dexknot/robot
-      - src/dexknot/sim/robot_model.py
       - ${demos.demos_dir}
       - ${demos.encoder_checkpoint}
       - ${demos.reference}
@@ -176,11 +268,30 @@ stages:
       cmd: python stages/train_policy.py ${item}
       deps:
         - stages/train_policy.py
-        - src/dexknot/policy/train_policy.py
+        - src/dexknot/__init__.py
+        - src/dexknot/config
+        - src/dexknot/core/__init__.py
+        - src/dexknot/core/errors.py
+        - src/dexknot/core/joints.py
+        - src/dexknot/core/labels.py
+        - src/dexknot/core/seeds.py
+        - src/dexknot/experiment_tracking.py
+        - src/dexknot/io/__init__.py
+        - src/dexknot/io/atomic.py
+        - src/dexknot/io/demo_store.py
+        - src/dexknot/pipeline.py
+        - src/dexknot/policy/__init__.py
+        - src/dexknot/policy/diffusion_policy.py
+        - src/dexknot/policy/dit.py
+        - src/dexknot/policy/normalizer.py
+        - src/dexknot/policy/obs_encoders.py
+        - src/dexknot/policy/unet1d.py
         - src/dexknot/policy/windows.py
-        - src/dexknot/policy/params.py
-        - src/dexknot/robot
-        - src/dexknot/models
+        - src/dexknot/training/__init__.py
+        - src/dexknot/training/checkpoint.py
+        - src/dexknot/training/ema.py
+        - src/dexknot/training/policy_module.py
+        - src/dexknot/training/train_policy.py
         - ${demos.out_dir}
       params:
         - seed
@@ -198,17 +309,57 @@ stages:
     cmd: python stages/evaluate.py
     deps:
       - stages/evaluate.py
+      - src/dexknot/__init__.py
+      - src/dexknot/config
+      - src/dexknot/core
+      - src/dexknot/correspondence/__init__.py
+      - src/dexknot/correspondence/identification.py
+      - src/dexknot/correspondence/pointnet2.py
+      - src/dexknot/evaluation/__init__.py
       - src/dexknot/evaluation/closed_loop.py
       - src/dexknot/evaluation/eval_report.py
-      - src/dexknot/sim
-      - src/dexknot/robot
-      - src/dexknot/perception
-      - src/dexknot/models
-      - src/dexknot/policy/controller.py
+      - src/dexknot/experiment_tracking.py
+      - src/dexknot/io/__init__.py
+      - src/dexknot/io/atomic.py
+      - src/dexknot/io/demo_episode.py
+      - src/dexknot/io/demo_store.py
+      - src/dexknot/io/recording.py
+      - src/dexknot/perception/__init__.py
+      - src/dexknot/perception/backends.py
+      - src/dexknot/perception/geometry.py
+      - src/dexknot/perception/online_keypoints.py
+      - src/dexknot/perception/point_tracking.py
+      - src/dexknot/perception/segmentation.py
+      - src/dexknot/perception/self_filter.py
+      - src/dexknot/pipeline.py
+      - src/dexknot/policy/__init__.py
       - src/dexknot/policy/closed_loop_inputs.py
+      - src/dexknot/policy/controller.py
       - src/dexknot/policy/demo_preprocess.py
-      - src/dexknot/policy/online_keypoints.py
-      - src/dexknot/policy/keypoint_identification.py
+      - src/dexknot/policy/diffusion_policy.py
+      - src/dexknot/policy/dit.py
+      - src/dexknot/policy/normalizer.py
+      - src/dexknot/policy/obs_encoders.py
+      - src/dexknot/policy/unet1d.py
+      - src/dexknot/robot
+      - src/dexknot/sim/__init__.py
+      - src/dexknot/sim/bag_model.py
+      - src/dexknot/sim/camera.py
+      - src/dexknot/sim/catalog.py
+      - src/dexknot/sim/deformation.py
+      - src/dexknot/sim/depth_noise.py
+      - src/dexknot/sim/episode.py
+      - src/dexknot/sim/expert.py
+      - src/dexknot/sim/expert_demos.py
+      - src/dexknot/sim/grasp.py
+      - src/dexknot/sim/ik.py
+      - src/dexknot/sim/keypoints.py
+      - src/dexknot/sim/knot_check.py
+      - src/dexknot/sim/knot_tug.py
+      - src/dexknot/sim/manual_video.py
+      - src/dexknot/sim/robot_world.py
+      - src/dexknot/training/__init__.py
+      - src/dexknot/training/checkpoint.py
       - ${evaluate.catalog}
       - ${evaluate.policy_dir}
       - ${demos.encoder_checkpoint}
@@ -251,11 +402,39 @@ stages:
     cmd: python stages/deploy.py
     deps:
       - stages/deploy.py
+      - src/dexknot/__init__.py
+      - src/dexknot/config
+      - src/dexknot/core/__init__.py
+      - src/dexknot/core/camera.py
+      - src/dexknot/core/errors.py
+      - src/dexknot/core/joints.py
+      - src/dexknot/core/keypoints.py
+      - src/dexknot/core/labels.py
+      - src/dexknot/correspondence/__init__.py
+      - src/dexknot/correspondence/bundle.py
+      - src/dexknot/correspondence/identification.py
+      - src/dexknot/correspondence/pointnet2.py
       - src/dexknot/deploy
-      - src/dexknot/runtime
-      - src/dexknot/policy/closed_loop_inputs.py
-      - src/dexknot/models/checkpoint.py
-      - src/dexknot/models/encoder_bundle.py
+      - src/dexknot/experiment_tracking.py
+      - src/dexknot/io/__init__.py
+      - src/dexknot/io/atomic.py
+      - src/dexknot/perception/__init__.py
+      - src/dexknot/perception/backends.py
+      - src/dexknot/perception/geometry.py
+      - src/dexknot/perception/online_keypoints.py
+      - src/dexknot/perception/point_tracking.py
+      - src/dexknot/perception/segmentation.py
+      - src/dexknot/perception/self_filter.py
+      - src/dexknot/pipeline.py
+      - src/dexknot/policy/__init__.py
+      - src/dexknot/policy/diffusion_policy.py
+      - src/dexknot/policy/dit.py
+      - src/dexknot/policy/normalizer.py
+      - src/dexknot/policy/obs_encoders.py
+      - src/dexknot/policy/unet1d.py
+      - src/dexknot/robot
+      - src/dexknot/training/__init__.py
+      - src/dexknot/training/checkpoint.py
       - models/policy/dexknot
       - models/encoder
     params:

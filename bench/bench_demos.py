@@ -23,9 +23,9 @@ import numpy as np  # noqa: E402
 from common import write_result  # noqa: E402
 
 from dexknot.config import load_params  # noqa: E402
-from dexknot.robot.joints import joint_slice  # noqa: E402
+from dexknot.core.joints import joint_slice  # noqa: E402
 from dexknot.sim.catalog import load_catalog  # noqa: E402
-from dexknot.sim.demonstration import run_expert_episode  # noqa: E402
+from dexknot.sim.episode import run_expert_episode  # noqa: E402
 from dexknot.sim.robot_world import build_robot_world  # noqa: E402
 
 

@@ -28,7 +28,7 @@ from common import write_result  # noqa: E402
 
 from dexknot.config import load_params  # noqa: E402
 from dexknot.evaluation.closed_loop import TrialSpec, eval_context, plan_trials, run_trials  # noqa: E402
-from dexknot.pipeline import stage_seed  # noqa: E402
+from dexknot.core.seeds import stage_seed  # noqa: E402
 from dexknot.policy.demo_preprocess import episode_inputs  # noqa: E402
 
 
@@ -36,12 +36,12 @@ def untrained_models(params, folder: Path) -> tuple[str, str, str]:
     """Default-architecture policies of the three methods and an encoder + reference, untrained."""
     import torch
 
-    from dexknot.models.checkpoint import save_policy
-    from dexknot.models.diffusion_policy import DiffusionPolicy, DiffusionPolicyConfig
-    from dexknot.models.pointnet2 import PointNet2Encoder, save_encoder
-    from dexknot.models.train_encoder import model_config
-    from dexknot.policy.keypoint_identification import ReferenceObservation
-    from dexknot.robot.joints import JOINT_LIMITS
+    from dexknot.training.checkpoint import save_policy
+    from dexknot.policy.diffusion_policy import DiffusionPolicy, DiffusionPolicyConfig
+    from dexknot.correspondence.pointnet2 import PointNet2Encoder, save_encoder
+    from dexknot.training.train_encoder import model_config
+    from dexknot.correspondence.identification import ReferenceObservation
+    from dexknot.core.joints import JOINT_LIMITS
 
     torch.manual_seed(0)
     net, demos = params.policy.network, params.demos

@@ -25,12 +25,12 @@ import numpy as np  # noqa: E402
 from common import write_result  # noqa: E402
 
 from dexknot.config import SynthParams, TrackParams  # noqa: E402
-from dexknot.ingest import discover_recordings, ingest_recordings  # noqa: E402
-from dexknot.io.recording import Intrinsics  # noqa: E402
+from dexknot.io.ingest import discover_recordings, ingest_recordings  # noqa: E402
+from dexknot.core.camera import Intrinsics  # noqa: E402
 from dexknot.perception.video_tracks import track_videos  # noqa: E402
 from dexknot.sim.synth import run_synth  # noqa: E402
 from dexknot.perception.geometry import build_cloud  # noqa: E402
-from dexknot.perception.params import CloudParams  # noqa: E402
+from dexknot.config.perception import CloudParams  # noqa: E402
 from dexknot.perception.point_tracking import LKTrackerParams, LucasKanadeTracker  # noqa: E402
 from dexknot.perception.segmentation import ClassicalSegmenterParams, SegmentationPrompt, classical_segmenter  # noqa: E402
 

@@ -29,8 +29,8 @@ from common import write_result  # noqa: E402
 
 from dexknot.config import load_params  # noqa: E402
 from dexknot.deploy.targets import HttpTarget, LocalTarget, push  # noqa: E402
-from dexknot.models.diffusion_policy import DiffusionPolicyConfig  # noqa: E402
-from dexknot.models.train_encoder import model_config  # noqa: E402
+from dexknot.policy.diffusion_policy import DiffusionPolicyConfig  # noqa: E402
+from dexknot.training.train_encoder import model_config  # noqa: E402
 
 REPO = Path(__file__).resolve().parents[1]
 EPISODES, EPISODE_STEPS, RATE_HZ, SCALE = 3, 40, 10.0, 10

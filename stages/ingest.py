@@ -1,7 +1,7 @@
 """DVC stage `ingest`: validate raw recordings and write the canonical store (data/ingested/)."""
 
 from dexknot.config import Params
-from dexknot.ingest import discover_recordings, ingest_recordings
+from dexknot.io.ingest import discover_recordings, ingest_recordings
 from dexknot.io.atomic import atomic_write_json
 from dexknot.pipeline import run_stage
 

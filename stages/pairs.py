@@ -2,8 +2,9 @@
 
 from dexknot.config import Params
 from dexknot.correspondence.pairs_stage import PairsError, run_pairs
-from dexknot.perception.track_store import TrackStoreError
-from dexknot.pipeline import UserFacingError, run_stage, stage_seed
+from dexknot.io.track_store import TrackStoreError
+from dexknot.pipeline import UserFacingError, run_stage
+from dexknot.core.seeds import stage_seed
 
 
 def pairs_stage(params: Params, run) -> dict:

@@ -6,10 +6,11 @@ from pathlib import Path
 
 from dexknot.config import Params
 from dexknot.io.atomic import atomic_write_json
-from dexknot.pipeline import UserFacingError, run_stage, stage_seed
+from dexknot.pipeline import UserFacingError, run_stage
+from dexknot.core.seeds import stage_seed
 from dexknot.sim.catalog import load_catalog
-from dexknot.sim.demonstration import run_expert_episode
-from dexknot.sim.demos import attempt_seed, plan_cells, run_demos, success_table
+from dexknot.sim.episode import run_expert_episode
+from dexknot.sim.expert_demos import attempt_seed, plan_cells, run_demos, success_table
 from dexknot.sim.preview import make_episode_gif, make_previews, write_episode_gif
 from dexknot.sim.synth import run_synth
 

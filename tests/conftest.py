@@ -12,9 +12,11 @@ os.environ.setdefault("DVC_NO_ANALYTICS", "1")
 import numpy as np
 import pytest
 
-from dexknot.io.recording import Annotations, Intrinsics, RecordingMeta, write_folder_recording
+from dexknot.io.recording import Annotations, RecordingMeta, write_folder_recording
+from dexknot.core.camera import Intrinsics
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
+CATALOG = REPO_ROOT / "configs" / "bags.yaml"
 
 
 def make_recording(path: Path, n_frames: int = 4, width: int = 64, height: int = 48, seed: int = 0,
@@ -36,3 +38,11 @@ def make_recording(path: Path, n_frames: int = 4, width: int = 64, height: int =
 @pytest.fixture
 def recording(tmp_path: Path) -> Path:
     return make_recording(tmp_path / "recordings" / "bag01_VC_000")
+
+
+@pytest.fixture(scope="session")
+def catalog():
+    """The shipped bag catalog (the simulated world's bags)."""
+    from dexknot.sim.catalog import load_catalog
+
+    return load_catalog(CATALOG)

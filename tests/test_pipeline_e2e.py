@@ -111,7 +111,7 @@ def test_repro_tracks_every_video_and_samples_pairs(pipeline_repo: Path) -> None
 
 
 def test_repro_trains_the_encoder_and_reports_identification(pipeline_repo: Path) -> None:
-    from dexknot.models.encoder_bundle import load_bundle
+    from dexknot.correspondence.bundle import load_bundle
 
     metrics = json.loads((pipeline_repo / "reports" / "metrics" / "encoder.json").read_text())
     for group in ("TF", "VC", "all"):

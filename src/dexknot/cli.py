@@ -39,7 +39,7 @@ def _params_show(args: argparse.Namespace) -> int:
 
 def _ingest(args: argparse.Namespace) -> int:
     from dexknot.config import load_params
-    from dexknot.ingest import ingest_recordings
+    from dexknot.io.ingest import ingest_recordings
 
     cfg = load_params(args.params).ingest
     report = ingest_recordings([Path(p) for p in args.recordings], args.out or cfg.out_dir, on_error=cfg.on_error,
@@ -69,7 +69,7 @@ def _annotate_recordings(args: argparse.Namespace) -> int:
     from dexknot.annotate.server import AnnotationServer, AnnotationSession
     from dexknot.config import load_params
     from dexknot.io.atomic import atomic_write_json
-    from dexknot.pipeline import stage_seed
+    from dexknot.core.seeds import stage_seed
 
     params = load_params(args.params)
     cfg = params.annotate
@@ -145,7 +145,7 @@ def _check_knots(args: argparse.Namespace) -> int:
     from dexknot.config import load_params
     from dexknot.evaluation.knot_validation import confusion, contact_sheet, run_suite
     from dexknot.io.atomic import atomic_write_json
-    from dexknot.pipeline import stage_seed
+    from dexknot.core.seeds import stage_seed
 
     params = load_params(args.params)
     cfg = params.check_knots
@@ -167,7 +167,7 @@ def _check_knots(args: argparse.Namespace) -> int:
 def _server_params(path: str):
     """``deploy.server`` of the params file, or its defaults where there is none (on the robot)."""
     from dexknot.config import load_params
-    from dexknot.deploy.params import DeployParams
+    from dexknot.config.deploy import DeployParams
 
     return load_params(path).deploy if Path(path).is_file() else DeployParams()
 
@@ -363,7 +363,7 @@ def main(argv: list[str] | None = None) -> int:
     from dexknot.config import ParamsError
     from dexknot.deploy.bundle import BundleError
     from dexknot.deploy.targets import TargetError
-    from dexknot.ingest import IngestError
+    from dexknot.io.ingest import IngestError
     from dexknot.io.recording import RecordingError
 
     configure_logging(logging.WARNING)

@@ -80,7 +80,7 @@ def _open3d() -> Check:
 
 
 def _mlflow_store() -> Check:
-    from dexknot.tracking import disable_usage_reports, resolve_tracking_uri
+    from dexknot.experiment_tracking import disable_usage_reports, resolve_tracking_uri
 
     disable_usage_reports()
     from mlflow import MlflowClient

@@ -6,8 +6,8 @@ A stage script in ``stages/`` is a few lines::
     run_stage("ingest", ingest_stage)
 
 where ``ingest_stage(params, run)`` does the work with the validated params and
-the stage's MLflow run. Errors the user can fix (bad params, bad recordings)
-end the process with exit code 1 and one readable message, not a traceback.
+the stage's MLflow run. Errors the user can fix (any ``DexKnotError``: bad params, bad
+recordings, a missing checkpoint) end the process with exit code 1 and one readable message, not a traceback.
 """
 
 from __future__ import annotations
@@ -15,12 +15,12 @@ from __future__ import annotations
 import logging
 import os
 import sys
-import zlib
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from dexknot.config import Params, ParamsError, load_params, to_container
+from dexknot.config import Params, load_params, to_container
+from dexknot.core.errors import DexKnotError
 from dexknot.io.atomic import atomic_write_json
 
 log = logging.getLogger("dexknot")
@@ -28,13 +28,8 @@ log = logging.getLogger("dexknot")
 StageBody = Callable[[Params, Any], dict[str, Any]]
 
 
-class UserFacingError(RuntimeError):
-    """An error about the user's data or setup: shown as one message, exit code 1."""
-
-
-def stage_seed(root_seed: int, stage: str) -> int:
-    """A stage's own seed, derived from the root seed and the stage name (stable across runs)."""
-    return (root_seed * 1_000_003 + zlib.crc32(stage.encode())) % 2**32
+class UserFacingError(DexKnotError, RuntimeError):
+    """An error about the user's data or setup found by a stage script: shown as one message, exit code 1."""
 
 
 def configure_logging(level: int = logging.INFO) -> None:
@@ -52,9 +47,7 @@ def run_stage(stage: str, body: StageBody, params_file: str | Path = "params.yam
     params section has another name (the ``train_policy@<method>`` stages read ``policy``)
     gives ``section``, and ``metrics_path(params)`` when the section has no single metrics file.
     """
-    from dexknot.ingest import IngestError
-    from dexknot.io.recording import RecordingError
-    from dexknot.tracking import TrackingError, stage_run
+    from dexknot.experiment_tracking import stage_run
 
     configure_logging()
     os.environ.setdefault("MUJOCO_GL", "egl")
@@ -70,6 +63,6 @@ def run_stage(stage: str, body: StageBody, params_file: str | Path = "params.yam
             run.log_metrics(metrics)
             target = metrics_path(params) if metrics_path is not None else section_params.metrics
             atomic_write_json(target, {**metrics, **run.metrics_record()})
-    except (ParamsError, RecordingError, IngestError, TrackingError, UserFacingError) as exc:
+    except DexKnotError as exc:
         log.error("stage %s failed: %s", stage, exc)
         sys.exit(1)

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from dexknot.annotate.importers import AnnotationImportError, import_coco, import_labelme
-from dexknot.sim.keypoints import KEYPOINT_NAMES
+from dexknot.core.keypoints import KEYPOINT_NAMES
 
 IDS = ["bag01_VC_000", "bag01_HC_000"]
 TRUE = np.stack([np.arange(10) * 10.0 + 5.0, np.arange(10) * 3.0 + 7.0], axis=1)

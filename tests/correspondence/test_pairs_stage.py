@@ -16,7 +16,7 @@ from dexknot.correspondence.pairs_stage import (
     read_pairs,
     run_pairs,
 )
-from dexknot.perception.track_store import TrackStoreError, write_track_index, write_tracked_video
+from dexknot.io.track_store import TrackStoreError, write_track_index, write_tracked_video
 
 N_FRAMES, N_PC = 30, 16
 # (video id, bag, deformation); frames 0..4 of every video are invalid, frame 5 has too few labels

@@ -12,7 +12,7 @@ import numpy as np
 
 from dexknot.correspondence.dataset import synthetic_sheet
 from dexknot.correspondence.pairs_stage import run_pairs
-from dexknot.perception.track_store import video_path, write_track_index, write_tracked_video
+from dexknot.io.track_store import video_path, write_track_index, write_tracked_video
 
 DEFORMATIONS = ("VC", "TF")
 

@@ -9,10 +9,10 @@ import pytest
 
 from dexknot.config import CheckKnotsParams, KnotParams, RobotParams, SynthParams, load_params
 from dexknot.evaluation.knot_validation import FAMILIES, Case, _factory, confusion, plan_cases, run_case
-from dexknot.pipeline import stage_seed
+from dexknot.core.seeds import stage_seed
 from dexknot.sim.catalog import load_catalog
-from dexknot.sim.demonstration import simulate_episode
-from tests.sim.conftest import CATALOG
+from dexknot.sim.episode import simulate_episode
+from tests.conftest import CATALOG
 
 SYNTH = SynthParams(catalog=str(CATALOG))
 CHECK = CheckKnotsParams()

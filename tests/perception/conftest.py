@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from dexknot.perception.params import ClassicalSegmenterParams, LKTrackerParams
+from dexknot.config.perception import ClassicalSegmenterParams, LKTrackerParams
 
 
 @pytest.fixture

@@ -8,7 +8,7 @@ import importlib.util
 import pytest
 from tests.perception.perception_synth import CX, CY, DEPTH_SCALE, FX, FY
 
-from dexknot.io.recording import Intrinsics
+from dexknot.core.camera import Intrinsics
 
 from dexknot.perception.backends import (
     BackendUnavailableError,
@@ -20,7 +20,7 @@ from dexknot.perception.backends import (
     make_point_tracker,
     make_segmenter,
 )
-from dexknot.perception.params import SegmentationParams, TrackerParams
+from dexknot.config.perception import SegmentationParams, TrackerParams
 from dexknot.perception.point_tracking import LucasKanadeTracker, PointTracker
 from dexknot.perception.segmentation import ClassicalSegmenter, Segmenter
 

@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from tests.perception.perception_synth import CX, CY, FX, FY, looking_down_camera, render_plane_depth, textured_image
 
-from dexknot.io.recording import Intrinsics
+from dexknot.core.camera import Intrinsics
 from dexknot.perception.segmentation import (
     SegmentationPrompt,
     Segmenter,

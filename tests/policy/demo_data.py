@@ -16,13 +16,13 @@ import numpy as np
 import torch
 
 from dexknot.io.demo_episode import DemoEpisode, DemoEpisodeMeta, write_demo_episode
-from dexknot.io.recording import Intrinsics
-from dexknot.models.pointnet2 import PointNet2Config, PointNet2Encoder, save_encoder
+from dexknot.core.camera import Intrinsics
+from dexknot.correspondence.pointnet2 import PointNet2Config, PointNet2Encoder, save_encoder
 from dexknot.perception.geometry import build_cloud
-from dexknot.perception.params import CloudParams
-from dexknot.policy.keypoint_identification import ReferenceObservation
-from dexknot.policy.params import DemosParams
-from dexknot.robot.joints import JOINT_LIMITS, N_JOINTS
+from dexknot.config.perception import CloudParams
+from dexknot.correspondence.identification import ReferenceObservation
+from dexknot.config.policy import DemosParams
+from dexknot.core.joints import JOINT_LIMITS, N_JOINTS
 
 WIDTH, HEIGHT, FOCAL = 64, 48, 60.0
 TABLE_MM, BLOB_MM = 750, 650

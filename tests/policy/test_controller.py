@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from dexknot.models.diffusion_policy import DiffusionPolicy, DiffusionPolicyConfig
+from dexknot.policy.diffusion_policy import DiffusionPolicy, DiffusionPolicyConfig
 from dexknot.policy.controller import RecedingHorizonController, ensemble_weights, policy_chunk_fn
 
 LIMITS = np.stack([np.full(26, -3.0), np.full(26, 3.0)], axis=1)

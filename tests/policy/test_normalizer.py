@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-from dexknot.models.diffusion_policy import DiffusionPolicy, DiffusionPolicyConfig
+from dexknot.policy.diffusion_policy import DiffusionPolicy, DiffusionPolicyConfig
 from dexknot.policy.normalizer import NormalizerError, PolicyNormalizer, RangeNormalizer
 
 

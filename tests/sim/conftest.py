@@ -3,28 +3,19 @@
 from __future__ import annotations
 
 import dataclasses
-from pathlib import Path
-
 import pytest
 
 import dexknot.sim  # noqa: F401  (selects MUJOCO_GL=egl before mujoco is imported)
 from dexknot.config import SynthHandParams, SynthParams
-from dexknot.sim.catalog import load_catalog
 from dexknot.sim.synth import simulate_with_retries
+from tests.conftest import CATALOG
 
-REPO = Path(__file__).resolve().parents[2]
-CATALOG = REPO / "configs" / "bags.yaml"
 
 
 def small_params(**changes) -> SynthParams:
     """Default synth params with the shipped catalog (absolute path) and few frames."""
     base = SynthParams(catalog=str(CATALOG), frames_per_video=4, workers=1)
     return dataclasses.replace(base, **changes)
-
-
-@pytest.fixture(scope="session")
-def catalog():
-    return load_catalog(CATALOG)
 
 
 @pytest.fixture(scope="session")

@@ -9,7 +9,7 @@ from dexknot.config import KnotParams, RobotParams, SynthExpertParams, SynthPara
 from dexknot.sim.expert import ScriptedExpert
 from dexknot.sim.knot_check import close_through_rim, eye_crossings
 from dexknot.sim.robot_world import build_robot_world
-from tests.sim.conftest import CATALOG
+from tests.conftest import CATALOG
 
 
 @pytest.mark.parametrize("bag_id,deformation,seed", [("bag07", "HC", 1), ("bag04", "VC", 2), ("bag06", "HC", 3)])

@@ -1,6 +1,7 @@
 import numpy as np
 
-from dexknot.sim.keypoints import KEYPOINT_FRACTIONS, N_KEYPOINTS, keypoints_from_handles
+from dexknot.sim.keypoints import KEYPOINT_FRACTIONS, keypoints_from_handles
+from dexknot.core.keypoints import N_KEYPOINTS
 
 
 def test_order_left_outer_to_right_outer():

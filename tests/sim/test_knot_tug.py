@@ -10,12 +10,13 @@ import mujoco
 import numpy as np
 import pytest
 
-from dexknot.config import DEFORMATION_LABELS, KnotParams, RobotParams, SynthFamilyParams, SynthParams
+from dexknot.config import KnotParams, RobotParams, SynthFamilyParams, SynthParams
+from dexknot.core.labels import DEFORMATION_LABELS
 from dexknot.sim.catalog import load_catalog
-from dexknot.sim.demonstration import tug_world
+from dexknot.sim.episode import tug_world
 from dexknot.sim.knot_tug import tug_test, untied_violation
 from dexknot.sim.robot_world import _settled_world, build_robot_world
-from tests.sim.conftest import CATALOG
+from tests.conftest import CATALOG
 
 START_SEEDS = 200
 

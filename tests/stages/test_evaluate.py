@@ -9,10 +9,10 @@ from mlflow import MlflowClient
 
 from dexknot.config import load_params
 from dexknot.pipeline import run_stage
-from dexknot.policy.train_policy import train_policy
+from dexknot.training.train_policy import train_policy
 from tests.conftest import REPO_ROOT
 from tests.policy.demo_data import make_episode, write_encoder
-from tests.policy.test_train_policy import write_tiny_store
+from tests.training.test_train_policy import write_tiny_store
 from tests.stages.stage_runner import load_stage, prepare_workspace, read_json
 from tests.stages.test_train_policy import TINY as TINY_POLICY
 

@@ -8,7 +8,7 @@ import pytest
 from mlflow import MlflowClient
 
 from dexknot.pipeline import run_stage
-from tests.policy.test_train_policy import write_tiny_store
+from tests.training.test_train_policy import write_tiny_store
 from tests.stages.stage_runner import load_stage, prepare_workspace, read_json
 
 TINY = ["policy.network.d_model=32", "policy.network.horizon=8", "policy.network.n_action_steps=4",

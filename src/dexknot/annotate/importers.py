@@ -22,10 +22,12 @@ from typing import Any
 
 import numpy as np
 
-from dexknot.sim.keypoints import KEYPOINT_NAMES, N_KEYPOINTS
+from dexknot.core.errors import DexKnotError
+from dexknot.core.keypoints import KEYPOINT_NAMES
+from dexknot.core.keypoints import N_KEYPOINTS
 
 
-class AnnotationImportError(ValueError):
+class AnnotationImportError(DexKnotError, ValueError):
     """An export that cannot be mapped to the 10 keypoints of a recording."""
 
     def __init__(self, path: str | Path, field: str, problem: str):

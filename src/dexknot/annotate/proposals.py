@@ -3,13 +3,13 @@
 The first frame is segmented (``track.segmentation``; prompt: the recording's saved box, else
 the whole image), its masked depth becomes a cloud exactly as the ``track`` stage builds it
 (``track.cloud``), keypoint i is the cloud point most similar to the reference keypoint i
-(:func:`dexknot.policy.keypoint_identification.identify_keypoints`), and its pixel is the
+(:func:`dexknot.correspondence.identification.identify_keypoints`), and its pixel is the
 pixel that point came from (exact, no re-projection error). The cloud is first subsampled
 to the reference cloud's size (``encoder.model.n_points``, as the encoder was trained).
 Points below ``encoder.similarity_threshold`` are marked for attention.
 
 The encoder folder is the ``train_encoder`` stage's bundle (``models/encoder/``, read with
-:func:`dexknot.models.encoder_bundle.load_bundle`): weights, reference observation, config.
+:func:`dexknot.correspondence.bundle.load_bundle`): weights, reference observation, config.
 """
 
 from __future__ import annotations
@@ -26,12 +26,13 @@ from tqdm import tqdm
 
 from dexknot.annotate.recordings import FirstFrame
 from dexknot.config import TrackParams
-from dexknot.models.encoder_bundle import load_bundle
-from dexknot.models.pointnet2 import CheckpointError, PointNet2Encoder
+from dexknot.correspondence.bundle import load_bundle
+from dexknot.correspondence.pointnet2 import PointNet2Encoder
+from dexknot.core.errors import CheckpointError, DexKnotError
 from dexknot.perception.backends import make_segmenter
 from dexknot.perception.geometry import Cloud, attach_to_cloud, build_cloud, lift_keypoints
 from dexknot.perception.segmentation import SegmentationPrompt
-from dexknot.policy.keypoint_identification import (
+from dexknot.correspondence.identification import (
     ReferenceObservation,
     identify_keypoints,
     identify_keypoints_geometric,
@@ -42,7 +43,7 @@ log = logging.getLogger(__name__)
 RGB_MAX = 255.0  # uint8 colours; the encoder takes them in [0, 1]
 
 
-class ProposalError(ValueError):
+class ProposalError(DexKnotError, ValueError):
     """An encoder folder or a first frame from which no proposal can be made."""
 
 

@@ -1,7 +1,7 @@
 """The recordings being annotated: discovery, first frames, and atomic annotation writes.
 
 A recordings folder holds folder recordings and RealSense files (the same discovery as
-ingest, :func:`dexknot.ingest.discover_recordings`). Each recording is annotated on its
+ingest, :func:`dexknot.io.ingest.discover_recordings`). Each recording is annotated on its
 first frame (frame 0); its annotation file is ``<folder>/annotations.json`` or the
 RealSense sidecar ``X.annotations.json``, in the format of
 :func:`dexknot.io.recording.parse_annotations`, plus an optional ``proposal`` object
@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from dexknot.ingest import discover_recordings
+from dexknot.io.ingest import discover_recordings
 from dexknot.io.atomic import atomic_write_json
 from dexknot.io.recording import Annotations, FolderRecording, RecordingError, RecordingMeta, parse_annotations
 

@@ -34,8 +34,8 @@ from dexknot.annotate.proposals import Proposer, ProposalError, propose
 from dexknot.annotate.recordings import FirstFrame, RecordingSet
 from dexknot.io.recording import RecordingError
 from dexknot.perception.geometry import lookup_depth
-from dexknot.perception.params import KeypointParams
-from dexknot.sim.keypoints import KEYPOINT_NAMES
+from dexknot.config.perception import KeypointParams
+from dexknot.core.keypoints import KEYPOINT_NAMES
 
 log = logging.getLogger(__name__)
 

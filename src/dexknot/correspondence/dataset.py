@@ -17,7 +17,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from dexknot.correspondence.params import AugmentationConfig
+from dexknot.config.encoder import AugmentationConfig
 
 __all__ = ["AugmentationConfig", "CorrespondencePair", "PairDataset", "augment_cloud", "synthetic_pairs",
            "synthetic_sheet"]

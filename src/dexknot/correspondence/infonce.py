@@ -21,7 +21,7 @@ import torch
 from torch import Tensor
 from torch.nn import functional as F
 
-from dexknot.correspondence.params import InfoNCEConfig
+from dexknot.config.encoder import InfoNCEConfig
 
 __all__ = ["InfoNCEConfig", "info_nce", "keypoint_info_nce", "pair_info_nce", "sample_negatives"]
 

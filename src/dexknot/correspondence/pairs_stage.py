@@ -1,6 +1,6 @@
 """The ``pairs`` stage: frame pairs of the track store, sampled at p_m, written as one npz.
 
-Input: the track store (:mod:`dexknot.perception.track_store`); a frame is usable when the
+Input: the track store (:mod:`dexknot.io.track_store`); a frame is usable when the
 track stage marked it valid (``frame_valid``) and it has at least ``min_valid_keypoints``
 labelled keypoints (``keypoint_index >= 0``), so the pair set can be made stricter without
 tracking again.
@@ -28,9 +28,10 @@ from pathlib import Path
 
 import numpy as np
 
+from dexknot.core.errors import DexKnotError
 from dexknot.correspondence.pairs import PairSet, VideoFrames, sample_pairs, summarise_pairs
 from dexknot.io.atomic import atomic_write_bytes, atomic_write_json
-from dexknot.perception.track_store import TrackedVideo, read_track_index
+from dexknot.io.track_store import TrackedVideo, read_track_index
 
 log = logging.getLogger(__name__)
 
@@ -38,7 +39,7 @@ PAIRS_FILE = "pairs.npz"
 SUMMARY_FILE = "summary.json"
 
 
-class PairsError(RuntimeError):
+class PairsError(DexKnotError, RuntimeError):
     """The pair set cannot be built (no usable frames, or no pair drawn)."""
 
 

@@ -22,16 +22,17 @@ from pathlib import Path
 
 import numpy as np
 
+from dexknot.core.errors import DexKnotError
 from dexknot.correspondence.dataset import CorrespondencePair
 from dexknot.correspondence.pairs import PairSet
-from dexknot.perception.track_store import TrackedVideo, read_track_index
+from dexknot.io.track_store import TrackedVideo, read_track_index
 
 log = logging.getLogger(__name__)
 
 RGB_MAX = 255.0  # cloud_rgb is uint8; the encoder takes colours in [0, 1]
 
 
-class EncoderDataError(ValueError):
+class EncoderDataError(DexKnotError, ValueError):
     """The track store or pair list cannot give the encoder what it needs (message says what to fix)."""
 
 

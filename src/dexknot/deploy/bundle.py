@@ -2,12 +2,12 @@
 
 Layout (no pickle anywhere; every file is safetensors, JSON or a no-pickle ``.npz``)::
 
-    policy/model.safetensors   EMA weights, normaliser buffers, joint limits (dexknot.models.checkpoint)
+    policy/model.safetensors   EMA weights, normaliser buffers, joint limits (dexknot.training.checkpoint)
     policy/config.json         the resolved DiffusionPolicyConfig + training metadata
     policy/normalizer.json     normaliser statistics (also in the weights; checked to agree)
     encoder/encoder.safetensors, encoder/reference.npz, encoder/config.json
                                the correspondence encoder and the reference observation with its
-                               keypoint features (dexknot.models.encoder_bundle)
+                               keypoint features (dexknot.correspondence.bundle)
     runtime.json               what the runtime needs besides weights: method, perception settings
                                (keypoint source, identification / policy cloud, tracker, lifting,
                                segmenter), image size, joint order and limits, control cadence
@@ -26,11 +26,13 @@ from __future__ import annotations
 import hashlib
 import json
 import shutil
+import time
 from dataclasses import dataclass
 from importlib import metadata as importlib_metadata
 from pathlib import Path
 from typing import Any
 
+from dexknot.core.errors import CheckpointError, DexKnotError
 from dexknot.io.atomic import atomic_directory
 
 BUNDLE_FORMAT = "dexknot.bundle.v1"
@@ -45,9 +47,10 @@ RUNTIME_FORMAT_VERSION = 1
 VERSION_HEX = 12  # digits of the content hash in the version: collisions are out of reach for a robot's releases
 RECORDED_PACKAGES = ("dexknot", "torch", "numpy", "safetensors", "diffusers", "opencv-python-headless", "fpsample")
 _READ_CHUNK = 1 << 20
+WARMUP_SEED = 0  # the warm-up's diffusion noise: fixed, so a bundle's warm-up is reproducible
 
 
-class BundleError(ValueError):
+class BundleError(DexKnotError, ValueError):
     """A bundle that is incomplete, altered or unreadable (names the file and what is wrong)."""
 
 
@@ -115,23 +118,22 @@ def export_bundle(out_dir: str | Path, policy_dir: str | Path, encoder_dir: str 
 
     Both inputs are loaded first (a policy or encoder that does not load is never bundled).
     Args:
-        policy_dir: a :func:`dexknot.models.checkpoint.save_policy` folder (the EMA export).
+        policy_dir: a :func:`dexknot.training.checkpoint.save_policy` folder (the EMA export).
         encoder_dir: the ``models/encoder/`` folder; None for methods without keypoints.
         runtime: the ``runtime.json`` content (see :func:`dexknot.deploy.settings.runtime_settings`).
         provenance: ``{"git_commit", "dvc_exp_name", "mlflow_run_ids": {...}}``.
     Returns:
         the manifest.
     """
-    from dexknot.models.checkpoint import CheckpointError, load_policy
-    from dexknot.models.encoder_bundle import load_bundle as load_encoder_bundle
-    from dexknot.models.pointnet2 import CheckpointError as EncoderCheckpointError
+    from dexknot.training.checkpoint import load_policy
+    from dexknot.correspondence.bundle import load_bundle as load_encoder_bundle
 
     policy_dir = Path(policy_dir)
     try:
         load_policy(policy_dir)
         if encoder_dir is not None:
             load_encoder_bundle(encoder_dir)
-    except (CheckpointError, EncoderCheckpointError) as exc:
+    except CheckpointError as exc:
         raise BundleError(f"cannot bundle: {exc}") from exc
     with atomic_directory(out_dir) as tmp:
         _copy_checked(policy_dir, POLICY_FILES, tmp / POLICY_DIR, "policy")
@@ -213,9 +215,8 @@ def load_bundle(path: str | Path, device: str = "cpu") -> LoadedBundle:
         BundleError: verification fails or a model file does not load (e.g. a crafted pickle
             in place of a safetensors file is refused by the safetensors reader, never unpickled).
     """
-    from dexknot.models.checkpoint import CheckpointError, load_policy
-    from dexknot.models.encoder_bundle import load_bundle as load_encoder_bundle
-    from dexknot.models.pointnet2 import CheckpointError as EncoderCheckpointError
+    from dexknot.training.checkpoint import load_policy
+    from dexknot.correspondence.bundle import load_bundle as load_encoder_bundle
 
     root = Path(path)
     manifest = verify_bundle(root)
@@ -225,8 +226,43 @@ def load_bundle(path: str | Path, device: str = "cpu") -> LoadedBundle:
         encoder = None
         if (root / ENCODER_DIR).is_dir():
             encoder = load_encoder_bundle(root / ENCODER_DIR, map_location=device)
-    except (CheckpointError, EncoderCheckpointError, ValueError) as exc:
+    except (CheckpointError, ValueError) as exc:
         raise BundleError(f"{root}: {exc}") from exc
     if policy.config.obs_type == "keypoints" and encoder is None:
         raise BundleError(f"{root / ENCODER_DIR}: missing, but the policy observes keypoints")
     return LoadedBundle(root, manifest, runtime, policy, encoder)
+
+
+def warm_up(bundle: LoadedBundle) -> float:
+    """One DDIM chunk (and one encoder pass) on neutral inputs; returns seconds. Raises BundleError on non-finite output."""
+    import numpy as np
+    import torch
+
+    from dexknot.core.joints import N_JOINTS
+    from dexknot.correspondence.identification import encode_cloud
+
+    start = time.perf_counter()
+    policy = bundle.policy
+    config = policy.config
+    limits = policy.joint_limits.cpu().numpy()
+    state = torch.as_tensor(limits.mean(axis=1), dtype=torch.float32).expand(1, config.n_obs_steps, -1)
+    obs: dict[str, torch.Tensor] = {"state": state}
+    if config.obs_type == "keypoints":
+        obs["keypoints"] = torch.zeros(1, config.n_obs_steps, config.n_keypoints, 3)
+    elif config.obs_type == "pointcloud":
+        obs["pointcloud"] = torch.zeros(1, config.n_obs_steps, config.n_points, 3)
+    else:
+        obs["image"] = torch.zeros(1, config.n_obs_steps, *config.image_shape, dtype=torch.uint8)
+    steps = int(bundle.runtime["safety"]["num_inference_steps"])
+    with torch.inference_mode():
+        chunk = policy.predict_action_chunk(obs, generator=torch.Generator().manual_seed(WARMUP_SEED),
+                                            num_inference_steps=steps)
+    if tuple(chunk.shape) != (1, config.horizon, N_JOINTS) or not torch.isfinite(chunk).all():
+        raise BundleError(f"{bundle.path}: warm-up chunk has shape {tuple(chunk.shape)} or non-finite values")
+    if bundle.encoder is not None:
+        cloud = bundle.encoder.reference.cloud
+        features = encode_cloud(bundle.encoder.encoder, cloud,
+                                np.zeros_like(cloud) if bundle.encoder.encoder.config.use_color else None)
+        if not np.isfinite(features).all():
+            raise BundleError(f"{bundle.path}: warm-up encoder features are not finite")
+    return time.perf_counter() - start

@@ -23,6 +23,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from dexknot.core.errors import DexKnotError
 from dexknot.deploy.bundle import BundleError, load_bundle
 from dexknot.deploy.settings import runtime_settings
 from dexknot.deploy.targets import HttpTarget, TargetError, parse_target, push
@@ -34,7 +35,7 @@ BUNDLE_ARTIFACT = "bundle"
 TAG_BUNDLE_VERSION = "dexknot.bundle_version"
 
 
-class DeployError(RuntimeError):
+class DeployError(DexKnotError, RuntimeError):
     """The deploy cannot complete (names the file, target or runtime)."""
 
 
@@ -54,7 +55,7 @@ def training_run_ids(params: Any, method: str) -> dict[str, str]:
 
 
 def provenance(params: Any, run: Any, method: str) -> dict[str, Any]:
-    from dexknot.tracking import TAG_DVC_EXP_NAME, TAG_GIT_COMMIT
+    from dexknot.experiment_tracking import TAG_DVC_EXP_NAME, TAG_GIT_COMMIT
 
     tags = run.client.get_run(run.run_id).data.tags
     return {"git_commit": tags.get(TAG_GIT_COMMIT), "dvc_exp_name": tags.get(TAG_DVC_EXP_NAME),
@@ -114,8 +115,7 @@ def confirm_runtime(url: str, version: str, token_env: str, token_file_env: str,
 
 def deploy(params: Any, run: Any) -> dict[str, Any]:
     """The stage body (see the module docstring); writes ``deploy.report``, returns the stage metrics."""
-    from dexknot.deploy.bundle import export_bundle
-    from dexknot.runtime.server import warm_up
+    from dexknot.deploy.bundle import export_bundle, warm_up
 
     cfg = params.deploy
     method = cfg.method

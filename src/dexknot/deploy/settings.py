@@ -13,15 +13,16 @@ from typing import Any, TypeVar
 from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
+from dexknot.core.errors import DexKnotError
 from dexknot.config import RobotParams
-from dexknot.perception.params import CloudParams, KeypointParams, TrackerParams
-from dexknot.policy.online_keypoints import ONLINE_SOURCES, KeypointSettings
-from dexknot.robot.joints import JOINT_LIMITS, JOINT_NAMES
+from dexknot.config.perception import CloudParams, KeypointParams, TrackerParams
+from dexknot.perception.online_keypoints import ONLINE_SOURCES, KeypointSettings
+from dexknot.core.joints import JOINT_LIMITS, JOINT_NAMES
 
 T = TypeVar("T")
 
 
-class SettingsError(ValueError):
+class SettingsError(DexKnotError, ValueError):
     """A ``runtime.json`` section that does not match its schema."""
 
 

@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any
 from urllib.parse import urlsplit
 
+from dexknot.core.errors import DexKnotError
 from dexknot.deploy.bundle import SUMS_FILE, BundleError, verify_bundle
 from dexknot.deploy.releases import CURRENT, PREVIOUS, RELEASES, STAGING, ReleaseStore
 
@@ -35,7 +36,7 @@ DEFAULT_TOKEN_ENV = "DEXKNOT_DEPLOY_TOKEN"
 DEFAULT_TOKEN_FILE_ENV = "DEXKNOT_DEPLOY_TOKEN_FILE"
 
 
-class TargetError(RuntimeError):
+class TargetError(DexKnotError, RuntimeError):
     """A target that cannot be parsed or reached, or a push that failed (names the target)."""
 
 

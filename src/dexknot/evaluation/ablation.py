@@ -16,7 +16,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from dexknot.config import DEFORMATION_LABELS
+from dexknot.core.errors import DexKnotError
+from dexknot.core.labels import DEFORMATION_LABELS
 from dexknot.evaluation.eval_report import ALL, SPLIT_TITLES, wilson_interval
 from dexknot.io.atomic import atomic_write_bytes
 
@@ -28,7 +29,7 @@ DEMOS_METRICS = "reports/metrics/demos.json"
 ABLATION_PARAMS = ("pairs.exclude_deformations", "demos.keypoint_source", "evaluate.keypoint_source")
 
 
-class AblationError(RuntimeError):
+class AblationError(DexKnotError, RuntimeError):
     """``dvc exp show`` failed or gave no experiment with evaluation metrics."""
 
 

@@ -4,7 +4,7 @@ One trial (:func:`run_trial`) builds the world for a (bag, deformation) start st
 from ``attempt_seed(seed, "<bag>_<deformation>", trial)`` (the expert's attempt seeds, so
 the same trial index gives every method the same start state), then runs
 ``evaluate.steps`` control steps at ``synth.demos.fps`` through the shared episode loop
-(:func:`dexknot.sim.demonstration.simulate_episode`). A trained policy is driven by the
+(:func:`dexknot.sim.episode.simulate_episode`). A trained policy is driven by the
 :class:`~dexknot.policy.controller.RecedingHorizonController` from the rendered head
 camera through the demos stage's perception code: online keypoints (DexKnot), the DP3
 cloud, the DP image, with the robot runtime's per-step code
@@ -39,17 +39,18 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from dexknot.core.errors import DexKnotError
 from dexknot.config import EvaluateParams, KnotParams, Params, RobotParams, SynthParams
-from dexknot.pipeline import stage_seed
+from dexknot.core.seeds import stage_seed
 from dexknot.policy.closed_loop_inputs import diffusion_generator, limit_actions, policy_field
 from dexknot.policy.demo_preprocess import EpisodeInputs, episode_inputs, load_identifier
-from dexknot.policy.online_keypoints import Camera, KeypointPerceptionError, OnlineKeypoints
-from dexknot.policy.params import METHODS
-from dexknot.robot.joints import JOINT_LIMITS
+from dexknot.perception.online_keypoints import Camera, KeypointPerceptionError, OnlineKeypoints
+from dexknot.config.policy import METHODS
+from dexknot.core.joints import JOINT_LIMITS
 from dexknot.sim.catalog import CatalogError, load_catalog
-from dexknot.sim.demonstration import (CommanderFactory, ExpertCommander, HeadCameraInfo, SimulatedEpisode,
+from dexknot.sim.episode import (CommanderFactory, ExpertCommander, HeadCameraInfo, SimulatedEpisode,
                                        StepObservation, simulate_episode)
-from dexknot.sim.demos import attempt_seed
+from dexknot.sim.expert_demos import attempt_seed
 from dexknot.sim.knot_check import STAGES
 
 log = logging.getLogger(__name__)
@@ -58,7 +59,7 @@ TRAINED_METHODS = METHODS
 SPLITS = ("seen", "unseen")
 
 
-class EvaluationError(RuntimeError):
+class EvaluationError(DexKnotError, RuntimeError):
     """The evaluation cannot run (missing policy, unknown bag, bad catalog)."""
 
 
@@ -124,7 +125,8 @@ def plan_trials(params: EvaluateParams) -> list[TrialSpec]:
 
 @functools.lru_cache(maxsize=4)
 def _load_policy(path: str):
-    from dexknot.models.checkpoint import CheckpointError, load_policy
+    from dexknot.training.checkpoint import load_policy
+    from dexknot.core.errors import CheckpointError
 
     try:
         return load_policy(path)

@@ -1,6 +1,6 @@
 """A labelled validation suite for the knot check: cases of known truth through the evaluation's episode loop.
 
-Every case is an episode of :func:`dexknot.sim.demonstration.simulate_episode` (the loop the
+Every case is an episode of :func:`dexknot.sim.episode.simulate_episode` (the loop the
 expert demonstrations, the evaluation and the runtime's simulated client use, with the same knot
 check and tug), from seeded, untied start states in every deformation state. Families:
 
@@ -43,10 +43,10 @@ import numpy as np
 from tqdm import tqdm
 
 from dexknot.config import CheckKnotsParams, KnotParams, RobotParams, SynthParams
-from dexknot.robot.joints import JOINT_LIMITS, SIDES, joint_slice
+from dexknot.core.joints import JOINT_LIMITS, SIDES, joint_slice
 from dexknot.sim.camera import HeadCamera
 from dexknot.sim.catalog import load_catalog
-from dexknot.sim.demonstration import ExpertCommander, StepObservation, simulate_episode, tug_world
+from dexknot.sim.episode import ExpertCommander, StepObservation, simulate_episode, tug_world
 from dexknot.sim.expert import ScriptedExpert, Segment
 from dexknot.sim.grasp import hand_command
 from dexknot.sim.keypoints import point_at_fraction

@@ -3,7 +3,7 @@
 A lab with its own teleoperation data writes one file per episode in this layout (the
 simulated expert writes exactly the same files)::
 
-    /observations/qpos               (T, 26) float   joint state s_t, radians, order of dexknot.robot.joints
+    /observations/qpos               (T, 26) float   joint state s_t, radians, order of dexknot.core.joints
     /action                          (T, 26) float   commanded joint positions a_t, radians, same order
     /observations/images/head_rgb    (T, H, W, 3) uint8   head camera colour
     /observations/images/head_depth  (T, H, W) uint16     depth aligned to colour, units of depth_scale (mm)
@@ -36,12 +36,13 @@ from typing import Any
 import h5py
 import numpy as np
 
-from dexknot.config import DEFORMATION_LABELS
-from dexknot.io.recording import Intrinsics, RecordingError, parse_camera_to_base
-from dexknot.robot.joints import JOINT_LIMITS, JOINT_NAMES, N_JOINTS
+from dexknot.core.labels import DEFORMATION_LABELS
+from dexknot.io.recording import RecordingError, parse_camera_to_base
+from dexknot.core.camera import Intrinsics
+from dexknot.core.joints import JOINT_LIMITS, JOINT_NAMES, N_JOINTS
+from dexknot.core.keypoints import N_KEYPOINTS
 
 FORMAT_VERSION = 1
-N_KEYPOINTS = 10
 QPOS = "observations/qpos"
 ACTION = "action"
 HEAD_RGB = "observations/images/head_rgb"

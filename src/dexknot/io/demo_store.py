@@ -8,7 +8,7 @@ marking where each episode stops)::
         data/keypoints           (N, 10, 3)      float32 metres, base frame: x_t (last valid value
                                                  held where the keypoint could not be lifted)
         data/keypoints_valid     (N, 10)         bool    lifted (or identified) at this step
-        data/state               (N, 26)         float32 radians, joint order of dexknot.robot.joints
+        data/state               (N, 26)         float32 radians, joint order of dexknot.core.joints
         data/action              (N, 26)         float32 radians
         data/pointcloud          (N, n_points, 3) float32 metres, base frame (DP3 input)
         data/image               (N, h, w, 3)    uint8   head RGB, downsized (DP input)
@@ -34,6 +34,7 @@ import numpy as np
 import zarr
 from zarr.codecs import ZstdCodec
 
+from dexknot.core.errors import DexKnotError
 from dexknot.io.atomic import atomic_directory
 
 STORE_VERSION = 1
@@ -52,7 +53,7 @@ FIELDS: dict[str, tuple[str, tuple[str, ...]]] = {
 NORMALIZED_FIELDS = {"action": (1,), "state": (1,), "keypoints": (1, 2), "pointcloud": (2,)}
 
 
-class DemoStoreError(ValueError):
+class DemoStoreError(DexKnotError, ValueError):
     """A demo store that does not match the documented layout."""
 
 

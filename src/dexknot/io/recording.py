@@ -28,20 +28,22 @@ from typing import Any
 import cv2
 import numpy as np
 
-from dexknot.config import DEFORMATION_LABELS
+from dexknot.core.camera import Intrinsics
+from dexknot.core.errors import DexKnotError
+from dexknot.core.keypoints import N_KEYPOINTS
+from dexknot.core.labels import DEFORMATION_LABELS
 from dexknot.io.atomic import atomic_directory
 
 log = logging.getLogger(__name__)
 
 FORMAT_VERSION = 1
 DEFORMATIONS = DEFORMATION_LABELS
-N_KEYPOINTS = 10
 RGB_SUFFIXES = (".png", ".jpg", ".jpeg")
 GROUND_TRUTH_FILE = "gt/ground_truth.npz"
 _FRAME_NAME = re.compile(r"^(\d+)$")
 
 
-class RecordingError(ValueError):
+class RecordingError(DexKnotError, ValueError):
     """A recording that does not match the format.
 
     Args:
@@ -55,22 +57,6 @@ class RecordingError(ValueError):
         self.field = field
         self.problem = problem
         super().__init__(f"{path}: {field}: {problem}")
-
-
-@dataclass(frozen=True)
-class Intrinsics:
-    """Pinhole intrinsics of the colour camera (pixels); depth is aligned to colour."""
-
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-    width: int
-    height: int
-
-    def matrix(self) -> np.ndarray:
-        """(3, 3) float64 camera matrix K."""
-        return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
 
 
 @dataclass(frozen=True)

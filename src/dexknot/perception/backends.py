@@ -20,8 +20,9 @@ from typing import Any
 
 import numpy as np
 
-from dexknot.perception.geometry import PinholeIntrinsics
-from dexknot.perception.params import (
+from dexknot.core.errors import DexKnotError
+from dexknot.core.camera import Intrinsics
+from dexknot.config.perception import (
     FIRST_FRAME_BACKENDS,
     PROPAGATION_BACKENDS,
     TRACKER_BACKENDS,
@@ -41,7 +42,7 @@ log = logging.getLogger(__name__)
 
 
 
-class BackendUnavailableError(RuntimeError):
+class BackendUnavailableError(DexKnotError, RuntimeError):
     """A learned back-end was asked for but its package or checkpoint is missing."""
 
 
@@ -333,7 +334,7 @@ class CoTrackerOnlineTracker:
         return self._points.copy(), self._visible.copy()
 
 
-def make_segmenter(params: SegmentationParams, intrinsics: PinholeIntrinsics, depth_scale: float) -> Segmenter:
+def make_segmenter(params: SegmentationParams, intrinsics: Intrinsics, depth_scale: float) -> Segmenter:
     """A :class:`Segmenter` from params ``track.segmentation``.
 
     ``params.first_frame`` is one of :data:`FIRST_FRAME_BACKENDS`, ``params.propagation`` one

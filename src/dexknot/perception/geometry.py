@@ -17,25 +17,16 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
-from typing import Protocol
 
 import cv2
 import fpsample
 import numpy as np
 import open3d as o3d
 
-from dexknot.perception.params import OUTLIER_METHODS, CloudParams
+from dexknot.core.camera import Intrinsics
+from dexknot.config.perception import OUTLIER_METHODS, CloudParams
 
 log = logging.getLogger(__name__)
-
-
-class PinholeIntrinsics(Protocol):
-    """Anything with pinhole intrinsics in pixels (e.g. ``dexknot.io.recording.Intrinsics``)."""
-
-    fx: float
-    fy: float
-    cx: float
-    cy: float
 
 
 def _check_transform(camera_to_base: np.ndarray) -> np.ndarray:
@@ -65,7 +56,7 @@ def transform_points(transform: np.ndarray, points: np.ndarray) -> np.ndarray:
 
 def back_project(
     depth: np.ndarray,
-    intrinsics: PinholeIntrinsics,
+    intrinsics: Intrinsics,
     depth_scale: float,
     mask: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -108,7 +99,7 @@ def crop_to_box(points: np.ndarray, box_min: np.ndarray, box_max: np.ndarray) ->
     return np.all((points >= lo) & (points <= hi), axis=1)
 
 
-def box_pixels(depth: np.ndarray, intrinsics: PinholeIntrinsics, depth_scale: float, camera_to_base: np.ndarray,
+def box_pixels(depth: np.ndarray, intrinsics: Intrinsics, depth_scale: float, camera_to_base: np.ndarray,
                box_min: np.ndarray, box_max: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Base-frame points (N, 3) metres and flat pixel indices (N,) of the valid depth pixels inside the box."""
     points, pixel_index = back_project(depth, intrinsics, depth_scale)
@@ -159,7 +150,7 @@ def remove_statistical_outliers(points: np.ndarray, nb_neighbors: int, std_ratio
 def image_statistical_outliers(
     depth: np.ndarray,
     valid: np.ndarray,
-    intrinsics: PinholeIntrinsics,
+    intrinsics: Intrinsics,
     depth_scale: float,
     window_radius: int,
     std_ratio: float,
@@ -254,7 +245,7 @@ class Cloud:
 def build_cloud(
     depth: np.ndarray,
     mask: np.ndarray | None,
-    intrinsics: PinholeIntrinsics,
+    intrinsics: Intrinsics,
     depth_scale: float,
     camera_to_base: np.ndarray,
     params: CloudParams,
@@ -398,7 +389,7 @@ def lift_keypoints(
     points_xy: np.ndarray,
     visible: np.ndarray,
     depth: np.ndarray,
-    intrinsics: PinholeIntrinsics,
+    intrinsics: Intrinsics,
     depth_scale: float,
     camera_to_base: np.ndarray,
     window_radius: int,

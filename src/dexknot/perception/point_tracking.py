@@ -34,7 +34,7 @@ import cv2
 import numpy as np
 
 from dexknot.perception.geometry import lookup_depth
-from dexknot.perception.params import LKTrackerParams
+from dexknot.config.perception import LKTrackerParams
 
 log = logging.getLogger(__name__)
 

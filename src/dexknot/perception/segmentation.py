@@ -37,8 +37,8 @@ import cv2
 import numpy as np
 from scipy.ndimage import gaussian_filter
 
-from dexknot.perception.geometry import PinholeIntrinsics
-from dexknot.perception.params import ClassicalSegmenterParams
+from dexknot.core.camera import Intrinsics
+from dexknot.config.perception import ClassicalSegmenterParams
 
 log = logging.getLogger(__name__)
 
@@ -160,7 +160,7 @@ class ClassicalSegmenter:
         depth_scale: metres per depth unit of the depth images (from the recording's metadata).
     """
 
-    def __init__(self, params: ClassicalSegmenterParams, intrinsics: PinholeIntrinsics, depth_scale: float):
+    def __init__(self, params: ClassicalSegmenterParams, intrinsics: Intrinsics, depth_scale: float):
         if not depth_scale > 0:
             raise ValueError(f"depth_scale: expected > 0 metres per depth unit, got {depth_scale}")
         self.params = params
@@ -395,7 +395,7 @@ class ClassicalSegmenter:
         return touched[labels].astype(np.uint8)
 
 
-def classical_segmenter(params: ClassicalSegmenterParams, intrinsics: PinholeIntrinsics, depth_scale: float) -> Segmenter:
+def classical_segmenter(params: ClassicalSegmenterParams, intrinsics: Intrinsics, depth_scale: float) -> Segmenter:
     """The default :class:`Segmenter`: classical first frame and classical propagation."""
     backend = ClassicalSegmenter(params, intrinsics, depth_scale)
     return Segmenter(backend, backend)

@@ -15,10 +15,10 @@ same algorithm on the reversed frames):
 Problems of the input (annotation on missing depth, empty masks, all keypoints lost,
 invalid clouds) are reported per video as warnings; a video with no valid frame, or one
 that cannot be read, is *unusable*. When the ingested video carries synthetic ground
-truth, tracking quality is measured (:mod:`dexknot.evaluation.tracking_report`).
+truth, tracking quality is measured (:mod:`dexknot.perception.tracking_report`).
 
 :func:`track_videos` runs all videos in a spawn process pool with a progress bar and
-writes the store of :mod:`dexknot.perception.track_store`. Randomness (only the
+writes the store of :mod:`dexknot.io.track_store`. Randomness (only the
 with-replacement fill of small clouds) comes from ``SeedSequence([seed, crc32(video_id),
 frame])``, so the output does not depend on worker count or order.
 """
@@ -39,25 +39,26 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from dexknot.core.errors import DexKnotError
 from dexknot.io.store import IngestedVideo
 from dexknot.perception.backends import make_point_tracker, make_segmenter
 from dexknot.perception.geometry import attach_to_cloud, build_cloud, lift_keypoints, lookup_depth
 from dexknot.perception.segmentation import SegmentationPrompt
-from dexknot.perception.track_store import write_track_index, write_tracked_video
+from dexknot.io.track_store import write_track_index, write_tracked_video
+from dexknot.core.keypoints import N_KEYPOINTS
 
 log = logging.getLogger(__name__)
 
-N_KEYPOINTS = 10
 MAX_LISTED_FRAMES = 20  # frame lists in warnings are cut after this many entries (readability)
 
 
-class TrackError(RuntimeError):
+class TrackError(DexKnotError, RuntimeError):
     """The track stage cannot complete (no input, or too many unusable videos)."""
 
 
 @dataclass
 class VideoTracks:
-    """All per-frame outputs of one video (shapes as in :mod:`dexknot.perception.track_store`)."""
+    """All per-frame outputs of one video (shapes as in :mod:`dexknot.io.track_store`)."""
 
     arrays: dict[str, np.ndarray]
     warnings: list[str] = field(default_factory=list)
@@ -177,7 +178,7 @@ def track_ingested_video(video: IngestedVideo, params: Any, seed: int) -> VideoT
 
 def _track_one(path: Path, out_dir: Path, params: Any, seed: int) -> dict[str, Any]:
     """Worker: track one ingested video, write its group, return its report entry."""
-    from dexknot.evaluation.tracking_report import video_quality
+    from dexknot.perception.tracking_report import video_quality
 
     start = time.perf_counter()
     try:

@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from dexknot.models.diffusion_policy import DiffusionPolicy
+from dexknot.policy.diffusion_policy import DiffusionPolicy
 
 logger = logging.getLogger(__name__)
 

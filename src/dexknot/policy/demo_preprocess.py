@@ -3,7 +3,7 @@
 Per episode (:func:`preprocess_episode`), online as the robot sees it at run time:
 1. keypoints x_t (10 x 3, base frame) from ``keypoint_source``: ``track`` (default, the
    paper) and ``reidentify`` (the "w/o TAP" ablation) through
-   :class:`dexknot.policy.online_keypoints.OnlineKeypoints`, the provider the controller
+   :class:`dexknot.perception.online_keypoints.OnlineKeypoints`, the provider the controller
    uses at run time; ``ground_truth`` (oracle, diagnosis only) reads the synthetic
    ``/ground_truth/keypoints_3d``;
 2. the DP3 cloud (``demos.policy_cloud``, workspace crop + FPS, no segmentation, as DP3);
@@ -36,14 +36,15 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from dexknot.core.errors import DexKnotError
 from dexknot.config import RobotParams
 from dexknot.io.demo_episode import DemoEpisodeFile
 from dexknot.io.demo_store import normalizer_stats, write_demo_store
 from dexknot.perception.geometry import build_cloud
-from dexknot.perception.params import CloudParams, KeypointParams, TrackerParams
-from dexknot.policy.online_keypoints import (N_KEYPOINTS, Camera, KeypointPerceptionError, KeypointSettings,
-                                              OnlineKeypoints)
-from dexknot.policy.params import DemosParams
+from dexknot.config.perception import CloudParams, KeypointParams, TrackerParams
+from dexknot.perception.online_keypoints import Camera, KeypointPerceptionError, KeypointSettings, OnlineKeypoints
+from dexknot.core.keypoints import N_KEYPOINTS
+from dexknot.config.policy import DemosParams
 
 log = logging.getLogger(__name__)
 
@@ -51,7 +52,7 @@ CURVE_BINS = 20  # episode progress bins of the keypoint-error-over-time curve
 _IDENTIFY_PURPOSE, _POLICY_PURPOSE = 0, 1  # SeedSequence keys: the two clouds draw independent fills
 
 
-class DemoPreprocessError(RuntimeError):
+class DemoPreprocessError(DexKnotError, RuntimeError):
     """An episode or the encoder files cannot be preprocessed (names the file and what is wrong)."""
 
 
@@ -107,12 +108,13 @@ def load_identifier(encoder_checkpoint: str, reference: str) -> tuple[Any, Any]:
 
 @functools.lru_cache(maxsize=2)
 def _load_identifier(encoder_stamp: tuple[str, int, int], reference_stamp: tuple[str, int, int]) -> tuple[Any, Any]:
-    from dexknot.models.pointnet2 import CheckpointError, load_encoder
-    from dexknot.policy.keypoint_identification import ReferenceError, ReferenceObservation
+    from dexknot.correspondence.pointnet2 import load_encoder
+    from dexknot.core.errors import CheckpointError
+    from dexknot.correspondence.identification import KeypointReferenceError, ReferenceObservation
 
     try:
         return load_encoder(encoder_stamp[0]), ReferenceObservation.load(reference_stamp[0])
-    except (CheckpointError, ReferenceError) as exc:
+    except (CheckpointError, KeypointReferenceError) as exc:
         raise DemoPreprocessError(str(exc)) from exc
 
 

@@ -17,8 +17,10 @@ import numpy as np
 import torch
 from torch import nn
 
+from dexknot.core.errors import DexKnotError
 
-class NormalizerError(ValueError):
+
+class NormalizerError(DexKnotError, ValueError):
     """Statistics or inputs that do not fit a normaliser."""
 
 

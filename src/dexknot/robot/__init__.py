@@ -1,1 +1,3 @@
-"""The dual-arm dexterous robot: joint order and limits shared by the sim, demos, policy and runtime."""
+"""The dual-arm dexterous robot's kinematic model (MJCF built in ``model``), shared by the
+simulated world and by perception's self-filter on the real robot (MuJoCo as kinematics only).
+The joint order and limits are in :mod:`dexknot.core.joints`."""

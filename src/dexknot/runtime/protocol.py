@@ -7,7 +7,7 @@ accepted too). Decoding builds arrays from plain bytes only (numeric and bool dt
 objects, so a frame cannot run code.
 
 Observation (one binary frame, a map):
-    ``state``          (26,) float, joint angles in radians (:mod:`dexknot.robot.joints` order)
+    ``state``          (26,) float, joint angles in radians (:mod:`dexknot.core.joints` order)
     ``episode_start``  bool; keypoints are identified on this frame, then tracked
     ``rgb``            (H, W, 3) uint8 head camera image
     ``depth``          (H, W) uint16 depth units aligned to the colour image (0 = no return)
@@ -31,13 +31,15 @@ from typing import Any
 import msgpack
 import numpy as np
 
+from dexknot.core.errors import DexKnotError
+
 ALLOWED_DTYPE_KINDS = "biuf"  # bool, signed, unsigned, float: plain bytes with no object semantics
 _ND, _NG = b"__ndarray__", b"__npgeneric__"
 MAX_EPISODE_SEED = 2**63 - 1  # torch.Generator.manual_seed takes a signed 64-bit seed
 _KIND_NAMES = {"b": "bool", "i": "int", "u": "unsigned int", "f": "float"}
 
 
-class ProtocolError(ValueError):
+class ProtocolError(DexKnotError, ValueError):
     """An observation frame that cannot be used (sent back to the client as the error text)."""
 
 

@@ -27,17 +27,18 @@ from typing import Any
 
 import numpy as np
 
+from dexknot.core.errors import DexKnotError
 from dexknot.config import Params, RobotClientParams
 from dexknot.evaluation.closed_loop import (EvalContext, TrialSpec, commander_factory, episode_seed, init_worker,
                                             params_context, simulate_trial, trial_result)
-from dexknot.robot.joints import N_JOINTS
+from dexknot.core.joints import N_JOINTS
 from dexknot.sim.catalog import load_catalog
-from dexknot.sim.demonstration import HeadCameraInfo, SimulatedEpisode, StepObservation
+from dexknot.sim.episode import HeadCameraInfo, SimulatedEpisode, StepObservation
 
 log = logging.getLogger(__name__)
 
 
-class RobotClientError(RuntimeError):
+class RobotClientError(DexKnotError, RuntimeError):
     """The runtime's reply cannot be applied, or the episode cannot be set up (names what is wrong)."""
 
 

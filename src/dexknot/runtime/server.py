@@ -33,26 +33,25 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import torch
 from websockets.asyncio.server import ServerConnection, serve
 from websockets.exceptions import ConnectionClosed
 from websockets.http11 import Request, Response
 
-from dexknot.deploy.bundle import BundleError, LoadedBundle, load_bundle, verify_bundle
+from dexknot.core.errors import DexKnotError
+from dexknot.deploy.bundle import BundleError, load_bundle, verify_bundle, warm_up
 from dexknot.deploy.releases import ReleaseStore
-from dexknot.robot.joints import N_JOINTS
+from dexknot.core.joints import N_JOINTS
 from dexknot.runtime.protocol import ProtocolError, packb, parse_observation, unpackb
 from dexknot.runtime.session import ActiveBundle, PolicyPool, PolicySession
 
 log = logging.getLogger(__name__)
 
 ERROR_CLOSE_CODE = 1011  # "internal error" in RFC 6455; the openpi client's error convention
-WARMUP_SEED = 0
 UPLOAD_CHUNK = 1 << 20
 
 
-class RuntimeStartError(RuntimeError):
+class RuntimeStartError(DexKnotError, RuntimeError):
     """The runtime has no bundle it can serve (names what failed)."""
 
 
@@ -67,37 +66,6 @@ class ServerConfig:
     max_upload_bytes: int = 2 * 1024 * 1024 * 1024
     token: str | None = None
     seed: int = 0
-
-
-def warm_up(bundle: LoadedBundle) -> float:
-    """One DDIM chunk (and one encoder pass) on neutral inputs; returns seconds. Raises BundleError on non-finite output."""
-    start = time.perf_counter()
-    policy = bundle.policy
-    config = policy.config
-    limits = policy.joint_limits.cpu().numpy()
-    state = torch.as_tensor(limits.mean(axis=1), dtype=torch.float32).expand(1, config.n_obs_steps, -1)
-    obs: dict[str, torch.Tensor] = {"state": state}
-    if config.obs_type == "keypoints":
-        obs["keypoints"] = torch.zeros(1, config.n_obs_steps, config.n_keypoints, 3)
-    elif config.obs_type == "pointcloud":
-        obs["pointcloud"] = torch.zeros(1, config.n_obs_steps, config.n_points, 3)
-    else:
-        obs["image"] = torch.zeros(1, config.n_obs_steps, *config.image_shape, dtype=torch.uint8)
-    steps = int(bundle.runtime["safety"]["num_inference_steps"])
-    with torch.inference_mode():
-        chunk = policy.predict_action_chunk(obs, generator=torch.Generator().manual_seed(WARMUP_SEED),
-                                            num_inference_steps=steps)
-    if tuple(chunk.shape) != (1, config.horizon, N_JOINTS) or not torch.isfinite(chunk).all():
-        raise BundleError(f"{bundle.path}: warm-up chunk has shape {tuple(chunk.shape)} or non-finite values")
-    if bundle.encoder is not None:
-        from dexknot.policy.keypoint_identification import encode_cloud
-
-        cloud = bundle.encoder.reference.cloud
-        features = encode_cloud(bundle.encoder.encoder, cloud,
-                                np.zeros_like(cloud) if bundle.encoder.encoder.config.use_color else None)
-        if not np.isfinite(features).all():
-            raise BundleError(f"{bundle.path}: warm-up encoder features are not finite")
-    return time.perf_counter() - start
 
 
 def prepare(path: str | Path, copies: int) -> ActiveBundle:

@@ -5,7 +5,7 @@ A :class:`PolicySession` belongs to one websocket connection. Per observation it
 2. perceives the policy's observation field exactly as the in-process evaluation does
    (:func:`dexknot.policy.closed_loop_inputs.policy_field`, random draws from the episode seed):
    keypoints identified at episode start and tracked after
-   (:class:`dexknot.policy.online_keypoints.OnlineKeypoints`), or the DP3 cloud, or the resized head image,
+   (:class:`dexknot.perception.online_keypoints.OnlineKeypoints`), or the DP3 cloud, or the resized head image,
 3. steps the :class:`dexknot.policy.controller.RecedingHorizonController` (a new chunk every
    ``n_action_steps`` steps, DDIM with ``safety.num_inference_steps``),
 4. filters the remaining chunk: joint limits, then at most ``safety.max_joint_step`` change
@@ -28,27 +28,16 @@ from typing import Any
 import numpy as np
 import torch
 
+from dexknot.core.camera import Intrinsics
 from dexknot.deploy.bundle import LoadedBundle
 from dexknot.deploy.settings import cloud_settings, keypoint_settings
 from dexknot.policy.closed_loop_inputs import diffusion_generator, limit_actions, policy_field
 from dexknot.policy.controller import RecedingHorizonController, policy_chunk_fn
-from dexknot.policy.online_keypoints import Camera, KeypointPerceptionError, OnlineKeypoints
-from dexknot.robot.joints import JOINT_LIMITS
+from dexknot.perception.online_keypoints import Camera, KeypointPerceptionError, OnlineKeypoints
+from dexknot.core.joints import JOINT_LIMITS
 from dexknot.runtime.protocol import MAX_EPISODE_SEED, Observation, ProtocolError
 
-__all__ = ["ActiveBundle", "Pinhole", "PolicyPool", "PolicySession", "limit_actions"]
-
-
-@dataclass(frozen=True)
-class Pinhole:
-    """Intrinsics of an observation (pixels)."""
-
-    fx: float
-    fy: float
-    cx: float
-    cy: float
-    width: int
-    height: int
+__all__ = ["ActiveBundle", "PolicyPool", "PolicySession", "limit_actions"]
 
 
 class PolicyPool:
@@ -126,7 +115,7 @@ class PolicySession:
     def _camera(obs: Observation) -> Camera:
         fx, fy, cx, cy = obs.intrinsics
         height, width = obs.depth.shape
-        return Camera(Pinhole(fx, fy, cx, cy, width, height), obs.depth_scale, obs.camera_to_base)
+        return Camera(Intrinsics(fx, fy, cx, cy, width, height), obs.depth_scale, obs.camera_to_base)
 
     def _perceive(self, obs: Observation) -> dict[str, np.ndarray]:
         runtime = self.active.bundle.runtime

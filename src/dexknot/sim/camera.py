@@ -14,7 +14,7 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from dexknot.io.recording import Intrinsics
+from dexknot.core.camera import Intrinsics
 
 # MuJoCo object type of flexes in segmentation renders (mjOBJ_FLEX).
 OBJ_GEOM = int(mujoco.mjtObj.mjOBJ_GEOM)

@@ -31,14 +31,15 @@ from typing import Any
 import numpy as np
 import yaml
 
-from dexknot.config import DEFORMATION_LABELS
+from dexknot.core.errors import DexKnotError
+from dexknot.core.labels import DEFORMATION_LABELS
 
 BODY_SHAPES = ("box", "ellipsoid")
 TEXTURE_KINDS = ("checker", "gradient", "flat")
 SET_NAMES = ("correspondence", "demonstration", "evaluation")
 
 
-class CatalogError(ValueError):
+class CatalogError(DexKnotError, ValueError):
     """A catalog file that is malformed; the message names file, bag and field."""
 
     def __init__(self, path: str | Path, bag: str | None, field: str, problem: str):

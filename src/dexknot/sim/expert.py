@@ -44,7 +44,7 @@ from typing import Callable
 import numpy as np
 
 from dexknot.config import SynthExpertParams
-from dexknot.robot.joints import N_JOINTS, SIDES, joint_slice
+from dexknot.core.joints import N_JOINTS, SIDES, joint_slice
 from dexknot.sim.grasp import hand_command
 from dexknot.sim.keypoints import keypoints_from_handles, point_at_fraction
 from dexknot.sim.robot_world import RobotWorld

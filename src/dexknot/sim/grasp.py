@@ -24,9 +24,9 @@ import mujoco
 import numpy as np
 
 from dexknot.config import RobotParams
-from dexknot.robot.joints import HAND_JOINTS, SIDES, joint_slice
+from dexknot.core.joints import HAND_JOINTS, SIDES, joint_slice
 from dexknot.sim.bag_model import HANDLES
-from dexknot.sim.robot_model import PINCH_POSTURE
+from dexknot.robot.model import PINCH_POSTURE
 
 _INDEX = HAND_JOINTS.index("index")
 _THUMB_FLEX = HAND_JOINTS.index("thumb_flex")
@@ -60,7 +60,7 @@ class GraspController:
     """Activates and releases the two grasp welds from the hands' closure commands.
 
     Args:
-        model: compiled robot world (:func:`dexknot.sim.robot_model.add_robot`).
+        model: compiled robot world (:func:`dexknot.robot.model.add_robot`).
         params: ``robot`` params (radius, closure thresholds, torque scale).
     """
 

@@ -15,7 +15,7 @@ import mujoco
 import numpy as np
 
 from dexknot.config import RobotParams
-from dexknot.robot.joints import ARM_LIMITS
+from dexknot.core.joints import ARM_LIMITS
 
 
 @dataclass(frozen=True)

@@ -37,16 +37,9 @@ from __future__ import annotations
 
 import numpy as np
 
-N_KEYPOINTS = 10
-KEYPOINTS_PER_HANDLE = 5
+from dexknot.core.keypoints import KEYPOINTS_PER_HANDLE
+
 KEYPOINT_FRACTIONS = tuple((k + 1) / 6.0 for k in range(KEYPOINTS_PER_HANDLE))
-KEYPOINT_NAMES = tuple(
-    [f"left_{f}" for f in ("outer_1", "outer_2", "apex", "inner_2", "inner_1")]
-    + [f"right_{f}" for f in ("inner_1", "inner_2", "apex", "outer_2", "outer_1")])
-LEFT_INNER = (3, 4)
-LEFT_OUTER = (0, 1)
-RIGHT_INNER = (5, 6)
-RIGHT_OUTER = (8, 9)
 
 
 def point_at_fraction(vertices: np.ndarray, fraction: float) -> np.ndarray:

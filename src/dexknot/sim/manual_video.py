@@ -19,8 +19,10 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
+from dexknot.core.errors import DexKnotError
 from dexknot.config import KnotParams, SynthParams
-from dexknot.io.recording import Annotations, Intrinsics, RecordingMeta
+from dexknot.io.recording import Annotations, RecordingMeta
+from dexknot.core.camera import Intrinsics
 from dexknot.sim.bag_model import HANDLES, BagPose, build_world_spec
 from dexknot.sim.camera import LABEL_BAG, LABEL_LEFT_HANDLE, LABEL_RIGHT_HANDLE, HeadCamera, camera_to_base, project
 from dexknot.sim.catalog import BagSpec
@@ -37,7 +39,7 @@ DEPTH_SCALE = 0.001  # metres per depth unit: millimetres, as a D435 writes
 SOURCE = "synthetic:dexknot.sim"
 
 
-class SimulationUnstable(RuntimeError):
+class SimulationUnstable(DexKnotError, RuntimeError):
     """The physics of a video became unstable (NaN, exploding velocity, handle stretch)."""
 
 

@@ -2,7 +2,7 @@
 
 :func:`build_robot_world` samples a deformation state and bag pose (the same samplers as
 the manual-deformation videos), composes :func:`dexknot.sim.bag_model.build_world_spec`
-(without the person's mocap hands) with :func:`dexknot.sim.robot_model.add_robot`,
+(without the person's mocap hands) with :func:`dexknot.robot.model.add_robot`,
 puts the arms at their home posture and lets the handles settle.
 """
 
@@ -13,8 +13,9 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
+from dexknot.core.errors import DexKnotError
 from dexknot.config import KnotParams, RobotParams, SynthParams
-from dexknot.robot.joints import ARM_JOINTS, SIDES
+from dexknot.core.joints import ARM_JOINTS, SIDES
 from dexknot.sim.bag_model import HANDLES, BagPose, build_world_spec
 from dexknot.sim.catalog import BagSpec
 from dexknot.sim.deformation import DeformationSample, handle_curves, sample_deformation
@@ -22,7 +23,7 @@ from dexknot.sim.grasp import GraspController
 from dexknot.sim.ik import ArmIK
 from dexknot.sim.knot_tug import flex_vertices, untied_violation
 from dexknot.sim.manual_video import sample_pose
-from dexknot.sim.robot_model import RobotHandles, add_robot, calibrate_pinch, home_posture
+from dexknot.robot.model import RobotHandles, add_robot, calibrate_pinch, home_posture
 
 
 @dataclass
@@ -62,7 +63,7 @@ class RobotWorld:
                          for h in HANDLES])
 
 
-class StartStateError(RuntimeError):
+class StartStateError(DexKnotError, RuntimeError):
     """No untied start state was drawn within ``synth.start.max_resamples`` redraws."""
 
 

@@ -1,1 +1,0 @@
-"""Networks and their training: correspondence encoder, diffusion policy, checkpoints."""

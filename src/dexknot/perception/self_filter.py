@@ -1,0 +1,128 @@
+"""Robot self-filter: which depth pixels see the robot's own arms and hands.
+
+The encoder was trained on clouds of the bag alone (``track`` segments the bag in the
+recordings), but on the robot the head camera also sees both arms and hands inside the
+workspace box; their points pull the per-cloud normalisation and the argmax of the
+identification away from the bag. Like the URDF self-filters of ROS perception stacks,
+the filter poses the robot's geometric model (:mod:`dexknot.robot.model`: capsules,
+spheres, cylinders and boxes) at the measured 26-D joint state and drops every point
+within ``margin_m`` of a robot geom (signed distance, so points inside count too).
+On a real robot the same model and the calibrated ``camera_to_base`` are all it needs.
+"""
+
+from __future__ import annotations
+
+import mujoco
+import numpy as np
+
+from dexknot.config import RobotParams
+from dexknot.perception.geometry import box_pixels, pixel_mask
+from dexknot.core.camera import Intrinsics
+from dexknot.core.joints import HAND_JOINTS, JOINT_NAMES, N_JOINTS, SIDES
+from dexknot.robot.model import attach_arms, distal_joint
+
+_SPHERE, _CAPSULE, _CYLINDER, _BOX = (int(t) for t in (mujoco.mjtGeom.mjGEOM_SPHERE, mujoco.mjtGeom.mjGEOM_CAPSULE,
+                                                         mujoco.mjtGeom.mjGEOM_CYLINDER, mujoco.mjtGeom.mjGEOM_BOX))
+
+
+def _box_sdf(local: np.ndarray, half: np.ndarray) -> np.ndarray:
+    q = np.abs(local) - half
+    return np.linalg.norm(np.maximum(q, 0.0), axis=-1) + np.minimum(q.max(axis=-1), 0.0)
+
+
+def _capsule_sdf(local: np.ndarray, radius: float, half_length: float) -> np.ndarray:
+    z = np.clip(local[..., 2], -half_length, half_length)
+    axis_point = np.zeros_like(local)
+    axis_point[..., 2] = z
+    return np.linalg.norm(local - axis_point, axis=-1) - radius
+
+
+def _cylinder_sdf(local: np.ndarray, radius: float, half_length: float) -> np.ndarray:
+    d = np.stack([np.linalg.norm(local[..., :2], axis=-1) - radius, np.abs(local[..., 2]) - half_length], axis=-1)
+    return np.linalg.norm(np.maximum(d, 0.0), axis=-1) + np.minimum(d.max(axis=-1), 0.0)
+
+
+class RobotSelfFilter:
+    """Signed distance of base-frame points to the robot posed at a joint state.
+
+    Args:
+        params: the ``robot`` params (mount poses, link radius, distal coupling).
+        margin_m: points closer than this to a robot geom are on the robot (m, >= 0);
+            covers depth noise and the hand stand-in's difference from the real hand.
+    """
+
+    def __init__(self, params: RobotParams, margin_m: float):
+        if margin_m < 0:
+            raise ValueError(f"robot self-filter margin_m: expected >= 0 m, got {margin_m}")
+        spec = mujoco.MjSpec()
+        attach_arms(spec, params)
+        self.model = spec.compile()
+        self.data = mujoco.MjData(self.model)
+        self.margin_m = float(margin_m)
+        self.coupling = float(params.distal_coupling)
+        model = self.model
+        self.qpos_adr = np.array([model.jnt_qposadr[model.joint(n).id] for n in JOINT_NAMES])
+        # Distal finger joints are not in the 26-D state: they follow their driver by the coupling.
+        self.distal = [(model.jnt_qposadr[model.joint(f"{side}_{distal_joint(j)}").id],
+                        JOINT_NAMES.index(f"{side}_hand_{j}"))
+                       for side in SIDES for j in HAND_JOINTS if distal_joint(j)]
+        kinds = {_SPHERE, _CAPSULE, _CYLINDER, _BOX}
+        unsupported = sorted({int(t) for t in model.geom_type} - kinds)
+        if unsupported:
+            raise ValueError(f"robot self-filter: the robot model has geom types {unsupported} (mjtGeom); "
+                             "only spheres, capsules, cylinders and boxes are supported")
+        self.geoms = list(range(model.ngeom))
+
+    def pose(self, state: np.ndarray) -> None:
+        """Place the model at ``state`` (26,) rad in the documented joint order."""
+        state = np.asarray(state, float)
+        if state.shape != (N_JOINTS,) or not np.isfinite(state).all():
+            raise ValueError(f"robot self-filter: joint state must be finite ({N_JOINTS},) rad, got shape "
+                             f"{state.shape}")
+        self.data.qpos[self.qpos_adr] = state
+        for adr, driver in self.distal:
+            self.data.qpos[adr] = self.coupling * state[driver]
+        mujoco.mj_kinematics(self.model, self.data)
+
+    def signed_distance(self, points: np.ndarray, cutoff: float = np.inf) -> np.ndarray:
+        """(N,) signed distance (m; < 0 inside) of base-frame points (N, 3) to the posed robot.
+
+        Distances of ``cutoff`` or more are exact only in being ``>= cutoff`` (a geom's
+        bounding sphere skips the points that cannot come closer, which bounds the cost).
+        """
+        points = np.asarray(points, float)
+        best = np.full(len(points), np.inf)
+        for g in self.geoms:
+            centre_distance = np.linalg.norm(points - self.data.geom_xpos[g], axis=1)
+            near = np.flatnonzero(centre_distance < self.model.geom_rbound[g] + cutoff)
+            if len(near) == 0:
+                continue
+            rot = self.data.geom_xmat[g].reshape(3, 3)
+            local = (points[near] - self.data.geom_xpos[g]) @ rot
+            size = self.model.geom_size[g]
+            kind = int(self.model.geom_type[g])
+            if kind == _SPHERE:
+                dist = np.linalg.norm(local, axis=-1) - size[0]
+            elif kind == _CAPSULE:
+                dist = _capsule_sdf(local, size[0], size[1])
+            elif kind == _CYLINDER:
+                dist = _cylinder_sdf(local, size[0], size[1])
+            else:
+                dist = _box_sdf(local, size)
+            best[near] = np.minimum(best[near], dist)
+        return best
+
+    def on_robot(self, points: np.ndarray, state: np.ndarray) -> np.ndarray:
+        """(N,) bool: base-frame points (N, 3) within ``margin_m`` of the robot at ``state`` (26,)."""
+        self.pose(state)
+        return self.signed_distance(points, cutoff=self.margin_m) < self.margin_m
+
+    def background_mask(self, depth: np.ndarray, intrinsics: Intrinsics, depth_scale: float,
+                        camera_to_base: np.ndarray, state: np.ndarray, box_min: np.ndarray,
+                        box_max: np.ndarray) -> np.ndarray:
+        """(H, W) uint8 mask, 1 where a depth pixel lies inside the base-frame box and off the robot.
+
+        Only the pixels inside the box are tested against the robot (the box bounds the cost).
+        """
+        points, pixel_index = box_pixels(depth, intrinsics, depth_scale, camera_to_base, box_min, box_max)
+        return pixel_mask(pixel_index[~self.on_robot(points, state)], depth.shape)

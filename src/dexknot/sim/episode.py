@@ -1,0 +1,275 @@
+"""Episodes in the robot world: control at 10 Hz, head RGB-D, the knot check (staged diagnostics and the tug).
+
+:func:`simulate_episode` is the episode loop shared by the expert demonstrations and the
+closed-loop evaluation (:mod:`dexknot.evaluation.closed_loop`): world building, stepping,
+instability checks and the knot check, with a :class:`Commander` choosing each command.
+:func:`run_expert_episode` builds the world for a (bag, deformation) start state, runs the
+:class:`dexknot.sim.expert.ScriptedExpert` for ``synth.demos.steps`` control steps and
+returns the recording in the layout of :mod:`dexknot.io.demo_episode` plus the knot
+check's result. At step t the recorded ``qpos`` and images are observed *before* the
+command ``action[t]`` is applied (ALOHA convention); the knot check sees the state after
+each step's physics. Nothing here writes files.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import mujoco
+import numpy as np
+
+from dexknot.config import KnotParams, RobotParams, SynthExpertParams, SynthParams
+from dexknot.io.demo_episode import DemoEpisode, DemoEpisodeMeta
+from dexknot.core.joints import JOINT_LIMITS, SIDES
+from dexknot.sim.camera import HeadCamera, camera_to_base, intrinsics_of
+from dexknot.sim.catalog import BagSpec
+from dexknot.sim.depth_noise import apply_depth_noise, to_depth_units
+from dexknot.sim.expert import ScriptedExpert
+from dexknot.sim.grasp import pinch_closure
+from dexknot.sim.keypoints import keypoints_from_handles
+from dexknot.sim.knot_check import KnotObservation, KnotResult, StagedKnotCheck
+from dexknot.sim.knot_tug import TugResult, tug_test
+from dexknot.sim.manual_video import DEPTH_SCALE
+from dexknot.sim.robot_world import RobotWorld, build_robot_world
+
+SOURCE = "synthetic:dexknot.sim.expert"
+FINGER_LOOP_POINTS = ("index_proximal", "index_distal", "index_tip", "thumb_tip", "thumb_distal", "thumb_proximal")
+
+
+@dataclass
+class ExpertEpisode:
+    """A simulated episode: the recording (images empty when not rendered), the knot result, diagnostics."""
+
+    episode: DemoEpisode
+    knot: KnotResult
+    unstable: str | None
+    max_ik_error: float  # largest pinch-to-waypoint distance after a control step (m)
+    start_rejections: int = 0  # start states drawn and refused (not untied) before this one
+
+
+def knot_observation(world: RobotWorld, command: np.ndarray, robot: RobotParams) -> KnotObservation:
+    """The knot check's view of the current state (true handle vertices and finger geometry)."""
+    data = world.data
+    loops, tips, closed = {}, {}, {}
+    for side in SIDES:
+        points = []
+        for name in FINGER_LOOP_POINTS:
+            if name.endswith("_tip"):
+                points.append(data.site(f"{side}_{name}").xpos.copy())
+            else:
+                points.append(data.body(f"{side}_{name}").xpos.copy())
+        loops[side] = np.asarray(points)
+        tips[side] = np.asarray([points[2], points[3]])
+        closed[side] = pinch_closure(command, side) >= robot.grasp_close
+    handles = {h: world.vertices(h) for h in ("left", "right")}
+    rim = float(0.5 * (handles["left"][0, 2] + handles["right"][0, 2]))
+    held = {side: (None if grasp is None else (grasp.handle, grasp.vertex)) for side, grasp in world.grasps.held.items()}
+    return KnotObservation(handles=handles, finger_loops=loops, fingertips=tips, closed=closed, held=held,
+                           stretch=world.stretch(), rim_height=rim)
+
+
+def tug_world(world: RobotWorld, knot: KnotParams, out: mujoco.MjData | None = None) -> TugResult:
+    """The knot check's tug (:func:`dexknot.sim.knot_tug.tug_test`) on a copy of the world's current state
+    (into ``out`` if given)."""
+    hands = [int(world.grasps.eq[side]) for side in SIDES]
+    return tug_test(world.model, world.data, world.rest_length, world.pose.rotation(), hands, knot, out)
+
+
+@dataclass(frozen=True)
+class StepObservation:
+    """What a commander sees at one control step, before its command is applied.
+
+    ``qpos`` (26,) float64 rad, clipped to the joint limits (as an encoder reports);
+    ``keypoints_gt`` (10, 3) float64 metres, base frame (true handle state, for errors and
+    the oracle); ``rgb`` (H, W, 3) uint8 and ``depth`` (H, W) uint16 depth units of the head
+    camera, or None when the episode is not rendered.
+    """
+
+    step: int
+    qpos: np.ndarray
+    keypoints_gt: np.ndarray
+    rgb: np.ndarray | None
+    depth: np.ndarray | None
+
+
+@dataclass(frozen=True)
+class HeadCameraInfo:
+    """The head camera as perception needs it: intrinsics, metres per depth unit, camera-to-base (4, 4)."""
+
+    intrinsics: Any
+    depth_scale: float
+    camera_to_base: np.ndarray
+
+
+class Commander(Protocol):
+    """Produces the (26,) joint command of each step from its observation (expert, policy, random)."""
+
+    def command(self, observation: StepObservation) -> np.ndarray: ...
+
+    def after_step(self, world: RobotWorld) -> None: ...
+
+
+# (settled world, the episode's commander generator, head camera) -> commander
+CommanderFactory = Callable[[RobotWorld, np.random.Generator, HeadCameraInfo], Commander]
+
+
+@dataclass
+class SimulatedEpisode:
+    """The raw arrays of one simulated episode (leading axis: executed steps) and its outcome."""
+
+    qpos: np.ndarray
+    action: np.ndarray
+    rgb: list[np.ndarray]
+    depth: list[np.ndarray]
+    keypoints_gt: np.ndarray
+    camera: HeadCameraInfo
+    knot: KnotResult
+    unstable: str | None
+    commander: Commander
+    start_rejections: int = 0
+
+
+def simulate_episode(bag: BagSpec, deformation: str, synth: SynthParams, robot: RobotParams, knot: KnotParams,
+                     seed: np.random.SeedSequence, make_commander: CommanderFactory, steps: int,
+                     render: bool = True, record_images: bool = True,
+                     stop_on_success: bool = False) -> SimulatedEpisode:
+    """Build the world for a sampled start state of ``deformation`` and run ``steps`` control steps.
+
+    At each step the commander sees the observation, its command is applied for one control
+    period (``synth.demos.fps``), the physics is checked for instability (NaN, handle vertex
+    speed above ``synth.physics.max_velocity``, handle stretch above ``synth.demos.abort_stretch``,
+    a rope passing through a rope, a pin or the bag: the episode then stops) and the knot check
+    sees the new state; while it claims a tightened knot it tugs a copy every ``knot.tug_every``
+    steps, and it tugs once more after the last step (success = a tug held: S4). The start state
+    is untied (:func:`dexknot.sim.robot_world.build_robot_world`). ``record_images`` keeps every
+    rendered frame in the result (the evaluation only passes them on); ``stop_on_success`` ends
+    the episode once the knot held.
+    """
+    rng = np.random.default_rng(seed)
+    world_rng, commander_rng, noise_rng = (np.random.default_rng(s) for s in rng.bit_generator.seed_seq.spawn(3))
+    world = build_robot_world(bag, deformation, synth, robot, knot, world_rng)
+    m, d = world.model, world.data
+    camera_info = HeadCameraInfo(intrinsics_of(m, "head"), DEPTH_SCALE, camera_to_base(d, "head"))
+    commander = make_commander(world, commander_rng, camera_info)
+    check = StagedKnotCheck(knot)
+    substeps = max(1, int(round(1.0 / (synth.demos.fps * synth.physics.timestep))))
+    camera = HeadCamera(m, "head", synth.world.zfar) if render else None
+    qpos, actions, rgbs, depths, keypoints = [], [], [], [], []
+    unstable = None
+    previous_vertices = _handle_vertices(world)
+    try:
+        for step in range(steps):
+            # MuJoCo joint limits are soft (a few mrad of penetration); an encoder reports within range.
+            qpos.append(np.clip(world.robot.qpos(d), JOINT_LIMITS[:, 0], JOINT_LIMITS[:, 1]))
+            keypoints.append(keypoints_from_handles(world.vertices("left"), world.vertices("right")))
+            rgb = depth = None
+            if camera is not None:
+                frame = camera.render(d)
+                rgb = frame.rgb
+                noisy = (apply_depth_noise(frame.depth, camera.intrinsics.fx, synth.depth_noise, noise_rng)
+                         if synth.depth_noise.enabled else frame.depth)
+                depth = to_depth_units(noisy, DEPTH_SCALE)
+                if record_images:
+                    rgbs.append(rgb)
+                    depths.append(depth)
+            command = commander.command(StepObservation(step, qpos[-1], keypoints[-1], rgb, depth))
+            actions.append(command)
+            world.robot.set_ctrl(d, command)
+            for _ in range(substeps):
+                mujoco.mj_step(m, d)
+            mujoco.mj_forward(m, d)
+            commander.after_step(world)
+            world.grasps.update(d, command)
+            unstable = _instability(world, synth, previous_vertices, substeps * synth.physics.timestep)
+            if unstable is not None:
+                break
+            previous_vertices = _handle_vertices(world)
+            check.update(knot_observation(world, command, robot))
+            if check.result.passage is not None:
+                unstable = check.result.passage
+                break
+            if check.tug_due():
+                check.record_tug(tug_world(world, knot))
+            if stop_on_success and check.result.success:
+                break
+        if unstable is None and not check.result.success and actions:
+            check.record_tug(tug_world(world, knot))
+    finally:
+        if camera is not None:
+            camera.close()
+    n = len(actions)
+    return SimulatedEpisode(qpos=np.asarray(qpos[:n]), action=np.asarray(actions), rgb=rgbs[:n], depth=depths[:n],
+                            keypoints_gt=np.asarray(keypoints[:n]), camera=camera_info, knot=check.result,
+                            unstable=unstable, commander=commander, start_rejections=world.start_rejections)
+
+
+class ExpertCommander:
+    """The scripted expert as a :class:`Commander` (reads the true state; records its IK error)."""
+
+    def __init__(self, world: RobotWorld, params: SynthExpertParams, steps: int, rng: np.random.Generator):
+        self.expert = ScriptedExpert(world, params, steps, rng)
+        self.max_ik_error = 0.0
+
+    def command(self, observation: StepObservation) -> np.ndarray:
+        return self.expert.command(observation.step)
+
+    def after_step(self, world: RobotWorld) -> None:
+        for side in SIDES:
+            error = float(np.linalg.norm(world.data.site(f"{side}_pinch").xpos - self.expert.target(side)))
+            self.max_ik_error = max(self.max_ik_error, error)
+
+
+def expert_commander(params: SynthExpertParams, steps: int) -> CommanderFactory:
+    """A factory of :class:`ExpertCommander` for :func:`simulate_episode`."""
+    return lambda world, rng, camera: ExpertCommander(world, params, steps, rng)
+
+
+def run_expert_episode(bag: BagSpec, deformation: str, synth: SynthParams, robot: RobotParams, knot: KnotParams,
+                       seed: np.random.SeedSequence, render: bool = True) -> ExpertEpisode:
+    """Simulate one expert episode from a sampled start state of ``deformation``.
+
+    Returns the episode (``success`` = the knot held under the tug and the physics stayed
+    stable); ``unstable`` names the first instability (see :func:`simulate_episode`), after which
+    the episode stops early (its arrays then have fewer than ``steps`` rows).
+    """
+    demos = synth.demos
+    run = simulate_episode(bag, deformation, synth, robot, knot, seed, expert_commander(demos.expert, demos.steps),
+                           demos.steps, render=render)
+    intr, n = run.camera.intrinsics, len(run.action)
+    height, width = intr.height, intr.width
+    success = run.unstable is None and run.knot.success
+    meta = DemoEpisodeMeta(bag_id=bag.bag_id, deformation=deformation, success=bool(success), fps=float(demos.fps),
+                           intrinsics=intr, depth_scale=DEPTH_SCALE, camera_to_base=run.camera.camera_to_base,
+                           source=SOURCE)
+    episode = DemoEpisode(
+        meta=meta, qpos=run.qpos, action=run.action,
+        head_rgb=np.asarray(run.rgb, dtype=np.uint8) if run.rgb else np.zeros((0, height, width, 3), np.uint8),
+        head_depth=(np.asarray(run.depth, dtype=np.uint16) if run.depth
+                    else np.zeros((0, height, width), np.uint16)),
+        timestamps=np.arange(n, dtype=np.float64) / demos.fps, keypoints_3d_gt=run.keypoints_gt)
+    return ExpertEpisode(episode=episode, knot=run.knot, unstable=run.unstable,
+                         max_ik_error=run.commander.max_ik_error, start_rejections=run.start_rejections)
+
+
+def _handle_vertices(world: RobotWorld) -> np.ndarray:
+    return np.concatenate([world.vertices(h) for h in ("left", "right")])
+
+
+def _instability(world: RobotWorld, synth: SynthParams, previous_vertices: np.ndarray, dt: float) -> str | None:
+    """Why the physics is unstable, or None: NaN, a handle vertex faster than ``max_velocity``, over-stretch.
+
+    Vertex speed is measured over the control step: the rods' twist dofs spin fast under finger
+    contact without anything going wrong, so joint speeds are not a useful test here.
+    """
+    d = world.data
+    if not (np.all(np.isfinite(d.qpos)) and np.all(np.isfinite(d.qvel))):
+        return "NaN in the state"
+    speed = float(np.linalg.norm(_handle_vertices(world) - previous_vertices, axis=1).max() / dt)
+    if speed > synth.physics.max_velocity:
+        return f"handle vertex speed {speed:.3g} m/s > {synth.physics.max_velocity}"
+    stretch = float(np.abs(world.stretch()).max())
+    if stretch > synth.demos.abort_stretch:
+        return f"handle stretch {stretch:.3f} > {synth.demos.abort_stretch}"
+    return None

@@ -1,0 +1,232 @@
+"""Scripted demonstrations: expert episodes per (bag, deformation), only the kept ones written.
+
+An attempt is kept by ``synth.demos.keep`` (:func:`keep_attempt`): ``knot``, its knot held under
+the tug (success); ``completed``, its plan ran to the end with stable physics and S1-S3 reached
+(:func:`expert_completed`); ``stable``, it ran to the end with stable physics. Entry point :func:`run_demos`. Each (bag, deformation) *cell* runs
+expert attempts until ``synth.demos.episodes_per_bag_deformation`` are kept or ``max_attempts_per_bag_deformation``
+were made; attempt ``a`` of a cell draws everything from
+``SeedSequence([seed, crc32(cell), a])``, so the kept episodes are byte-identical whatever
+the number of workers (cells run in parallel, attempts within a cell in order). Kept
+episodes are written as ``<out_dir>/demos/<bag>_<deformation>_<k>.hdf5`` in the format
+of :mod:`dexknot.io.demo_episode`; rejected attempts are only counted. Probe
+deformations (``probe_deformations``) are simulated without rendering to measure the
+expert's success there too; nothing of them is written.
+"""
+
+from __future__ import annotations
+
+import logging
+import multiprocessing
+import os
+import shutil
+import time
+import zlib
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from dexknot.config import KnotParams, RobotParams, SynthParams
+from dexknot.io.atomic import atomic_write_json
+from dexknot.io.demo_episode import write_demo_episode
+from dexknot.sim.catalog import Catalog, CatalogError, load_catalog
+from dexknot.sim.episode import ExpertEpisode, run_expert_episode
+from dexknot.sim.knot_check import STAGES
+
+log = logging.getLogger(__name__)
+
+DEMOS_DIR = "demos"
+# What success means in the summaries: the knot holds under the tug (dexknot.sim.knot_tug).
+KNOT_CHECK = "tug"
+SUMMARY_FILE = "demos_summary.json"
+
+
+@dataclass(frozen=True)
+class DemoCell:
+    """One (bag, deformation) cell: ``keep`` successes wanted (0 = probe only, ``attempts`` tries)."""
+
+    bag_id: str
+    deformation: str
+    keep: int
+    attempts: int
+    render: bool
+
+    @property
+    def name(self) -> str:
+        return f"{self.bag_id}_{self.deformation}"
+
+
+def attempt_seed(seed: int, cell: str, attempt: int) -> np.random.SeedSequence:
+    """The sub-seed of one attempt of one cell (independent of worker order)."""
+    return np.random.SeedSequence([int(seed), zlib.crc32(cell.encode("utf-8")), int(attempt)])
+
+
+def expert_completed(result: ExpertEpisode) -> bool:
+    """The expert's plan ran to its last step with stable physics and the staged S1-S3 reached."""
+    reached = result.knot.reached
+    return bool(result.unstable is None and all(reached[s] is not None for s in STAGES[:-1]))
+
+
+def keep_attempt(result: ExpertEpisode, keep: str) -> bool:
+    """Whether an attempt is kept under ``synth.demos.keep`` (knot, completed or stable)."""
+    if keep == "knot":
+        return bool(result.episode.meta.success)
+    if keep == "completed":
+        return expert_completed(result)
+    return result.unstable is None
+
+
+def plan_cells(synth: SynthParams, catalog: Catalog) -> list[DemoCell]:
+    """Kept cells (demonstration deformations) then probe cells, sorted by name.
+
+    Raises:
+        CatalogError: a requested bag is not in the catalog.
+    """
+    demos = synth.demos
+    bag_ids = list(demos.bags) if demos.bags else list(catalog.bag_ids(demos.bag_set))
+    cells = []
+    for bag_id in bag_ids:
+        if bag_id not in catalog.bags:
+            raise CatalogError(catalog.path, bag_id, "synth.demos.bags", "bag id requested in params is not in the catalog")
+        allowed = catalog.bags[bag_id].deformations
+        for label in demos.deformations:
+            if label in allowed:
+                cells.append(DemoCell(bag_id, label, demos.episodes_per_bag_deformation,
+                                      demos.max_attempts_per_bag_deformation, demos.render))
+        if demos.probe_episodes > 0:
+            for label in demos.probe_deformations:
+                if label in allowed and label not in demos.deformations:
+                    cells.append(DemoCell(bag_id, label, 0, demos.probe_episodes, False))
+    return sorted(cells, key=lambda c: (c.keep == 0, c.name))
+
+
+def run_cell(cell: DemoCell, synth: SynthParams, robot: RobotParams, knot: KnotParams, catalog: Catalog,
+             seed: int, demos_dir: Path) -> dict[str, Any]:
+    """Run one cell's attempts, write its kept episodes; returns its summary entry."""
+    bag = catalog.bags[cell.bag_id]
+    kept, attempts, unstable, start_rejections, completions = [], [], 0, 0, 0
+    stage_counts = {s: 0 for s in STAGES}
+    start = time.perf_counter()
+    for attempt in range(cell.attempts):
+        if cell.keep and len(kept) >= cell.keep:
+            break
+        # Physics never reads the camera, so an attempt is simulated without rendering and
+        # only a kept success is simulated again with the camera (about 8x cheaper per rejected
+        # attempt; the replay is bitwise identical, which is checked).
+        result = run_expert_episode(bag, cell.deformation, synth, robot, knot,
+                                    attempt_seed(seed, cell.name, attempt), render=False)
+        if keep_attempt(result, synth.demos.keep) and cell.keep and cell.render:
+            rendered = run_expert_episode(bag, cell.deformation, synth, robot, knot,
+                                          attempt_seed(seed, cell.name, attempt), render=True)
+            if not np.array_equal(rendered.episode.qpos, result.episode.qpos):
+                raise RuntimeError(f"{cell.name} attempt {attempt}: the rendered replay diverged from the "
+                                   "simulation (physics must not depend on rendering)")
+            result = rendered
+        unstable += result.unstable is not None
+        start_rejections += result.start_rejections
+        for stage in STAGES:
+            stage_counts[stage] += result.knot.reached[stage] is not None
+        success = bool(result.episode.meta.success)
+        completed = expert_completed(result)
+        keep = keep_attempt(result, synth.demos.keep)
+        completions += completed
+        attempts.append({"attempt": attempt, "success": success, "completed": completed, "stage_reached": result.knot.stage_reached,
+                         "knot_step": result.knot.reached["S4"], "unstable": result.unstable,
+                         "max_stretch": round(result.knot.max_stretch, 4), "tug": result.knot.tug,
+                         "start_rejections": result.start_rejections})
+        if keep and cell.keep:
+            name = f"{cell.name}_{len(kept):03d}.hdf5"
+            write_demo_episode(demos_dir / name, result.episode)
+            kept.append(name)
+    n = len(attempts)
+    successes = sum(a["success"] for a in attempts)
+    return {"cell": cell.name, "bag_id": cell.bag_id, "deformation": cell.deformation, "kept": kept,
+            "probe": cell.keep == 0, "attempts": n, "successes": successes, "rejected": n - len(kept) if cell.keep else n,
+            "success_rate": round(successes / n, 4) if n else 0.0, "unstable": unstable,
+            "start_rejections": start_rejections, "completed": completions,
+            "stage_reached": {s: stage_counts[s] for s in STAGES}, "attempt_log": attempts,
+            "seconds": time.perf_counter() - start}
+
+
+def _worker(args: tuple) -> dict[str, Any]:
+    cell, synth, robot, knot, catalog_path, seed, demos_dir = args
+    return run_cell(cell, synth, robot, knot, load_catalog(catalog_path), seed, Path(demos_dir))
+
+
+def run_demos(synth: SynthParams, robot: RobotParams, knot: KnotParams, out_dir: str | Path, seed: int,
+              progress: bool = True) -> dict[str, Any]:
+    """Generate the demonstrations under ``<out_dir>/demos/`` (replaced) and a summary.
+
+    Writes ``<out_dir>/demos_summary.json`` (deterministic) and returns it with ``timing``.
+
+    Raises:
+        CatalogError: bad catalog or unknown bag id.
+    """
+    out_dir = Path(out_dir)
+    catalog = load_catalog(synth.catalog)
+    cells = plan_cells(synth, catalog) if synth.demos.enabled else []
+    demos_dir = out_dir / DEMOS_DIR
+    if demos_dir.exists():
+        shutil.rmtree(demos_dir)
+    demos_dir.mkdir(parents=True)
+    workers = max(1, min(synth.workers or os.cpu_count() or 1, max(len(cells), 1)))
+    start = time.perf_counter()
+    entries: list[dict[str, Any]] = []
+    bar = tqdm(total=len(cells), desc="expert cells", unit="cell", disable=not progress)
+    if workers == 1:
+        for cell in cells:
+            entries.append(run_cell(cell, synth, robot, knot, catalog, seed, demos_dir))
+            bar.update()
+    else:
+        # spawn: a fresh interpreter per worker, so no GL or MuJoCo state is inherited by fork.
+        ctx = multiprocessing.get_context("spawn")
+        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
+            futures = [pool.submit(_worker, (cell, synth, robot, knot, catalog.path, seed, str(demos_dir)))
+                       for cell in cells]
+            for future in as_completed(futures):
+                entries.append(future.result())
+                bar.update()
+    bar.close()
+    wall = time.perf_counter() - start
+    entries.sort(key=lambda e: (e["probe"], e["cell"]))
+    seconds = {e["cell"]: e.pop("seconds") for e in entries}
+    kept = [name for e in entries for name in e["kept"]]
+    summary = {"seed": int(seed), "knot_check": KNOT_CHECK, "keep": synth.demos.keep, "episodes": kept, "n_episodes": len(kept),
+               "n_rejected": sum(e["rejected"] for e in entries if not e["probe"]), "cells": entries}
+    atomic_write_json(out_dir / SUMMARY_FILE, summary)
+    n_attempts = sum(e["attempts"] for e in entries)
+    summary = dict(summary)
+    summary["timing"] = {"wall_seconds": wall, "workers": workers, "attempts": n_attempts,
+                         "seconds_per_attempt": wall * workers / n_attempts if n_attempts else 0.0,
+                         "cell_seconds": seconds}
+    return summary
+
+
+def success_table(summary: dict[str, Any]) -> dict[str, Any]:
+    """The expert's success per deformation and per bag (for ``reports/metrics/expert.json``)."""
+    by_deformation: dict[str, dict[str, int]] = {}
+    by_bag: dict[str, dict[str, int]] = {}
+    for e in summary["cells"]:
+        for table, key in ((by_deformation, e["deformation"]), (by_bag, e["bag_id"])):
+            row = table.setdefault(key, {"attempts": 0, "successes": 0, "completed": 0})
+            row["attempts"] += e["attempts"]
+            row["successes"] += e["successes"]
+            row["completed"] += e["completed"]
+    for table in (by_deformation, by_bag):
+        for row in table.values():
+            row["success_rate"] = round(row["successes"] / row["attempts"], 4) if row["attempts"] else 0.0
+            row["completion_rate"] = round(row["completed"] / row["attempts"], 4) if row["attempts"] else 0.0
+    cells = {e["cell"]: {"attempts": e["attempts"], "successes": e["successes"], "success_rate": e["success_rate"],
+                         "completed": e["completed"], "unstable": e["unstable"],
+                         "start_rejections": e["start_rejections"], "stage_reached": e["stage_reached"], "probe": e["probe"]}
+             for e in summary["cells"]}
+    steps = sorted(a["knot_step"] for e in summary["cells"] for a in e["attempt_log"] if a["knot_step"] is not None)
+    completion = ({"n": len(steps), "median": float(np.median(steps)), "p95": float(np.percentile(steps, 95)),
+                   "max": int(steps[-1])} if steps else {"n": 0})
+    return {"knot_check": summary["knot_check"], "keep": summary["keep"], "episodes_kept": summary["n_episodes"],
+            "episodes_rejected": summary["n_rejected"],
+            "start_rejections": sum(e["start_rejections"] for e in summary["cells"]),
+            "knot_step": completion, "by_deformation": by_deformation, "by_bag": by_bag, "cells": cells}

@@ -1,0 +1,74 @@
+"""Expert episodes and the demonstration writer: importer round trip, cells, success table."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from dexknot.config import KnotParams, RobotParams, SynthDemosParams
+from dexknot.io.demo_episode import read_demo_episode, write_demo_episode
+from dexknot.core.joints import N_JOINTS
+from dexknot.sim.episode import run_expert_episode
+from dexknot.sim.expert_demos import plan_cells, run_demos, success_table
+from tests.sim.conftest import small_params
+
+
+def _short(steps: int = 24, **demos) -> object:
+    base = small_params(width=128, height=96)
+    return dataclasses.replace(base, demos=dataclasses.replace(SynthDemosParams(), steps=steps, **demos))
+
+
+@pytest.fixture(scope="module")
+def short_episode(catalog):
+    return run_expert_episode(catalog.bags["bag07"], "VC", _short(), RobotParams(), KnotParams(),
+                              np.random.SeedSequence([3]), render=True)
+
+
+def test_expert_episode_has_the_demo_layout_and_passes_the_importer(short_episode, tmp_path) -> None:
+    episode = short_episode.episode
+    n = episode.n_steps
+    assert short_episode.unstable is None and n == 24
+    assert episode.qpos.shape == (n, N_JOINTS) and episode.action.shape == (n, N_JOINTS)
+    assert episode.head_rgb.shape == (n, 96, 128, 3) and episode.head_rgb.dtype == np.uint8
+    assert episode.head_depth.shape == (n, 96, 128) and episode.head_depth.dtype == np.uint16
+    assert episode.keypoints_3d_gt.shape == (n, 10, 3)
+    np.testing.assert_allclose(np.diff(episode.timestamps), 0.1)
+    # The arms move: the expert commands reach for the handles from the home posture.
+    assert np.abs(episode.action[-1] - episode.action[0]).max() > 0.05
+    path = write_demo_episode(tmp_path / "episode.hdf5", episode)
+    back = read_demo_episode(path)
+    np.testing.assert_array_equal(back.qpos, episode.qpos)
+    np.testing.assert_array_equal(back.head_depth, episode.head_depth)
+    assert back.meta.bag_id == "bag07" and back.meta.deformation == "VC"
+
+
+def test_expert_episode_is_reproducible(catalog, short_episode) -> None:
+    again = run_expert_episode(catalog.bags["bag07"], "VC", _short(), RobotParams(), KnotParams(),
+                               np.random.SeedSequence([3]), render=False)
+    np.testing.assert_array_equal(again.episode.action, short_episode.episode.action)
+    assert again.knot.to_dict() == short_episode.knot.to_dict()
+
+
+def test_cells_cover_bags_and_deformations_then_probes(catalog) -> None:
+    synth = _short(probe_episodes=1)
+    cells = plan_cells(synth, catalog)
+    kept = [c.name for c in cells if c.keep]
+    assert kept == sorted(f"{b}_{d}" for b in catalog.bag_ids("demonstration") for d in ("VC", "HC"))
+    probes = [c for c in cells if not c.keep]
+    assert {c.deformation for c in probes} == {"DC", "TF", "IF"} and all(not c.render for c in probes)
+
+
+def test_run_demos_counts_rejected_attempts_and_tables_them(tmp_path) -> None:
+    synth = _short(steps=12, bags=["bag07"], deformations=["VC"], episodes_per_bag_deformation=1,
+                   max_attempts_per_bag_deformation=2, probe_episodes=1, probe_deformations=["TF"])
+    summary = run_demos(synth, RobotParams(), KnotParams(), tmp_path, seed=5, progress=False)
+    on_disk = json.loads((tmp_path / "demos_summary.json").read_text())
+    assert on_disk["n_episodes"] == len(on_disk["episodes"]) == len(list((tmp_path / "demos").glob("*.hdf5")))
+    vc = next(c for c in on_disk["cells"] if c["cell"] == "bag07_VC")
+    assert vc["attempts"] == vc["rejected"] + len(vc["kept"]) and vc["attempts"] >= 1
+    table = success_table(summary)
+    assert set(table["by_deformation"]) == {"VC", "TF"} and table["cells"]["bag07_TF"]["probe"]
+    assert table["by_bag"]["bag07"]["attempts"] == sum(c["attempts"] for c in on_disk["cells"])

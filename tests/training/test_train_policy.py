@@ -1,0 +1,114 @@
+"""Policy training of the three methods on a small demo store, export, resume, windows."""
+
+from __future__ import annotations
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from dexknot.io.demo_store import DemoStore
+from dexknot.training.checkpoint import load_policy
+from dexknot.config.perception import KeypointParams, TrackerParams
+from dexknot.policy.demo_preprocess import preprocess_demos
+from dexknot.config.policy import PolicyMethodParams, PolicyNetworkParams, PolicyParams, PolicyTrainParams
+from dexknot.training.train_policy import PolicyTrainingError, train_policy
+from dexknot.policy.windows import WindowDataset, window_indices
+from tests.policy.demo_data import demos_params, write_episodes
+
+TINY_NETWORK = PolicyNetworkParams(d_model=32, horizon=8, n_action_steps=4, n_layers=1, n_heads=2,
+                                   unet_down_dims=[16, 32], image_base_width=8, num_inference_steps=4)
+
+
+def tiny_policy_params(root: Path, **train) -> PolicyParams:
+    knobs = {"epochs": 2, "batch_size": 8, "warmup_steps": 2, "max_val_batches": 1, "plot_windows": 2,
+             "val_num_inference_steps": 4, "accelerator": "cpu", "checkpoint_dir": str(root / "checkpoints"), **train}
+    return PolicyParams(network=TINY_NETWORK, train=PolicyTrainParams(**knobs),
+                        dp3=PolicyMethodParams("pointcloud", "unet"), out_dir=str(root / "policy"),
+                        metrics_dir=str(root / "metrics"), figures_dir=str(root / "figures"))
+
+
+def write_tiny_store(root: Path, n_episodes: int = 3, n_steps: int = 12) -> Path:
+    """A demo store from synthetic episodes (ground-truth keypoints: no encoder needed)."""
+    write_episodes(root / "demos", n_episodes, n_steps)
+    params = demos_params(root, keypoint_source="ground_truth", out_dir=str(root / "store"))
+    preprocess_demos(params, TrackerParams(), KeypointParams(), seed=0, progress=False)
+    return Path(params.out_dir)
+
+
+@pytest.fixture(scope="module")
+def store_dir(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return write_tiny_store(tmp_path_factory.mktemp("store"))
+
+
+def test_windows_pad_at_episode_boundaries() -> None:
+    obs, act = window_indices(np.array([5, 12]), [0, 1], n_obs_steps=2, horizon=4, n_action_steps=2)
+    assert obs.shape == (3 + 5, 2) and act.shape == (8, 4)
+    assert obs[0].tolist() == [0, 0] and act[0].tolist() == [0, 1, 2, 3]
+    assert act[2].tolist() == [2, 3, 4, 4], "the last action is held past the episode end"
+    assert obs[3].tolist() == [5, 5] and act[-1].tolist() == [9, 10, 11, 11]
+    short_obs, short_act = window_indices(np.array([2]), [0], n_obs_steps=1, horizon=4, n_action_steps=2)
+    assert short_obs.tolist() == [[0]] and short_act.tolist() == [[0, 1, 1, 1]]
+
+
+@pytest.mark.parametrize(("obs_type", "shape"), [("keypoints", (1, 10, 3)), ("pointcloud", (1, 32, 3)),
+                                                 ("image", (1, 3, 24, 32))])
+def test_window_items_have_policy_shapes(store_dir: Path, obs_type: str, shape: tuple[int, ...]) -> None:
+    store = DemoStore.open(store_dir)
+    data = WindowDataset(store, store.split_indices("train"), obs_type, n_obs_steps=1, horizon=8, n_action_steps=4)
+    item = data[len(data) - 1]
+    assert tuple(item["obs"][obs_type].shape) == shape and tuple(item["obs"]["state"].shape) == (1, 26)
+    assert tuple(item["action"].shape) == (8, 26)
+    assert len(data) == len(store.split_indices("train")) * (12 - 8 + 4)
+    last = store.episode_slice(store.split_indices("train")[-1])
+    np.testing.assert_allclose(item["action"][-1].numpy(), store.data["action"][last.stop - 1], rtol=1e-6)
+
+
+@pytest.mark.parametrize("method", ["dexknot", "dp3", "dp"])
+def test_each_method_trains_validates_and_exports(store_dir: Path, tmp_path: Path, method: str) -> None:
+    params = tiny_policy_params(tmp_path)
+    metrics = train_policy(params, method, store_dir, seed=0, resolved={"note": "test"}, progress=False)
+    assert metrics["global_step"] == 2 * 1 and metrics["train_windows"] == 8 and metrics["val_windows"] == 16
+    assert np.isfinite(metrics["val_action_mse"]) and np.isfinite(metrics["train_loss"])
+    assert metrics["train_samples_per_s"] > 0
+    assert (tmp_path / "figures" / f"policy_{method}_samples.png").stat().st_size > 5000
+    exported = load_policy(tmp_path / "policy" / method)
+    config = json.loads((tmp_path / "policy" / method / "config.json").read_text())
+    assert config["metadata"]["method"] == method and config["metadata"]["params"] == {"note": "test"}
+    assert exported.config.obs_type == {"dexknot": "keypoints", "dp3": "pointcloud", "dp": "image"}[method]
+    store = DemoStore.open(store_dir)
+    stats = store.normalizer["fields"]["action"]
+    np.testing.assert_allclose(exported.normalizer["action"].min.numpy(), stats["min"], rtol=1e-6)
+    data = WindowDataset(store, [0], exported.config.obs_type, 1, 8, 4)
+    obs = {name: value[None] for name, value in data[0]["obs"].items()}
+    first = exported.predict_action_chunk(obs, generator=torch.Generator().manual_seed(3))
+    second = exported.predict_action_chunk(obs, generator=torch.Generator().manual_seed(3))
+    torch.testing.assert_close(first, second)
+    assert first.shape == (1, 8, 26)
+
+
+def test_resume_continues_the_same_run_only(store_dir: Path, tmp_path: Path) -> None:
+    first = train_policy(tiny_policy_params(tmp_path, epochs=1), "dexknot", store_dir, seed=0, progress=False)
+    assert not first["resumed"] and first["global_step"] == 1
+    longer = train_policy(tiny_policy_params(tmp_path, epochs=2), "dexknot", store_dir, seed=0, progress=False)
+    assert longer["resumed"] and longer["global_step"] == 2
+    changed = train_policy(tiny_policy_params(tmp_path, epochs=2, lr=5e-4), "dexknot", store_dir, seed=0,
+                           progress=False)
+    assert not changed["resumed"] and changed["global_step"] == 2
+
+
+def test_same_seed_gives_identical_weights(store_dir: Path, tmp_path: Path) -> None:
+    for name in ("a", "b"):
+        params = tiny_policy_params(tmp_path / name, epochs=1)
+        train_policy(replace(params, out_dir=str(tmp_path / "out" / name)), "dexknot", store_dir, seed=5,
+                     progress=False)
+    assert (tmp_path / "out" / "a" / "dexknot" / "model.safetensors").read_bytes() == \
+        (tmp_path / "out" / "b" / "dexknot" / "model.safetensors").read_bytes()
+
+
+def test_unknown_method_is_refused(store_dir: Path, tmp_path: Path) -> None:
+    with pytest.raises(PolicyTrainingError, match="unknown policy method 'pi0'"):
+        train_policy(tiny_policy_params(tmp_path), "pi0", store_dir, seed=0, progress=False)
