@@ -15,26 +15,83 @@ stages:
       - src/dexknot/io/demo_episode.py
       - src/dexknot/io/recording.py
       - src/dexknot/pipeline.py
-      - src/dexknot/robot
-      - src/dexknot/sim
+      - src/dexknot/sim/__init__.py
+      - src/dexknot/sim/bag_model.py
+      - src/dexknot/sim/camera.py
+      - src/dexknot/sim/catalog.py
+      - src/dexknot/sim/deformation.py
+      - src/dexknot/sim/depth_noise.py
+      - src/dexknot/sim/keypoints.py
+      - src/dexknot/sim/knot_check.py
+      - src/dexknot/sim/knot_tug.py
+      - src/dexknot/sim/manual_video.py
+      - src/dexknot/sim/preview.py
+      - src/dexknot/sim/synth.py
       - ${synth.catalog}
     params:
       - seed
       - synth
-      - robot
       - knot
     outs:
       - ${synth.out_dir}/recordings
       - ${synth.out_dir}/synth_summary.json
-      - ${synth.out_dir}/demos
-      - ${synth.out_dir}/demos_summary.json
       - ${synth.figures_dir}/synth_contact_sheet.png
       - ${synth.figures_dir}/synth_video.gif
-      - ${synth.demos.figure}
     metrics:
       - ${synth.metrics}:
           cache: false
-      - ${synth.demos.metrics}:
+  expert:
+    cmd: python stages/expert.py
+    deps:
+      - stages/expert.py
+      - src/dexknot/__init__.py
+      - src/dexknot/config
+      - src/dexknot/core
+      - src/dexknot/experiment_tracking.py
+      - src/dexknot/io/__init__.py
+      - src/dexknot/io/atomic.py
+      - src/dexknot/io/demo_episode.py
+      - src/dexknot/io/recording.py
+      - src/dexknot/pipeline.py
+      - src/dexknot/robot
+      - src/dexknot/sim/__init__.py
+      - src/dexknot/sim/bag_model.py
+      - src/dexknot/sim/camera.py
+      - src/dexknot/sim/catalog.py
+      - src/dexknot/sim/deformation.py
+      - src/dexknot/sim/depth_noise.py
+      - src/dexknot/sim/episode.py
+      - src/dexknot/sim/expert.py
+      - src/dexknot/sim/expert_demos.py
+      - src/dexknot/sim/grasp.py
+      - src/dexknot/sim/ik.py
+      - src/dexknot/sim/keypoints.py
+      - src/dexknot/sim/knot_check.py
+      - src/dexknot/sim/knot_tug.py
+      - src/dexknot/sim/manual_video.py
+      - src/dexknot/sim/preview.py
+      - src/dexknot/sim/robot_world.py
+      - ${synth.catalog}
+    params:
+      - seed
+      - expert
+      - synth.catalog
+      - synth.physics
+      - synth.start
+      - synth.world
+      - synth.depth_noise
+      - synth.deformation
+      - synth.hand
+      - synth.width
+      - synth.height
+      - robot
+      - knot
+    outs:
+      - ${expert.out_dir}
+      - ${expert.summary}
+      - ${expert.figure}
+    metrics:
+      - ${expert.metrics}:
           cache: false
   check_knots:
     cmd: python stages/check_knots.py
@@ -71,7 +128,17 @@ stages:
     params:
       - seed
       - check_knots
-      - synth
+      - synth.catalog
+      - synth.physics
+      - synth.start
+      - synth.world
+      - synth.depth_noise
+      - synth.deformation
+      - synth.hand
+      - synth.width
+      - synth.height
+      - expert.script
+      - expert.steps
       - robot
       - knot
     outs:
@@ -367,7 +434,16 @@ stages:
     params:
       - seed
       - evaluate
-      - synth
+      - synth.catalog
+      - synth.physics
+      - synth.start
+      - synth.world
+      - synth.depth_noise
+      - synth.deformation
+      - synth.hand
+      - synth.width
+      - synth.height
+      - expert.script
       - robot
       - knot
       - demos

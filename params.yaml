@@ -10,6 +10,7 @@ tracking:
   experiment: dexknot
 
 synth:
+  enabled: true           # false when a lab brings its own recordings (ingest.recordings_dir)
   catalog: configs/bags.yaml
   bag_set: correspondence
   bags: []
@@ -37,6 +38,7 @@ synth:
     settle_time: 1.6
     poisson: 0.3
     bag_joint: fixed
+    abort_stretch: 0.25      # a robot episode whose handle stretches past this ends as unstable
     max_velocity: 50.0
     edge_timeconst: 0.004
     taut_slack: 0.03
@@ -122,44 +124,48 @@ synth:
       bulge_rad: [0.2, 0.5]
       pair_jitter_deg: 5.0
       lean_same_side: true
-  demos:
-    enabled: true
-    bag_set: demonstration
-    bags: []
-    deformations: [VC, HC]
-    episodes_per_bag_deformation: 9
-    keep: stable         # knot = only episodes whose knot held the tug; none does yet, see docs/knot_check.md
-    max_attempts_per_bag_deformation: 27
-    probe_deformations: [DC, TF, IF]
-    probe_episodes: 2
-    steps: 160
-    fps: 10.0
-    render: true
-    abort_stretch: 0.25
-    metrics: reports/metrics/expert.json
-    figure: reports/figures/expert_episode.gif
-    expert:
-      right_grasp_fraction: 0.7
-      present_height: 0.7
-      eye_position: 0.8
-      eye_depth: 0.05
-      approach: [-0.04, 0.0, 0.04]
-      hook_fraction: 0.92
-      hook_offset: 0.012
-      hook_min_height: 0.03   # 0 dragged the held bight under the left inner pin in most VC/HC starts (a rope passage)
-      left_grasp_fraction: 0.2
-      pull_stretch_limit: 0.1
-      pull_left: [-0.02, -0.1, 0.0]
-      pull_right: [0.01, 0.0, -0.01]
-      randomisation: 0.006
-      timing_jitter: 0.02
-      t_grasp: 0.2
-      t_present: 0.32
-      t_thread: 0.48
-      t_hook: 0.6
-      t_regrasp: 0.76
-      t_pull: 0.95
-      close_fraction: 0.03
+
+# The scripted expert (stage `expert`): demonstrations in the world of `synth` (its bags, physics,
+# camera). Off (enabled: false) when a lab brings its own demonstrations (demos.demos_dir).
+expert:
+  enabled: true
+  bag_set: demonstration
+  bags: []
+  deformations: [VC, HC]
+  episodes_per_bag_deformation: 9
+  keep: stable         # knot = only episodes whose knot held the tug; none does yet, see docs/knot_check.md
+  max_attempts_per_bag_deformation: 27
+  probe_deformations: [DC, TF, IF]
+  probe_episodes: 2
+  steps: 160
+  render: true
+  workers: 0
+  out_dir: data/raw/demos
+  summary: data/raw/demos_summary.json
+  metrics: reports/metrics/expert.json
+  figure: reports/figures/expert_episode.gif
+  script:
+    right_grasp_fraction: 0.7
+    present_height: 0.7
+    eye_position: 0.8
+    eye_depth: 0.05
+    approach: [-0.04, 0.0, 0.04]
+    hook_fraction: 0.92
+    hook_offset: 0.012
+    hook_min_height: 0.03   # 0 dragged the held bight under the left inner pin in most VC/HC starts (a rope passage)
+    left_grasp_fraction: 0.2
+    pull_stretch_limit: 0.1
+    pull_left: [-0.02, -0.1, 0.0]
+    pull_right: [0.01, 0.0, -0.01]
+    randomisation: 0.006
+    timing_jitter: 0.02
+    t_grasp: 0.2
+    t_present: 0.32
+    t_thread: 0.48
+    t_hook: 0.6
+    t_regrasp: 0.76
+    t_pull: 0.95
+    close_fraction: 0.03
 
 robot:
   mount_position: [0.05, 0.2, 1.0]
@@ -173,6 +179,7 @@ robot:
   hand_armature: 0.002
   finger_contact_timeconst: 0.02
   distal_coupling: 0.8
+  control_rate: 10.0
   link_radius: 0.035
   grasp_radius: 0.03
   grasp_close: 0.6
@@ -221,7 +228,6 @@ check_knots:             # the knot check's labelled validation suite (dexknot.e
   steps: 100
   positive_deformations: [VC, HC]
   positives_per_deformation: 15
-  expert_steps: 160
   sheet_cases: 12
   workers: 0
   report: reports/knot_check.json

@@ -53,20 +53,20 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     params = load_params(args.params)
     catalog = load_catalog(params.synth.catalog)
-    bag = catalog.bags[catalog.bag_ids(params.synth.demos.bag_set)[0]]
-    out = {"bag": bag.bag_id, "steps": params.synth.demos.steps, "width": params.synth.width,
+    bag = catalog.bags[catalog.bag_ids(params.expert.bag_set)[0]]
+    out = {"bag": bag.bag_id, "steps": params.expert.steps, "width": params.synth.width,
            "height": params.synth.height, "parts": parts(params, bag)}
     for render in (True, False):
         seconds, successes = [], 0
         for k in range(args.episodes):
             t = time.perf_counter()
-            result = run_expert_episode(bag, "VC", params.synth, params.robot, params.knot,
+            result = run_expert_episode(bag, "VC", params.synth, params.expert, params.robot, params.knot,
                                         np.random.SeedSequence([k, 1]), render=render)
             seconds.append(time.perf_counter() - t)
             successes += bool(result.episode.meta.success)
         out["rendered" if render else "physics_only"] = {
             "episodes": args.episodes, "seconds_per_episode": round(float(np.mean(seconds)), 2),
-            "control_steps_per_second": round(params.synth.demos.steps / float(np.mean(seconds)), 2),
+            "control_steps_per_second": round(params.expert.steps / float(np.mean(seconds)), 2),
             "successes": successes}
     path = write_result("demos", out)
     print(path)

@@ -72,7 +72,7 @@ def measure(params, specs, policy_dir, checkpoint, reference, steps, workers) ->
     demos = replace(params.demos, encoder_checkpoint=checkpoint, reference=reference)
     inputs = episode_inputs(demos, params.track.tracker, params.track.keypoints, 0)
     cfg = replace(params.evaluate, policy_dir=policy_dir, steps=steps)
-    ctx = eval_context(cfg, params.synth, params.robot, params.knot, inputs, stage_seed(params.seed, "evaluate"),
+    ctx = eval_context(cfg, params.synth, params.expert.script, params.robot, params.knot, inputs, stage_seed(params.seed, "evaluate"),
                        record_rollouts=False)
     start = time.perf_counter()
     results = run_trials(specs, ctx, workers, progress=False)

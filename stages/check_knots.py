@@ -9,7 +9,7 @@ from dexknot.core.seeds import stage_seed
 
 def check_knots_stage(params: Params, run) -> dict:
     cfg = params.check_knots
-    results = run_suite(cfg, params.synth, params.robot, params.knot, stage_seed(params.seed, "check_knots"))
+    results = run_suite(cfg, params.synth, params.expert, params.robot, params.knot, stage_seed(params.seed, "check_knots"))
     atomic_write_json(cfg.report, {"cases": [{k: v for k, v in r.items() if k != "frames"} for r in results]})
     run.log_artifact(cfg.report)
     run.log_artifact(str(contact_sheet(results, cfg.figure)), "figures")

@@ -34,7 +34,7 @@ def evaluate_stage(params: Params, run) -> dict:
     plot_success(metrics, cfg.deformations, figures / SUCCESS_FIGURE)
     plot_funnel(metrics, figures / FUNNEL_FIGURE)
     figure_paths = [figures / SUCCESS_FIGURE, figures / FUNNEL_FIGURE]
-    if rollout_gif(results, cfg.methods, figures / ROLLOUT_GIF, params.synth.demos.fps / cfg.rollout_stride):
+    if rollout_gif(results, cfg.methods, figures / ROLLOUT_GIF, params.robot.control_rate / cfg.rollout_stride):
         figure_paths.append(figures / ROLLOUT_GIF)
     for path in figure_paths:
         run.log_artifact(path, "figures")

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from omegaconf import OmegaConf
 
 from tests.pipeline_repo import make_pipeline_repo, run
 
@@ -21,7 +22,7 @@ pytestmark = pytest.mark.slow
 # With about 16 valid frames there are about 120 possible pairs, so p_m is raised from
 # the paper's 0.001 to keep the pair set non-empty; a small encoder trains for 1 epoch.
 # Demonstrations: 80-step expert attempts, at most 3 per cell, on 2 bags x 2 states, kept when
-# stable (synth.demos.keep's default; no attempt ties a knot that holds the tug): with the root
+# stable (expert.keep's default; no attempt ties a knot that holds the tug): with the root
 # seed 0 every cell's first attempt is stable (measured), so the demos store has two training and
 # two validation episodes; tiny policies train 1 epoch.
 # The knot check's validation suite: one case per family and state (VC, TF), 40-step negatives.
@@ -29,9 +30,9 @@ pytestmark = pytest.mark.slow
 TINY = ["synth.bags=[bag01,bag04]", "synth.deformations=[VC,TF]", "synth.frames_per_video=4", "synth.workers=2",
         "ingest.workers=2", "track.workers=2", "pairs.p_m=0.3", "encoder.max_epochs=1", "encoder.model.n_points=256",
         "encoder.model.sa_npoints=[64,16,8,4]", "encoder.model.feature_dim=64", "encoder.report_frames_per_video=2",
-        "synth.demos.bags=[bag04,bag06]", "synth.demos.deformations=[HC,VC]",
-        "synth.demos.episodes_per_bag_deformation=1", "synth.demos.max_attempts_per_bag_deformation=3",
-        "synth.demos.probe_episodes=0", "synth.demos.steps=80", "demos.workers=2", "demos.val_fraction=0.5",
+        "expert.bags=[bag04,bag06]", "expert.deformations=[HC,VC]",
+        "expert.episodes_per_bag_deformation=1", "expert.max_attempts_per_bag_deformation=3",
+        "expert.probe_episodes=0", "expert.steps=80", "demos.workers=2", "demos.val_fraction=0.5",
         "demos.identify_cloud.n_points=256", "demos.identify_cloud.min_points=64",
         "demos.policy_cloud.n_points=128", "demos.policy_cloud.min_points=32", "policy.train.epochs=1",
         "policy.train.batch_size=16", "policy.network.n_layers=1", "policy.network.d_model=64",
@@ -40,8 +41,8 @@ TINY = ["synth.bags=[bag01,bag04]", "synth.deformations=[VC,TF]", "synth.frames_
         "evaluate.trials=1", "evaluate.steps=20", "evaluate.workers=2",
         "check_knots.deformations=[VC,TF]", "check_knots.negatives_per_deformation=1",
         "check_knots.random_per_deformation=1", "check_knots.steps=40", "check_knots.positive_deformations=[VC]",
-        "check_knots.positives_per_deformation=1", "check_knots.expert_steps=80", "check_knots.sheet_cases=2",
-        "check_knots.workers=2"]
+        "check_knots.positives_per_deformation=1", "check_knots.sheet_cases=2",
+        "check_knots.workers=2", "expert.workers=2"]
 
 
 @pytest.fixture(scope="module")
@@ -82,6 +83,32 @@ def test_repro_writes_every_stage_output(pipeline_repo: Path) -> None:
     assert names == ["ingest"]
     shown = run(pipeline_repo, "dvc", "metrics", "show", "--json").stdout
     assert "videos_ingested" in shown
+
+
+def _changed_stages(root: Path) -> set[str]:
+    return set(json.loads(run(root, "dvc", "status", "--json").stdout))
+
+
+def test_dvc_reruns_exactly_what_a_change_affects(pipeline_repo: Path) -> None:
+    assert _changed_stages(pipeline_repo) == set()
+    normalizer = pipeline_repo / "src" / "dexknot" / "policy" / "normalizer.py"
+    params = pipeline_repo / "params.yaml"
+    original_code, original_params = normalizer.read_text(), params.read_text()
+    try:
+        normalizer.write_text(original_code + "\n# edited\n")
+        changed = _changed_stages(pipeline_repo)
+        assert {"train_policy@dexknot", "train_policy@dp3", "train_policy@dp"} <= changed, changed
+        assert not changed & {"synth", "expert", "ingest", "track", "pairs", "train_encoder", "demos"}, changed
+        normalizer.write_text(original_code)
+        edited = OmegaConf.load(params)
+        edited.expert.script.hook_offset = 0.013
+        OmegaConf.save(edited, params)
+        changed = _changed_stages(pipeline_repo)
+        assert "expert" in changed and "synth" not in changed and "ingest" not in changed, changed
+    finally:
+        normalizer.write_text(original_code)
+        params.write_text(original_params)
+    assert _changed_stages(pipeline_repo) == set()
 
 
 def test_repro_tracks_every_video_and_samples_pairs(pipeline_repo: Path) -> None:

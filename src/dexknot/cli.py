@@ -151,7 +151,7 @@ def _check_knots(args: argparse.Namespace) -> int:
     cfg = params.check_knots
     if args.families:
         cfg = dataclasses.replace(cfg, families=args.families.split(","))
-    results = run_suite(cfg, params.synth, params.robot, params.knot, stage_seed(params.seed, "check_knots"))
+    results = run_suite(cfg, params.synth, params.expert, params.robot, params.knot, stage_seed(params.seed, "check_knots"))
     atomic_write_json(cfg.report, {"cases": [{k: v for k, v in r.items() if k != "frames"} for r in results]})
     summary = confusion(results)
     atomic_write_json(cfg.metrics, summary)

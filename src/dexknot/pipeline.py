@@ -42,7 +42,7 @@ def run_stage(stage: str, body: StageBody, params_file: str | Path = "params.yam
               metrics_path: Callable[[Params], str | Path] | None = None) -> None:
     """Run one DVC stage: load params, open its MLflow run, call ``body``, write its metrics.
 
-    ``body`` returns the stage's metrics; they are logged to MLflow and written,
+    ``body`` returns the stage's metrics; they are logged to MLflow (text entries as tags) and written,
     with the MLflow run id, to the path at ``params.<stage>.metrics``. A stage whose
     params section has another name (the ``train_policy@<method>`` stages read ``policy``)
     gives ``section``, and ``metrics_path(params)`` when the section has no single metrics file.
@@ -60,7 +60,10 @@ def run_stage(stage: str, body: StageBody, params_file: str | Path = "params.yam
             logged[name] = to_container(getattr(params, name))
         with stage_run(stage, logged, experiment=params.tracking.experiment) as run:
             metrics = body(params, run)
-            run.log_metrics(metrics)
+            # Top-level text entries (e.g. which knot check scored the numbers) are run tags in MLflow.
+            labels = {key: value for key, value in metrics.items() if isinstance(value, str)}
+            run.set_tags(labels)
+            run.log_metrics({key: value for key, value in metrics.items() if key not in labels})
             target = metrics_path(params) if metrics_path is not None else section_params.metrics
             atomic_write_json(target, {**metrics, **run.metrics_record()})
     except DexKnotError as exc:

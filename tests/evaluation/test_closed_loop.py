@@ -15,14 +15,14 @@ from dexknot.core.seeds import stage_seed
 from dexknot.policy.demo_preprocess import episode_inputs
 
 # The e2e test's expert cell: bag04 VC, 80 steps, demo seed of root seed 0, attempt 2.
-ORACLE_OVERRIDES = ["synth.demos.steps=80", "evaluate.steps=80"]
+ORACLE_OVERRIDES = ["expert.steps=80", "evaluate.steps=80"]
 
 
 @pytest.fixture(scope="module")
 def context():
     params = load_params("params.yaml", ORACLE_OVERRIDES)
     inputs = episode_inputs(params.demos, params.track.tracker, params.track.keypoints, 0, params.robot)
-    return eval_context(params.evaluate, params.synth, params.robot, params.knot, inputs,
+    return eval_context(params.evaluate, params.synth, params.expert.script, params.robot, params.knot, inputs,
                         stage_seed(0, "synth.demos"), record_rollouts=False)
 
 

@@ -7,7 +7,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from dexknot.config import CheckKnotsParams, KnotParams, RobotParams, SynthParams, load_params
+from dexknot.config import CheckKnotsParams, ExpertScriptParams, KnotParams, RobotParams, SynthParams, load_params
 from dexknot.evaluation.knot_validation import FAMILIES, Case, _factory, confusion, plan_cases, run_case
 from dexknot.core.seeds import stage_seed
 from dexknot.sim.catalog import load_catalog
@@ -21,7 +21,7 @@ CHECK = CheckKnotsParams()
 def _run(family: str, steps: int = 60, seed: int = 0):
     case = Case(family, "bag04", "VC", 0, steps)
     episode = simulate_episode(load_catalog(CATALOG).bags["bag04"], "VC", SYNTH, RobotParams(), KnotParams(),
-                               case.seed(seed), _factory(case, SYNTH, CHECK), steps, render=False)
+                               case.seed(seed), _factory(case, ExpertScriptParams(), CHECK), steps, render=False)
     return episode, episode.commander.world
 
 
@@ -53,7 +53,7 @@ def test_threaded_then_released_ends_with_open_hands_and_is_no_knot() -> None:
 def test_plan_covers_every_family_and_state_with_the_configured_counts() -> None:
     check = dataclasses.replace(CHECK, negatives_per_deformation=2, random_per_deformation=3,
                                 positives_per_deformation=1)
-    cases = plan_cases(check, str(CATALOG))
+    cases = plan_cases(check, str(CATALOG), expert_steps=80)
     assert {c.family for c in cases} == set(FAMILIES)
     assert sum(c.family == "random" for c in cases) == 3 * len(check.deformations)
     assert sum(c.family == "still" for c in cases) == 2 * len(check.deformations)
@@ -82,7 +82,7 @@ def test_a_snag_that_jams_the_first_tug_is_freed_by_the_confirming_tug() -> None
     # of bag06 jammed 3.2 cm apart after the 0.5 N x 1 s tug; the 0.2 N x 3 s tug frees them.
     params = load_params("params.yaml")
     case = Case("hooks_without_threading", "bag06", "TF", 1, 100)
-    result = run_case(case, params.synth, params.robot, params.knot, params.check_knots,
+    result = run_case(case, params.synth, params.expert.script, params.robot, params.knot, params.check_knots,
                       stage_seed(params.seed, "check_knots"), False)
     tug = result["knot"]["tug"]
     assert tug["min_distance"] <= params.knot.tug_contact_distance  # the first tug alone would count it

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from dexknot.config import KnotParams, RobotParams, SynthExpertParams, SynthParams
+from dexknot.config import ExpertScriptParams, KnotParams, RobotParams, SynthParams
 from dexknot.sim.expert import ScriptedExpert
 from dexknot.sim.knot_check import close_through_rim, eye_crossings
 from dexknot.sim.robot_world import build_robot_world
@@ -16,7 +16,7 @@ from tests.conftest import CATALOG
 def test_threading_push_crosses_the_left_eye_along_its_normal(catalog, bag_id, deformation, seed) -> None:
     world = build_robot_world(catalog.bags[bag_id], deformation, SynthParams(catalog=str(CATALOG)), RobotParams(), KnotParams(),
                               np.random.default_rng(seed))
-    expert = ScriptedExpert(world, SynthExpertParams(), 160, np.random.default_rng(0))
+    expert = ScriptedExpert(world, ExpertScriptParams(), 160, np.random.default_rng(0))
     before, through = expert._before_eye(), expert._through_eye()
     point, normal = expert._eye()
     # The push runs along the eye's normal, from the right hand's side of the eye, and through the eye.
@@ -31,7 +31,7 @@ def test_threading_push_crosses_the_left_eye_along_its_normal(catalog, bag_id, d
 def test_hook_holds_the_bight_behind_the_left_inner_leg_near_its_pin(catalog) -> None:
     world = build_robot_world(catalog.bags["bag04"], "VC", SynthParams(catalog=str(CATALOG)), RobotParams(), KnotParams(),
                               np.random.default_rng(5))
-    params = SynthExpertParams(hook_min_height=0.0)
+    params = ExpertScriptParams(hook_min_height=0.0)
     expert = ScriptedExpert(world, params, 160, np.random.default_rng(0))
     _, normal = expert._eye()
     expert._through_eye()
@@ -49,7 +49,7 @@ def test_the_hook_stays_above_the_left_inner_pin(catalog) -> None:
     # Held lower, the bight is dragged under the pin (a rope passage the knot check refuses).
     world = build_robot_world(catalog.bags["bag04"], "VC", SynthParams(catalog=str(CATALOG)), RobotParams(), KnotParams(),
                               np.random.default_rng(5))
-    params = SynthExpertParams()
+    params = ExpertScriptParams()
     expert = ScriptedExpert(world, params, 160, np.random.default_rng(0))
     expert._through_eye()
     assert params.hook_min_height > 0

@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from dexknot.config import KnotParams, RobotParams, SynthDemosParams
+from dexknot.config import ExpertParams, KnotParams, RobotParams
 from dexknot.io.demo_episode import read_demo_episode, write_demo_episode
 from dexknot.core.joints import N_JOINTS
 from dexknot.sim.episode import run_expert_episode
@@ -16,14 +16,16 @@ from dexknot.sim.expert_demos import plan_cells, run_demos, success_table
 from tests.sim.conftest import small_params
 
 
-def _short(steps: int = 24, **demos) -> object:
-    base = small_params(width=128, height=96)
-    return dataclasses.replace(base, demos=dataclasses.replace(SynthDemosParams(), steps=steps, **demos))
+WORLD = small_params(width=128, height=96)
+
+
+def _short(steps: int = 24, **expert) -> ExpertParams:
+    return dataclasses.replace(ExpertParams(workers=1), steps=steps, **expert)
 
 
 @pytest.fixture(scope="module")
 def short_episode(catalog):
-    return run_expert_episode(catalog.bags["bag07"], "VC", _short(), RobotParams(), KnotParams(),
+    return run_expert_episode(catalog.bags["bag07"], "VC", WORLD, _short(), RobotParams(), KnotParams(),
                               np.random.SeedSequence([3]), render=True)
 
 
@@ -46,15 +48,14 @@ def test_expert_episode_has_the_demo_layout_and_passes_the_importer(short_episod
 
 
 def test_expert_episode_is_reproducible(catalog, short_episode) -> None:
-    again = run_expert_episode(catalog.bags["bag07"], "VC", _short(), RobotParams(), KnotParams(),
+    again = run_expert_episode(catalog.bags["bag07"], "VC", WORLD, _short(), RobotParams(), KnotParams(),
                                np.random.SeedSequence([3]), render=False)
     np.testing.assert_array_equal(again.episode.action, short_episode.episode.action)
     assert again.knot.to_dict() == short_episode.knot.to_dict()
 
 
 def test_cells_cover_bags_and_deformations_then_probes(catalog) -> None:
-    synth = _short(probe_episodes=1)
-    cells = plan_cells(synth, catalog)
+    cells = plan_cells(_short(probe_episodes=1), catalog)
     kept = [c.name for c in cells if c.keep]
     assert kept == sorted(f"{b}_{d}" for b in catalog.bag_ids("demonstration") for d in ("VC", "HC"))
     probes = [c for c in cells if not c.keep]
@@ -62,9 +63,10 @@ def test_cells_cover_bags_and_deformations_then_probes(catalog) -> None:
 
 
 def test_run_demos_counts_rejected_attempts_and_tables_them(tmp_path) -> None:
-    synth = _short(steps=12, bags=["bag07"], deformations=["VC"], episodes_per_bag_deformation=1,
-                   max_attempts_per_bag_deformation=2, probe_episodes=1, probe_deformations=["TF"])
-    summary = run_demos(synth, RobotParams(), KnotParams(), tmp_path, seed=5, progress=False)
+    expert = _short(steps=12, bags=["bag07"], deformations=["VC"], episodes_per_bag_deformation=1,
+                    max_attempts_per_bag_deformation=2, probe_episodes=1, probe_deformations=["TF"],
+                    out_dir=str(tmp_path / "demos"), summary=str(tmp_path / "demos_summary.json"))
+    summary = run_demos(WORLD, expert, RobotParams(), KnotParams(), seed=5, progress=False)
     on_disk = json.loads((tmp_path / "demos_summary.json").read_text())
     assert on_disk["n_episodes"] == len(on_disk["episodes"]) == len(list((tmp_path / "demos").glob("*.hdf5")))
     vc = next(c for c in on_disk["cells"] if c["cell"] == "bag07_VC")

@@ -80,6 +80,7 @@ class SynthPhysicsParams:
     poisson: float = _spec(0.3, min=0.0, max=0.49, help="Poisson ratio of the handle rods")
     bag_joint: str = _spec("fixed", choices=("fixed", "free"),
                            help="bag body fixed on the table (fast) or free with mass (about 4x slower)")
+    abort_stretch: float = _spec(0.25, min=0.01, max=2.0, help="a handle stretched past this fraction ends a robot episode as unstable")
     max_velocity: float = _spec(50.0, min=0.01, help="any dof faster than this (m/s) marks the video unstable (contact chatter reaches ~8)")
     edge_timeconst: float = _spec(0.004, min=0.002, max=1.0,
                                   help="solref time constant of the edge-length equality (s); >= 2 timesteps")
@@ -159,7 +160,7 @@ class SynthHandParams:
 
 
 @dataclass(frozen=True)
-class SynthExpertParams:
+class ExpertScriptParams:
     """The scripted knotting expert (``dexknot.sim.expert``); offsets in the bag frame (m), times as episode fractions."""
 
     right_grasp_fraction: float = _spec(0.7, min=0.05, max=0.95,
@@ -200,10 +201,11 @@ class SynthExpertParams:
 
 
 @dataclass(frozen=True)
-class SynthDemosParams:
-    """Scripted demonstrations written by the synth stage (data/raw/demos/)."""
+class ExpertParams:
+    """Scripted demonstrations (stage ``expert``) in the world of ``synth``; written to ``out_dir``."""
 
-    enabled: bool = _spec(True, help="write demonstrations")
+    enabled: bool = _spec(True, help="run the expert; false when a lab brings its own demonstrations "
+                                        "(demos.demos_dir): the stage then writes an empty folder")
     bag_set: str = _spec("demonstration", choices=("correspondence", "demonstration", "evaluation"),
                          help="catalog set of the demonstration bags")
     bags: list[str] = _spec([], help="bag ids; empty = every bag of bag_set")
@@ -219,18 +221,21 @@ class SynthDemosParams:
                                           help="extra states where the expert's success is only measured")
     probe_episodes: int = _spec(2, min=0, help="measured attempts per (bag, probe deformation)")
     steps: int = _spec(160, min=10, help="control steps per episode")
-    fps: float = _spec(10.0, min=1.0, max=100.0, help="control and camera rate (Hz)")
     render: bool = _spec(True, help="render head RGB-D every step (off only for success measurements)")
-    abort_stretch: float = _spec(0.25, min=0.01, max=2.0, help="a handle stretched past this fraction aborts the episode")
+    workers: int = _spec(0, min=0, help="parallel processes; 0 = all cores")
+    out_dir: str = _spec("data/raw/demos", help="where the kept episodes are written (replaced each run)")
+    summary: str = _spec("data/raw/demos_summary.json", help="every attempt of every cell, with its verdict")
     metrics: str = _spec("reports/metrics/expert.json", help="expert success table (DVC metrics)")
     figure: str = _spec("reports/figures/expert_episode.gif", help="GIF of one expert episode")
-    expert: SynthExpertParams = field(default_factory=SynthExpertParams)
+    script: ExpertScriptParams = field(default_factory=ExpertScriptParams)
 
 
 @dataclass(frozen=True)
 class SynthParams:
     """The simulated bag world that writes the default recordings (``synth`` stage)."""
 
+    enabled: bool = _spec(True, help="write the videos; false when a lab brings its own recordings "
+                                        "(ingest.recordings_dir): the stage then writes an empty folder")
     catalog: str = _spec("configs/bags.yaml", help="bag catalog YAML (path relative to the repo root)")
     bag_set: str = _spec("correspondence", choices=("correspondence", "demonstration", "evaluation"),
                          help="catalog set the recorded bags come from")
@@ -252,7 +257,7 @@ class SynthParams:
     max_retries: int = _spec(20, min=0, help="regenerations with a new sub-seed before an unstable (or not untied) "
                                              "video fails; TF starts are refused about 2 in 3 draws")
     workers: int = _spec(0, min=0, help="parallel processes; 0 = all cores")
-    out_dir: str = _spec("data/raw", help="where recordings/ and demos/ are written")
+    out_dir: str = _spec("data/raw", help="where recordings/ and synth_summary.json are written")
     figures_dir: str = _spec("reports/figures", help="contact sheet and preview GIF")
     metrics: str = _spec("reports/metrics/synth.json", help="DVC metrics file of the stage")
     physics: SynthPhysicsParams = field(default_factory=SynthPhysicsParams)
@@ -261,7 +266,6 @@ class SynthParams:
     depth_noise: SynthDepthNoiseParams = field(default_factory=SynthDepthNoiseParams)
     hand: SynthHandParams = field(default_factory=SynthHandParams)
     deformation: SynthDeformationParams = field(default_factory=SynthDeformationParams)
-    demos: SynthDemosParams = field(default_factory=SynthDemosParams)
 
 
 @dataclass(frozen=True)
@@ -283,6 +287,8 @@ class RobotParams:
     finger_contact_timeconst: float = _spec(0.02, min=0.002, max=1.0,
                                             help="solref time constant of finger contacts (s); softer pushes ropes gently")
     distal_coupling: float = _spec(0.8, min=0.0, max=2.0, help="distal joint angle = this x proximal (coupling)")
+    control_rate: float = _spec(10.0, min=1.0, max=100.0,
+                                help="control and head-camera rate (Hz): simulated episodes, evaluation, the runtime")
     link_radius: float = _spec(0.035, min=0.005, max=0.2, help="arm link capsule radius (m), visual only")
     grasp_radius: float = _spec(0.03, min=0.001, max=0.2,
                                 help="a closing pinch grasps the nearest handle vertex within this of the pinch point (m)")
@@ -381,7 +387,6 @@ class CheckKnotsParams:
     positive_deformations: list[str] = _spec(["VC", "HC"], choices=DEFORMATION_LABELS,
                                              help="states of the expert cases (the demonstrated ones)")
     positives_per_deformation: int = _spec(15, min=0, help="expert cases per state")
-    expert_steps: int = _spec(160, min=10, help="control steps of an expert case (synth.demos.steps)")
     sheet_cases: int = _spec(12, min=0, help="cases pictured on the contact sheet besides one per family")
     workers: int = _spec(0, min=0, help="parallel processes; 0 = one per core")
     report: str = _spec("reports/knot_check.json", help="every case with its verdict and diagnostics")
@@ -480,7 +485,7 @@ class EvaluateParams:
     deformations: list[str] = _spec(["VC", "TF", "IF"], choices=DEFORMATION_LABELS,
                                     help="start states evaluated; paper: all five")
     trials: int = _spec(1, min=1, help="trials per (bag, state); paper: 3")
-    steps: int = _spec(160, min=1, help="control steps per trial (10 Hz: synth.demos.fps)")
+    steps: int = _spec(160, min=1, help="control steps per trial (robot.control_rate)")
     keypoint_source: str = _spec("track", choices=KEYPOINT_SOURCES,
                                  help="DexKnot keypoints at run time: track (paper), reidentify (w/o TAP) or "
                                       "ground_truth (the simulator's true keypoints: a diagnosis of perception, "
@@ -514,7 +519,7 @@ class RobotClientParams:
     port: int = _spec(8000, min=1, max=65535, help="the runtime's websocket port (deploy.server.port)")
     steps: int = _spec(160, min=1, help="control steps of the episode (it ends earlier at success or instability)")
     rate_hz: float = _spec(10.0, min=0.0, max=1000.0,
-                           help="control rate the client keeps (synth.demos.fps); 0 = as fast as possible")
+                           help="control rate the client keeps (robot.control_rate); 0 = as fast as possible")
     bag_id: str = _spec("bag04", help="catalog bag of the episode (evaluate.catalog)")
     deformation: str = _spec("VC", choices=DEFORMATION_LABELS, help="start-state deformation of the episode")
     trial: int = _spec(0, min=0, help="evaluation trial index: the start state and the policy's seed")
@@ -538,6 +543,7 @@ class Params:
                                             "each (the ablation experiments train dexknot only)")
     tracking: TrackingParams = field(default_factory=TrackingParams)
     synth: SynthParams = field(default_factory=SynthParams)
+    expert: ExpertParams = field(default_factory=ExpertParams)
     robot: RobotParams = field(default_factory=RobotParams)
     knot: KnotParams = field(default_factory=KnotParams)
     check_knots: CheckKnotsParams = field(default_factory=CheckKnotsParams)

@@ -61,7 +61,7 @@ class DemosParams:
     normalizer_eps: float = param(1e-4, min=1e-12, max=1.0,
                                   help="dimensions whose range is below this are only centred, not scaled")
     skip_failed: bool = param(False, help="leave out episodes whose success attribute is false (listed in the report); "
-                                          "false by default: no scripted episode ties a knot yet (synth.demos.keep)")
+                                          "false by default: no scripted episode ties a knot yet (expert.keep)")
     limit_tolerance: float = param(1e-3, min=0.0, max=0.5,
                                    help="joint values this far beyond the limits are still accepted (rad)")
     error_thresholds_m: list[float] = param([0.02, 0.05], min=0.0, max=1.0,

@@ -3,7 +3,7 @@
 One trial (:func:`run_trial`) builds the world for a (bag, deformation) start state drawn
 from ``attempt_seed(seed, "<bag>_<deformation>", trial)`` (the expert's attempt seeds, so
 the same trial index gives every method the same start state), then runs
-``evaluate.steps`` control steps at ``synth.demos.fps`` through the shared episode loop
+``evaluate.steps`` control steps at ``robot.control_rate`` through the shared episode loop
 (:func:`dexknot.sim.episode.simulate_episode`). A trained policy is driven by the
 :class:`~dexknot.policy.controller.RecedingHorizonController` from the rendered head
 camera through the demos stage's perception code: online keypoints (DexKnot), the DP3
@@ -40,7 +40,7 @@ import numpy as np
 from tqdm import tqdm
 
 from dexknot.core.errors import DexKnotError
-from dexknot.config import EvaluateParams, KnotParams, Params, RobotParams, SynthParams
+from dexknot.config import EvaluateParams, ExpertScriptParams, KnotParams, Params, RobotParams, SynthParams
 from dexknot.core.seeds import stage_seed
 from dexknot.policy.closed_loop_inputs import diffusion_generator, limit_actions, policy_field
 from dexknot.policy.demo_preprocess import EpisodeInputs, episode_inputs, load_identifier
@@ -87,6 +87,7 @@ class EvalContext:
     """Everything a worker needs besides the trial (picklable)."""
 
     synth: SynthParams
+    expert: ExpertScriptParams
     robot: RobotParams
     knot: KnotParams
     catalog: str
@@ -246,9 +247,9 @@ def episode_seed(ctx: EvalContext, spec: TrialSpec) -> int:
 
 def commander_factory(spec: TrialSpec, ctx: EvalContext, recorder: FrameRecorder | None) -> CommanderFactory:
     """The in-process commander of ``spec.method``: the oracle, random targets or a trained policy."""
-    budget_s = 1.0 / ctx.synth.demos.fps
+    budget_s = 1.0 / ctx.robot.control_rate
     if spec.method == "oracle":
-        return lambda world, rng, camera: RecordingExpert(world, ctx.synth.demos.expert, ctx.steps, rng,
+        return lambda world, rng, camera: RecordingExpert(world, ctx.expert, ctx.steps, rng,
                                                           recorder=recorder)
     if spec.method == "random":
         horizon = 16  # any chunk length: the actions are independent draws
@@ -356,14 +357,14 @@ def run_trials(specs: Sequence[TrialSpec], ctx: EvalContext, workers: int = 0,
     return [results[i] for i in range(len(specs))]
 
 
-def eval_context(params: EvaluateParams, synth: SynthParams, robot: RobotParams, knot: KnotParams,
-                 perception: EpisodeInputs, seed: int, record_rollouts: bool = True) -> EvalContext:
+def eval_context(params: EvaluateParams, synth: SynthParams, expert: ExpertScriptParams, robot: RobotParams,
+                 knot: KnotParams, perception: EpisodeInputs, seed: int, record_rollouts: bool = True) -> EvalContext:
     """The worker context from the ``evaluate`` params (perception keypoint source set from them)."""
     try:
         load_catalog(params.catalog)
     except CatalogError as exc:
         raise EvaluationError(str(exc)) from exc
-    return EvalContext(synth=synth, robot=robot, knot=knot, catalog=params.catalog, steps=params.steps, seed=seed,
+    return EvalContext(synth=synth, expert=expert, robot=robot, knot=knot, catalog=params.catalog, steps=params.steps, seed=seed,
                        perception=dataclasses.replace(perception, keypoint_source=params.keypoint_source),
                        policy_dir=params.policy_dir, num_inference_steps=params.num_inference_steps,
                        temporal_ensemble=params.temporal_ensemble,
@@ -376,5 +377,5 @@ def params_context(params: Params, record_rollouts: bool = True) -> EvalContext:
     """The ``evaluate`` stage's context from the root params (the stage's seeds; raises EvaluationError)."""
     perception = episode_inputs(params.demos, params.track.tracker, params.track.keypoints,
                                 stage_seed(params.seed, "evaluate.perception"), params.robot)
-    return eval_context(params.evaluate, params.synth, params.robot, params.knot, perception,
+    return eval_context(params.evaluate, params.synth, params.expert.script, params.robot, params.knot, perception,
                         stage_seed(params.seed, "evaluate"), record_rollouts)

@@ -42,7 +42,7 @@ import mujoco
 import numpy as np
 from tqdm import tqdm
 
-from dexknot.config import CheckKnotsParams, KnotParams, RobotParams, SynthParams
+from dexknot.config import CheckKnotsParams, ExpertParams, ExpertScriptParams, KnotParams, RobotParams, SynthParams
 from dexknot.core.joints import JOINT_LIMITS, SIDES, joint_slice
 from dexknot.sim.camera import HeadCamera
 from dexknot.sim.catalog import load_catalog
@@ -171,22 +171,25 @@ class CaseCommander(ExpertCommander):
         self.world = world
 
 
-def _factory(case: Case, synth: SynthParams, check: CheckKnotsParams):
+def _factory(case: Case, script: ExpertScriptParams, check: CheckKnotsParams):
     def make(world: RobotWorld, rng: np.random.Generator, camera) -> Any:
         if case.family == "still":
             return HoldStill(world)
         if case.family == "random":
             commander = RandomTargets(world, rng, check.random_hold_steps)
         else:
-            commander = CaseCommander(world, synth.demos.expert, case.steps, rng, case.family)
+            commander = CaseCommander(world, script, case.steps, rng, case.family)
         commander.world = world
         return commander
 
     return make
 
 
-def plan_cases(check: CheckKnotsParams, catalog_path: str) -> list[Case]:
-    """Every case of the suite, bags taken in turn from ``check.bag_set`` within each state."""
+def plan_cases(check: CheckKnotsParams, catalog_path: str, expert_steps: int) -> list[Case]:
+    """Every case of the suite, bags taken in turn from ``check.bag_set`` within each state.
+
+    Expert cases run ``expert_steps`` control steps (``expert.steps``: the demonstrations' length).
+    """
     catalog = load_catalog(catalog_path)
     bags = list(catalog.bag_ids(check.bag_set))
     cases = []
@@ -195,7 +198,7 @@ def plan_cases(check: CheckKnotsParams, catalog_path: str) -> list[Case]:
         states = check.positive_deformations if positive else check.deformations
         count = (check.positives_per_deformation if positive else
                  check.random_per_deformation if family == "random" else check.negatives_per_deformation)
-        steps = check.expert_steps if positive else check.steps
+        steps = expert_steps if positive else check.steps
         for state in states:
             allowed = [b for b in bags if state in catalog.bags[b].deformations]
             for index in range(count):
@@ -211,13 +214,14 @@ def _render(model: mujoco.MjModel, data: mujoco.MjData, zfar: float) -> np.ndarr
         camera.close()
 
 
-def run_case(case: Case, synth: SynthParams, robot: RobotParams, knot: KnotParams, check: CheckKnotsParams,
+def run_case(case: Case, synth: SynthParams, script: ExpertScriptParams, robot: RobotParams, knot: KnotParams,
+             check: CheckKnotsParams,
              seed: int, picture: bool) -> dict[str, Any]:
     """Simulate one case; its verdict, label, diagnostics (and, if ``picture``, the final and tugged frames)."""
     catalog = load_catalog(synth.catalog)
     start = time.perf_counter()
     episode = simulate_episode(catalog.bags[case.bag_id], case.deformation, synth, robot, knot, case.seed(seed),
-                               _factory(case, synth, check), case.steps, render=False, record_images=False)
+                               _factory(case, script, check), case.steps, render=False, record_images=False)
     knot_result = episode.knot
     counted = bool(episode.unstable is None and knot_result.success)
     staged = all(knot_result.reached[s] is not None for s in ("S1", "S2", "S3"))
@@ -242,10 +246,10 @@ def _worker(args: tuple) -> dict[str, Any]:
     return run_case(*args)
 
 
-def run_suite(check: CheckKnotsParams, synth: SynthParams, robot: RobotParams, knot: KnotParams, seed: int,
-              progress: bool = True) -> list[dict[str, Any]]:
+def run_suite(check: CheckKnotsParams, synth: SynthParams, expert: ExpertParams, robot: RobotParams, knot: KnotParams,
+              seed: int, progress: bool = True) -> list[dict[str, Any]]:
     """Run every case (a spawn pool of ``check.workers`` processes, 0 = one per core), in plan order."""
-    cases = plan_cases(check, synth.catalog)
+    cases = plan_cases(check, synth.catalog, expert.steps)
     rng = np.random.default_rng(seed)
     pictured = set(rng.choice(len(cases), size=min(check.sheet_cases, len(cases)), replace=False).tolist())
     # The sheet shows every family: the first case of each is always pictured.
@@ -253,7 +257,7 @@ def run_suite(check: CheckKnotsParams, synth: SynthParams, robot: RobotParams, k
     for index, case in enumerate(cases):
         first.setdefault(case.family, index)
     pictured |= set(first.values())
-    jobs = [(case, synth, robot, knot, check, seed, index in pictured) for index, case in enumerate(cases)]
+    jobs = [(case, synth, expert.script, robot, knot, check, seed, index in pictured) for index, case in enumerate(cases)]
     workers = max(1, min(check.workers or os.cpu_count() or 1, len(jobs)))
     results: dict[int, dict[str, Any]] = {}
     with tqdm(total=len(jobs), desc="check-knots", unit="case", disable=not progress) as bar:

@@ -4,7 +4,7 @@
 closed-loop evaluation (:mod:`dexknot.evaluation.closed_loop`): world building, stepping,
 instability checks and the knot check, with a :class:`Commander` choosing each command.
 :func:`run_expert_episode` builds the world for a (bag, deformation) start state, runs the
-:class:`dexknot.sim.expert.ScriptedExpert` for ``synth.demos.steps`` control steps and
+:class:`dexknot.sim.expert.ScriptedExpert` for ``expert.steps`` control steps and
 returns the recording in the layout of :mod:`dexknot.io.demo_episode` plus the knot
 check's result. At step t the recorded ``qpos`` and images are observed *before* the
 command ``action[t]`` is applied (ALOHA convention); the knot check sees the state after
@@ -20,7 +20,7 @@ from typing import Any, Protocol
 import mujoco
 import numpy as np
 
-from dexknot.config import KnotParams, RobotParams, SynthExpertParams, SynthParams
+from dexknot.config import ExpertParams, ExpertScriptParams, KnotParams, RobotParams, SynthParams
 from dexknot.io.demo_episode import DemoEpisode, DemoEpisodeMeta
 from dexknot.core.joints import JOINT_LIMITS, SIDES
 from dexknot.sim.camera import HeadCamera, camera_to_base, intrinsics_of
@@ -138,8 +138,8 @@ def simulate_episode(bag: BagSpec, deformation: str, synth: SynthParams, robot: 
     """Build the world for a sampled start state of ``deformation`` and run ``steps`` control steps.
 
     At each step the commander sees the observation, its command is applied for one control
-    period (``synth.demos.fps``), the physics is checked for instability (NaN, handle vertex
-    speed above ``synth.physics.max_velocity``, handle stretch above ``synth.demos.abort_stretch``,
+    period (``robot.control_rate``), the physics is checked for instability (NaN, handle vertex
+    speed above ``synth.physics.max_velocity``, handle stretch above ``synth.physics.abort_stretch``,
     a rope passing through a rope, a pin or the bag: the episode then stops) and the knot check
     sees the new state; while it claims a tightened knot it tugs a copy every ``knot.tug_every``
     steps, and it tugs once more after the last step (success = a tug held: S4). The start state
@@ -154,7 +154,7 @@ def simulate_episode(bag: BagSpec, deformation: str, synth: SynthParams, robot: 
     camera_info = HeadCameraInfo(intrinsics_of(m, "head"), DEPTH_SCALE, camera_to_base(d, "head"))
     commander = make_commander(world, commander_rng, camera_info)
     check = StagedKnotCheck(knot)
-    substeps = max(1, int(round(1.0 / (synth.demos.fps * synth.physics.timestep))))
+    substeps = max(1, int(round(1.0 / (robot.control_rate * synth.physics.timestep))))
     camera = HeadCamera(m, "head", synth.world.zfar) if render else None
     qpos, actions, rgbs, depths, keypoints = [], [], [], [], []
     unstable = None
@@ -208,7 +208,7 @@ def simulate_episode(bag: BagSpec, deformation: str, synth: SynthParams, robot: 
 class ExpertCommander:
     """The scripted expert as a :class:`Commander` (reads the true state; records its IK error)."""
 
-    def __init__(self, world: RobotWorld, params: SynthExpertParams, steps: int, rng: np.random.Generator):
+    def __init__(self, world: RobotWorld, params: ExpertScriptParams, steps: int, rng: np.random.Generator):
         self.expert = ScriptedExpert(world, params, steps, rng)
         self.max_ik_error = 0.0
 
@@ -221,26 +221,25 @@ class ExpertCommander:
             self.max_ik_error = max(self.max_ik_error, error)
 
 
-def expert_commander(params: SynthExpertParams, steps: int) -> CommanderFactory:
+def expert_commander(params: ExpertScriptParams, steps: int) -> CommanderFactory:
     """A factory of :class:`ExpertCommander` for :func:`simulate_episode`."""
     return lambda world, rng, camera: ExpertCommander(world, params, steps, rng)
 
 
-def run_expert_episode(bag: BagSpec, deformation: str, synth: SynthParams, robot: RobotParams, knot: KnotParams,
-                       seed: np.random.SeedSequence, render: bool = True) -> ExpertEpisode:
+def run_expert_episode(bag: BagSpec, deformation: str, synth: SynthParams, expert: ExpertParams, robot: RobotParams,
+                       knot: KnotParams, seed: np.random.SeedSequence, render: bool = True) -> ExpertEpisode:
     """Simulate one expert episode from a sampled start state of ``deformation``.
 
     Returns the episode (``success`` = the knot held under the tug and the physics stayed
     stable); ``unstable`` names the first instability (see :func:`simulate_episode`), after which
     the episode stops early (its arrays then have fewer than ``steps`` rows).
     """
-    demos = synth.demos
-    run = simulate_episode(bag, deformation, synth, robot, knot, seed, expert_commander(demos.expert, demos.steps),
-                           demos.steps, render=render)
+    run = simulate_episode(bag, deformation, synth, robot, knot, seed, expert_commander(expert.script, expert.steps),
+                           expert.steps, render=render)
     intr, n = run.camera.intrinsics, len(run.action)
     height, width = intr.height, intr.width
     success = run.unstable is None and run.knot.success
-    meta = DemoEpisodeMeta(bag_id=bag.bag_id, deformation=deformation, success=bool(success), fps=float(demos.fps),
+    meta = DemoEpisodeMeta(bag_id=bag.bag_id, deformation=deformation, success=bool(success), fps=float(robot.control_rate),
                            intrinsics=intr, depth_scale=DEPTH_SCALE, camera_to_base=run.camera.camera_to_base,
                            source=SOURCE)
     episode = DemoEpisode(
@@ -248,7 +247,7 @@ def run_expert_episode(bag: BagSpec, deformation: str, synth: SynthParams, robot
         head_rgb=np.asarray(run.rgb, dtype=np.uint8) if run.rgb else np.zeros((0, height, width, 3), np.uint8),
         head_depth=(np.asarray(run.depth, dtype=np.uint16) if run.depth
                     else np.zeros((0, height, width), np.uint16)),
-        timestamps=np.arange(n, dtype=np.float64) / demos.fps, keypoints_3d_gt=run.keypoints_gt)
+        timestamps=np.arange(n, dtype=np.float64) / robot.control_rate, keypoints_3d_gt=run.keypoints_gt)
     return ExpertEpisode(episode=episode, knot=run.knot, unstable=run.unstable,
                          max_ik_error=run.commander.max_ik_error, start_rejections=run.start_rejections)
 
@@ -270,6 +269,6 @@ def _instability(world: RobotWorld, synth: SynthParams, previous_vertices: np.nd
     if speed > synth.physics.max_velocity:
         return f"handle vertex speed {speed:.3g} m/s > {synth.physics.max_velocity}"
     stretch = float(np.abs(world.stretch()).max())
-    if stretch > synth.demos.abort_stretch:
-        return f"handle stretch {stretch:.3f} > {synth.demos.abort_stretch}"
+    if stretch > synth.physics.abort_stretch:
+        return f"handle stretch {stretch:.3f} > {synth.physics.abort_stretch}"
     return None

@@ -1,6 +1,6 @@
 """The scripted knotting expert: waypoints from the true handle state, IK, hand-closure schedules.
 
-The four stages of the task, as both hands do them (times are ``synth.demos.expert.t_*``
+The four stages of the task, as both hands do them (times are ``expert.script.t_*``
 fractions of the episode, each jittered by ``timing_jitter``):
 
 1. *Thread* (to ``t_thread``). The left hand pinches the left handle's apex and lifts it
@@ -43,7 +43,7 @@ from typing import Callable
 
 import numpy as np
 
-from dexknot.config import SynthExpertParams
+from dexknot.config import ExpertScriptParams
 from dexknot.core.joints import N_JOINTS, SIDES, joint_slice
 from dexknot.sim.grasp import hand_command
 from dexknot.sim.keypoints import keypoints_from_handles, point_at_fraction
@@ -81,12 +81,12 @@ class ScriptedExpert:
 
     Args:
         world: the settled robot world (read for the current handle state; not stepped here).
-        params: ``synth.demos.expert``.
+        params: ``expert.script``.
         steps: episode length in control steps.
         rng: randomisation of waypoints and phase boundaries.
     """
 
-    def __init__(self, world: RobotWorld, params: SynthExpertParams, steps: int, rng: np.random.Generator):
+    def __init__(self, world: RobotWorld, params: ExpertScriptParams, steps: int, rng: np.random.Generator):
         self.world = world
         self.params = params
         self.steps = steps

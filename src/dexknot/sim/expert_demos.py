@@ -1,13 +1,13 @@
 """Scripted demonstrations: expert episodes per (bag, deformation), only the kept ones written.
 
-An attempt is kept by ``synth.demos.keep`` (:func:`keep_attempt`): ``knot``, its knot held under
+An attempt is kept by ``expert.keep`` (:func:`keep_attempt`): ``knot``, its knot held under
 the tug (success); ``completed``, its plan ran to the end with stable physics and S1-S3 reached
 (:func:`expert_completed`); ``stable``, it ran to the end with stable physics. Entry point :func:`run_demos`. Each (bag, deformation) *cell* runs
-expert attempts until ``synth.demos.episodes_per_bag_deformation`` are kept or ``max_attempts_per_bag_deformation``
+expert attempts until ``expert.episodes_per_bag_deformation`` are kept or ``max_attempts_per_bag_deformation``
 were made; attempt ``a`` of a cell draws everything from
 ``SeedSequence([seed, crc32(cell), a])``, so the kept episodes are byte-identical whatever
 the number of workers (cells run in parallel, attempts within a cell in order). Kept
-episodes are written as ``<out_dir>/demos/<bag>_<deformation>_<k>.hdf5`` in the format
+episodes are written as ``<expert.out_dir>/<bag>_<deformation>_<k>.hdf5`` in the format
 of :mod:`dexknot.io.demo_episode`; rejected attempts are only counted. Probe
 deformations (``probe_deformations``) are simulated without rendering to measure the
 expert's success there too; nothing of them is written.
@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from dexknot.config import KnotParams, RobotParams, SynthParams
+from dexknot.config import ExpertParams, KnotParams, RobotParams, SynthParams
 from dexknot.io.atomic import atomic_write_json
 from dexknot.io.demo_episode import write_demo_episode
 from dexknot.sim.catalog import Catalog, CatalogError, load_catalog
@@ -38,10 +38,8 @@ from dexknot.sim.knot_check import STAGES
 
 log = logging.getLogger(__name__)
 
-DEMOS_DIR = "demos"
 # What success means in the summaries: the knot holds under the tug (dexknot.sim.knot_tug).
 KNOT_CHECK = "tug"
-SUMMARY_FILE = "demos_summary.json"
 
 
 @dataclass(frozen=True)
@@ -71,7 +69,7 @@ def expert_completed(result: ExpertEpisode) -> bool:
 
 
 def keep_attempt(result: ExpertEpisode, keep: str) -> bool:
-    """Whether an attempt is kept under ``synth.demos.keep`` (knot, completed or stable)."""
+    """Whether an attempt is kept under ``expert.keep`` (knot, completed or stable)."""
     if keep == "knot":
         return bool(result.episode.meta.success)
     if keep == "completed":
@@ -79,18 +77,18 @@ def keep_attempt(result: ExpertEpisode, keep: str) -> bool:
     return result.unstable is None
 
 
-def plan_cells(synth: SynthParams, catalog: Catalog) -> list[DemoCell]:
+def plan_cells(expert: ExpertParams, catalog: Catalog) -> list[DemoCell]:
     """Kept cells (demonstration deformations) then probe cells, sorted by name.
 
     Raises:
         CatalogError: a requested bag is not in the catalog.
     """
-    demos = synth.demos
+    demos = expert
     bag_ids = list(demos.bags) if demos.bags else list(catalog.bag_ids(demos.bag_set))
     cells = []
     for bag_id in bag_ids:
         if bag_id not in catalog.bags:
-            raise CatalogError(catalog.path, bag_id, "synth.demos.bags", "bag id requested in params is not in the catalog")
+            raise CatalogError(catalog.path, bag_id, "expert.bags", "bag id requested in params is not in the catalog")
         allowed = catalog.bags[bag_id].deformations
         for label in demos.deformations:
             if label in allowed:
@@ -103,7 +101,7 @@ def plan_cells(synth: SynthParams, catalog: Catalog) -> list[DemoCell]:
     return sorted(cells, key=lambda c: (c.keep == 0, c.name))
 
 
-def run_cell(cell: DemoCell, synth: SynthParams, robot: RobotParams, knot: KnotParams, catalog: Catalog,
+def run_cell(cell: DemoCell, synth: SynthParams, expert: ExpertParams, robot: RobotParams, knot: KnotParams, catalog: Catalog,
              seed: int, demos_dir: Path) -> dict[str, Any]:
     """Run one cell's attempts, write its kept episodes; returns its summary entry."""
     bag = catalog.bags[cell.bag_id]
@@ -116,10 +114,10 @@ def run_cell(cell: DemoCell, synth: SynthParams, robot: RobotParams, knot: KnotP
         # Physics never reads the camera, so an attempt is simulated without rendering and
         # only a kept success is simulated again with the camera (about 8x cheaper per rejected
         # attempt; the replay is bitwise identical, which is checked).
-        result = run_expert_episode(bag, cell.deformation, synth, robot, knot,
+        result = run_expert_episode(bag, cell.deformation, synth, expert, robot, knot,
                                     attempt_seed(seed, cell.name, attempt), render=False)
-        if keep_attempt(result, synth.demos.keep) and cell.keep and cell.render:
-            rendered = run_expert_episode(bag, cell.deformation, synth, robot, knot,
+        if keep_attempt(result, expert.keep) and cell.keep and cell.render:
+            rendered = run_expert_episode(bag, cell.deformation, synth, expert, robot, knot,
                                           attempt_seed(seed, cell.name, attempt), render=True)
             if not np.array_equal(rendered.episode.qpos, result.episode.qpos):
                 raise RuntimeError(f"{cell.name} attempt {attempt}: the rendered replay diverged from the "
@@ -131,7 +129,7 @@ def run_cell(cell: DemoCell, synth: SynthParams, robot: RobotParams, knot: KnotP
             stage_counts[stage] += result.knot.reached[stage] is not None
         success = bool(result.episode.meta.success)
         completed = expert_completed(result)
-        keep = keep_attempt(result, synth.demos.keep)
+        keep = keep_attempt(result, expert.keep)
         completions += completed
         attempts.append({"attempt": attempt, "success": success, "completed": completed, "stage_reached": result.knot.stage_reached,
                          "knot_step": result.knot.reached["S4"], "unstable": result.unstable,
@@ -152,39 +150,39 @@ def run_cell(cell: DemoCell, synth: SynthParams, robot: RobotParams, knot: KnotP
 
 
 def _worker(args: tuple) -> dict[str, Any]:
-    cell, synth, robot, knot, catalog_path, seed, demos_dir = args
-    return run_cell(cell, synth, robot, knot, load_catalog(catalog_path), seed, Path(demos_dir))
+    cell, synth, expert, robot, knot, catalog_path, seed, demos_dir = args
+    return run_cell(cell, synth, expert, robot, knot, load_catalog(catalog_path), seed, Path(demos_dir))
 
 
-def run_demos(synth: SynthParams, robot: RobotParams, knot: KnotParams, out_dir: str | Path, seed: int,
+def run_demos(synth: SynthParams, expert: ExpertParams, robot: RobotParams, knot: KnotParams, seed: int,
               progress: bool = True) -> dict[str, Any]:
-    """Generate the demonstrations under ``<out_dir>/demos/`` (replaced) and a summary.
+    """Generate the demonstrations in ``expert.out_dir`` (replaced) and a summary.
 
-    Writes ``<out_dir>/demos_summary.json`` (deterministic) and returns it with ``timing``.
+    Writes ``expert.summary`` (deterministic) and returns it with ``timing``. The world (bags,
+    physics, camera) is ``synth``'s: the expert demonstrates in the world the videos show.
 
     Raises:
         CatalogError: bad catalog or unknown bag id.
     """
-    out_dir = Path(out_dir)
     catalog = load_catalog(synth.catalog)
-    cells = plan_cells(synth, catalog) if synth.demos.enabled else []
-    demos_dir = out_dir / DEMOS_DIR
+    cells = plan_cells(expert, catalog) if expert.enabled else []
+    demos_dir = Path(expert.out_dir)
     if demos_dir.exists():
         shutil.rmtree(demos_dir)
     demos_dir.mkdir(parents=True)
-    workers = max(1, min(synth.workers or os.cpu_count() or 1, max(len(cells), 1)))
+    workers = max(1, min(expert.workers or os.cpu_count() or 1, max(len(cells), 1)))
     start = time.perf_counter()
     entries: list[dict[str, Any]] = []
     bar = tqdm(total=len(cells), desc="expert cells", unit="cell", disable=not progress)
     if workers == 1:
         for cell in cells:
-            entries.append(run_cell(cell, synth, robot, knot, catalog, seed, demos_dir))
+            entries.append(run_cell(cell, synth, expert, robot, knot, catalog, seed, demos_dir))
             bar.update()
     else:
         # spawn: a fresh interpreter per worker, so no GL or MuJoCo state is inherited by fork.
         ctx = multiprocessing.get_context("spawn")
         with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
-            futures = [pool.submit(_worker, (cell, synth, robot, knot, catalog.path, seed, str(demos_dir)))
+            futures = [pool.submit(_worker, (cell, synth, expert, robot, knot, catalog.path, seed, str(demos_dir)))
                        for cell in cells]
             for future in as_completed(futures):
                 entries.append(future.result())
@@ -194,9 +192,9 @@ def run_demos(synth: SynthParams, robot: RobotParams, knot: KnotParams, out_dir:
     entries.sort(key=lambda e: (e["probe"], e["cell"]))
     seconds = {e["cell"]: e.pop("seconds") for e in entries}
     kept = [name for e in entries for name in e["kept"]]
-    summary = {"seed": int(seed), "knot_check": KNOT_CHECK, "keep": synth.demos.keep, "episodes": kept, "n_episodes": len(kept),
+    summary = {"seed": int(seed), "knot_check": KNOT_CHECK, "keep": expert.keep, "episodes": kept, "n_episodes": len(kept),
                "n_rejected": sum(e["rejected"] for e in entries if not e["probe"]), "cells": entries}
-    atomic_write_json(out_dir / SUMMARY_FILE, summary)
+    atomic_write_json(expert.summary, summary)
     n_attempts = sum(e["attempts"] for e in entries)
     summary = dict(summary)
     summary["timing"] = {"wall_seconds": wall, "workers": workers, "attempts": n_attempts,

@@ -125,11 +125,30 @@ def make_video_gif(recording: str | Path, out_gif: str | Path, scale: float = 0.
     return out_gif
 
 
+def write_notice(out_path: str | Path, lines: list[str], size: tuple[int, int] = (480, 160)) -> Path:
+    """A picture (PNG or GIF by suffix) that says in words why a figure has nothing to show."""
+    width, height = size
+    image = np.full((height, width, 3), 255, np.uint8)
+    for row, text in enumerate(lines):
+        cv2.putText(image, text, (12, 32 + 28 * row), cv2.FONT_HERSHEY_SIMPLEX, 0.55, (0, 0, 0), 1, cv2.LINE_AA)
+    out_path = Path(out_path)
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_bytes(out_path, iio.imwrite("<bytes>", image, extension=out_path.suffix))
+    return out_path
+
+
 def make_previews(recordings_dir: str | Path, figures_dir: str | Path) -> dict[str, str]:
-    """Contact sheet ``synth_contact_sheet.png`` and ``synth_video.gif`` (first TF video, else the first)."""
+    """Contact sheet ``synth_contact_sheet.png`` and ``synth_video.gif`` (first TF video, else the first).
+
+    With no recordings (``synth.enabled: false``) both say so in words.
+    """
     recordings_dir, figures_dir = Path(recordings_dir), Path(figures_dir)
-    sheet = make_contact_sheet(recordings_dir, figures_dir / "synth_contact_sheet.png")
     recs = sorted(p for p in recordings_dir.iterdir() if (p / "meta.json").is_file())
+    if not recs:
+        notice = ["No simulated recordings (synth.enabled: false):", "the pipeline reads ingest.recordings_dir."]
+        return {"contact_sheet": str(write_notice(figures_dir / "synth_contact_sheet.png", notice)),
+                "gif": str(write_notice(figures_dir / "synth_video.gif", notice))}
+    sheet = make_contact_sheet(recordings_dir, figures_dir / "synth_contact_sheet.png")
     pick = next((r for r in recs if "_TF_" in r.name), recs[0])
     gif = make_video_gif(pick, figures_dir / "synth_video.gif")
     return {"contact_sheet": str(sheet), "gif": str(gif)}

@@ -132,7 +132,7 @@ def run_synth(params: SynthParams, out_dir: str | Path, seed: int, progress: boo
     """
     out_dir = Path(out_dir)
     catalog = load_catalog(params.catalog)
-    jobs = plan_videos(params, catalog)
+    jobs = plan_videos(params, catalog) if params.enabled else []
     recordings_dir = out_dir / RECORDINGS_DIR
     if recordings_dir.exists():
         shutil.rmtree(recordings_dir)
