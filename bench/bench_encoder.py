@@ -24,11 +24,11 @@ from common import write_result  # noqa: E402
 
 from dexknot.config import load_params  # noqa: E402
 from dexknot.correspondence.dataset import AugmentationConfig, PairDataset, synthetic_pairs  # noqa: E402
-from dexknot.correspondence.infonce import InfoNCEConfig, pair_info_nce  # noqa: E402
-from dexknot.training.encoder_module import make_dataloader  # noqa: E402
-from dexknot.correspondence.pointnet2 import PointNet2Config, PointNet2Encoder  # noqa: E402
-from dexknot.training.train_encoder import model_config  # noqa: E402
 from dexknot.correspondence.identification import ReferenceObservation, identify_keypoints  # noqa: E402
+from dexknot.correspondence.infonce import InfoNCEConfig, pair_info_nce  # noqa: E402
+from dexknot.correspondence.pointnet2 import PointNet2Config, PointNet2Encoder  # noqa: E402
+from dexknot.training.encoder_module import make_dataloader  # noqa: E402
+from dexknot.training.train_encoder import model_config  # noqa: E402
 
 PAPER_POINTS = 4096
 GOAL_MS = 100.0

@@ -27,8 +27,8 @@ import numpy as np  # noqa: E402
 from common import write_result  # noqa: E402
 
 from dexknot.config import load_params  # noqa: E402
-from dexknot.evaluation.closed_loop import TrialSpec, eval_context, plan_trials, run_trials  # noqa: E402
 from dexknot.core.seeds import stage_seed  # noqa: E402
+from dexknot.evaluation.closed_loop import TrialSpec, eval_context, plan_trials, run_trials  # noqa: E402
 from dexknot.policy.demo_preprocess import episode_inputs  # noqa: E402
 
 
@@ -36,12 +36,12 @@ def untrained_models(params, folder: Path) -> tuple[str, str, str]:
     """Default-architecture policies of the three methods and an encoder + reference, untrained."""
     import torch
 
-    from dexknot.training.checkpoint import save_policy
-    from dexknot.policy.diffusion_policy import DiffusionPolicy, DiffusionPolicyConfig
-    from dexknot.correspondence.pointnet2 import PointNet2Encoder, save_encoder
-    from dexknot.training.train_encoder import model_config
-    from dexknot.correspondence.identification import ReferenceObservation
     from dexknot.core.joints import JOINT_LIMITS
+    from dexknot.correspondence.identification import ReferenceObservation
+    from dexknot.correspondence.pointnet2 import PointNet2Encoder, save_encoder
+    from dexknot.policy.diffusion_policy import DiffusionPolicy, DiffusionPolicyConfig
+    from dexknot.training.checkpoint import save_policy
+    from dexknot.training.train_encoder import model_config
 
     torch.manual_seed(0)
     net, demos = params.policy.network, params.demos

@@ -14,9 +14,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 import numpy as np  # noqa: E402
 from common import write_result  # noqa: E402
 
+from dexknot.core.camera import Intrinsics
 from dexknot.io.ingest import discover_recordings, ingest_recordings  # noqa: E402
 from dexknot.io.recording import Annotations, RecordingMeta, write_folder_recording  # noqa: E402
-from dexknot.core.camera import Intrinsics
 
 N_VIDEOS = 4
 N_FRAMES = 20

@@ -25,14 +25,14 @@ import numpy as np  # noqa: E402
 from common import write_result  # noqa: E402
 
 from dexknot.config import SynthParams, TrackParams  # noqa: E402
-from dexknot.io.ingest import discover_recordings, ingest_recordings  # noqa: E402
-from dexknot.core.camera import Intrinsics  # noqa: E402
-from dexknot.perception.video_tracks import track_videos  # noqa: E402
-from dexknot.sim.synth import run_synth  # noqa: E402
-from dexknot.perception.geometry import build_cloud  # noqa: E402
 from dexknot.config.perception import CloudParams  # noqa: E402
+from dexknot.core.camera import Intrinsics  # noqa: E402
+from dexknot.io.ingest import discover_recordings, ingest_recordings  # noqa: E402
+from dexknot.perception.geometry import build_cloud  # noqa: E402
 from dexknot.perception.point_tracking import LKTrackerParams, LucasKanadeTracker  # noqa: E402
 from dexknot.perception.segmentation import ClassicalSegmenterParams, SegmentationPrompt, classical_segmenter  # noqa: E402
+from dexknot.perception.video_tracks import track_videos  # noqa: E402
+from dexknot.sim.synth import run_synth  # noqa: E402
 
 H, W = 480, 640
 N_FRAMES = 60

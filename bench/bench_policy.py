@@ -36,15 +36,15 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from common import write_result  # noqa: E402
 
+from dexknot.config.perception import KeypointParams, TrackerParams  # noqa: E402
+from dexknot.config.policy import DemosParams  # noqa: E402
 from dexknot.core.camera import Intrinsics  # noqa: E402
-from dexknot.policy.diffusion_policy import DiffusionPolicy, DiffusionPolicyConfig  # noqa: E402
+from dexknot.core.joints import JOINT_LIMITS  # noqa: E402
+from dexknot.correspondence.identification import ReferenceObservation  # noqa: E402
 from dexknot.correspondence.pointnet2 import PointNet2Config, PointNet2Encoder  # noqa: E402
 from dexknot.perception.geometry import build_cloud  # noqa: E402
-from dexknot.config.perception import KeypointParams, TrackerParams  # noqa: E402
-from dexknot.correspondence.identification import ReferenceObservation  # noqa: E402
 from dexknot.perception.online_keypoints import OnlineKeypoints  # noqa: E402
-from dexknot.config.policy import DemosParams  # noqa: E402
-from dexknot.core.joints import JOINT_LIMITS  # noqa: E402
+from dexknot.policy.diffusion_policy import DiffusionPolicy, DiffusionPolicyConfig  # noqa: E402
 
 THREADS = int(os.environ.get("BENCH_THREADS", "2"))  # intra-op threads (torch and OpenCV)
 DEPTH_SWEEP = (2, 4)  # DiT depths also timed for DexKnot (inference only), to show what fits the goal

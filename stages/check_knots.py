@@ -1,10 +1,10 @@
 """DVC stage `check_knots`: the knot check's labelled validation suite (reports/metrics/knot_check.json)."""
 
 from dexknot.config import Params
+from dexknot.core.seeds import stage_seed
 from dexknot.evaluation.knot_validation import confusion, contact_sheet, run_suite
 from dexknot.io.atomic import atomic_write_json
 from dexknot.pipeline import run_stage
-from dexknot.core.seeds import stage_seed
 
 
 def check_knots_stage(params: Params, run) -> dict:

@@ -3,10 +3,10 @@
 from pathlib import Path
 
 from dexknot.config import Params
+from dexknot.core.seeds import stage_seed
 from dexknot.io.atomic import atomic_write_json
 from dexknot.io.demo_store import DemoStoreError
 from dexknot.pipeline import UserFacingError, run_stage
-from dexknot.core.seeds import stage_seed
 from dexknot.policy.demo_preprocess import DemoPreprocessError, plot_keypoint_error, preprocess_demos
 
 FIGURE = "demos_keypoint_error.png"

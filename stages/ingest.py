@@ -1,8 +1,8 @@
 """DVC stage `ingest`: validate raw recordings and write the canonical store (data/ingested/)."""
 
 from dexknot.config import Params
-from dexknot.io.ingest import discover_recordings, ingest_recordings
 from dexknot.io.atomic import atomic_write_json
+from dexknot.io.ingest import discover_recordings, ingest_recordings
 from dexknot.pipeline import run_stage
 
 

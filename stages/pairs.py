@@ -1,10 +1,10 @@
 """DVC stage `pairs`: frame pairs of the track store kept with probability p_m (data/pairs/pairs.npz)."""
 
 from dexknot.config import Params
+from dexknot.core.seeds import stage_seed
 from dexknot.correspondence.pairs_stage import PairsError, run_pairs
 from dexknot.io.track_store import TrackStoreError
 from dexknot.pipeline import UserFacingError, run_stage
-from dexknot.core.seeds import stage_seed
 
 
 def pairs_stage(params: Params, run) -> dict:

@@ -3,13 +3,13 @@
 from pathlib import Path
 
 from dexknot.config import Params
-from dexknot.perception.tracking_report import aggregate_quality, plot_error_over_time
+from dexknot.core.seeds import stage_seed
 from dexknot.io.atomic import atomic_write_json
 from dexknot.io.store import read_index
 from dexknot.perception.backends import BackendUnavailableError
+from dexknot.perception.tracking_report import aggregate_quality, plot_error_over_time
 from dexknot.perception.video_tracks import TrackError, track_videos
 from dexknot.pipeline import UserFacingError, run_stage
-from dexknot.core.seeds import stage_seed
 
 
 def track_stage(params: Params, run) -> dict:

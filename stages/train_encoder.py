@@ -2,12 +2,12 @@
 with the correspondence report (reports/encoder.json, reports/metrics/encoder.json, figures)."""
 
 from dexknot.config import Params
-from dexknot.training.encoder_stage import run_train_encoder
-from dexknot.correspondence.track_pairs import EncoderDataError
 from dexknot.core.errors import CheckpointError
+from dexknot.core.seeds import stage_seed
+from dexknot.correspondence.track_pairs import EncoderDataError
 from dexknot.io.track_store import TrackStoreError
 from dexknot.pipeline import UserFacingError, run_stage
-from dexknot.core.seeds import stage_seed
+from dexknot.training.encoder_stage import run_train_encoder
 
 
 def train_encoder_stage(params: Params, run) -> dict:

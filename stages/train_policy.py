@@ -8,12 +8,12 @@ from functools import partial
 from pathlib import Path
 
 from dexknot.config import Params, to_container
+from dexknot.config.policy import METHODS
+from dexknot.core.seeds import stage_seed
+from dexknot.experiment_tracking import lightning_logger
 from dexknot.io.demo_store import DemoStoreError
 from dexknot.pipeline import UserFacingError, run_stage
-from dexknot.core.seeds import stage_seed
-from dexknot.config.policy import METHODS
 from dexknot.training.train_policy import PolicyTrainingError, train_policy
-from dexknot.experiment_tracking import lightning_logger
 
 
 def metrics_file(params: Params, method: str) -> Path:

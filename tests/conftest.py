@@ -12,8 +12,8 @@ os.environ.setdefault("DVC_NO_ANALYTICS", "1")
 import numpy as np
 import pytest
 
-from dexknot.io.recording import Annotations, RecordingMeta, write_folder_recording
 from dexknot.core.camera import Intrinsics
+from dexknot.io.recording import Annotations, RecordingMeta, write_folder_recording
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 CATALOG = REPO_ROOT / "configs" / "bags.yaml"

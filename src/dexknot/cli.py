@@ -68,8 +68,8 @@ def _annotate_recordings(args: argparse.Namespace) -> int:
     from dexknot.annotate.recordings import RecordingSet
     from dexknot.annotate.server import AnnotationServer, AnnotationSession
     from dexknot.config import load_params
-    from dexknot.io.atomic import atomic_write_json
     from dexknot.core.seeds import stage_seed
+    from dexknot.io.atomic import atomic_write_json
 
     params = load_params(args.params)
     cfg = params.annotate
@@ -143,9 +143,9 @@ def _check_knots(args: argparse.Namespace) -> int:
     import dataclasses
 
     from dexknot.config import load_params
+    from dexknot.core.seeds import stage_seed
     from dexknot.evaluation.knot_validation import confusion, contact_sheet, run_suite
     from dexknot.io.atomic import atomic_write_json
-    from dexknot.core.seeds import stage_seed
 
     params = load_params(args.params)
     cfg = params.check_knots

@@ -15,11 +15,11 @@ from dexknot.annotate.proposals import reference_from_frame
 from dexknot.annotate.recordings import RecordingSet, read_first_frame
 from dexknot.annotate.server import AnnotationServer, AnnotationSession
 from dexknot.config import TrackParams
-from dexknot.io.recording import Annotations, RecordingMeta, write_folder_recording
+from dexknot.config.perception import CloudParams, KeypointParams
 from dexknot.core.camera import Intrinsics
 from dexknot.correspondence.bundle import save_bundle
 from dexknot.correspondence.pointnet2 import PointNet2Config, PointNet2Encoder
-from dexknot.config.perception import CloudParams, KeypointParams
+from dexknot.io.recording import Annotations, RecordingMeta, write_folder_recording
 
 WIDTH, HEIGHT = 160, 120
 BAG_ROWS, BAG_COLS = (30, 90), (40, 120)

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from dexknot.annotate.recordings import RecordingSet
-from dexknot.io.recording import RecordingError
 from dexknot.core.camera import Intrinsics
 from dexknot.io.realsense import write_realsense_db3
+from dexknot.io.recording import RecordingError
 
 from .conftest import KEYPOINTS
 

@@ -7,7 +7,6 @@ import pytest
 import torch
 
 from dexknot.correspondence.dataset import synthetic_sheet
-from dexknot.correspondence.pointnet2 import PointNet2Config, PointNet2Encoder
 from dexknot.correspondence.identification import (
     KeypointReferenceError,
     ReferenceObservation,
@@ -17,6 +16,7 @@ from dexknot.correspondence.identification import (
     principal_frame,
     project_keypoints,
 )
+from dexknot.correspondence.pointnet2 import PointNet2Config, PointNet2Encoder
 
 TINY = PointNet2Config(feature_dim=16, sa_npoints=(64, 16), sa_radii=(0.2, 0.4), sa_nsamples=(16, 16),
                        sa_mlps=((16, 16), (32, 32)), fp_mlps=((32,), (32,)), head_hidden=32)

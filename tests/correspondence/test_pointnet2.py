@@ -8,10 +8,10 @@ import json
 import pytest
 import torch
 
+from dexknot.core.errors import CheckpointError
 from dexknot.correspondence.pointnet2 import (PointNet2Config, PointNet2Encoder, ball_query, farthest_point_sample,
     knn, load_encoder, load_encoder_weights, normalize_clouds, read_checkpoint, save_encoder, square_distance,
     three_nn_interpolate)
-from dexknot.core.errors import CheckpointError
 
 TINY = PointNet2Config(feature_dim=16, sa_npoints=(64, 16), sa_radii=(0.2, 0.4), sa_nsamples=(16, 16),
                        sa_mlps=((16, 16), (32, 32)), fp_mlps=((32,), (32,)), head_hidden=32)

@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import torch
 
-from dexknot.correspondence.track_pairs import TrackFrame
+from dexknot.correspondence.identification import ReferenceObservation
+from dexknot.correspondence.pointnet2 import PointNet2Config, PointNet2Encoder
 from dexknot.correspondence.report import (
     FrameResult,
     aggregate,
@@ -13,8 +14,7 @@ from dexknot.correspondence.report import (
     plot_report_figures,
     summarise,
 )
-from dexknot.correspondence.pointnet2 import PointNet2Config, PointNet2Encoder
-from dexknot.correspondence.identification import ReferenceObservation
+from dexknot.correspondence.track_pairs import TrackFrame
 
 TINY = PointNet2Config(feature_dim=8, sa_npoints=(16, 4), sa_radii=(0.3, 0.6), sa_nsamples=(8, 8),
                        sa_mlps=((8,), (16,)), fp_mlps=((8,), (16,)), head_hidden=8)

@@ -13,16 +13,16 @@ import numpy as np
 import torch
 
 from dexknot.config import load_params
+from dexknot.config.perception import CloudParams
+from dexknot.core.joints import JOINT_LIMITS
+from dexknot.correspondence.bundle import save_bundle
+from dexknot.correspondence.identification import ReferenceObservation
+from dexknot.correspondence.pointnet2 import PointNet2Config, PointNet2Encoder
 from dexknot.deploy.bundle import export_bundle
 from dexknot.deploy.settings import runtime_settings
-from dexknot.training.checkpoint import save_policy
-from dexknot.policy.diffusion_policy import DiffusionPolicy, DiffusionPolicyConfig
-from dexknot.correspondence.bundle import save_bundle
-from dexknot.correspondence.pointnet2 import PointNet2Config, PointNet2Encoder
 from dexknot.perception.geometry import build_cloud
-from dexknot.config.perception import CloudParams
-from dexknot.correspondence.identification import ReferenceObservation
-from dexknot.core.joints import JOINT_LIMITS
+from dexknot.policy.diffusion_policy import DiffusionPolicy, DiffusionPolicyConfig
+from dexknot.training.checkpoint import save_policy
 from tests.policy.demo_data import (CAMERA_TO_BASE, INTRINSICS, SMALL_IDENTIFY_CLOUD, TINY_ENCODER, make_episode)
 
 REPO = Path(__file__).resolve().parents[2]

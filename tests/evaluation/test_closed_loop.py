@@ -8,11 +8,11 @@ import numpy as np
 import pytest
 
 from dexknot.config import load_params
+from dexknot.core.seeds import stage_seed
 from dexknot.evaluation.closed_loop import (PolicyCommander, TrialSpec, eval_context, plan_trials, run_trial,
                                             run_trials)
-from dexknot.sim.episode import StepObservation
-from dexknot.core.seeds import stage_seed
 from dexknot.policy.demo_preprocess import episode_inputs
+from dexknot.sim.episode import StepObservation
 
 # The e2e test's expert cell: bag04 VC, 80 steps, demo seed of root seed 0, attempt 2.
 ORACLE_OVERRIDES = ["expert.steps=80", "evaluate.steps=80"]

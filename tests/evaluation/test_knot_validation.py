@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from dexknot.config import CheckKnotsParams, ExpertScriptParams, KnotParams, RobotParams, SynthParams, load_params
-from dexknot.evaluation.knot_validation import FAMILIES, Case, _factory, confusion, plan_cases, run_case
 from dexknot.core.seeds import stage_seed
+from dexknot.evaluation.knot_validation import FAMILIES, Case, _factory, confusion, plan_cases, run_case
 from dexknot.sim.catalog import load_catalog
 from dexknot.sim.episode import simulate_episode
 from tests.conftest import CATALOG

@@ -9,10 +9,10 @@ import h5py
 import numpy as np
 import pytest
 
-from dexknot.io.demo_episode import (DemoEpisode, DemoEpisodeError, DemoEpisodeFile, DemoEpisodeMeta,
-                                     read_demo_episode, write_demo_episode)
 from dexknot.core.camera import Intrinsics
 from dexknot.core.joints import JOINT_LIMITS, N_JOINTS
+from dexknot.io.demo_episode import (DemoEpisode, DemoEpisodeError, DemoEpisodeFile, DemoEpisodeMeta,
+                                     read_demo_episode, write_demo_episode)
 
 
 def small_episode(n_steps: int = 5, height: int = 24, width: int = 32, seed: int = 0,

@@ -99,8 +99,8 @@ def test_synthetic_recording_passes_ingest_unchanged(tmp_path: Path) -> None:
 
 def _write_realsense_recording(directory: Path, name: str, n_frames: int = 10) -> tuple[Path, np.ndarray, np.ndarray]:
     """A real ``.db3`` written by pyrealsense2's software device and recorder, with its sidecars."""
-    from dexknot.io.realsense import sidecar_paths, write_realsense_db3
     from dexknot.core.camera import Intrinsics
+    from dexknot.io.realsense import sidecar_paths, write_realsense_db3
 
     rng = np.random.default_rng(3)
     rgb = rng.integers(0, 256, size=(n_frames, 480, 640, 3), dtype=np.uint8)

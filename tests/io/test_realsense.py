@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from dexknot.core.camera import Intrinsics
 from dexknot.io.realsense import read_realsense_recording, sidecar_paths, write_realsense_db3
 from dexknot.io.recording import RecordingError
-from dexknot.core.camera import Intrinsics
 
 W, H, T, FPS = 640, 480, 10, 30
 INTR = Intrinsics(fx=615.0, fy=615.5, cx=320.25, cy=239.75, width=W, height=H)

@@ -10,6 +10,7 @@ from tests.perception.perception_synth import CX, CY, DEPTH_SCALE, FX, FY
 
 from dexknot.core.camera import Intrinsics
 
+from dexknot.config.perception import SegmentationParams, TrackerParams
 from dexknot.perception.backends import (
     BackendUnavailableError,
     CoTrackerOnlineTracker,
@@ -20,7 +21,6 @@ from dexknot.perception.backends import (
     make_point_tracker,
     make_segmenter,
 )
-from dexknot.config.perception import SegmentationParams, TrackerParams
 from dexknot.perception.point_tracking import LucasKanadeTracker, PointTracker
 from dexknot.perception.segmentation import ClassicalSegmenter, Segmenter
 

@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 from tests.perception.perception_synth import CX, CY, FX, FY, looking_down_camera, render_plane_depth
 
-from dexknot.core.camera import Intrinsics
 from dexknot.config.perception import CloudParams
+from dexknot.core.camera import Intrinsics
 from dexknot.perception.geometry import (
     attach_to_cloud,
     back_project,

@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from dexknot.config import RobotParams
-from dexknot.correspondence.pointnet2 import load_encoder
 from dexknot.config.perception import KeypointParams, TrackerParams
 from dexknot.correspondence.identification import ReferenceObservation
+from dexknot.correspondence.pointnet2 import load_encoder
 from dexknot.perception.online_keypoints import Camera, KeypointPerceptionError, KeypointSettings, OnlineKeypoints
 from tests.policy.demo_data import (CAMERA_TO_BASE, INTRINSICS, SHIFT_PX, SMALL_IDENTIFY_CLOUD, base_metres_per_px,
                                     make_episode, write_encoder)

@@ -10,10 +10,10 @@ import dexknot.sim  # noqa: F401  (selects MUJOCO_GL=egl before mujoco is import
 from dexknot.config import KnotParams, RobotParams, SynthParams
 from dexknot.core.joints import SIDES, joint_slice
 from dexknot.perception.self_filter import RobotSelfFilter, _box_sdf, _capsule_sdf, _cylinder_sdf
-from dexknot.sim.camera import LABEL_BAG, LABEL_LEFT_HANDLE, LABEL_RIGHT_HANDLE, HeadCamera, camera_to_base
 from dexknot.robot.model import home_posture
-from dexknot.sim.robot_world import build_robot_world
+from dexknot.sim.camera import LABEL_BAG, LABEL_LEFT_HANDLE, LABEL_RIGHT_HANDLE, HeadCamera, camera_to_base
 from dexknot.sim.catalog import load_catalog
+from dexknot.sim.robot_world import build_robot_world
 from tests.conftest import CATALOG
 
 

@@ -14,13 +14,13 @@ import pytest
 
 import dexknot.sim  # noqa: F401  (selects MUJOCO_GL=egl before mujoco is imported)
 from dexknot.config import SynthHandParams, SynthParams, SynthWorldParams, TrackParams
-from dexknot.perception.tracking_metrics import TAPVID_THRESHOLDS
+from dexknot.config.perception import CloudParams
 from dexknot.io.ingest import ingest_recordings
 from dexknot.io.recording import Annotations, write_folder_recording
 from dexknot.io.store import IngestedVideo
-from dexknot.perception.backends import BackendUnavailableError
-from dexknot.config.perception import CloudParams
 from dexknot.io.track_store import TrackedVideo, read_track_index
+from dexknot.perception.backends import BackendUnavailableError
+from dexknot.perception.tracking_metrics import TAPVID_THRESHOLDS
 from dexknot.perception.video_tracks import TrackError, track_ingested_video, track_videos
 from dexknot.sim.catalog import load_catalog
 from dexknot.sim.manual_video import VideoResult

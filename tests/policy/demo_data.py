@@ -15,14 +15,14 @@ import cv2
 import numpy as np
 import torch
 
-from dexknot.io.demo_episode import DemoEpisode, DemoEpisodeMeta, write_demo_episode
-from dexknot.core.camera import Intrinsics
-from dexknot.correspondence.pointnet2 import PointNet2Config, PointNet2Encoder, save_encoder
-from dexknot.perception.geometry import build_cloud
 from dexknot.config.perception import CloudParams
-from dexknot.correspondence.identification import ReferenceObservation
 from dexknot.config.policy import DemosParams
+from dexknot.core.camera import Intrinsics
 from dexknot.core.joints import JOINT_LIMITS, N_JOINTS
+from dexknot.correspondence.identification import ReferenceObservation
+from dexknot.correspondence.pointnet2 import PointNet2Config, PointNet2Encoder, save_encoder
+from dexknot.io.demo_episode import DemoEpisode, DemoEpisodeMeta, write_demo_episode
+from dexknot.perception.geometry import build_cloud
 
 WIDTH, HEIGHT, FOCAL = 64, 48, 60.0
 TABLE_MM, BLOB_MM = 750, 650

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from dexknot.policy.diffusion_policy import DiffusionPolicy, DiffusionPolicyConfig
 from dexknot.policy.controller import RecedingHorizonController, ensemble_weights, policy_chunk_fn
+from dexknot.policy.diffusion_policy import DiffusionPolicy, DiffusionPolicyConfig
 
 LIMITS = np.stack([np.full(26, -3.0), np.full(26, 3.0)], axis=1)
 

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 import torch
 
+from dexknot.config.perception import KeypointParams, TrackerParams
 from dexknot.io.demo_episode import DemoEpisodeError, read_demo_episode, write_demo_episode
 from dexknot.io.demo_store import DemoStore
-from dexknot.config.perception import KeypointParams, TrackerParams
 from dexknot.policy.demo_preprocess import DemoPreprocessError, preprocess_demos, split_episodes
 from dexknot.policy.normalizer import PolicyNormalizer
 from tests.policy.demo_data import (CONSTANT_JOINT, SHIFT_PX, base_metres_per_px, demos_params, make_episode,

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 import torch
 
-from dexknot.training.checkpoint import load_policy, save_policy
 from dexknot.core.errors import CheckpointError
 from dexknot.policy.diffusion_policy import DiffusionPolicy, DiffusionPolicyConfig, PolicyConfigError
+from dexknot.training.checkpoint import load_policy, save_policy
 from dexknot.training.ema import EMA, EmaConfig, ema_decay
 
 LIMITS = np.stack([np.full(26, -3.0), np.full(26, 3.0)], axis=1)

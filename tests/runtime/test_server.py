@@ -19,10 +19,10 @@ from openpi_client import msgpack_numpy
 from openpi_client.websocket_client_policy import WebsocketClientPolicy
 from websockets.sync.client import connect
 
+from dexknot.core.joints import JOINT_LIMITS
 from dexknot.deploy.bundle import read_manifest
 from dexknot.deploy.releases import ReleaseStore
 from dexknot.deploy.targets import LocalTarget, bundle_tar, push
-from dexknot.core.joints import JOINT_LIMITS
 from tests.deploy.bundle_data import make_bundle, observations
 from tests.runtime.server_process import TOKEN, ServerProcess
 

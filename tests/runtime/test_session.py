@@ -7,8 +7,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from dexknot.deploy.bundle import load_bundle
 from dexknot.core.joints import JOINT_LIMITS
+from dexknot.deploy.bundle import load_bundle
 from dexknot.runtime.protocol import ProtocolError, packb, parse_observation, unpackb
 from dexknot.runtime.session import ActiveBundle, PolicyPool, PolicySession, limit_actions
 from tests.deploy.bundle_data import make_bundle, observations

@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from dexknot.config import ExpertParams, KnotParams, RobotParams
-from dexknot.io.demo_episode import read_demo_episode, write_demo_episode
 from dexknot.core.joints import N_JOINTS
+from dexknot.io.demo_episode import read_demo_episode, write_demo_episode
 from dexknot.sim.episode import run_expert_episode
 from dexknot.sim.expert_demos import plan_cells, run_demos, success_table
 from tests.sim.conftest import small_params

@@ -1,7 +1,7 @@
 import numpy as np
 
-from dexknot.sim.keypoints import KEYPOINT_FRACTIONS, keypoints_from_handles
 from dexknot.core.keypoints import N_KEYPOINTS
+from dexknot.sim.keypoints import KEYPOINT_FRACTIONS, keypoints_from_handles
 
 
 def test_order_left_outer_to_right_outer():

@@ -12,9 +12,9 @@ from dexknot.pipeline import run_stage
 from dexknot.training.train_policy import train_policy
 from tests.conftest import REPO_ROOT
 from tests.policy.demo_data import make_episode, write_encoder
-from tests.training.test_train_policy import write_tiny_store
 from tests.stages.stage_runner import load_stage, prepare_workspace, read_json
 from tests.stages.test_train_policy import TINY as TINY_POLICY
+from tests.training.test_train_policy import write_tiny_store
 
 # One seen and one unseen bag, one state, one short trial per method; perception sized like the tiny store.
 TINY_EVAL = ["evaluate.bags_per_set=1", "evaluate.deformations=[HC]", "evaluate.trials=1", "evaluate.steps=10",

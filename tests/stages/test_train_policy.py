@@ -8,8 +8,8 @@ import pytest
 from mlflow import MlflowClient
 
 from dexknot.pipeline import run_stage
-from tests.training.test_train_policy import write_tiny_store
 from tests.stages.stage_runner import load_stage, prepare_workspace, read_json
+from tests.training.test_train_policy import write_tiny_store
 
 TINY = ["policy.network.d_model=32", "policy.network.horizon=8", "policy.network.n_action_steps=4",
         "policy.network.n_layers=1", "policy.network.n_heads=2", "policy.network.unet_down_dims=[16,32]",

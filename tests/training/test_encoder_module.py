@@ -20,6 +20,7 @@ from dexknot.correspondence.dataset import (
     synthetic_sheet,
 )
 from dexknot.correspondence.infonce import InfoNCEConfig
+from dexknot.correspondence.pointnet2 import PointNet2Config, load_encoder
 from dexknot.training.encoder_module import (
     EncoderModule,
     EncoderTrainConfig,
@@ -28,7 +29,6 @@ from dexknot.training.encoder_module import (
     make_dataloader,
     warmup_cosine,
 )
-from dexknot.correspondence.pointnet2 import PointNet2Config, load_encoder
 
 SMALL = PointNet2Config(feature_dim=32, sa_npoints=(64, 16), sa_radii=(0.2, 0.4), sa_nsamples=(16, 16),
                         sa_mlps=((32, 32), (64, 64)), fp_mlps=((32,), (64,)), head_hidden=32)

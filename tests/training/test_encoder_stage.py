@@ -11,12 +11,12 @@ import numpy as np
 import pytest
 
 from dexknot.config import load_params
-from dexknot.training.encoder_stage import run_train_encoder
-from dexknot.correspondence.track_pairs import EncoderDataError, load_track_frames
-from dexknot.correspondence.bundle import CONFIG_FILE, REFERENCE_FILE, WEIGHTS_FILE, load_bundle
 from dexknot.core.errors import CheckpointError
-from dexknot.training.train_encoder import RUN_FILE, model_config
+from dexknot.correspondence.bundle import CONFIG_FILE, REFERENCE_FILE, WEIGHTS_FILE, load_bundle
 from dexknot.correspondence.identification import ReferenceObservation, identify_keypoints
+from dexknot.correspondence.track_pairs import EncoderDataError, load_track_frames
+from dexknot.training.encoder_stage import run_train_encoder
+from dexknot.training.train_encoder import RUN_FILE, model_config
 from tests.conftest import REPO_ROOT
 from tests.correspondence.track_fixture import write_pair_list, write_track_store
 

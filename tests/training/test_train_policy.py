@@ -10,13 +10,13 @@ import numpy as np
 import pytest
 import torch
 
-from dexknot.io.demo_store import DemoStore
-from dexknot.training.checkpoint import load_policy
 from dexknot.config.perception import KeypointParams, TrackerParams
-from dexknot.policy.demo_preprocess import preprocess_demos
 from dexknot.config.policy import PolicyMethodParams, PolicyNetworkParams, PolicyParams, PolicyTrainParams
-from dexknot.training.train_policy import PolicyTrainingError, train_policy
+from dexknot.io.demo_store import DemoStore
+from dexknot.policy.demo_preprocess import preprocess_demos
 from dexknot.policy.windows import WindowDataset, window_indices
+from dexknot.training.checkpoint import load_policy
+from dexknot.training.train_policy import PolicyTrainingError, train_policy
 from tests.policy.demo_data import demos_params, write_episodes
 
 TINY_NETWORK = PolicyNetworkParams(d_model=32, horizon=8, n_action_steps=4, n_layers=1, n_heads=2,

@@ -26,17 +26,17 @@ from tqdm import tqdm
 
 from dexknot.annotate.recordings import FirstFrame
 from dexknot.config import TrackParams
-from dexknot.correspondence.bundle import load_bundle
-from dexknot.correspondence.pointnet2 import PointNet2Encoder
 from dexknot.core.errors import CheckpointError, DexKnotError
-from dexknot.perception.backends import make_segmenter
-from dexknot.perception.geometry import Cloud, attach_to_cloud, build_cloud, lift_keypoints
-from dexknot.perception.segmentation import SegmentationPrompt
+from dexknot.correspondence.bundle import load_bundle
 from dexknot.correspondence.identification import (
     ReferenceObservation,
     identify_keypoints,
     identify_keypoints_geometric,
 )
+from dexknot.correspondence.pointnet2 import PointNet2Encoder
+from dexknot.perception.backends import make_segmenter
+from dexknot.perception.geometry import Cloud, attach_to_cloud, build_cloud, lift_keypoints
+from dexknot.perception.segmentation import SegmentationPrompt
 
 log = logging.getLogger(__name__)
 

@@ -22,8 +22,8 @@ from typing import Any
 
 import numpy as np
 
-from dexknot.io.ingest import discover_recordings
 from dexknot.io.atomic import atomic_write_json
+from dexknot.io.ingest import discover_recordings
 from dexknot.io.recording import Annotations, FolderRecording, RecordingError, RecordingMeta, parse_annotations
 
 ANNOTATED_FRAME = 0  # the method annotates the first frame only (DESIGN.md section 1 item 1)

@@ -32,10 +32,10 @@ import numpy as np
 
 from dexknot.annotate.proposals import Proposer, ProposalError, propose
 from dexknot.annotate.recordings import FirstFrame, RecordingSet
-from dexknot.io.recording import RecordingError
-from dexknot.perception.geometry import lookup_depth
 from dexknot.config.perception import KeypointParams
 from dexknot.core.keypoints import KEYPOINT_NAMES
+from dexknot.io.recording import RecordingError
+from dexknot.perception.geometry import lookup_depth
 
 log = logging.getLogger(__name__)
 

@@ -23,10 +23,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from dexknot.io.atomic import atomic_directory
-from dexknot.correspondence.pointnet2 import PointNet2Config, PointNet2Encoder, load_encoder, save_encoder
 from dexknot.core.errors import CheckpointError
 from dexknot.correspondence.identification import KeypointReferenceError, ReferenceObservation
+from dexknot.correspondence.pointnet2 import PointNet2Config, PointNet2Encoder, load_encoder, save_encoder
+from dexknot.io.atomic import atomic_directory
 
 FORMAT_VERSION = 1
 WEIGHTS_FILE = "encoder.safetensors"

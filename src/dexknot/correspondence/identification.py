@@ -16,8 +16,8 @@ import numpy as np
 import torch
 
 from dexknot.core.errors import DexKnotError
-from dexknot.io.atomic import atomic_write_bytes
 from dexknot.correspondence.pointnet2 import PointNet2Encoder
+from dexknot.io.atomic import atomic_write_bytes
 
 REFERENCE_FORMAT = "dexknot.reference_observation.v1"
 

@@ -20,15 +20,15 @@ from typing import Any
 
 import numpy as np
 
-from dexknot.correspondence.track_pairs import TrackFrame
-from dexknot.io.atomic import atomic_write_bytes
-from dexknot.correspondence.pointnet2 import PointNet2Encoder
 from dexknot.correspondence.identification import (
     ReferenceObservation,
     encode_cloud,
     identify_keypoints,
     identify_keypoints_geometric,
 )
+from dexknot.correspondence.pointnet2 import PointNet2Encoder
+from dexknot.correspondence.track_pairs import TrackFrame
+from dexknot.io.atomic import atomic_write_bytes
 
 log = logging.getLogger(__name__)
 

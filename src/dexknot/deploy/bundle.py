@@ -125,8 +125,8 @@ def export_bundle(out_dir: str | Path, policy_dir: str | Path, encoder_dir: str 
     Returns:
         the manifest.
     """
-    from dexknot.training.checkpoint import load_policy
     from dexknot.correspondence.bundle import load_bundle as load_encoder_bundle
+    from dexknot.training.checkpoint import load_policy
 
     policy_dir = Path(policy_dir)
     try:
@@ -215,8 +215,8 @@ def load_bundle(path: str | Path, device: str = "cpu") -> LoadedBundle:
         BundleError: verification fails or a model file does not load (e.g. a crafted pickle
             in place of a safetensors file is refused by the safetensors reader, never unpickled).
     """
-    from dexknot.training.checkpoint import load_policy
     from dexknot.correspondence.bundle import load_bundle as load_encoder_bundle
+    from dexknot.training.checkpoint import load_policy
 
     root = Path(path)
     manifest = verify_bundle(root)

@@ -13,11 +13,11 @@ from typing import Any, TypeVar
 from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
-from dexknot.core.errors import DexKnotError
 from dexknot.config import RobotParams
 from dexknot.config.perception import CloudParams, KeypointParams, TrackerParams
-from dexknot.perception.online_keypoints import ONLINE_SOURCES, KeypointSettings
+from dexknot.core.errors import DexKnotError
 from dexknot.core.joints import JOINT_LIMITS, JOINT_NAMES
+from dexknot.perception.online_keypoints import ONLINE_SOURCES, KeypointSettings
 
 T = TypeVar("T")
 

@@ -39,14 +39,14 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from dexknot.core.errors import DexKnotError
 from dexknot.config import EvaluateParams, ExpertScriptParams, KnotParams, Params, RobotParams, SynthParams
+from dexknot.config.policy import METHODS
+from dexknot.core.errors import DexKnotError
+from dexknot.core.joints import JOINT_LIMITS
 from dexknot.core.seeds import stage_seed
+from dexknot.perception.online_keypoints import Camera, KeypointPerceptionError, OnlineKeypoints
 from dexknot.policy.closed_loop_inputs import diffusion_generator, limit_actions, policy_field
 from dexknot.policy.demo_preprocess import EpisodeInputs, episode_inputs, load_identifier
-from dexknot.perception.online_keypoints import Camera, KeypointPerceptionError, OnlineKeypoints
-from dexknot.config.policy import METHODS
-from dexknot.core.joints import JOINT_LIMITS
 from dexknot.sim.catalog import CatalogError, load_catalog
 from dexknot.sim.episode import (CommanderFactory, ExpertCommander, HeadCameraInfo, SimulatedEpisode,
                                        StepObservation, simulate_episode)
@@ -126,8 +126,8 @@ def plan_trials(params: EvaluateParams) -> list[TrialSpec]:
 
 @functools.lru_cache(maxsize=4)
 def _load_policy(path: str):
-    from dexknot.training.checkpoint import load_policy
     from dexknot.core.errors import CheckpointError
+    from dexknot.training.checkpoint import load_policy
 
     try:
         return load_policy(path)

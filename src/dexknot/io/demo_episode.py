@@ -36,11 +36,11 @@ from typing import Any
 import h5py
 import numpy as np
 
-from dexknot.core.labels import DEFORMATION_LABELS
-from dexknot.io.recording import RecordingError, parse_camera_to_base
 from dexknot.core.camera import Intrinsics
 from dexknot.core.joints import JOINT_LIMITS, JOINT_NAMES, N_JOINTS
 from dexknot.core.keypoints import N_KEYPOINTS
+from dexknot.core.labels import DEFORMATION_LABELS
+from dexknot.io.recording import RecordingError, parse_camera_to_base
 
 FORMAT_VERSION = 1
 QPOS = "observations/qpos"

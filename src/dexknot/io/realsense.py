@@ -58,9 +58,9 @@ from pathlib import Path
 import numpy as np
 import pyrealsense2 as rs
 
+from dexknot.core.camera import Intrinsics
 from dexknot.io.recording import (Annotations, RecordingError, RecordingMeta, check_depth_frame, check_rgb_frame,
     load_json, parse_annotations, parse_meta)
-from dexknot.core.camera import Intrinsics
 
 log = logging.getLogger(__name__)
 

@@ -20,8 +20,6 @@ from typing import Any
 
 import numpy as np
 
-from dexknot.core.errors import DexKnotError
-from dexknot.core.camera import Intrinsics
 from dexknot.config.perception import (
     FIRST_FRAME_BACKENDS,
     PROPAGATION_BACKENDS,
@@ -29,6 +27,8 @@ from dexknot.config.perception import (
     SegmentationParams,
     TrackerParams,
 )
+from dexknot.core.camera import Intrinsics
+from dexknot.core.errors import DexKnotError
 from dexknot.perception.point_tracking import LucasKanadeTracker, PointTracker
 from dexknot.perception.segmentation import (
     ClassicalSegmenter,

@@ -23,8 +23,8 @@ import fpsample
 import numpy as np
 import open3d as o3d
 
-from dexknot.core.camera import Intrinsics
 from dexknot.config.perception import OUTLIER_METHODS, CloudParams
+from dexknot.core.camera import Intrinsics
 
 log = logging.getLogger(__name__)
 

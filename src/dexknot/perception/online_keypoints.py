@@ -18,13 +18,13 @@ from typing import Any
 
 import numpy as np
 
-from dexknot.core.errors import DexKnotError
 from dexknot.config import RobotParams
+from dexknot.config.perception import CloudParams, KeypointParams, TrackerParams
+from dexknot.core.camera import Intrinsics
+from dexknot.core.errors import DexKnotError
+from dexknot.core.keypoints import N_KEYPOINTS
 from dexknot.perception.backends import make_point_tracker
 from dexknot.perception.geometry import box_pixels, build_cloud, drop_small_components, lift_keypoints, pixel_mask
-from dexknot.core.camera import Intrinsics
-from dexknot.config.perception import CloudParams, KeypointParams, TrackerParams
-from dexknot.core.keypoints import N_KEYPOINTS
 
 ONLINE_SOURCES = ("track", "reidentify")
 

@@ -33,8 +33,8 @@ from typing import Protocol, runtime_checkable
 import cv2
 import numpy as np
 
-from dexknot.perception.geometry import lookup_depth
 from dexknot.config.perception import LKTrackerParams
+from dexknot.perception.geometry import lookup_depth
 
 log = logging.getLogger(__name__)
 

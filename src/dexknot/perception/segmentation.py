@@ -37,8 +37,8 @@ import cv2
 import numpy as np
 from scipy.ndimage import gaussian_filter
 
-from dexknot.core.camera import Intrinsics
 from dexknot.config.perception import ClassicalSegmenterParams
+from dexknot.core.camera import Intrinsics
 
 log = logging.getLogger(__name__)
 

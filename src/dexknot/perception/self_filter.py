@@ -16,9 +16,9 @@ import mujoco
 import numpy as np
 
 from dexknot.config import RobotParams
-from dexknot.perception.geometry import box_pixels, pixel_mask
 from dexknot.core.camera import Intrinsics
 from dexknot.core.joints import HAND_JOINTS, JOINT_NAMES, N_JOINTS, SIDES
+from dexknot.perception.geometry import box_pixels, pixel_mask
 from dexknot.robot.model import attach_arms, distal_joint
 
 _SPHERE, _CAPSULE, _CYLINDER, _BOX = (int(t) for t in (mujoco.mjtGeom.mjGEOM_SPHERE, mujoco.mjtGeom.mjGEOM_CAPSULE,

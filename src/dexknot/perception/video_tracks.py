@@ -40,12 +40,12 @@ import numpy as np
 from tqdm import tqdm
 
 from dexknot.core.errors import DexKnotError
+from dexknot.core.keypoints import N_KEYPOINTS
 from dexknot.io.store import IngestedVideo
+from dexknot.io.track_store import write_track_index, write_tracked_video
 from dexknot.perception.backends import make_point_tracker, make_segmenter
 from dexknot.perception.geometry import attach_to_cloud, build_cloud, lift_keypoints, lookup_depth
 from dexknot.perception.segmentation import SegmentationPrompt
-from dexknot.io.track_store import write_track_index, write_tracked_video
-from dexknot.core.keypoints import N_KEYPOINTS
 
 log = logging.getLogger(__name__)
 

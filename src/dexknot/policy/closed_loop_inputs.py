@@ -16,8 +16,8 @@ import cv2
 import numpy as np
 import torch
 
-from dexknot.perception.geometry import build_cloud
 from dexknot.config.perception import CloudParams
+from dexknot.perception.geometry import build_cloud
 from dexknot.perception.online_keypoints import Camera, OnlineKeypoints
 
 KEYPOINT_PURPOSE, CLOUD_PURPOSE = 0, 1  # SeedSequence keys: the two clouds draw independent fills

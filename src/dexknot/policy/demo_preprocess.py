@@ -36,15 +36,15 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from dexknot.core.errors import DexKnotError
 from dexknot.config import RobotParams
+from dexknot.config.perception import CloudParams, KeypointParams, TrackerParams
+from dexknot.config.policy import DemosParams
+from dexknot.core.errors import DexKnotError
+from dexknot.core.keypoints import N_KEYPOINTS
 from dexknot.io.demo_episode import DemoEpisodeFile
 from dexknot.io.demo_store import normalizer_stats, write_demo_store
 from dexknot.perception.geometry import build_cloud
-from dexknot.config.perception import CloudParams, KeypointParams, TrackerParams
 from dexknot.perception.online_keypoints import Camera, KeypointPerceptionError, KeypointSettings, OnlineKeypoints
-from dexknot.core.keypoints import N_KEYPOINTS
-from dexknot.config.policy import DemosParams
 
 log = logging.getLogger(__name__)
 
@@ -108,9 +108,9 @@ def load_identifier(encoder_checkpoint: str, reference: str) -> tuple[Any, Any]:
 
 @functools.lru_cache(maxsize=2)
 def _load_identifier(encoder_stamp: tuple[str, int, int], reference_stamp: tuple[str, int, int]) -> tuple[Any, Any]:
-    from dexknot.correspondence.pointnet2 import load_encoder
     from dexknot.core.errors import CheckpointError
     from dexknot.correspondence.identification import KeypointReferenceError, ReferenceObservation
+    from dexknot.correspondence.pointnet2 import load_encoder
 
     try:
         return load_encoder(encoder_stamp[0]), ReferenceObservation.load(reference_stamp[0])

@@ -36,9 +36,9 @@ from torch import nn
 
 from dexknot.core.errors import DexKnotError
 from dexknot.policy.dit import DiT
+from dexknot.policy.normalizer import PolicyNormalizer
 from dexknot.policy.obs_encoders import DP3PointEncoder, KeypointEncoder, ObsEncoder, ResNetImageEncoder
 from dexknot.policy.unet1d import ConditionalUnet1D
-from dexknot.policy.normalizer import PolicyNormalizer
 
 logger = logging.getLogger(__name__)
 

@@ -27,11 +27,11 @@ from typing import Any
 
 import numpy as np
 
-from dexknot.core.errors import DexKnotError
 from dexknot.config import Params, RobotClientParams
+from dexknot.core.errors import DexKnotError
+from dexknot.core.joints import N_JOINTS
 from dexknot.evaluation.closed_loop import (EvalContext, TrialSpec, commander_factory, episode_seed, init_worker,
                                             params_context, simulate_trial, trial_result)
-from dexknot.core.joints import N_JOINTS
 from dexknot.sim.catalog import load_catalog
 from dexknot.sim.episode import HeadCameraInfo, SimulatedEpisode, StepObservation
 

@@ -39,9 +39,9 @@ from websockets.exceptions import ConnectionClosed
 from websockets.http11 import Request, Response
 
 from dexknot.core.errors import DexKnotError
+from dexknot.core.joints import N_JOINTS
 from dexknot.deploy.bundle import BundleError, load_bundle, verify_bundle, warm_up
 from dexknot.deploy.releases import ReleaseStore
-from dexknot.core.joints import N_JOINTS
 from dexknot.runtime.protocol import ProtocolError, packb, parse_observation, unpackb
 from dexknot.runtime.session import ActiveBundle, PolicyPool, PolicySession
 

@@ -29,12 +29,12 @@ import numpy as np
 import torch
 
 from dexknot.core.camera import Intrinsics
+from dexknot.core.joints import JOINT_LIMITS
 from dexknot.deploy.bundle import LoadedBundle
 from dexknot.deploy.settings import cloud_settings, keypoint_settings
+from dexknot.perception.online_keypoints import Camera, KeypointPerceptionError, OnlineKeypoints
 from dexknot.policy.closed_loop_inputs import diffusion_generator, limit_actions, policy_field
 from dexknot.policy.controller import RecedingHorizonController, policy_chunk_fn
-from dexknot.perception.online_keypoints import Camera, KeypointPerceptionError, OnlineKeypoints
-from dexknot.core.joints import JOINT_LIMITS
 from dexknot.runtime.protocol import MAX_EPISODE_SEED, Observation, ProtocolError
 
 __all__ = ["ActiveBundle", "PolicyPool", "PolicySession", "limit_actions"]

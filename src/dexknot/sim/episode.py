@@ -21,8 +21,8 @@ import mujoco
 import numpy as np
 
 from dexknot.config import ExpertParams, ExpertScriptParams, KnotParams, RobotParams, SynthParams
-from dexknot.io.demo_episode import DemoEpisode, DemoEpisodeMeta
 from dexknot.core.joints import JOINT_LIMITS, SIDES
+from dexknot.io.demo_episode import DemoEpisode, DemoEpisodeMeta
 from dexknot.sim.camera import HeadCamera, camera_to_base, intrinsics_of
 from dexknot.sim.catalog import BagSpec
 from dexknot.sim.depth_noise import apply_depth_noise, to_depth_units

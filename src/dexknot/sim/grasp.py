@@ -25,8 +25,8 @@ import numpy as np
 
 from dexknot.config import RobotParams
 from dexknot.core.joints import HAND_JOINTS, SIDES, joint_slice
-from dexknot.sim.bag_model import HANDLES
 from dexknot.robot.model import PINCH_POSTURE
+from dexknot.sim.bag_model import HANDLES
 
 _INDEX = HAND_JOINTS.index("index")
 _THUMB_FLEX = HAND_JOINTS.index("thumb_flex")

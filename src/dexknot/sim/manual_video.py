@@ -19,10 +19,10 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from dexknot.core.errors import DexKnotError
 from dexknot.config import KnotParams, SynthParams
-from dexknot.io.recording import Annotations, RecordingMeta
 from dexknot.core.camera import Intrinsics
+from dexknot.core.errors import DexKnotError
+from dexknot.io.recording import Annotations, RecordingMeta
 from dexknot.sim.bag_model import HANDLES, BagPose, build_world_spec
 from dexknot.sim.camera import LABEL_BAG, LABEL_LEFT_HANDLE, LABEL_RIGHT_HANDLE, HeadCamera, camera_to_base, project
 from dexknot.sim.catalog import BagSpec

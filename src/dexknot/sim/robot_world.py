@@ -13,9 +13,10 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from dexknot.core.errors import DexKnotError
 from dexknot.config import KnotParams, RobotParams, SynthParams
+from dexknot.core.errors import DexKnotError
 from dexknot.core.joints import ARM_JOINTS, SIDES
+from dexknot.robot.model import RobotHandles, add_robot, calibrate_pinch, home_posture
 from dexknot.sim.bag_model import HANDLES, BagPose, build_world_spec
 from dexknot.sim.catalog import BagSpec
 from dexknot.sim.deformation import DeformationSample, handle_curves, sample_deformation
@@ -23,7 +24,6 @@ from dexknot.sim.grasp import GraspController
 from dexknot.sim.ik import ArmIK
 from dexknot.sim.knot_tug import flex_vertices, untied_violation
 from dexknot.sim.manual_video import sample_pose
-from dexknot.robot.model import RobotHandles, add_robot, calibrate_pinch, home_posture
 
 
 @dataclass

@@ -24,7 +24,10 @@ from typing import Any
 import torch
 
 from dexknot.config import Params
+from dexknot.correspondence.bundle import save_bundle
+from dexknot.correspondence.identification import ReferenceObservation
 from dexknot.correspondence.pairs_stage import PAIRS_FILE, read_pairs
+from dexknot.correspondence.report import aggregate, evaluate_frames, plot_report_figures
 from dexknot.correspondence.track_pairs import (
     EncoderDataError,
     TrackFrame,
@@ -35,11 +38,8 @@ from dexknot.correspondence.track_pairs import (
     split_videos,
     training_pairs,
 )
-from dexknot.correspondence.report import aggregate, evaluate_frames, plot_report_figures
 from dexknot.io.atomic import atomic_write_json
-from dexknot.correspondence.bundle import save_bundle
 from dexknot.training.train_encoder import fit_encoder
-from dexknot.correspondence.identification import ReferenceObservation
 
 log = logging.getLogger(__name__)
 

@@ -24,8 +24,8 @@ import torch
 from diffusers.optimization import get_cosine_schedule_with_warmup
 from torch.utils.data import Dataset
 
-from dexknot.training.checkpoint import save_policy
 from dexknot.policy.diffusion_policy import DiffusionPolicy
+from dexknot.training.checkpoint import save_policy
 from dexknot.training.ema import EMA, EmaConfig
 
 logger = logging.getLogger(__name__)

@@ -28,11 +28,11 @@ import pytorch_lightning as pl
 import torch
 from pytorch_lightning.callbacks import Callback, EarlyStopping, ModelCheckpoint
 
-from dexknot.correspondence.dataset import CorrespondencePair, PairDataset
 from dexknot.config.encoder import AugmentationConfig, EncoderParams
+from dexknot.correspondence.dataset import CorrespondencePair, PairDataset
+from dexknot.correspondence.pointnet2 import PointNet2Config, PointNet2Encoder
 from dexknot.io.atomic import atomic_write_json
 from dexknot.training.encoder_module import EncoderModule, EncoderTrainConfig, make_dataloader
-from dexknot.correspondence.pointnet2 import PointNet2Config, PointNet2Encoder
 
 log = logging.getLogger(__name__)
 
@@ -172,8 +172,8 @@ def fit_encoder(params: EncoderParams, seed: int, train_pairs: Sequence[Correspo
 
 def _load_lightning_weights(path: Path, config: PointNet2Config) -> PointNet2Encoder:
     """The encoder weights of a Lightning checkpoint, read with ``weights_only=True`` (no code runs)."""
-    from dexknot.correspondence.pointnet2 import load_state
     from dexknot.core.errors import CheckpointError
+    from dexknot.correspondence.pointnet2 import load_state
 
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)["state_dict"]

@@ -30,15 +30,15 @@ import pytorch_lightning as pl
 import torch
 from torch.utils.data import DataLoader
 
+from dexknot.config.policy import METHODS, PolicyParams
 from dexknot.core.errors import DexKnotError
+from dexknot.core.joints import JOINT_LIMITS, JOINT_NAMES
 from dexknot.io.atomic import atomic_write_bytes, atomic_write_json
 from dexknot.io.demo_store import DemoStore
 from dexknot.policy.diffusion_policy import DiffusionPolicy, DiffusionPolicyConfig
+from dexknot.policy.windows import WindowDataset
 from dexknot.training.ema import EmaConfig
 from dexknot.training.policy_module import PolicyModule, TrainConfig
-from dexknot.config.policy import METHODS, PolicyParams
-from dexknot.policy.windows import WindowDataset
-from dexknot.core.joints import JOINT_LIMITS, JOINT_NAMES
 
 log = logging.getLogger(__name__)
 
