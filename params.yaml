@@ -247,6 +247,7 @@ ingest:
 
 track:
   min_valid_keypoints: 6
+  cloud_colour: false
   max_unusable_video_share: 0.2
   workers: 0
   compression_level: 3

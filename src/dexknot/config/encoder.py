@@ -66,14 +66,18 @@ class AugmentationConfig:
 @dataclass(frozen=True)
 class EncoderModelParams:
     """PointNet++ architecture (``encoder.model``); radii in normalised cloud units (cloud radius
-    ``target_radius``). Paper scale: d = 512, n_pc = 4096."""
+    ``target_radius``). The default scale keeps the paper's d = 512 on 1024-point clouds (minutes
+    on 2 CPU cores); paper scale: n_pc = 4096, ``sa_npoints: [1024, 256, 64, 16]`` (README, "Paper scale")."""
 
     feature_dim: int = param(512, min=1, max=4096, help="d, per-point feature size (paper: 512)")
-    n_points: int = param(4096, min=16, max=1_000_000,
+    n_points: int = param(1024, min=16, max=1_000_000,
                           help="n_pc, points per cloud fed to the encoder; track clouds are subsampled to it "
-                               "(keeping the keypoint points); must be <= track.cloud.n_points")
+                               "(keeping the keypoint points); must be <= track.cloud.n_points (paper: 4096; "
+                               "1024 keeps CPU training in minutes)")
     use_color: bool = param(False, help="feed per-point RGB besides xyz (needs track.cloud_colour: true)")
-    sa_npoints: list[int] = param([1024, 256, 64, 16], min=1, max=65536, help="centres per set-abstraction level")
+    sa_npoints: list[int] = param([256, 64, 16, 4], min=1, max=65536,
+                                  help="centres per set-abstraction level, at most n_points (a quarter per level; "
+                                       "paper: [1024, 256, 64, 16] on 4096 points)")
     sa_radii: list[float] = param([0.1, 0.2, 0.4, 0.8], min=1e-4, max=10.0,
                                   help="ball radius per level (normalised units)")
     sa_nsamples: list[int] = param([32, 32, 32, 32], min=1, max=1024, help="neighbours per centre per level")
@@ -110,7 +114,9 @@ class EncoderParams:
     augmentation: AugmentationConfig = field(default_factory=AugmentationConfig)
     optim: EncoderOptimParams = field(default_factory=EncoderOptimParams)
     batch_size: int = param(4, min=1, max=4096, help="pairs per batch")
-    max_epochs: int = param(3, min=1, max=100_000, help="training epochs (early stopping may end sooner)")
+    max_epochs: int = param(8, min=1, max=100_000,
+                            help="training epochs (early stopping may end sooner); 8 fits the default scale on 2 CPU "
+                                 "cores, the paper scale trains 200 on a GPU")
     max_train_pairs: int = param(0, min=0, help="use at most this many training pairs (0 = all; seeded subset)")
     early_stopping_patience: int = param(5, min=1, max=10_000,
                                          help="epochs without a lower validation identification error before stopping")
