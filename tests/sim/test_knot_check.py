@@ -112,12 +112,10 @@ def test_geometric_threading_ignores_an_eye_passing_over_a_vertex_and_the_vertex
     assert check_episode(episode, KnotParams(hold_steps=3)).reached["S1"] is None
 
 
-def _obs(left, right, tips=None, closed=(False, False), loops=None, stretch=0.0, held=None) -> KnotObservation:
+def _obs(left, right, tips=None, stretch=0.0, held=None) -> KnotObservation:
     tips = tips or {"left": np.array([[0.3, 0.5, 1.3]] * 2), "right": np.array([[0.3, -0.5, 1.3]] * 2)}
-    loops = loops or {s: circle(tips[s][0] + [0.0, 0.0, 0.3], [0, 0, 1], 0.02, n=8) for s in ("left", "right")}
-    return KnotObservation(handles={"left": left.copy(), "right": right.copy()}, finger_loops=loops,
-                           fingertips=tips, closed={"left": closed[0], "right": closed[1]},
-                           held=held or {"left": None, "right": None}, stretch=np.full(2, stretch), rim_height=RIM)
+    return KnotObservation(handles={"left": left.copy(), "right": right.copy()}, fingertips=tips,
+                           held=held or {"left": None, "right": None}, stretch=np.full(2, stretch))
 
 
 def _staged_episode(left_holds: tuple[str, int] = ("right", 3), right_holds: tuple[str, int] = ("right", 17)
@@ -136,15 +134,15 @@ def _staged_episode(left_holds: tuple[str, int] = ("right", 3), right_holds: tup
     far_left = np.array([[0.3, 0.5, 1.3]] * 2)
     for step in range(15, 35):
         tips = {"right": np.array([left[18], left[18]]), "left": far_left}
-        closed, held = (False, True), {"left": None, "right": right_holds}
+        held = {"left": None, "right": right_holds}
         if step >= 20:
             tips["left"] = np.array([right[3], right[3]])
-            closed, held = (True, True), {"left": left_holds, "right": right_holds}
+            held = {"left": left_holds, "right": right_holds}
         if step >= 25:
             left[18] = [0.0, 0.22, RIM + 0.1]
             right[3] = [0.0, -0.22, RIM + 0.1]
             tips = {"right": np.array([left[18]] * 2), "left": np.array([right[3]] * 2)}
-        obs.append(_obs(left, right, tips=tips, closed=closed, held=held))
+        obs.append(_obs(left, right, tips=tips, held=held))
     return obs
 
 

@@ -27,7 +27,6 @@ from dexknot.sim.camera import HeadCamera, camera_to_base, intrinsics_of
 from dexknot.sim.catalog import BagSpec
 from dexknot.sim.depth_noise import apply_depth_noise, to_depth_units
 from dexknot.sim.expert import ScriptedExpert
-from dexknot.sim.grasp import pinch_closure
 from dexknot.sim.keypoints import keypoints_from_handles
 from dexknot.sim.knot_check import KnotObservation, KnotResult, StagedKnotCheck
 from dexknot.sim.knot_tug import TugResult, tug_test
@@ -35,7 +34,7 @@ from dexknot.sim.manual_video import DEPTH_SCALE
 from dexknot.sim.robot_world import RobotWorld, build_robot_world
 
 SOURCE = "synthetic:dexknot.sim.expert"
-FINGER_LOOP_POINTS = ("index_proximal", "index_distal", "index_tip", "thumb_tip", "thumb_distal", "thumb_proximal")
+FINGERTIPS = ("index_tip", "thumb_tip")
 
 
 @dataclass
@@ -49,25 +48,13 @@ class ExpertEpisode:
     start_rejections: int = 0  # start states drawn and refused (not untied) before this one
 
 
-def knot_observation(world: RobotWorld, command: np.ndarray, robot: RobotParams) -> KnotObservation:
-    """The knot check's view of the current state (true handle vertices and finger geometry)."""
+def knot_observation(world: RobotWorld) -> KnotObservation:
+    """The knot check's view of the current state (true handle vertices, fingertips, grasp welds)."""
     data = world.data
-    loops, tips, closed = {}, {}, {}
-    for side in SIDES:
-        points = []
-        for name in FINGER_LOOP_POINTS:
-            if name.endswith("_tip"):
-                points.append(data.site(f"{side}_{name}").xpos.copy())
-            else:
-                points.append(data.body(f"{side}_{name}").xpos.copy())
-        loops[side] = np.asarray(points)
-        tips[side] = np.asarray([points[2], points[3]])
-        closed[side] = pinch_closure(command, side) >= robot.grasp_close
+    tips = {side: np.asarray([data.site(f"{side}_{name}").xpos.copy() for name in FINGERTIPS]) for side in SIDES}
     handles = {h: world.vertices(h) for h in ("left", "right")}
-    rim = float(0.5 * (handles["left"][0, 2] + handles["right"][0, 2]))
     held = {side: (None if grasp is None else (grasp.handle, grasp.vertex)) for side, grasp in world.grasps.held.items()}
-    return KnotObservation(handles=handles, finger_loops=loops, fingertips=tips, closed=closed, held=held,
-                           stretch=world.stretch(), rim_height=rim)
+    return KnotObservation(handles=handles, fingertips=tips, held=held, stretch=world.stretch())
 
 
 def tug_world(world: RobotWorld, knot: KnotParams, out: mujoco.MjData | None = None) -> TugResult:
@@ -186,7 +173,7 @@ def simulate_episode(bag: BagSpec, deformation: str, synth: SynthParams, robot: 
             if unstable is not None:
                 break
             previous_vertices = _handle_vertices(world)
-            check.update(knot_observation(world, command, robot))
+            check.update(knot_observation(world))
             if check.result.passage is not None:
                 unstable = check.result.passage
                 break

@@ -42,6 +42,11 @@ from dexknot.core.keypoints import KEYPOINTS_PER_HANDLE
 KEYPOINT_FRACTIONS = tuple((k + 1) / 6.0 for k in range(KEYPOINTS_PER_HANDLE))
 
 
+def polyline_length(points: np.ndarray) -> float:
+    """Length of a (N, 3) polyline (metres)."""
+    return float(np.linalg.norm(np.diff(points, axis=0), axis=1).sum())
+
+
 def point_at_fraction(vertices: np.ndarray, fraction: float) -> np.ndarray:
     """Point at a rest arc-length fraction of a polyline with equal rest edge lengths.
 

@@ -161,22 +161,16 @@ class KnotObservation:
 
     Attributes:
         handles: ``{"left": (N, 3), "right": (N, 3)}`` handle vertices, outer pin first.
-        finger_loops: per side, (K, 3) closed polygon through the index finger and thumb.
         fingertips: per side, (2, 3) index tip and thumb tip.
-        closed: per side, whether the hand's pinch is closed (command above the grasp threshold).
         held: per side, the ``(handle, vertex)`` its grasp weld holds (vertex in simulation order,
             outer pin = 0), or None.
         stretch: (2,) relative length change of the left and right handle.
-        rim_height: z of the bag rim (m).
     """
 
     handles: dict[str, np.ndarray]
-    finger_loops: dict[str, np.ndarray]
     fingertips: dict[str, np.ndarray]
-    closed: dict[str, bool]
     held: dict[str, tuple[str, int] | None]
     stretch: np.ndarray
-    rim_height: float
 
 
 @dataclass

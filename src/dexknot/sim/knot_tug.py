@@ -24,6 +24,7 @@ import numpy as np
 
 from dexknot.config import KnotParams, SynthStartParams
 from dexknot.sim.bag_model import HANDLES
+from dexknot.sim.keypoints import polyline_length
 from dexknot.sim.knot_check import close_through_rim, eye_crossings, linking_number
 
 # Geoms that stay in contact during the tug: the bag holds the pins, the table holds the bag.
@@ -59,10 +60,6 @@ def flex_vertices(model: mujoco.MjModel, data: mujoco.MjData, handle: str) -> np
     flex = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_FLEX, f"handle_{handle}")
     adr, num = int(model.flex_vertadr[flex]), int(model.flex_vertnum[flex])
     return data.flexvert_xpos[adr:adr + num].copy()
-
-
-def _polyline_length(points: np.ndarray) -> float:
-    return float(np.linalg.norm(np.diff(points, axis=0), axis=1).sum())
 
 
 def handle_separation(left: np.ndarray, right: np.ndarray, pin_exclusion: float) -> float:
@@ -129,7 +126,7 @@ def pull_apart(model: mujoco.MjModel, data: mujoco.MjData, rest_length: dict[str
     handles = {h: flex_vertices(model, copy, h) for h in HANDLES}
     if not finite:
         return TugResult(False, float("nan"), float("nan"), float("nan"), False)
-    stretch = max(abs(_polyline_length(handles[h]) / rest_length[h] - 1.0) for h in HANDLES)
+    stretch = max(abs(polyline_length(handles[h]) / rest_length[h] - 1.0) for h in HANDLES)
     separation = handle_separation(handles["left"], handles["right"], knot.tug_pin_exclusion)
     pulled_distance = float(np.linalg.norm(handles["left"][pulled["left"]] - handles["right"][pulled["right"]]))
     holds = separation <= knot.tug_contact_distance and stretch <= knot.max_stretch

@@ -28,7 +28,7 @@ from dexknot.sim.camera import LABEL_BAG, LABEL_LEFT_HANDLE, LABEL_RIGHT_HANDLE,
 from dexknot.sim.catalog import BagSpec
 from dexknot.sim.deformation import DeformationSample, handle_curves, sample_deformation
 from dexknot.sim.depth_noise import apply_depth_noise, to_depth_units
-from dexknot.sim.keypoints import keypoints_from_handles
+from dexknot.sim.keypoints import keypoints_from_handles, polyline_length
 from dexknot.sim.knot_check import close_through_rim, linking_number
 from dexknot.sim.knot_tug import untied_violation
 
@@ -93,10 +93,6 @@ def _linking(world: _World, knot: KnotParams) -> float:
     """Linking number of the two rim-closed handle loops (0 in every physical state)."""
     loops = [close_through_rim(world.vertices(h), knot.rim_closure_depth) for h in HANDLES]
     return linking_number(*loops)
-
-
-def _polyline_length(points: np.ndarray) -> float:
-    return float(np.linalg.norm(np.diff(points, axis=0), axis=1).sum())
 
 
 def _hand_motion(rng: np.random.Generator, params: SynthParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -291,7 +287,7 @@ def simulate_video(bag: BagSpec, deformation: str, params: SynthParams, seed: np
     world = _World(spec.compile())
     m, d = world.model, world.data
     mujoco.mj_forward(m, d)
-    rest = {hname: _polyline_length(world.vertices(hname)) for hname in HANDLES}
+    rest = {hname: polyline_length(world.vertices(hname)) for hname in HANDLES}
     n_vert = world.vert["left"][1]
     lo, hi = params.hand.grasp_fraction
     motions = {}
@@ -303,8 +299,8 @@ def simulate_video(bag: BagSpec, deformation: str, params: SynthParams, seed: np
         motions[hname] = _hand_motion(rng, params)
         verts0 = world.vertices(hname)
         keep = 1.0 - phys.taut_slack
-        reach[hname] = (verts0[0], verts0[-1], keep * _polyline_length(verts0[:vertex + 1]),
-                        keep * _polyline_length(verts0[vertex:]))
+        reach[hname] = (verts0[0], verts0[-1], keep * polyline_length(verts0[:vertex + 1]),
+                        keep * polyline_length(verts0[vertex:]))
     noise_rng = np.random.default_rng(rng.integers(0, 2**63))
     camera = HeadCamera(m, "head", params.world.zfar)
     try:
@@ -352,7 +348,7 @@ def simulate_video(bag: BagSpec, deformation: str, params: SynthParams, seed: np
                 raise SimulationUnstable(f"a rope passed through a rope, pin or the bag at frame {f} "
                                          f"(linking number {start_linking:+.2f} -> {linking:+.2f})")
             for i, hname in enumerate(HANDLES):
-                stretch_out[f, i] = _polyline_length(handles[hname]) / rest[hname] - 1.0
+                stretch_out[f, i] = polyline_length(handles[hname]) / rest[hname] - 1.0
             worst = float(np.abs(stretch_out[f]).max())
             if worst > params.max_handle_stretch:
                 raise SimulationUnstable(f"handle stretch {worst:.3f} > {params.max_handle_stretch} at frame {f}")
