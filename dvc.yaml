@@ -449,6 +449,7 @@ stages:
       - demos
       - track.tracker
       - track.keypoints
+      - deploy.safety.max_joint_step
     outs:
       - ${evaluate.report}:
           cache: false

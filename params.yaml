@@ -502,9 +502,7 @@ evaluate:
   steps: 160
   keypoint_source: track
   policy_dir: models/policy
-  num_inference_steps: 0
   temporal_ensemble: false
-  max_joint_step: 0.4            # the runtime's safety filter (deploy.safety.max_joint_step): score what the robot runs
   workers: 0
   rollout_size: [120, 160]
   rollout_stride: 4
@@ -531,7 +529,6 @@ deploy:
     max_joint_step: 0.4            # above 99.97 % of the demonstrated |action - state| (0.05 stalled the policy)
     state_limit_tolerance: 0.05
     watchdog_s: 0.5
-    num_inference_steps: 10
   server:
     host: 127.0.0.1
     port: 8000
@@ -546,12 +543,11 @@ deploy:
   metrics: reports/metrics/deploy.json
 
 # Robot client example (`dexknot robot-client --sim`, no stage): one simulated episode through a running
-# `dexknot serve`; start state and policy seed of the evaluate trial (bag_id, deformation, trial).
+# `dexknot serve` (port deploy.server.port, pace robot.control_rate); start state and policy seed of the
+# evaluate trial (bag_id, deformation, trial).
 robot_client:
   host: 127.0.0.1
-  port: 8000
   steps: 160
-  rate_hz: 10.0
   bag_id: bag04
   deformation: VC
   trial: 0

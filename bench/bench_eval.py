@@ -73,7 +73,7 @@ def measure(params, specs, policy_dir, checkpoint, reference, steps, workers) ->
     inputs = episode_inputs(demos, params.track.tracker, params.track.keypoints, 0)
     cfg = replace(params.evaluate, policy_dir=policy_dir, steps=steps)
     ctx = eval_context(cfg, params.synth, params.expert.script, params.robot, params.knot, inputs, stage_seed(params.seed, "evaluate"),
-                       record_rollouts=False)
+                       record_rollouts=False, max_joint_step=params.deploy.safety.max_joint_step)
     start = time.perf_counter()
     results = run_trials(specs, ctx, workers, progress=False)
     wall = time.perf_counter() - start

@@ -216,18 +216,20 @@ def _robot_client(args: argparse.Namespace) -> int:
     from dexknot.runtime.robot_client import RobotClientError, compare_in_process, run_sim_episode
 
     configure_logging(logging.INFO)
-    flags = {"host": args.host, "port": args.port, "steps": args.steps, "rate_hz": 0.0 if args.fast else args.rate,
-             "bag_id": args.bag, "deformation": args.deformation, "trial": args.trial, "result": args.out}
+    flags = {"host": args.host, "steps": args.steps, "bag_id": args.bag, "deformation": args.deformation,
+             "trial": args.trial, "result": args.out}
     params = load_params(args.params, [f"robot_client.{k}={v}" for k, v in flags.items() if v is not None])
     client = params.robot_client
+    port = args.port or params.deploy.server.port
+    rate_hz = 0.0 if args.fast else (args.rate or params.robot.control_rate)
     try:
-        policy = WebsocketClientPolicy(host=client.host, port=client.port)
+        policy = WebsocketClientPolicy(host=client.host, port=port)
     except OSError as exc:
-        print(f"error: no runtime at ws://{client.host}:{client.port} ({exc}); start `dexknot serve --bundle DIR`",
+        print(f"error: no runtime at ws://{client.host}:{port} ({exc}); start `dexknot serve --bundle DIR`",
               file=sys.stderr)
         return 1
     try:
-        result, episode = run_sim_episode(params, client, policy)
+        result, episode = run_sim_episode(params, client, policy, rate_hz)
         if args.compare:
             metadata = policy.get_server_metadata()
             result["compare"] = compare_in_process(params, client, metadata["safety"], episode, metadata["method"])
@@ -335,9 +337,9 @@ def build_parser() -> argparse.ArgumentParser:
     client.add_argument("--sim", action="store_true", required=True,
                         help="the simulated robot (the only one built in; a real robot's driver replaces it)")
     client.add_argument("--host", help="runtime address (default robot_client.host)")
-    client.add_argument("--port", type=int, help="runtime websocket port (default robot_client.port)")
+    client.add_argument("--port", type=int, help="runtime websocket port (default deploy.server.port)")
     client.add_argument("--steps", type=int, help="control steps (default robot_client.steps)")
-    client.add_argument("--rate", type=float, help="control rate in Hz (default robot_client.rate_hz)")
+    client.add_argument("--rate", type=float, help="control rate in Hz (default robot.control_rate)")
     client.add_argument("--fast", action="store_true", help="run as fast as the runtime answers (tests)")
     client.add_argument("--bag", help="catalog bag (default robot_client.bag_id)")
     client.add_argument("--deformation", help="start-state deformation (default robot_client.deformation)")

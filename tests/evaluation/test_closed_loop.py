@@ -23,7 +23,8 @@ def context():
     params = load_params("params.yaml", ORACLE_OVERRIDES)
     inputs = episode_inputs(params.demos, params.track.tracker, params.track.keypoints, 0, params.robot)
     return eval_context(params.evaluate, params.synth, params.expert.script, params.robot, params.knot, inputs,
-                        stage_seed(0, "synth.demos"), record_rollouts=False)
+                        stage_seed(0, "synth.demos"), record_rollouts=False,
+                        max_joint_step=params.deploy.safety.max_joint_step)
 
 
 def test_oracle_gets_further_than_random_and_the_tug_decides_both(context) -> None:

@@ -244,7 +244,9 @@ class SynthParams:
                                     help="deformation states to record")
     videos_per_bag_deformation: int = _spec(1, min=1, help="videos per (bag, deformation)")
     frames_per_video: int = _spec(20, min=2, help="frames per manual-deformation video")
-    fps: float = _spec(10.0, min=0.1, max=90.0, help="video frame rate (Hz)")
+    fps: float = _spec(10.0, min=0.1, max=90.0,
+                       help="frame rate of the manual-deformation videos (Hz), a person's pace; robot episodes "
+                            "run at robot.control_rate")
     width: int = _spec(640, min=64, max=4096, help="image width (px)")
     height: int = _spec(480, min=48, max=4096, help="image height (px)")
     markers: bool = _spec(True, help="draw visible markers at the 10 keypoints (correspondence videos)")
@@ -472,7 +474,9 @@ class EvaluateParams:
 
     Each trial starts from a fresh seeded start state of a (bag, deformation) cell; the
     same cells and seeds are used for every method (paired comparison). Paper scale:
-    ``bags_per_set: 0`` (all 3 seen and 3 unseen bags) and ``trials: 3``.
+    ``bags_per_set: 0`` (all 3 seen and 3 unseen bags) and ``trials: 3``. A trained policy runs
+    what the robot runs: its own DDIM steps (``policy.network.num_inference_steps``) and the
+    runtime's safety filter (``deploy.safety.max_joint_step``).
     """
 
     methods: list[str] = _spec(["dexknot", "dp3", "dp", "oracle", "random"], choices=EVALUATION_METHODS,
@@ -491,11 +495,7 @@ class EvaluateParams:
                                       "ground_truth (the simulator's true keypoints: a diagnosis of perception, "
                                       "never a result)")
     policy_dir: str = _spec("models/policy", help="trained policies, one folder per method")
-    num_inference_steps: int = _spec(0, min=0, help="DDIM steps per chunk; 0 = the policy's own setting")
     temporal_ensemble: bool = _spec(False, help="average overlapping chunks (ACT) instead of executing the latest")
-    max_joint_step: float = _spec(0.4, min=0.0, max=10.0,
-                                  help="the runtime's safety filter on each command (rad per step, as "
-                                       "deploy.safety.max_joint_step); 0 = off")
     workers: int = _spec(0, min=0, help="parallel trial processes; 0 = one per core")
     rollout_size: list[int] = _spec([120, 160], min=16, max=1024, help="rollout GIF frame size [height, width] px")
     rollout_stride: int = _spec(4, min=1, help="rollout GIFs keep every n-th control step")
@@ -512,14 +512,14 @@ class RobotClientParams:
 
     No stage reads them; ``dexknot robot-client --sim`` does (its flags override them). The
     start state and the policy's seed are the ``evaluate`` trial ``trial`` of (``bag_id``,
-    ``deformation``), so the run repeats that in-process trial.
+    ``deformation``), so the run repeats that in-process trial. It connects to the runtime's
+    ``deploy.server.port`` and keeps ``robot.control_rate`` (``--port``, ``--rate``, ``--fast`` override).
     """
 
-    host: str = _spec("127.0.0.1", help="the runtime's address (dexknot serve)")
-    port: int = _spec(8000, min=1, max=65535, help="the runtime's websocket port (deploy.server.port)")
-    steps: int = _spec(160, min=1, help="control steps of the episode (it ends earlier at success or instability)")
-    rate_hz: float = _spec(10.0, min=0.0, max=1000.0,
-                           help="control rate the client keeps (robot.control_rate); 0 = as fast as possible")
+    host: str = _spec("127.0.0.1", help="the runtime's address (dexknot serve); separate from "
+                                        "deploy.server.host, the bind address, which may be 0.0.0.0")
+    steps: int = _spec(160, min=1, help="control steps of the episode (it ends earlier at success or instability); "
+                                        "separate from evaluate.steps so that a quick check can run fewer")
     bag_id: str = _spec("bag04", help="catalog bag of the episode (evaluate.catalog)")
     deformation: str = _spec("VC", choices=DEFORMATION_LABELS, help="start-state deformation of the episode")
     trial: int = _spec(0, min=0, help="evaluation trial index: the start state and the policy's seed")

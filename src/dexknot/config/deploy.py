@@ -16,17 +16,20 @@ from dexknot.config.schema import param
 
 @dataclass(frozen=True)
 class RuntimeSafetyParams:
-    """Safety in the runtime's loop (``deploy.safety``), written into the bundle."""
+    """Safety in the runtime's loop (``deploy.safety``), written into the bundle; the ``evaluate``
+    stage applies the same filter, so it scores what the robot runs. The DDIM steps are the policy's
+    own (``policy.network.num_inference_steps``), written into the bundle's safety section too."""
 
     # The expert's commands lead the measured state by up to 0.73 rad (hand closing), 0.32 rad
     # at the 99.9th percentile; a limit below that makes the robot lag its own demonstrations.
     max_joint_step: float = param(0.4, min=1e-6, max=10.0,
-                                  help="largest change of any joint between consecutive actions (rad per step)")
+                                  help="largest change of any joint between consecutive actions (rad per step), on "
+                                       "the robot and in the evaluate stage; above 99.97 % of the demonstrated "
+                                       "|action - state| (0.05 stalled the policy)")
     state_limit_tolerance: float = param(0.05, min=0.0, max=1.0,
                                          help="a joint state this far beyond its limit is rejected (rad)")
     watchdog_s: float = param(0.5, min=0.01, max=3600.0,
                               help="no observation for this long puts a session into the hold state (s)")
-    num_inference_steps: int = param(10, min=1, max=10000, help="DDIM steps per action chunk on the robot")
 
 
 @dataclass(frozen=True)

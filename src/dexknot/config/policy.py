@@ -95,7 +95,10 @@ class PolicyNetworkParams:
     unet_down_dims: list[int] = param([256, 512, 1024], min=8, max=4096, help="U-Net head channels per level")
     image_base_width: int = param(64, min=8, max=512, help="DP ResNet-18 stem width (64 = ResNet-18)")
     num_train_timesteps: int = param(100, min=1, max=10000, help="DDPM training steps (squared-cosine schedule)")
-    num_inference_steps: int = param(10, min=1, max=10000, help="DDIM denoising steps at inference")
+    num_inference_steps: int = param(10, min=1, max=10000,
+                                     help="DDIM denoising steps per action chunk at inference: stored with the "
+                                          "policy, run by the evaluation and by the robot runtime (10: about "
+                                          "0.2 s per re-plan on one CPU core, docs/results.md)")
 
     def __post_init__(self) -> None:
         if self.n_action_steps > self.horizon or self.d_model % self.n_heads:
@@ -118,7 +121,10 @@ class PolicyTrainParams:
     ema_power: float = param(0.75, min=0.01, max=10.0, help="EMA warm-up power (diffusion_policy: 0.75)")
     ema_max_decay: float = param(0.9999, min=0.0, max=1.0, help="largest EMA decay")
     val_every_n_epochs: int = param(1, min=1, max=100000, help="validation period (epochs)")
-    val_num_inference_steps: int = param(10, min=1, max=10000, help="DDIM steps of the validation samples")
+    val_num_inference_steps: int = param(10, min=1, max=10000,
+                                         help="DDIM steps of the validation samples during training; separate from "
+                                              "network.num_inference_steps so that validation can be made cheaper "
+                                              "without changing the trained policy")
     max_val_batches: int = param(4, min=1, max=100000, help="validation batches per epoch (DDIM sampling is slow)")
     plot_windows: int = param(4, min=1, max=64, help="validation windows drawn in the sampled-trajectory plot")
     accelerator: str = param("auto", choices=("auto", "cpu", "gpu"), help="Lightning accelerator")

@@ -10,7 +10,7 @@ camera through the demos stage's perception code: online keypoints (DexKnot), th
 cloud, the DP image, with the robot runtime's per-step code
 (:mod:`dexknot.policy.closed_loop_inputs`: the same observation and, from the trial's
 :func:`episode_seed`, the same random draws, so the robot client's run of a trial through
-the runtime repeats it; ``evaluate.max_joint_step`` adds the runtime's safety filter).
+the runtime repeats it; ``deploy.safety.max_joint_step`` adds the runtime's safety filter).
 :func:`simulate_trial` is that episode with any commander (the robot client passes the
 runtime's). ``oracle`` is the scripted expert (true state) and ``random`` a policy of
 uniform random joint targets, both through the same loop. Success = the knot held the tug (S4) with stable physics; the trial
@@ -95,12 +95,12 @@ class EvalContext:
     seed: int
     perception: EpisodeInputs
     policy_dir: str
-    num_inference_steps: int
     temporal_ensemble: bool
     rollout_size: tuple[int, int]
     rollout_stride: int
     record_rollouts: bool = True
     max_joint_step: float = 0.0
+    num_inference_steps: int = 0  # 0 = the policy's own (the robot client sets the runtime's)
 
 
 def plan_trials(params: EvaluateParams) -> list[TrialSpec]:
@@ -358,19 +358,20 @@ def run_trials(specs: Sequence[TrialSpec], ctx: EvalContext, workers: int = 0,
 
 
 def eval_context(params: EvaluateParams, synth: SynthParams, expert: ExpertScriptParams, robot: RobotParams,
-                 knot: KnotParams, perception: EpisodeInputs, seed: int, record_rollouts: bool = True) -> EvalContext:
-    """The worker context from the ``evaluate`` params (perception keypoint source set from them)."""
+                 knot: KnotParams, perception: EpisodeInputs, seed: int, record_rollouts: bool = True, *,
+                 max_joint_step: float) -> EvalContext:
+    """The worker context from the ``evaluate`` params (perception keypoint source set from them) and the
+    runtime's safety filter ``max_joint_step`` (``deploy.safety.max_joint_step``; 0 = off)."""
     try:
         load_catalog(params.catalog)
     except CatalogError as exc:
         raise EvaluationError(str(exc)) from exc
     return EvalContext(synth=synth, expert=expert, robot=robot, knot=knot, catalog=params.catalog, steps=params.steps, seed=seed,
                        perception=dataclasses.replace(perception, keypoint_source=params.keypoint_source),
-                       policy_dir=params.policy_dir, num_inference_steps=params.num_inference_steps,
-                       temporal_ensemble=params.temporal_ensemble,
+                       policy_dir=params.policy_dir, temporal_ensemble=params.temporal_ensemble,
                        rollout_size=(int(params.rollout_size[0]), int(params.rollout_size[1])),
                        rollout_stride=params.rollout_stride, record_rollouts=record_rollouts,
-                       max_joint_step=params.max_joint_step)
+                       max_joint_step=max_joint_step)
 
 
 def params_context(params: Params, record_rollouts: bool = True) -> EvalContext:
@@ -378,4 +379,5 @@ def params_context(params: Params, record_rollouts: bool = True) -> EvalContext:
     perception = episode_inputs(params.demos, params.track.tracker, params.track.keypoints,
                                 stage_seed(params.seed, "evaluate.perception"), params.robot)
     return eval_context(params.evaluate, params.synth, params.expert.script, params.robot, params.knot, perception,
-                        stage_seed(params.seed, "evaluate"), record_rollouts)
+                        stage_seed(params.seed, "evaluate"), record_rollouts,
+                        max_joint_step=params.deploy.safety.max_joint_step)

@@ -129,9 +129,10 @@ def client_trial(params: Params, client: RobotClientParams, method: str) -> tupl
     return TrialSpec(method, split, client.bag_id, client.deformation, client.trial), ctx
 
 
-def run_sim_episode(params: Params, client: RobotClientParams,
-                    policy: Any) -> tuple[dict[str, Any], SimulatedEpisode]:
-    """One simulated episode through the runtime behind ``policy`` (a connected ``WebsocketClientPolicy``).
+def run_sim_episode(params: Params, client: RobotClientParams, policy: Any,
+                    rate_hz: float) -> tuple[dict[str, Any], SimulatedEpisode]:
+    """One simulated episode through the runtime behind ``policy`` (a connected ``WebsocketClientPolicy``),
+    paced at ``rate_hz`` (``robot.control_rate`` on a robot; 0 = as fast as the runtime answers).
 
     Returns the result (the evaluation's :func:`trial_result` fields plus ``runtime``: the server
     metadata's bundle version and method, :meth:`RuntimeCommander.summary`) and the episode arrays.
@@ -142,7 +143,7 @@ def run_sim_episode(params: Params, client: RobotClientParams,
     commanders: list[RuntimeCommander] = []
 
     def make_commander(world: Any, rng: np.random.Generator, camera: HeadCameraInfo) -> RuntimeCommander:
-        commanders.append(RuntimeCommander(policy, camera, seed, client.rate_hz))
+        commanders.append(RuntimeCommander(policy, camera, seed, rate_hz))
         return commanders[-1]
 
     start = time.perf_counter()
