@@ -210,6 +210,7 @@ stages:
       - seed
       - ingest.out_dir
       - track
+      - cloud
     outs:
       - ${track.out_dir}
       - ${track.report}:
@@ -318,6 +319,7 @@ stages:
     params:
       - seed
       - demos
+      - cloud
       - track.tracker
       - track.keypoints
       - robot
@@ -447,6 +449,7 @@ stages:
       - robot
       - knot
       - demos
+      - cloud
       - track.tracker
       - track.keypoints
       - deploy.safety.max_joint_step
@@ -522,6 +525,7 @@ stages:
       - demos.similarity_threshold
       - demos.identify_cloud
       - demos.policy_cloud
+      - cloud
       - demos.image_size
       - track.tracker
       - track.keypoints

@@ -234,6 +234,20 @@ check_knots:             # the knot check's labelled validation suite (dexknot.e
   metrics: reports/metrics/knot_check.json
   figure: reports/figures/knot_check.png
 
+# Bag point clouds, written once: track.cloud, demos.identify_cloud and demos.policy_cloud hold only
+# what differs from this block (dexknot.config.CLOUD_USES).
+cloud:
+  n_points: 4096
+  workspace_min: [0.15, -0.6, 0.755]   # 5 mm above the table top: a robot scene has no bag mask, the box cuts the table away
+  workspace_max: [1.05, 0.6, 1.5]
+  max_points_before_filter: 8192
+  outlier_method: image
+  outlier_neighbors: 16
+  outlier_window_radius: 1
+  outlier_std_ratio: 2.0
+  fps_bucket_height: 7
+  min_points: 512
+
 ingest:
   recordings_dir: data/raw/recordings
   out_dir: data/ingested
@@ -312,17 +326,8 @@ track:
     cotracker:
       checkpoint: ''
       window_len: 16
-  cloud:
-    n_points: 4096
-    workspace_min: [0.15, -0.6, 0.74]
-    workspace_max: [1.05, 0.6, 1.5]
-    max_points_before_filter: 8192
-    outlier_method: image
-    outlier_neighbors: 16
-    outlier_window_radius: 1
-    outlier_std_ratio: 2.0
-    fps_bucket_height: 7
-    min_points: 512
+  cloud:                            # what differs from `cloud`
+    workspace_min: [0.15, -0.6, 0.74]   # the bag mask cuts the table away: the box keeps the bag's lowest points
   keypoints:
     depth_window_radius: 2
     depth_min_valid: 3
@@ -399,29 +404,11 @@ demos:
   reference: models/encoder/reference.npz
   keypoint_source: track          # track | reidentify (w/o TAP ablation) | ground_truth (oracle, diagnosis only)
   similarity_threshold: 0.5
-  identify_cloud:
-    n_points: 4096
-    workspace_min: [0.15, -0.6, 0.755]
-    workspace_max: [1.05, 0.6, 1.5]
-    max_points_before_filter: 8192
-    outlier_method: image
-    outlier_neighbors: 16
-    outlier_window_radius: 1
-    outlier_std_ratio: 2.0
-    fps_bucket_height: 7
-    min_points: 512
+  identify_cloud: {}                 # as `cloud`: the encoder sees clouds like the track clouds it learnt on
   robot_self_filter_margin_m: 0.02   # arms and hands out of the identification cloud (the encoder saw bags only)
   identify_min_component_px: 100     # depth speckle on the table top out of it too
-  policy_cloud:
+  policy_cloud:                      # DP3's observation: a workspace crop of 1024 points (as in the DP3 paper)
     n_points: 1024
-    workspace_min: [0.15, -0.6, 0.755]
-    workspace_max: [1.05, 0.6, 1.5]
-    max_points_before_filter: 8192
-    outlier_method: image
-    outlier_neighbors: 16
-    outlier_window_radius: 1
-    outlier_std_ratio: 2.0
-    fps_bucket_height: 7
     min_points: 256
   image_size: [96, 128]
   val_fraction: 0.1

@@ -14,7 +14,6 @@ import pytest
 
 import dexknot.sim  # noqa: F401  (selects MUJOCO_GL=egl before mujoco is imported)
 from dexknot.config import SynthHandParams, SynthParams, SynthWorldParams, TrackParams
-from dexknot.config.perception import CloudParams
 from dexknot.io.ingest import ingest_recordings
 from dexknot.io.recording import Annotations, write_folder_recording
 from dexknot.io.store import IngestedVideo
@@ -32,7 +31,7 @@ N_FRAMES, WIDTH, HEIGHT = 4, 320, 240
 
 def _track_params(**changes) -> TrackParams:
     """The track defaults with small clouds (the tiny images hold a few thousand bag pixels)."""
-    cloud = CloudParams(n_points=256, max_points_before_filter=1024, min_points=64)
+    cloud = dataclasses.replace(TrackParams().cloud, n_points=256, max_points_before_filter=1024, min_points=64)
     return dataclasses.replace(TrackParams(cloud=cloud, workers=1), **changes)
 
 

@@ -5,17 +5,19 @@ dataclasses below, so an unknown key or a wrong type is refused by OmegaConf.
 Ranges and choices live in each field's ``metadata`` (``min``, ``max``,
 ``choices``) and are checked by :func:`validate`. Every failure is raised as
 :class:`ParamsError` naming the file, the dotted key, the value and what is
-allowed.
+allowed. The ``cloud`` block is written once: each of :data:`CLOUD_USES` takes
+from it every key it does not set itself.
 """
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from omegaconf import OmegaConf
+from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from dexknot.config.encoder import EncoderParams
@@ -25,8 +27,11 @@ from dexknot.config.policy import KEYPOINT_SOURCES, METHODS, DemosParams, Policy
 from dexknot.config.schema import ParamsError, param, validate
 from dexknot.core.labels import DEFORMATION_LABELS
 
-__all__ = ["DEFORMATION_LABELS", "Params", "ParamsError", "load_params", "param", "to_container", "to_yaml",
-           "validate"]
+__all__ = ["CLOUD_USES", "DEFORMATION_LABELS", "Params", "ParamsError", "load_params", "param", "to_container",
+           "to_yaml", "validate"]
+
+# The clouds built from params.yaml ``cloud``: each use holds only the keys that differ from it.
+CLOUD_USES = ("track.cloud", "demos.identify_cloud", "demos.policy_cloud")
 
 
 
@@ -414,6 +419,13 @@ class IngestParams:
     metrics: str = _spec("reports/metrics/ingest.json", help="DVC metrics file of the stage")
 
 
+def _track_cloud() -> CloudParams:
+    # The videos' bag mask already cuts the table away, so the box reaches 1 cm below the table
+    # top (0.75 m) and keeps the bag's lowest points; robot scenes have no mask (``cloud``).
+    shared = CloudParams()
+    return CloudParams(workspace_min=[*shared.workspace_min[:2], 0.74])
+
+
 @dataclass(frozen=True)
 class TrackParams:
     """Segmentation, keypoint tracking, clouds and 3-D keypoints of every video (``track`` stage).
@@ -423,7 +435,7 @@ class TrackParams:
 
     segmentation: SegmentationParams = field(default_factory=SegmentationParams)
     tracker: TrackerParams = field(default_factory=TrackerParams)
-    cloud: CloudParams = field(default_factory=CloudParams)
+    cloud: CloudParams = field(default_factory=_track_cloud)
     keypoints: KeypointParams = field(default_factory=KeypointParams)
     min_valid_keypoints: int = _spec(6, min=0, max=10,
                                      help="a frame is valid with a valid cloud and at least this many labelled keypoints")
@@ -547,6 +559,7 @@ class Params:
     robot: RobotParams = field(default_factory=RobotParams)
     knot: KnotParams = field(default_factory=KnotParams)
     check_knots: CheckKnotsParams = field(default_factory=CheckKnotsParams)
+    cloud: CloudParams = field(default_factory=CloudParams)
     ingest: IngestParams = field(default_factory=IngestParams)
     track: TrackParams = field(default_factory=TrackParams)
     pairs: PairsParams = field(default_factory=PairsParams)
@@ -584,8 +597,8 @@ def load_params(path: str | Path = "params.yaml", overrides: list[str] | None = 
         raise ParamsError(f"{path}: params file not found")
     schema = OmegaConf.structured(Params)
     try:
-        loaded = OmegaConf.load(path)
-        merged = OmegaConf.merge(schema, loaded, OmegaConf.from_dotlist(overrides or []))
+        given = OmegaConf.merge(OmegaConf.load(path), OmegaConf.from_dotlist(overrides or []))
+        merged = OmegaConf.merge(schema, _with_clouds(given, OmegaConf.merge(schema, given)))
         params = OmegaConf.to_object(merged)
     except OmegaConfBaseException as exc:
         key = getattr(exc, "full_key", None) or "?"
@@ -599,6 +612,27 @@ def load_params(path: str | Path = "params.yaml", overrides: list[str] | None = 
     except ParamsError as exc:
         raise ParamsError(f"{path}: {exc}") from exc
     return params
+
+
+def _with_clouds(given: DictConfig, merged: DictConfig) -> DictConfig:
+    """``given`` (the file and overrides) with each of :data:`CLOUD_USES` filled from ``cloud``.
+
+    A key a use sets itself wins; a key whose code default differs for that use (``_track_cloud``,
+    ``_policy_cloud``) keeps it; every other key is the ``cloud`` block's (``merged``: the validated
+    merge of ``given`` onto the schema).
+    """
+    defaults = Params()
+    shared = OmegaConf.to_container(merged.cloud)
+    filled = copy.deepcopy(given)
+    for use in CLOUD_USES:
+        own = OmegaConf.select(given, use)
+        own_keys = set(own.keys()) if isinstance(own, DictConfig) else set()
+        section, name = use.split(".")
+        use_default = getattr(getattr(defaults, section), name)
+        for key, value in shared.items():
+            if key not in own_keys and getattr(use_default, key) == getattr(defaults.cloud, key):
+                OmegaConf.update(filled, f"{use}.{key}", value, merge=False)
+    return filled
 
 
 def to_container(params: Any) -> dict:

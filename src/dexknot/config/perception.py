@@ -183,15 +183,18 @@ class SegmentationParams:
 
 @dataclass(frozen=True)
 class CloudParams:
-    """Bag point clouds of exactly ``n_points`` (``track.cloud``); see ``geometry.build_cloud``.
+    """Bag point clouds of exactly ``n_points``; see ``geometry.build_cloud``.
 
-    The default workspace box is the simulated world's table top (z = 0.75 m, centre
-    x = 0.6 m) with the bag on it, in the base frame (x forward, z up).
+    params.yaml ``cloud`` holds them once; ``track.cloud``, ``demos.identify_cloud`` and
+    ``demos.policy_cloud`` hold only what differs (:data:`dexknot.config.CLOUD_USES`). The
+    default workspace box is the simulated world's table top (z = 0.75 m, centre x = 0.6 m)
+    with the bag on it, in the base frame (x forward, z up).
     """
 
     n_points: int = param(4096, min=1, max=1000000, help="points per cloud, n_pc (paper: 4096)")
-    workspace_min: list[float] = param([0.15, -0.6, 0.74],
-                                       help="base-frame box lower corner x, y, z (m); just below the table top")
+    workspace_min: list[float] = param([0.15, -0.6, 0.755],
+                                       help="base-frame box lower corner x, y, z (m); z 5 mm above the table top, "
+                                            "so that a cloud without a bag mask (robot scenes) loses the table")
     workspace_max: list[float] = param([1.05, 0.6, 1.5],
                                        help="base-frame box upper corner x, y, z (m); above the tallest bag handles")
     max_points_before_filter: int = param(8192, min=1, max=10000000,
@@ -205,9 +208,10 @@ class CloudParams:
     min_points: int = param(512, min=1, max=1000000, help="least distinct points of a valid cloud")
 
     def __post_init__(self) -> None:
-        # One class serves track.cloud, demos.identify_cloud and demos.policy_cloud: name the values.
+        # One class serves cloud, track.cloud, demos.identify_cloud and demos.policy_cloud: name the values.
         _fail_on(f"cloud settings (n_points={self.n_points}, min_points={self.min_points}, "
-                 f"max_points_before_filter={self.max_points_before_filter}, in track.cloud or demos.*_cloud)", {
+                 f"max_points_before_filter={self.max_points_before_filter}, in cloud, track.cloud or "
+                 f"demos.*_cloud)", {
             "workspace_min": len(self.workspace_min) == 3,
             "workspace_max": len(self.workspace_max) == 3
             and all(hi >= lo for lo, hi in zip(self.workspace_min, self.workspace_max)),

@@ -17,17 +17,9 @@ OBS_TYPES = ("keypoints", "pointcloud", "image")
 HEADS = ("dit", "unet")
 
 
-def _identify_cloud() -> CloudParams:
-    # The encoder sees clouds like those it was trained on (n_pc = 4096); the box starts
-    # just above the table top so that the table is cut away and the bag remains.
-    return CloudParams(n_points=4096, workspace_min=[0.15, -0.6, 0.755], workspace_max=[1.05, 0.6, 1.5],
-                       max_points_before_filter=8192, min_points=512)
-
-
 def _policy_cloud() -> CloudParams:
     # DP3: 1024 points after a workspace crop, no segmentation (as in the DP3 paper).
-    return CloudParams(n_points=1024, workspace_min=[0.15, -0.6, 0.755], workspace_max=[1.05, 0.6, 1.5],
-                       max_points_before_filter=8192, min_points=256)
+    return CloudParams(n_points=1024, min_points=256)
 
 
 @dataclass(frozen=True)
@@ -47,7 +39,8 @@ class DemosParams:
                                       "step (w/o TAP ablation); ground_truth: oracle, diagnosis only")
     similarity_threshold: float = param(0.5, min=-1.0, max=1.0,
                                         help="identified keypoints below this feature similarity are reported")
-    identify_cloud: CloudParams = field(default_factory=_identify_cloud)
+    # The encoder sees clouds like those it was trained on (the track clouds' n_pc).
+    identify_cloud: CloudParams = field(default_factory=CloudParams)
     policy_cloud: CloudParams = field(default_factory=_policy_cloud)
     robot_self_filter_margin_m: float = param(
         0.02, min=0.0, max=0.5, help="identification cloud: drop points this close to the robot model posed at the "
