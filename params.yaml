@@ -1,6 +1,6 @@
-# DexKnot pipeline parameters: the single source of truth for every knob.
-# Schema, ranges and help texts: src/dexknot/config.py (`dexknot params show --help-fields`).
-# Change a value for one experiment with `dvc exp run -S section.key=value`.
+# DexKnot pipeline parameters: the single source of truth for every knob (the code defaults equal
+# these values, tests/config/test_defaults.py). Schema, units and reasons: src/dexknot/config/
+# (`dexknot params show --help-fields`). One experiment: `dvc exp run -S section.key=value`.
 
 seed: 0
 # Policies the pipeline trains, one stage train_policy@<method> each (the ablations train dexknot only).
@@ -197,9 +197,8 @@ robot:
   rgb: [0.7, 0.72, 0.75]
   hand_rgb: [0.25, 0.25, 0.28]
 
-
 knot:
-  # Success = the knot holds under a tug on a copy of the state (see config.KnotParams); S1-S3 are diagnostics.
+  # Success = the knot holds under a tug on a copy of the state (dexknot.config.KnotParams); S1-S3 are diagnostics.
   hold_steps: 3
   link_threshold: 0.5
   rim_closure_depth: 0.05
@@ -340,9 +339,8 @@ pairs:
   out_dir: data/pairs
   metrics: reports/metrics/pairs.json
 
-# Correspondence encoder (train_encoder stage). Default scale: 1024-point clouds, 3 epochs
-# (minutes on 2 CPU cores); the model keeps the paper's d = 512 and m = 150. Paper scale
-# (GPU): see README, "Paper scale".
+# Correspondence encoder (stage `train_encoder`). Default scale for 2 CPU cores: 1024-point clouds,
+# 8 epochs; the model keeps the paper's d = 512 and m = 150. Paper scale (GPU): README, "Paper scale".
 encoder:
   model:
     feature_dim: 512
@@ -396,8 +394,8 @@ encoder:
   figures_dir: reports/figures
   metrics: reports/metrics/encoder.json
 
-# Demonstration preprocessing (stage `demos`, pending: see docs/architecture.md "Pending stages").
-# Tracking and 3-D lifting use track.tracker and track.keypoints.
+# Demonstration preprocessing (stage `demos`). Tracking and 3-D lifting use track.tracker and
+# track.keypoints, as the correspondence videos and the robot at run time.
 demos:
   demos_dir: data/raw/demos
   encoder_checkpoint: models/encoder/encoder.safetensors
@@ -424,7 +422,7 @@ demos:
   figures_dir: reports/figures
   metrics: reports/metrics/demos.json
 
-# Policy training (stages `train_policy@<method>`, one per policy.methods): same network and loop for
+# Policy training (stages `train_policy@<method>`, one per trained_methods): same network and loop for
 # the three methods, which differ only in the observation encoder.
 policy:
   network:
@@ -468,6 +466,8 @@ policy:
   out_dir: models/policy
   metrics_dir: reports/metrics
   figures_dir: reports/figures
+
+# First-frame annotation of real recordings (`dexknot annotate`, no stage).
 annotate:
   encoder: ""
   move_threshold_px: 5.0
@@ -476,8 +476,9 @@ annotate:
 
 # Closed-loop evaluation in the simulated world (stage `evaluate`). Default scale: the first
 # bag of each set, VC (a demonstration state) and the two flattened states TF and IF, 1 trial
-# (18 trials, about 10 minutes on 2 CPU cores); paper scale: bags_per_set: 0 (3 seen + 3
-# unseen bags), all five states and trials: 3 (see README, "Evaluation").
+# (30 trials of the 5 methods, about 5 minutes on 2 CPU cores); paper scale: bags_per_set: 0
+# (3 seen + 3 unseen bags), all five states and trials: 3 (docs/decisions.md, "Evaluation").
+# A trained policy runs its own DDIM steps and the runtime's safety filter (deploy.safety).
 evaluate:
   methods: [dexknot, dp3, dp, oracle, random]   # oracle (the expert) and random: reference rows
   catalog: configs/bags.yaml
@@ -499,8 +500,8 @@ evaluate:
   figures_dir: reports/figures
   metrics: reports/metrics/eval.json
 
-# Deploy (stage `deploy`, pending until train_policy is in dvc.yaml): bundle the chosen policy and
-# the encoder, push to the target, register in MLflow (alias `production`). Tokens are never params.
+# Deploy (stage `deploy`): bundle the chosen policy and the encoder, push to the target, register
+# in MLflow (alias `production`). Tokens are never params.
 deploy:
   method: dexknot
   policy_dir: models/policy
