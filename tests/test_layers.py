@@ -28,7 +28,7 @@ LAYERS: tuple[tuple[str, ...], ...] = (
     ("deploy",),
     ("runtime",),
     ("annotate",),
-    ("pipeline", "doctor"),
+    ("pipeline", "doctor", "presets"),
     ("cli",),
 )
 RANK = {package: rank for rank, packages in enumerate(LAYERS) for package in packages}

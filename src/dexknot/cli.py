@@ -1,5 +1,5 @@
-"""The `dexknot` command: params, ingest, annotate, report, doctor, serve (the robot runtime), robot-client
-(the simulated robot through the runtime), push and rollback of bundles."""
+"""The `dexknot` command: params, preset (named params overrides), ingest, annotate, report, doctor, serve
+(the robot runtime), robot-client (the simulated robot through the runtime), push and rollback of bundles."""
 
 from __future__ import annotations
 
@@ -34,6 +34,22 @@ def _params_show(args: argparse.Namespace) -> int:
             print(f"{key}: {meta.get('help', '')}{allowed}")
     else:
         print(to_yaml(params), end="")
+    return 0
+
+
+def _preset(args: argparse.Namespace) -> int:
+    from dexknot.presets import apply_presets, preset_names, preset_summary, presets_dir
+
+    folder = presets_dir(args.params)
+    if not args.names:
+        for name in preset_names(folder):
+            print(f"{name}: {preset_summary(folder, name)}")
+        return 0
+    changes = apply_presets(args.params, args.names, dry_run=args.dry_run)
+    for change in changes:
+        print(f"{change.key}: {change.old!r} -> {change.new!r}")
+    verb = "would change" if args.dry_run else "changed"
+    print(f"{verb} {len(changes)} values in {args.params} (presets {', '.join(args.names)})")
     return 0
 
 
@@ -281,6 +297,12 @@ def build_parser() -> argparse.ArgumentParser:
                       help="override like `dvc exp run -S` (repeatable)")
     show.add_argument("--help-fields", action="store_true", help="list every key with its help and range")
     show.set_defaults(func=_params_show)
+
+    preset = commands.add_parser("preset", help="apply named presets (configs/presets/NAME.yaml) to the params file")
+    preset.add_argument("names", nargs="*", metavar="NAME",
+                        help="presets applied in order, e.g. `paper gpu`; none = list them")
+    preset.add_argument("--dry-run", action="store_true", help="print what would change, write nothing")
+    preset.set_defaults(func=_preset)
 
     ingest = commands.add_parser("ingest", help="validate recordings and add them to the ingested store")
     ingest.add_argument("recordings", nargs="+", help="recording folders or RealSense .bag/.db3 files")
