@@ -1,4 +1,4 @@
-"""The knobs of the correspondence encoder (params.yaml ``encoder``), one definition each.
+"""The knobs of the correspondence encoder and its frame pairs (params.yaml ``encoder``, ``pairs``).
 
 :class:`InfoNCEConfig` and :class:`AugmentationConfig` are what the loss and the pair
 dataset take; :class:`EncoderParams` composes them with the architecture, the optimiser,
@@ -15,6 +15,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from dexknot.config.schema import param
+from dexknot.core.labels import DEFORMATION_LABELS
 
 
 @dataclass(frozen=True)
@@ -153,3 +154,17 @@ class EncoderParams:
         if self.model.n_points < max(self.model.sa_npoints):
             raise ValueError(f"encoder.model.n_points={self.model.n_points} is below the largest sa_npoints "
                              f"{max(self.model.sa_npoints)}")
+
+
+@dataclass(frozen=True)
+class PairsParams:
+    """Frame pairs for the correspondence encoder (``pairs`` stage); reads the store at ``track.out_dir``."""
+
+    p_m: float = param(0.001, min=1e-12, max=1.0, help="keep probability of each pair of valid frames (paper: 0.001)")
+    exclude_deformations: list[str] = param([], choices=DEFORMATION_LABELS,
+                                            help="videos of these deformations are left out (ablation w/o TF/IF)")
+    min_valid_keypoints: int = param(6, min=0, max=10,
+                                     help="a track-valid frame also needs this many labelled keypoints")
+    out_dir: str = param("data/pairs", help="pairs.npz (see dexknot.correspondence.pairs_stage)")
+    metrics: str = param("reports/metrics/pairs.json", help="DVC metrics: pair count and mix")
+

@@ -1,8 +1,9 @@
-"""The knobs of the perception library (params.yaml ``track``), one definition each.
+"""The knobs of the perception library (params.yaml ``track`` and ``cloud``), one definition each.
 
 These frozen dataclasses are composed into the params.yaml schema by
-:mod:`dexknot.config` (``track.segmentation``, ``track.tracker``, ``track.cloud``,
-``track.keypoints``) and are what the perception classes take. Defaults, ranges and help
+:mod:`dexknot.config` (:class:`TrackParams` with ``track.segmentation``, ``track.tracker``,
+``track.cloud``, ``track.keypoints``; :class:`CloudParams` also for ``cloud`` and the
+``demos`` clouds) and are what the perception classes take. Defaults, ranges and help
 texts are declared with :func:`dexknot.config.schema.param`; ``__post_init__`` adds the checks
 that involve several fields (or that hold for code that builds the dataclass directly).
 
@@ -233,3 +234,35 @@ class KeypointParams:
         _fail_on("track.keypoints", {
             "depth_min_valid": 1 <= self.depth_min_valid <= (2 * self.depth_window_radius + 1) ** 2,
         }, "depth_min_valid must be at most (2 * depth_window_radius + 1)^2")
+
+
+def _track_cloud() -> CloudParams:
+    # The videos' bag mask already cuts the table away, so the box reaches 1 cm below the table
+    # top (0.75 m) and keeps the bag's lowest points; robot scenes have no mask (``cloud``).
+    shared = CloudParams()
+    return CloudParams(workspace_min=[*shared.workspace_min[:2], 0.74])
+
+
+@dataclass(frozen=True)
+class TrackParams:
+    """Segmentation, keypoint tracking, clouds and 3-D keypoints of every video (``track`` stage).
+
+    Reads the ingested store at ``ingest.out_dir``.
+    """
+
+    segmentation: SegmentationParams = field(default_factory=SegmentationParams)
+    tracker: TrackerParams = field(default_factory=TrackerParams)
+    cloud: CloudParams = field(default_factory=_track_cloud)
+    keypoints: KeypointParams = field(default_factory=KeypointParams)
+    min_valid_keypoints: int = param(6, min=0, max=10,
+                                     help="a frame is valid with a valid cloud and at least this many labelled keypoints")
+    cloud_colour: bool = param(False, help="also store the RGB colour of every cloud point (cloud_rgb)")
+    max_unusable_video_share: float = param(0.2, min=0.0, max=1.0,
+                                            help="the stage fails when more than this share of videos is unusable")
+    workers: int = param(0, min=0, help="parallel processes; 0 = all cores")
+    compression_level: int = param(3, min=1, max=22, help="zstd level of the track store")
+    out_dir: str = param("data/tracks", help="track store: videos/<id>.zarr and index.json")
+    report: str = param("reports/track.json", help="per-video report (frame counts, warnings)")
+    metrics: str = param("reports/metrics/tracking.json", help="DVC metrics: stage stats and tracking quality")
+    figures_dir: str = param("reports/figures", help="tracking_error.png (2-D error over time per deformation)")
+

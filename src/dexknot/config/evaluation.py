@@ -1,0 +1,102 @@
+"""The knobs of the evaluations (params.yaml ``check_knots``, ``evaluate``, ``robot_client``).
+
+The knot check's labelled validation suite, the closed-loop evaluation of the policies in the
+simulated world and the robot client example that repeats one evaluation trial through the
+runtime. Composed into the params.yaml schema by :mod:`dexknot.config`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from dexknot.config.policy import KEYPOINT_SOURCES, METHODS
+from dexknot.config.schema import param
+from dexknot.core.labels import DEFORMATION_LABELS
+
+
+@dataclass(frozen=True)
+class CheckKnotsParams:
+    """The knot check's labelled validation suite (``check_knots`` stage, ``dexknot.evaluation.knot_validation``)."""
+
+    families: list[str] = param(["still", "random", "threaded_released", "threaded_pulled_back",
+                                 "hooks_without_threading", "own_handle_holds", "expert"],
+                                choices=("still", "random", "threaded_released", "threaded_pulled_back",
+                                         "hooks_without_threading", "own_handle_holds", "expert"),
+                                help="case families: the negatives, and expert (the positives)")
+    bag_set: str = param("demonstration", help="catalog set whose bags the cases take in turn")
+    deformations: list[str] = param(list(DEFORMATION_LABELS), choices=DEFORMATION_LABELS,
+                                    help="states of the negative cases")
+    negatives_per_deformation: int = param(14, min=0, help="cases per scripted negative family and state")
+    random_per_deformation: int = param(10, min=0, help="random-action cases per state")
+    random_hold_steps: int = param(5, min=1, help="control steps each random joint target is held")
+    steps: int = param(100, min=10, help="control steps of a negative case")
+    positive_deformations: list[str] = param(["VC", "HC"], choices=DEFORMATION_LABELS,
+                                             help="states of the expert cases (the demonstrated ones)")
+    positives_per_deformation: int = param(15, min=0, help="expert cases per state")
+    sheet_cases: int = param(12, min=0, help="cases pictured on the contact sheet besides one per family")
+    workers: int = param(0, min=0, help="parallel processes; 0 = one per core")
+    report: str = param("reports/knot_check.json", help="every case with its verdict and diagnostics")
+    metrics: str = param("reports/metrics/knot_check.json", help="DVC metrics: confusion matrices per family")
+    figure: str = param("reports/figures/knot_check.png", help="contact sheet of verdicts")
+
+
+EVALUATION_METHODS = (*METHODS, "oracle", "random")
+
+
+@dataclass(frozen=True)
+class EvaluateParams:
+    """Closed-loop evaluation in the simulated world (``evaluate`` stage), the paper's protocol.
+
+    Each trial starts from a fresh seeded start state of a (bag, deformation) cell; the
+    same cells and seeds are used for every method (paired comparison). Paper scale:
+    ``bags_per_set: 0`` (all 3 seen and 3 unseen bags) and ``trials: 3``. A trained policy runs
+    what the robot runs: its own DDIM steps (``policy.network.num_inference_steps``) and the
+    runtime's safety filter (``deploy.safety.max_joint_step``).
+    """
+
+    methods: list[str] = param(["dexknot", "dp3", "dp", "oracle", "random"], choices=EVALUATION_METHODS,
+                               help="policies to evaluate (trained ones read policy_dir/<method>; oracle = "
+                                    "the scripted expert, random = uniform random joint targets)")
+    catalog: str = param("configs/bags.yaml", help="bag catalog the seen and unseen bags are read from")
+    seen_set: str = param("demonstration", help="catalog set of the seen bags (the demonstration bags)")
+    unseen_set: str = param("evaluation", help="catalog set of the unseen (novel) bags")
+    bags_per_set: int = param(1, min=0, help="first bags of each set evaluated; 0 = every bag (paper)")
+    deformations: list[str] = param(["VC", "TF", "IF"], choices=DEFORMATION_LABELS,
+                                    help="start states evaluated; paper: all five")
+    trials: int = param(1, min=1, help="trials per (bag, state); paper: 3")
+    steps: int = param(160, min=1, help="control steps per trial (robot.control_rate)")
+    keypoint_source: str = param("track", choices=KEYPOINT_SOURCES,
+                                 help="DexKnot keypoints at run time: track (paper), reidentify (w/o TAP) or "
+                                      "ground_truth (the simulator's true keypoints: a diagnosis of perception, "
+                                      "never a result)")
+    policy_dir: str = param("models/policy", help="trained policies, one folder per method")
+    temporal_ensemble: bool = param(False, help="average overlapping chunks (ACT) instead of executing the latest")
+    workers: int = param(0, min=0, help="parallel trial processes; 0 = one per core")
+    rollout_size: list[int] = param([120, 160], min=16, max=1024, help="rollout GIF frame size [height, width] px")
+    rollout_stride: int = param(4, min=1, help="rollout GIFs keep every n-th control step")
+    report: str = param("reports/eval.json", help="per-trial results")
+    tables_dir: str = param("reports/tables", help="seen.md, unseen.md (and ablation.md from the CLI)")
+    plots_dir: str = param("reports/plots", help="data files of the DVC plots")
+    figures_dir: str = param("reports/figures", help="static PNG plots and rollout GIF")
+    metrics: str = param("reports/metrics/eval.json", help="success tables (DVC metrics)")
+
+
+@dataclass(frozen=True)
+class RobotClientParams:
+    """The robot client example: one simulated episode driven through a running ``dexknot serve``.
+
+    No stage reads them; ``dexknot robot-client --sim`` does (its flags override them). The
+    start state and the policy's seed are the ``evaluate`` trial ``trial`` of (``bag_id``,
+    ``deformation``), so the run repeats that in-process trial. It connects to the runtime's
+    ``deploy.server.port`` and keeps ``robot.control_rate`` (``--port``, ``--rate``, ``--fast`` override).
+    """
+
+    host: str = param("127.0.0.1", help="the runtime's address (dexknot serve); separate from "
+                                        "deploy.server.host, the bind address, which may be 0.0.0.0")
+    steps: int = param(160, min=1, help="control steps of the episode (it ends earlier at success or instability); "
+                                        "separate from evaluate.steps so that a quick check can run fewer")
+    bag_id: str = param("bag04", help="catalog bag of the episode (evaluate.catalog)")
+    deformation: str = param("VC", choices=DEFORMATION_LABELS, help="start-state deformation of the episode")
+    trial: int = param(0, min=0, help="evaluation trial index: the start state and the policy's seed")
+    result: str = param("reports/robot_client.json", help="the episode's JSON result")
+
