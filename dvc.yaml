@@ -320,6 +320,7 @@ stages:
       - seed
       - demos
       - cloud
+      - encoder.similarity_threshold
       - track.tracker
       - track.keypoints
       - robot
@@ -450,6 +451,7 @@ stages:
       - knot
       - demos
       - cloud
+      - encoder.similarity_threshold
       - track.tracker
       - track.keypoints
       - deploy.safety.max_joint_step
@@ -522,7 +524,7 @@ stages:
       - deploy
       - policy
       - demos.keypoint_source
-      - demos.similarity_threshold
+      - encoder.similarity_threshold
       - demos.identify_cloud
       - demos.policy_cloud
       - cloud

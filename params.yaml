@@ -395,13 +395,13 @@ encoder:
   metrics: reports/metrics/encoder.json
 
 # Demonstration preprocessing (stage `demos`). Tracking and 3-D lifting use track.tracker and
-# track.keypoints, as the correspondence videos and the robot at run time.
+# track.keypoints, as the correspondence videos and the robot at run time; weak identifications,
+# encoder.similarity_threshold.
 demos:
   demos_dir: data/raw/demos
   encoder_checkpoint: models/encoder/encoder.safetensors
   reference: models/encoder/reference.npz
   keypoint_source: track          # track | reidentify (w/o TAP ablation) | ground_truth (oracle, diagnosis only)
-  similarity_threshold: 0.5
   identify_cloud: {}                 # as `cloud`: the encoder sees clouds like the track clouds it learnt on
   robot_self_filter_margin_m: 0.02   # arms and hands out of the identification cloud (the encoder saw bags only)
   identify_min_component_px: 100     # depth speckle on the table top out of it too

@@ -70,7 +70,8 @@ def untrained_models(params, folder: Path) -> tuple[str, str, str]:
 
 def measure(params, specs, policy_dir, checkpoint, reference, steps, workers) -> dict:
     demos = replace(params.demos, encoder_checkpoint=checkpoint, reference=reference)
-    inputs = episode_inputs(demos, params.track.tracker, params.track.keypoints, 0)
+    inputs = episode_inputs(demos, params.track.tracker, params.track.keypoints, 0, None,
+                            similarity_threshold=params.encoder.similarity_threshold)
     cfg = replace(params.evaluate, policy_dir=policy_dir, steps=steps)
     ctx = eval_context(cfg, params.synth, params.expert.script, params.robot, params.knot, inputs, stage_seed(params.seed, "evaluate"),
                        record_rollouts=False, max_joint_step=params.deploy.safety.max_joint_step)

@@ -36,6 +36,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from common import write_result  # noqa: E402
 
+from dexknot.config.encoder import EncoderParams  # noqa: E402
 from dexknot.config.perception import KeypointParams, TrackerParams  # noqa: E402
 from dexknot.config.policy import DemosParams  # noqa: E402
 from dexknot.core.camera import Intrinsics  # noqa: E402
@@ -108,7 +109,7 @@ def observation_costs() -> dict[str, dict[str, float]]:
 
     def provider(source: str) -> tuple[OnlineKeypoints, Iterator[int]]:
         online = OnlineKeypoints(source, encoder, reference, INTRINSICS, 0.001, CAMERA_TO_BASE, demos.identify_cloud,
-                                 TrackerParams(), KeypointParams(), demos.similarity_threshold,
+                                 TrackerParams(), KeypointParams(), EncoderParams().similarity_threshold,
                                  lambda step: np.random.default_rng(step))
         online.step(rgb[0], depth[0])  # the first step identifies (once per episode)
         return online, iter(range(1, len(rgb)))

@@ -16,7 +16,7 @@ def demos_stage(params: Params, run) -> dict:
     cfg = params.demos
     try:
         report = preprocess_demos(cfg, params.track.tracker, params.track.keypoints, stage_seed(params.seed, "demos"),
-                                  params.robot)
+                                  params.robot, similarity_threshold=params.encoder.similarity_threshold)
     except (DemoPreprocessError, DemoStoreError) as exc:
         raise UserFacingError(str(exc)) from exc
     atomic_write_json(cfg.report, report)

@@ -21,7 +21,8 @@ ORACLE_OVERRIDES = ["expert.steps=80", "evaluate.steps=80"]
 @pytest.fixture(scope="module")
 def context():
     params = load_params("params.yaml", ORACLE_OVERRIDES)
-    inputs = episode_inputs(params.demos, params.track.tracker, params.track.keypoints, 0, params.robot)
+    inputs = episode_inputs(params.demos, params.track.tracker, params.track.keypoints, 0, params.robot,
+                            similarity_threshold=params.encoder.similarity_threshold)
     return eval_context(params.evaluate, params.synth, params.expert.script, params.robot, params.knot, inputs,
                         stage_seed(0, "synth.demos"), record_rollouts=False,
                         max_joint_step=params.deploy.safety.max_joint_step)

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 import torch
 
+from dexknot.config.encoder import EncoderParams
 from dexknot.config.perception import KeypointParams, TrackerParams
 from dexknot.io.demo_episode import DemoEpisodeError, read_demo_episode, write_demo_episode
 from dexknot.io.demo_store import DemoStore
@@ -31,7 +32,8 @@ def demo_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def _run(root: Path, out: str, **overrides) -> tuple[dict, DemoStore]:
     params = demos_params(root, out_dir=str(root / out), **overrides)
-    report = preprocess_demos(params, TrackerParams(), KeypointParams(), seed=0, progress=False)
+    report = preprocess_demos(params, TrackerParams(), KeypointParams(), seed=0, progress=False,
+                              similarity_threshold=EncoderParams().similarity_threshold)
     return report, DemoStore.open(params.out_dir)
 
 

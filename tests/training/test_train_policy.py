@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+from dexknot.config.encoder import EncoderParams
 from dexknot.config.perception import KeypointParams, TrackerParams
 from dexknot.config.policy import PolicyMethodParams, PolicyNetworkParams, PolicyParams, PolicyTrainParams
 from dexknot.io.demo_store import DemoStore
@@ -35,7 +36,8 @@ def write_tiny_store(root: Path, n_episodes: int = 3, n_steps: int = 12) -> Path
     """A demo store from synthetic episodes (ground-truth keypoints: no encoder needed)."""
     write_episodes(root / "demos", n_episodes, n_steps)
     params = demos_params(root, keypoint_source="ground_truth", out_dir=str(root / "store"))
-    preprocess_demos(params, TrackerParams(), KeypointParams(), seed=0, progress=False)
+    preprocess_demos(params, TrackerParams(), KeypointParams(), seed=0, progress=False,
+                     similarity_threshold=EncoderParams().similarity_threshold)
     return Path(params.out_dir)
 
 

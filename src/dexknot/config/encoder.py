@@ -134,7 +134,9 @@ class EncoderParams:
     reference_frame: int = param(-1, min=-1,
                                  help="frame of the reference video; -1 = the first frame with all 10 keypoints labelled")
     similarity_threshold: float = param(0.5, min=-1.0, max=1.0,
-                                        help="identified keypoints with a lower feature similarity are unreliable")
+                                        help="identified keypoints with a lower feature similarity (cosine) are "
+                                             "unreliable: reported by the encoder report, the demos stage, the "
+                                             "evaluation and the runtime, ringed on the annotation page")
     report_frames_per_video: int = param(5, min=1, max=100_000,
                                          help="evenly spaced valid frames of each held-out video in the report")
     id_thresholds_cm: list[float] = param([2.0, 5.0], min=0.0, max=1000.0,

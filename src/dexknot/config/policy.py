@@ -27,7 +27,8 @@ class DemosParams:
     """Demonstration preprocessing (``demos`` stage): HDF5 episodes to the replay store.
 
     Tracking and 3-D lifting use ``track.tracker`` and ``track.keypoints``, the same
-    settings as the correspondence videos and the robot at run time.
+    settings as the correspondence videos and the robot at run time; keypoints identified
+    below ``encoder.similarity_threshold`` are reported.
     """
 
     demos_dir: str = param("data/raw/demos", help="folder of demonstration episodes (*.hdf5)")
@@ -37,8 +38,6 @@ class DemosParams:
     keypoint_source: str = param("track", choices=KEYPOINT_SOURCES,
                                  help="track: identify on frame 0 then track (paper); reidentify: encoder every "
                                       "step (w/o TAP ablation); ground_truth: oracle, diagnosis only")
-    similarity_threshold: float = param(0.5, min=-1.0, max=1.0,
-                                        help="identified keypoints below this feature similarity are reported")
     # The encoder sees clouds like those it was trained on (the track clouds' n_pc).
     identify_cloud: CloudParams = field(default_factory=CloudParams)
     policy_cloud: CloudParams = field(default_factory=_policy_cloud)

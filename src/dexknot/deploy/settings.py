@@ -34,7 +34,7 @@ def runtime_settings(params: Any, method: str) -> dict[str, Any]:
     source = demos.keypoint_source if demos.keypoint_source in ONLINE_SOURCES else "track"
     return {
         "method": method, "obs_type": choice.obs_type, "keypoint_source": source,
-        "similarity_threshold": demos.similarity_threshold,
+        "similarity_threshold": params.encoder.similarity_threshold,
         "identify_cloud": dataclasses.asdict(demos.identify_cloud),
         "policy_cloud": dataclasses.asdict(demos.policy_cloud),
         "image_size": list(demos.image_size),

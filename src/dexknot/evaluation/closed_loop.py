@@ -377,7 +377,8 @@ def eval_context(params: EvaluateParams, synth: SynthParams, expert: ExpertScrip
 def params_context(params: Params, record_rollouts: bool = True) -> EvalContext:
     """The ``evaluate`` stage's context from the root params (the stage's seeds; raises EvaluationError)."""
     perception = episode_inputs(params.demos, params.track.tracker, params.track.keypoints,
-                                stage_seed(params.seed, "evaluate.perception"), params.robot)
+                                stage_seed(params.seed, "evaluate.perception"), params.robot,
+                                similarity_threshold=params.encoder.similarity_threshold)
     return eval_context(params.evaluate, params.synth, params.expert.script, params.robot, params.knot, perception,
                         stage_seed(params.seed, "evaluate"), record_rollouts,
                         max_joint_step=params.deploy.safety.max_joint_step)

@@ -171,7 +171,7 @@ class _KeypointSource:
             weak = np.flatnonzero(~found.reliable).tolist()
             if weak:
                 self.warnings.append(f"keypoints {weak} identified on frame 0 with similarity below "
-                                     f"demos.similarity_threshold={self.inputs.similarity_threshold}")
+                                     f"encoder.similarity_threshold={self.inputs.similarity_threshold}")
         return found.positions, found.valid
 
 
@@ -292,11 +292,12 @@ def plot_keypoint_error(report: dict[str, Any], keypoint_source: str, path: str 
 
 
 def episode_inputs(params: DemosParams, tracker: TrackerParams, keypoints: KeypointParams, seed: int,
-                   robot: RobotParams | None) -> EpisodeInputs:
-    """The worker inputs from the ``demos`` params, ``track.tracker`` / ``track.keypoints`` and the
-    ``robot`` model of the self-filter (None: no self-filter, e.g. a lab's own robot without a model)."""
+                   robot: RobotParams | None, *, similarity_threshold: float) -> EpisodeInputs:
+    """The worker inputs from the ``demos`` params, ``track.tracker`` / ``track.keypoints``, the
+    ``robot`` model of the self-filter (None: no self-filter, e.g. a lab's own robot without a model)
+    and ``encoder.similarity_threshold``."""
     return EpisodeInputs(keypoint_source=params.keypoint_source, encoder_checkpoint=params.encoder_checkpoint,
-                         reference=params.reference, similarity_threshold=params.similarity_threshold,
+                         reference=params.reference, similarity_threshold=similarity_threshold,
                          identify_cloud=params.identify_cloud, policy_cloud=params.policy_cloud, tracker=tracker,
                          keypoints=keypoints, image_size=(int(params.image_size[0]), int(params.image_size[1])),
                          limit_tolerance=params.limit_tolerance, skip_failed=params.skip_failed, seed=seed,
@@ -316,15 +317,17 @@ def discover_episodes(demos_dir: str | Path) -> list[Path]:
 
 
 def preprocess_demos(params: DemosParams, tracker: TrackerParams, keypoints: KeypointParams, seed: int,
-                     robot: RobotParams | None = None, progress: bool = True) -> dict[str, Any]:
-    """Preprocess every episode of ``params.demos_dir`` and write the store at ``params.out_dir``.
+                     robot: RobotParams | None = None, progress: bool = True, *,
+                     similarity_threshold: float) -> dict[str, Any]:
+    """Preprocess every episode of ``params.demos_dir`` and write the store at ``params.out_dir``
+    (``similarity_threshold``: ``encoder.similarity_threshold``, frame-0 keypoints below it are reported).
 
     Returns the report: ``{"episodes": [info + warnings + seconds], "skipped": [...],
     "keypoint_error": ..., "stats": {...}}``. Raises :class:`DemoPreprocessError` or the importer's
     ``DemoEpisodeError`` for bad input.
     """
     paths = discover_episodes(params.demos_dir)
-    inputs = episode_inputs(params, tracker, keypoints, seed, robot)
+    inputs = episode_inputs(params, tracker, keypoints, seed, robot, similarity_threshold=similarity_threshold)
     n_workers = max(1, min(params.workers or os.cpu_count() or 1, len(paths)))
     start = time.perf_counter()
     results: list[EpisodeResult] = []
