@@ -517,8 +517,8 @@ stages:
       - src/dexknot/robot
       - src/dexknot/training/__init__.py
       - src/dexknot/training/checkpoint.py
-      - models/policy/dexknot
-      - models/encoder
+      - ${deploy.policy_dir}/${deploy.method}
+      - ${deploy.encoder_dir}
     params:
       - seed
       - deploy
@@ -529,13 +529,16 @@ stages:
       - demos.policy_cloud
       - cloud
       - demos.image_size
+      - demos.robot_self_filter_margin_m
+      - demos.identify_min_component_px
+      - robot
       - track.tracker
       - track.keypoints
       - track.segmentation
     outs:
-      - models/bundle
-      - reports/deploy.json:
+      - ${deploy.bundle_dir}
+      - ${deploy.report}:
           cache: false
     metrics:
-      - reports/metrics/deploy.json:
+      - ${deploy.metrics}:
           cache: false

@@ -52,8 +52,10 @@ class DeployParams:
     """Bundle export, push to a target, MLflow registry (``deploy`` stage)."""
 
     method: str = param("dexknot", choices=METHODS, help="which trained policy goes to the robot")
-    policy_dir: str = param("models/policy", help="train_policy exports, one folder per method")
-    encoder_dir: str = param("models/encoder", help="the train_encoder bundle (keypoint methods)")
+    policy_dir: str = param("models/policy", help="train_policy exports, one folder per method (= policy.out_dir; "
+                                                  "a separate input so that a policy trained elsewhere can ship)")
+    encoder_dir: str = param("models/encoder", help="the train_encoder bundle for keypoint methods (= encoder.out_dir; "
+                                                    "separate for the same reason)")
     bundle_dir: str = param("models/bundle", help="the exported, verified bundle")
     target: str = param("models/deployed",
                         help="local folder, ssh://user@host[:port]/path or http(s)://host:port (runtime deploy port)")

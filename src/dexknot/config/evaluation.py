@@ -57,7 +57,9 @@ class EvaluateParams:
     methods: list[str] = param(["dexknot", "dp3", "dp", "oracle", "random"], choices=EVALUATION_METHODS,
                                help="policies to evaluate (trained ones read policy_dir/<method>; oracle = "
                                     "the scripted expert, random = uniform random joint targets)")
-    catalog: str = param("configs/bags.yaml", help="bag catalog the seen and unseen bags are read from")
+    catalog: str = param("configs/bags.yaml", help="bag catalog the seen and unseen bags are read from (= "
+                                                 "synth.catalog; separate so that new bags are evaluated without "
+                                                 "re-recording the videos)")
     seen_set: str = param("demonstration", help="catalog set of the seen bags (the demonstration bags)")
     unseen_set: str = param("evaluation", help="catalog set of the unseen (novel) bags")
     bags_per_set: int = param(1, min=0, help="first bags of each set evaluated; 0 = every bag (paper)")
@@ -69,7 +71,8 @@ class EvaluateParams:
                                  help="DexKnot keypoints at run time: track (paper), reidentify (w/o TAP) or "
                                       "ground_truth (the simulator's true keypoints: a diagnosis of perception, "
                                       "never a result)")
-    policy_dir: str = param("models/policy", help="trained policies, one folder per method")
+    policy_dir: str = param("models/policy", help="trained policies, one folder per method (= policy.out_dir; a "
+                                                  "separate input so that policies trained elsewhere can be scored)")
     temporal_ensemble: bool = param(False, help="average overlapping chunks (ACT) instead of executing the latest")
     workers: int = param(0, min=0, help="parallel trial processes; 0 = one per core")
     rollout_size: list[int] = param([120, 160], min=16, max=1024, help="rollout GIF frame size [height, width] px")

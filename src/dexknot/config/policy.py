@@ -31,10 +31,13 @@ class DemosParams:
     below ``encoder.similarity_threshold`` are reported.
     """
 
-    demos_dir: str = param("data/raw/demos", help="folder of demonstration episodes (*.hdf5)")
+    demos_dir: str = param("data/raw/demos", help="folder of demonstration episodes (*.hdf5); = expert.out_dir, "
+                                                  "or a lab's own demonstrations (expert.enabled: false)")
     encoder_checkpoint: str = param("models/encoder/encoder.safetensors",
-                                    help="trained correspondence encoder (safetensors, train_encoder stage)")
-    reference: str = param("models/encoder/reference.npz", help="annotated reference observation O_ref (.npz)")
+                                    help="trained correspondence encoder (safetensors in encoder.out_dir; a separate "
+                                         "input so that an encoder trained elsewhere can be used)")
+    reference: str = param("models/encoder/reference.npz",
+                           help="annotated reference observation O_ref (.npz in encoder.out_dir, with the encoder)")
     keypoint_source: str = param("track", choices=KEYPOINT_SOURCES,
                                  help="track: identify on frame 0 then track (paper); reidentify: encoder every "
                                       "step (w/o TAP ablation); ground_truth: oracle, diagnosis only")
