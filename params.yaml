@@ -6,7 +6,7 @@ seed: 0
 # Policies the pipeline trains, one stage train_policy@<method> each (the ablations train dexknot only).
 trained_methods: [dexknot, dp3, dp]
 
-tracking:
+mlflow:
   experiment: dexknot
 
 synth:

@@ -58,7 +58,7 @@ def run_stage(stage: str, body: StageBody, params_file: str | Path = "params.yam
         logged = {"seed": params.seed, section_name: to_container(section_params)}
         for name in sections or ():
             logged[name] = to_container(getattr(params, name))
-        with stage_run(stage, logged, experiment=params.tracking.experiment) as run:
+        with stage_run(stage, logged, experiment=params.mlflow.experiment) as run:
             metrics = body(params, run)
             # Top-level text entries (e.g. which knot check scored the numbers) are run tags in MLflow.
             labels = {key: value for key, value in metrics.items() if isinstance(value, str)}

@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 
 from dexknot.config import CheckKnotsParams, ExpertScriptParams, KnotParams, RobotParams, SynthParams, load_params
+from dexknot.config.evaluation import KNOT_CASE_FAMILIES
 from dexknot.core.seeds import stage_seed
-from dexknot.evaluation.knot_validation import FAMILIES, Case, _factory, confusion, plan_cases, run_case
+from dexknot.evaluation.knot_validation import Case, _factory, confusion, plan_cases, run_case
 from dexknot.sim.catalog import load_catalog
 from dexknot.sim.episode import simulate_episode
 from tests.conftest import CATALOG
@@ -54,7 +55,7 @@ def test_plan_covers_every_family_and_state_with_the_configured_counts() -> None
     check = dataclasses.replace(CHECK, negatives_per_deformation=2, random_per_deformation=3,
                                 positives_per_deformation=1)
     cases = plan_cases(check, str(CATALOG), expert_steps=80)
-    assert {c.family for c in cases} == set(FAMILIES)
+    assert {c.family for c in cases} == set(KNOT_CASE_FAMILIES)
     assert sum(c.family == "random" for c in cases) == 3 * len(check.deformations)
     assert sum(c.family == "still" for c in cases) == 2 * len(check.deformations)
     assert {c.deformation for c in cases if c.family == "expert"} == set(check.positive_deformations)

@@ -39,7 +39,7 @@ __all__ = ["CLOUD_USES", "DEFORMATION_LABELS", "EVALUATION_METHODS", "AnnotatePa
            "ExpertScriptParams", "IngestParams", "KnotParams", "PairsParams", "Params", "ParamsError",
            "PolicyParams", "RobotClientParams", "RobotParams", "SynthDeformationParams", "SynthDepthNoiseParams",
            "SynthFamilyParams", "SynthHandParams", "SynthParams", "SynthPhysicsParams", "SynthStartParams",
-           "SynthWorldParams", "TrackParams", "TrackingParams", "load_params", "param", "to_container", "to_yaml",
+           "SynthWorldParams", "TrackParams", "MlflowParams", "load_params", "param", "to_container", "to_yaml",
            "validate"]
 
 # The clouds built from params.yaml ``cloud``: each use holds only the keys that differ from it.
@@ -47,7 +47,7 @@ CLOUD_USES = ("track.cloud", "demos.identify_cloud", "demos.policy_cloud")
 
 
 @dataclass(frozen=True)
-class TrackingParams:
+class MlflowParams:
     """MLflow tracking (shared by every stage)."""
 
     experiment: str = param("dexknot", help="MLflow experiment name")
@@ -61,7 +61,7 @@ class Params:
     trained_methods: list[str] = param(list(METHODS), choices=METHODS,
                                        help="policies the pipeline trains, one train_policy@<method> stage "
                                             "each (the ablation experiments train dexknot only)")
-    tracking: TrackingParams = field(default_factory=TrackingParams)
+    mlflow: MlflowParams = field(default_factory=MlflowParams)
     synth: SynthParams = field(default_factory=SynthParams)
     expert: ExpertParams = field(default_factory=ExpertParams)
     robot: RobotParams = field(default_factory=RobotParams)

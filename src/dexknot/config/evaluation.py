@@ -13,15 +13,18 @@ from dexknot.config.policy import KEYPOINT_SOURCES, METHODS
 from dexknot.config.schema import param
 from dexknot.core.labels import DEFORMATION_LABELS
 
+# The knot check's labelled case families (dexknot.evaluation.knot_validation): negatives, then the positives.
+KNOT_NEGATIVE_FAMILIES = ("still", "random", "threaded_released", "threaded_pulled_back", "hooks_without_threading",
+                          "own_handle_holds")
+KNOT_POSITIVE_FAMILIES = ("expert",)
+KNOT_CASE_FAMILIES = KNOT_NEGATIVE_FAMILIES + KNOT_POSITIVE_FAMILIES
+
 
 @dataclass(frozen=True)
 class CheckKnotsParams:
     """The knot check's labelled validation suite (``check_knots`` stage, ``dexknot.evaluation.knot_validation``)."""
 
-    families: list[str] = param(["still", "random", "threaded_released", "threaded_pulled_back",
-                                 "hooks_without_threading", "own_handle_holds", "expert"],
-                                choices=("still", "random", "threaded_released", "threaded_pulled_back",
-                                         "hooks_without_threading", "own_handle_holds", "expert"),
+    families: list[str] = param(list(KNOT_CASE_FAMILIES), choices=KNOT_CASE_FAMILIES,
                                 help="case families: the negatives, and expert (the positives)")
     bag_set: str = param("demonstration", help="catalog set whose bags the cases take in turn")
     deformations: list[str] = param(list(DEFORMATION_LABELS), choices=DEFORMATION_LABELS,

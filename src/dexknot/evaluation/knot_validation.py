@@ -43,6 +43,7 @@ import numpy as np
 from tqdm import tqdm
 
 from dexknot.config import CheckKnotsParams, ExpertParams, ExpertScriptParams, KnotParams, RobotParams, SynthParams
+from dexknot.config.evaluation import KNOT_POSITIVE_FAMILIES
 from dexknot.core.joints import JOINT_LIMITS, SIDES, joint_slice
 from dexknot.sim.camera import HeadCamera
 from dexknot.sim.catalog import load_catalog
@@ -54,10 +55,6 @@ from dexknot.sim.robot_world import RobotWorld
 
 log = logging.getLogger(__name__)
 
-NEGATIVE_FAMILIES = ("still", "random", "threaded_released", "threaded_pulled_back", "hooks_without_threading",
-                     "own_handle_holds")
-POSITIVE_FAMILIES = ("expert",)
-FAMILIES = NEGATIVE_FAMILIES + POSITIVE_FAMILIES
 # A scripted case's pull: how far each hand moves outward (bag y) and up once it holds (m).
 _PULL_APART = np.array([0.0, 0.12, 0.08])
 
@@ -194,7 +191,7 @@ def plan_cases(check: CheckKnotsParams, catalog_path: str, expert_steps: int) ->
     bags = list(catalog.bag_ids(check.bag_set))
     cases = []
     for family in check.families:
-        positive = family in POSITIVE_FAMILIES
+        positive = family in KNOT_POSITIVE_FAMILIES
         states = check.positive_deformations if positive else check.deformations
         count = (check.positives_per_deformation if positive else
                  check.random_per_deformation if family == "random" else check.negatives_per_deformation)
@@ -225,7 +222,7 @@ def run_case(case: Case, synth: SynthParams, script: ExpertScriptParams, robot: 
     knot_result = episode.knot
     counted = bool(episode.unstable is None and knot_result.success)
     staged = all(knot_result.reached[s] is not None for s in ("S1", "S2", "S3"))
-    if case.family in POSITIVE_FAMILIES:
+    if case.family in KNOT_POSITIVE_FAMILIES:
         label = bool(episode.unstable is None and staged and len(episode.action) == case.steps)
     else:
         label = False
@@ -299,7 +296,7 @@ def confusion(results: list[dict[str, Any]]) -> dict[str, Any]:
     overall = matrix(results)
     negatives = overall["fp"] + overall["tn"]
     positives = overall["tp"] + overall["fn"]
-    expert = [r for r in results if r["family"] in POSITIVE_FAMILIES]
+    expert = [r for r in results if r["family"] in KNOT_POSITIVE_FAMILIES]
     rate = {"true_positive_rate": round(overall["tp"] / positives, 4)} if positives else {}
     return {"overall": overall, "negatives": negatives, "false_positives": overall["fp"], "positives": positives, **rate,
             "expert_episodes": len(expert),
