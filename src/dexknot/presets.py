@@ -19,7 +19,7 @@ from typing import Any
 
 import yaml
 
-from dexknot.config import ParamsError, load_params
+from dexknot.config import ParamsError, leaves, load_params
 
 PRESETS_DIR = Path("configs") / "presets"  # relative to the folder of the params file
 
@@ -68,14 +68,6 @@ def _flatten(node: dict, prefix: str = "") -> Iterator[tuple[str, Any]]:
             yield from _flatten(value, f"{prefix}{key}.")
         else:
             yield f"{prefix}{key}", value
-
-
-def _leaves(obj: Any, prefix: str = "") -> Iterator[tuple[str, Any]]:
-    if dataclasses.is_dataclass(obj):
-        for f in dataclasses.fields(obj):
-            yield from _leaves(getattr(obj, f.name), f"{prefix}{f.name}.")
-    else:
-        yield prefix[:-1], obj
 
 
 def _round_trip_yaml() -> Any:
@@ -127,7 +119,7 @@ def apply_presets(params_file: str | Path, names: list[str], dry_run: bool = Fal
     overrides: dict[str, Any] = {}
     for name in names:
         overrides.update(load_preset(folder, name))
-    before = dict(_leaves(load_params(params_file)))
+    before = dict(leaves(load_params(params_file)))
     rt = _round_trip_yaml()
     tree = rt.load(params_file.read_text())
     for key, value in overrides.items():
@@ -140,7 +132,7 @@ def apply_presets(params_file: str | Path, names: list[str], dry_run: bool = Fal
         with os.fdopen(handle, "w") as out:
             out.write(text.getvalue())
         try:
-            after = dict(_leaves(load_params(tmp)))
+            after = dict(leaves(load_params(tmp)))
         except ParamsError as exc:
             raise ParamsError(str(exc).replace(str(tmp), f"{params_file} with presets {names}")) from None
         if not dry_run:

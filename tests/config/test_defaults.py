@@ -7,24 +7,14 @@ building ``Params()`` runs what ``dvc repro`` runs.
 
 from __future__ import annotations
 
-import dataclasses
 from typing import Any, Iterator
 
 import yaml
 
-from dexknot.config import CLOUD_USES, Params, load_params
+from dexknot.config import CLOUD_USES, Params, leaves, load_params
 from tests.conftest import REPO_ROOT
 
 PARAMS_FILE = REPO_ROOT / "params.yaml"
-
-
-def _leaves(obj: Any, prefix: str = "") -> Iterator[tuple[str, Any]]:
-    """(dotted key, value) of every leaf of a params dataclass tree."""
-    if dataclasses.is_dataclass(obj):
-        for f in dataclasses.fields(obj):
-            yield from _leaves(getattr(obj, f.name), f"{prefix}{f.name}.")
-    else:
-        yield prefix[:-1], obj
 
 
 def _yaml_keys(node: Any, prefix: str = "") -> Iterator[str]:
@@ -36,7 +26,7 @@ def _yaml_keys(node: Any, prefix: str = "") -> Iterator[str]:
 
 
 def test_code_defaults_equal_params_yaml() -> None:
-    shipped, defaults = dict(_leaves(load_params(PARAMS_FILE))), dict(_leaves(Params()))
+    shipped, defaults = dict(leaves(load_params(PARAMS_FILE))), dict(leaves(Params()))
     differing = [f"{key}: params.yaml={shipped[key]!r} code={defaults[key]!r}"
                  for key in shipped if shipped[key] != defaults[key]]
     assert not differing, "code defaults differ from params.yaml (set the code default to the file's value):\n" \
@@ -45,8 +35,8 @@ def test_code_defaults_equal_params_yaml() -> None:
 
 def test_params_yaml_lists_every_knob() -> None:
     written = set(_yaml_keys(yaml.safe_load(PARAMS_FILE.read_text())))
-    from_cloud = {f"{use}.{key}" for use in CLOUD_USES for key, _ in _leaves(Params().cloud)}
-    missing = sorted(key for key, _ in _leaves(Params()) if key not in written | from_cloud)
+    from_cloud = {f"{use}.{key}" for use in CLOUD_USES for key, _ in leaves(Params().cloud)}
+    missing = sorted(key for key, _ in leaves(Params()) if key not in written | from_cloud)
     assert not missing, f"knobs missing from params.yaml (add them with their default): {missing}"
 
 

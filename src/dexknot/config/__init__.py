@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -36,11 +37,11 @@ from dexknot.core.labels import DEFORMATION_LABELS
 # policy.py, deploy.py); the names are re-exported so that `from dexknot.config import X` works.
 __all__ = ["CLOUD_USES", "DEFORMATION_LABELS", "EVALUATION_METHODS", "AnnotateParams", "CheckKnotsParams",
            "CloudParams", "DemosParams", "DeployParams", "EncoderParams", "EvaluateParams", "ExpertParams",
-           "ExpertScriptParams", "IngestParams", "KnotParams", "PairsParams", "Params", "ParamsError",
-           "PolicyParams", "RobotClientParams", "RobotParams", "SynthDeformationParams", "SynthDepthNoiseParams",
-           "SynthFamilyParams", "SynthHandParams", "SynthParams", "SynthPhysicsParams", "SynthStartParams",
-           "SynthWorldParams", "TrackParams", "MlflowParams", "load_params", "param", "to_container", "to_yaml",
-           "validate"]
+           "ExpertScriptParams", "IngestParams", "KnotParams", "MlflowParams", "PairsParams", "Params",
+           "ParamsError", "PolicyParams", "RobotClientParams", "RobotParams", "SynthDeformationParams",
+           "SynthDepthNoiseParams", "SynthFamilyParams", "SynthHandParams", "SynthParams", "SynthPhysicsParams",
+           "SynthStartParams", "SynthWorldParams", "TrackParams", "leaves", "load_params", "param", "to_container",
+           "to_yaml", "validate"]
 
 # The clouds built from params.yaml ``cloud``: each use holds only the keys that differ from it.
 CLOUD_USES = ("track.cloud", "demos.identify_cloud", "demos.policy_cloud")
@@ -141,6 +142,15 @@ def _with_clouds(given: DictConfig, merged: DictConfig) -> DictConfig:
             if key not in own_keys and getattr(use_default, key) == getattr(defaults.cloud, key):
                 OmegaConf.update(filled, f"{use}.{key}", value, merge=False)
     return filled
+
+
+def leaves(params: Any, prefix: str = "") -> Iterator[tuple[str, Any]]:
+    """``(dotted key, value)`` of every leaf of a params dataclass tree (lists are values)."""
+    if dataclasses.is_dataclass(params):
+        for f in dataclasses.fields(params):
+            yield from leaves(getattr(params, f.name), f"{prefix}{f.name}.")
+    else:
+        yield prefix[:-1], params
 
 
 def to_container(params: Any) -> dict:
