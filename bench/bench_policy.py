@@ -44,7 +44,7 @@ from dexknot.core.joints import JOINT_LIMITS  # noqa: E402
 from dexknot.correspondence.identification import ReferenceObservation  # noqa: E402
 from dexknot.correspondence.pointnet2 import PointNet2Config, PointNet2Encoder  # noqa: E402
 from dexknot.perception.geometry import build_cloud  # noqa: E402
-from dexknot.perception.online_keypoints import OnlineKeypoints  # noqa: E402
+from dexknot.perception.online_keypoints import Camera, KeypointSettings, OnlineKeypoints  # noqa: E402
 from dexknot.policy.diffusion_policy import DiffusionPolicy, DiffusionPolicyConfig  # noqa: E402
 
 THREADS = int(os.environ.get("BENCH_THREADS", "2"))  # intra-op threads (torch and OpenCV)
@@ -108,10 +108,10 @@ def observation_costs() -> dict[str, dict[str, float]]:
     reference = ReferenceObservation.from_encoder(encoder, first_cloud, np.arange(0, 4000, 400))
 
     def provider(source: str) -> tuple[OnlineKeypoints, Iterator[int]]:
-        online = OnlineKeypoints(source, encoder, reference, INTRINSICS, 0.001, CAMERA_TO_BASE, demos.identify_cloud,
-                                 TrackerParams(), KeypointParams(), EncoderParams().similarity_threshold,
-                                 lambda step: np.random.default_rng(step))
-        online.step(rgb[0], depth[0])  # the first step identifies (once per episode)
+        settings = KeypointSettings(source, demos.identify_cloud, TrackerParams(), KeypointParams(),
+                                    EncoderParams().similarity_threshold)
+        online = OnlineKeypoints(encoder, reference, Camera(INTRINSICS, 0.001, CAMERA_TO_BASE), settings)
+        online.step(rgb[0], depth[0], np.random.default_rng(0))  # the first step identifies (once per episode)
         return online, iter(range(1, len(rgb)))
 
     tracked, tracked_frames = provider("track")
@@ -119,7 +119,7 @@ def observation_costs() -> dict[str, dict[str, float]]:
 
     def online_step(online: OnlineKeypoints, frames: Iterator[int]) -> None:
         t = next(frames)
-        online.step(rgb[t], depth[t])
+        online.step(rgb[t], depth[t], np.random.default_rng(t))
 
     height, width = IMAGE_SHAPE[1:]
     return {"dexknot": median_ms(lambda: online_step(tracked, tracked_frames)),

@@ -1,6 +1,6 @@
 """Benchmark of synth: frames per second per core (physics + RGB-D + segmentation at 640x480).
 
-Run as ``python bench/bench_synth.py [--params params.yaml] [--out reports/bench/synth.json]``.
+Run as ``python bench/bench_synth.py [--params params.yaml] [--videos N]``; writes reports/bench/synth.json.
 Measures, on one core: (1) whole videos through ``simulate_video`` (physics, two render
 passes, labels, depth noise, ground truth; no file writing), (2) the parts alone: physics
 steps per second and milliseconds per rendered frame; and (3) ``run_synth`` end to end
@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import os
 import platform
 import sys
@@ -20,12 +19,13 @@ import time
 from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import mujoco  # noqa: E402
 import numpy as np  # noqa: E402
+from common import write_result  # noqa: E402
 
 from dexknot.config import load_params  # noqa: E402
-from dexknot.io.atomic import atomic_write_json  # noqa: E402
 from dexknot.sim.bag_model import build_world_spec  # noqa: E402
 from dexknot.sim.camera import HeadCamera  # noqa: E402
 from dexknot.sim.catalog import load_catalog  # noqa: E402
@@ -62,7 +62,6 @@ def parts(params, bag, label: str, n: int = 300) -> dict:
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--params", default="params.yaml")
-    parser.add_argument("--out", default="reports/bench/synth.json")
     parser.add_argument("--videos", type=int, default=5, help="videos for the single-core measurement")
     args = parser.parse_args(argv)
     params = load_params(args.params).synth
@@ -101,10 +100,7 @@ def main(argv: list[str] | None = None) -> int:
         "machine": {"cpus": os.cpu_count(), "platform": platform.platform(), "python": sys.version.split()[0],
                     "mujoco": mujoco.__version__, "gl": os.environ.get("MUJOCO_GL")},
     }
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_json(out, report)
-    print(json.dumps(report, indent=2))
+    print(write_result("synth", report))
     return 0
 
 

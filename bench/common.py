@@ -12,7 +12,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from dexknot.io.atomic import atomic_write_json  # noqa: E402
 
-RESULTS_DIR = Path(__file__).resolve().parents[1] / "reports" / "bench"
+# The smoke run in CI (tests/test_bench.py) sends its results elsewhere, so reports/bench keeps the measured ones.
+RESULTS_DIR = Path(os.environ.get("DEXKNOT_BENCH_DIR", Path(__file__).resolve().parents[1] / "reports" / "bench"))
 
 
 def machine() -> dict[str, Any]:
