@@ -11,15 +11,15 @@ from __future__ import annotations
 
 import dataclasses
 import io
-import os
 import tempfile
-from pathlib import Path
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 import yaml
 
 from dexknot.config import ParamsError, leaves, load_params
+from dexknot.io.atomic import atomic_write_bytes
 
 PRESETS_DIR = Path("configs") / "presets"  # relative to the folder of the params file
 
@@ -126,18 +126,13 @@ def apply_presets(params_file: str | Path, names: list[str], dry_run: bool = Fal
         _set(tree, key, value)
     text = io.StringIO()
     rt.dump(tree, text)
-    handle, tmp_name = tempfile.mkstemp(dir=params_file.parent, prefix=f".{params_file.name}.", suffix=".tmp")
-    tmp = Path(tmp_name)
-    try:
-        with os.fdopen(handle, "w") as out:
-            out.write(text.getvalue())
+    with tempfile.TemporaryDirectory() as folder_tmp:  # validated before params_file is touched
+        candidate = Path(folder_tmp) / params_file.name
+        candidate.write_text(text.getvalue())
         try:
-            after = dict(leaves(load_params(tmp)))
+            after = dict(leaves(load_params(candidate)))
         except ParamsError as exc:
-            raise ParamsError(str(exc).replace(str(tmp), f"{params_file} with presets {names}")) from None
-        if not dry_run:
-            os.chmod(tmp, params_file.stat().st_mode)
-            os.replace(tmp, params_file)  # atomic: a reader sees the old or the new file
-    finally:
-        tmp.unlink(missing_ok=True)
+            raise ParamsError(str(exc).replace(str(candidate), f"{params_file} with presets {names}")) from None
+    if not dry_run:
+        atomic_write_bytes(params_file, text.getvalue().encode())
     return [Change(key, before.get(key), value) for key, value in after.items() if before.get(key) != value]

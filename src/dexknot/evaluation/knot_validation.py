@@ -212,8 +212,7 @@ def _render(model: mujoco.MjModel, data: mujoco.MjData, zfar: float) -> np.ndarr
 
 
 def run_case(case: Case, synth: SynthParams, script: ExpertScriptParams, robot: RobotParams, knot: KnotParams,
-             check: CheckKnotsParams,
-             seed: int, picture: bool) -> dict[str, Any]:
+             check: CheckKnotsParams, seed: int, picture: bool) -> dict[str, Any]:
     """Simulate one case; its verdict, label, diagnostics (and, if ``picture``, the final and tugged frames)."""
     catalog = load_catalog(synth.catalog)
     start = time.perf_counter()
