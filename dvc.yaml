@@ -8,7 +8,13 @@ stages:
       - stages/synth.py
       - src/dexknot/__init__.py
       - src/dexknot/config
-      - src/dexknot/core
+      - src/dexknot/core/__init__.py
+      - src/dexknot/core/camera.py
+      - src/dexknot/core/errors.py
+      - src/dexknot/core/joints.py
+      - src/dexknot/core/keypoints.py
+      - src/dexknot/core/labels.py
+      - src/dexknot/core/seeds.py
       - src/dexknot/experiment_tracking.py
       - src/dexknot/io/__init__.py
       - src/dexknot/io/atomic.py
@@ -292,7 +298,13 @@ stages:
       - stages/demos.py
       - src/dexknot/__init__.py
       - src/dexknot/config
-      - src/dexknot/core
+      - src/dexknot/core/__init__.py
+      - src/dexknot/core/camera.py
+      - src/dexknot/core/errors.py
+      - src/dexknot/core/joints.py
+      - src/dexknot/core/keypoints.py
+      - src/dexknot/core/labels.py
+      - src/dexknot/core/seeds.py
       - src/dexknot/correspondence/__init__.py
       - src/dexknot/correspondence/identification.py
       - src/dexknot/correspondence/pointnet2.py

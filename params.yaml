@@ -140,6 +140,7 @@ expert:
   steps: 160
   render: true
   workers: 0
+  ray_address: ""       # "" = local processes; local = a Ray cluster for this run; auto / HOST:PORT = a running cluster
   out_dir: data/raw/demos
   summary: data/raw/demos_summary.json
   metrics: reports/metrics/expert.json
@@ -229,6 +230,7 @@ check_knots:             # the knot check's labelled validation suite (dexknot.e
   positives_per_deformation: 15
   sheet_cases: 12
   workers: 0
+  ray_address: ""       # "" = local processes; local = a Ray cluster for this run; auto / HOST:PORT = a running cluster
   report: reports/knot_check.json
   metrics: reports/metrics/knot_check.json
   figure: reports/figures/knot_check.png
@@ -492,6 +494,7 @@ evaluate:
   policy_dir: models/policy
   temporal_ensemble: false
   workers: 0
+  ray_address: ""       # "" = local processes; local = a Ray cluster for this run; auto / HOST:PORT = a running cluster
   rollout_size: [120, 160]
   rollout_stride: 4
   report: reports/eval.json

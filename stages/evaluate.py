@@ -19,7 +19,7 @@ def evaluate_stage(params: Params, run) -> dict:
     try:
         specs = plan_trials(cfg)
         ctx = params_context(params)
-        results = run_trials(specs, ctx, cfg.workers)
+        results = run_trials(specs, ctx, cfg.workers, ray_address=cfg.ray_address)
     except (EvaluationError, CatalogError, DemoPreprocessError) as exc:
         raise UserFacingError(str(exc)) from exc
     metrics = summarise(results, cfg.methods, cfg.deformations)

@@ -73,3 +73,17 @@ def test_ground_truth_keypoints_reach_the_policy_without_the_encoder(context) ->
     commander.command(StepObservation(0, np.zeros(26), truth, image, np.zeros((8, 8), np.uint16)))
     np.testing.assert_array_equal(seen[0].reshape(-1, 10, 3)[-1], truth.astype(np.float32))
     assert commander.keypoint_errors == [pytest.approx(0.0, abs=1e-6)]
+
+
+def _without_timing(trial: dict) -> dict:
+    return {k: (v["policy_calls"] if k == "controller" else v) for k, v in trial.items() if k != "seconds"}
+
+
+@pytest.mark.slow
+def test_a_local_ray_cluster_gives_the_process_pool_table(context) -> None:
+    pytest.importorskip("ray")
+    specs = [TrialSpec("oracle", "seen", "bag04", "VC", 2), TrialSpec("random", "seen", "bag04", "VC", 0),
+             TrialSpec("random", "unseen", "bag08", "TF", 0)]
+    pool = run_trials(specs, context, workers=2, progress=False)
+    on_ray = run_trials(specs, context, workers=2, progress=False, ray_address="local")
+    assert [_without_timing(t) for t in on_ray] == [_without_timing(t) for t in pool]

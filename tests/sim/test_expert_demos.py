@@ -74,3 +74,22 @@ def test_run_demos_counts_rejected_attempts_and_tables_them(tmp_path) -> None:
     table = success_table(summary)
     assert set(table["by_deformation"]) == {"VC", "TF"} and table["cells"]["bag07_TF"]["probe"]
     assert table["by_bag"]["bag07"]["attempts"] == sum(c["attempts"] for c in on_disk["cells"])
+
+
+@pytest.mark.slow
+def test_a_local_ray_cluster_writes_the_process_pool_demonstrations(tmp_path) -> None:
+    pytest.importorskip("ray")
+    runs = {}
+    for backend, ray_address in (("pool", ""), ("ray", "local")):
+        out = tmp_path / backend
+        expert = dataclasses.replace(
+            _short(steps=12, bags=["bag07"], deformations=["VC", "HC"], episodes_per_bag_deformation=1,
+                   max_attempts_per_bag_deformation=1, probe_episodes=0, out_dir=str(out / "demos"),
+                   summary=str(out / "summary.json")), workers=2, ray_address=ray_address)
+        run_demos(WORLD, expert, RobotParams(), KnotParams(), seed=5, progress=False)
+        files = {p.name: p.read_bytes() for p in sorted((out / "demos").glob("*.hdf5"))}
+        summary = json.loads((out / "summary.json").read_text())
+        for cell in summary["cells"]:
+            cell.pop("seconds", None)
+        runs[backend] = files, summary
+    assert runs["pool"][0] and runs["ray"] == runs["pool"]

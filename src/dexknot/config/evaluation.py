@@ -38,6 +38,9 @@ class CheckKnotsParams:
     positives_per_deformation: int = param(15, min=0, help="expert cases per state")
     sheet_cases: int = param(12, min=0, help="cases pictured on the contact sheet besides one per family")
     workers: int = param(0, min=0, help="parallel processes; 0 = one per core")
+    ray_address: str = param("", help="where the independent episodes run: \"\" = workers local processes; "
+                                      "local = a Ray cluster of workers CPUs for this run; auto / HOST:PORT / "
+                                      "ray://HOST:10001 = a running Ray cluster (dexknot.core.parallel)")
     report: str = param("reports/knot_check.json", help="every case with its verdict and diagnostics")
     metrics: str = param("reports/metrics/knot_check.json", help="DVC metrics: confusion matrices per family")
     figure: str = param("reports/figures/knot_check.png", help="contact sheet of verdicts")
@@ -78,6 +81,9 @@ class EvaluateParams:
                                                   "separate input so that policies trained elsewhere can be scored)")
     temporal_ensemble: bool = param(False, help="average overlapping chunks (ACT) instead of executing the latest")
     workers: int = param(0, min=0, help="parallel trial processes; 0 = one per core")
+    ray_address: str = param("", help="where the independent episodes run: \"\" = workers local processes; "
+                                      "local = a Ray cluster of workers CPUs for this run; auto / HOST:PORT / "
+                                      "ray://HOST:10001 = a running Ray cluster (dexknot.core.parallel)")
     rollout_size: list[int] = param([120, 160], min=16, max=1024, help="rollout GIF frame size [height, width] px")
     rollout_stride: int = param(4, min=1, help="rollout GIFs keep every n-th control step")
     report: str = param("reports/eval.json", help="per-trial results")

@@ -204,6 +204,9 @@ class ExpertParams:
     steps: int = param(160, min=10, help="control steps per episode")
     render: bool = param(True, help="render head RGB-D every step (off only for success measurements)")
     workers: int = param(0, min=0, help="parallel processes; 0 = all cores")
+    ray_address: str = param("", help="where the independent episodes run: \"\" = workers local processes; "
+                                      "local = a Ray cluster of workers CPUs for this run; auto / HOST:PORT / "
+                                      "ray://HOST:10001 = a running Ray cluster (dexknot.core.parallel)")
     out_dir: str = param("data/raw/demos", help="where the kept episodes are written (replaced each run)")
     summary: str = param("data/raw/demos_summary.json", help="every attempt of every cell, with its verdict")
     metrics: str = param("reports/metrics/expert.json", help="expert success table (DVC metrics)")

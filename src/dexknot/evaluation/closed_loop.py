@@ -16,8 +16,8 @@ runtime's). ``oracle`` is the scripted expert (true state) and ``random`` a poli
 uniform random joint targets, both through the same loop. Success = the knot held the tug (S4) with stable physics; the trial
 ends at success or instability.
 
-:func:`run_trials` runs the trials in a spawn process pool (progress bar); results are
-sorted by trial, so they do not depend on the worker count.
+:func:`run_trials` runs the trials on local processes or Ray (:mod:`dexknot.core.parallel`,
+progress bar); results are sorted by trial, so they depend on neither the worker count nor the backend.
 """
 
 from __future__ import annotations
@@ -25,24 +25,22 @@ from __future__ import annotations
 import dataclasses
 import functools
 import logging
-import multiprocessing
 import os
 import time
 import zlib
 from collections.abc import Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import cv2
 import numpy as np
-from tqdm import tqdm
 
 from dexknot.config import EvaluateParams, ExpertScriptParams, KnotParams, Params, RobotParams, SynthParams
 from dexknot.config.policy import METHODS
 from dexknot.core.errors import DexKnotError
 from dexknot.core.joints import JOINT_LIMITS
+from dexknot.core.parallel import run_tasks
 from dexknot.core.seeds import stage_seed
 from dexknot.perception.online_keypoints import Camera, KeypointPerceptionError, OnlineKeypoints
 from dexknot.policy.closed_loop_inputs import diffusion_generator, limit_actions, policy_field
@@ -328,33 +326,19 @@ def init_worker() -> None:
     logging.getLogger("dexknot.policy.controller").setLevel(logging.ERROR)
 
 
-def run_trials(specs: Sequence[TrialSpec], ctx: EvalContext, workers: int = 0,
-               progress: bool = True) -> list[dict[str, Any]]:
-    """Run every trial (spawn pool of ``workers`` processes, 0 = one per core); results in ``specs`` order."""
-    n_workers = max(1, min(workers or os.cpu_count() or 1, len(specs)))
-    results: dict[int, dict[str, Any]] = {}
+def run_trials(specs: Sequence[TrialSpec], ctx: EvalContext, workers: int = 0, progress: bool = True,
+               ray_address: str = "") -> list[dict[str, Any]]:
+    """Run every trial on ``workers`` processes (0 = one per core) or Ray (``ray_address``,
+    :mod:`dexknot.core.parallel`); results in ``specs`` order, the same on every backend."""
     # Trained methods render anyway, so all their rollouts are kept; oracle and random are rendered
     # for their first trial only (rendering is most of a trial's cost without a policy).
     first = {}
     for index, spec in enumerate(specs):
         first.setdefault(spec.method, index)
-    record = [ctx.record_rollouts and (spec.method in TRAINED_METHODS or first[spec.method] == index)
-              for index, spec in enumerate(specs)]
-    with tqdm(total=len(specs), desc="evaluate", unit="trial", disable=not progress) as bar:
-        if n_workers == 1:
-            init_worker()
-            for index, spec in enumerate(specs):
-                results[index] = run_trial(spec, ctx, record[index])
-                bar.update()
-        else:
-            # spawn: a fresh interpreter per worker, so no GL or MuJoCo state is inherited by fork.
-            context = multiprocessing.get_context("spawn")
-            with ProcessPoolExecutor(max_workers=n_workers, mp_context=context, initializer=init_worker) as pool:
-                futures = {pool.submit(run_trial, spec, ctx, record[index]): index for index, spec in enumerate(specs)}
-                for future in as_completed(futures):
-                    results[futures[future]] = future.result()
-                    bar.update()
-    return [results[i] for i in range(len(specs))]
+    jobs = [(spec, ctx, ctx.record_rollouts and (spec.method in TRAINED_METHODS or first[spec.method] == index))
+            for index, spec in enumerate(specs)]
+    return run_tasks(run_trial, jobs, workers=workers, ray_address=ray_address, initializer=init_worker,
+                     desc="evaluate", unit="trial", progress=progress)
 
 
 def eval_context(params: EvaluateParams, synth: SynthParams, expert: ExpertScriptParams, robot: RobotParams,

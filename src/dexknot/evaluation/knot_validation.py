@@ -28,11 +28,9 @@ sheet of final frames, each beside the state after its tug, with the verdict wri
 from __future__ import annotations
 
 import logging
-import multiprocessing
 import os
 import time
 import zlib
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -40,11 +38,11 @@ from typing import Any
 import cv2
 import mujoco
 import numpy as np
-from tqdm import tqdm
 
 from dexknot.config import CheckKnotsParams, ExpertParams, ExpertScriptParams, KnotParams, RobotParams, SynthParams
 from dexknot.config.evaluation import KNOT_POSITIVE_FAMILIES
 from dexknot.core.joints import JOINT_LIMITS, SIDES, joint_slice
+from dexknot.core.parallel import run_tasks
 from dexknot.sim.camera import HeadCamera
 from dexknot.sim.catalog import load_catalog
 from dexknot.sim.episode import ExpertCommander, StepObservation, simulate_episode, tug_world
@@ -238,13 +236,9 @@ def run_case(case: Case, synth: SynthParams, script: ExpertScriptParams, robot: 
     return result
 
 
-def _worker(args: tuple) -> dict[str, Any]:
-    return run_case(*args)
-
-
 def run_suite(check: CheckKnotsParams, synth: SynthParams, expert: ExpertParams, robot: RobotParams, knot: KnotParams,
               seed: int, progress: bool = True) -> list[dict[str, Any]]:
-    """Run every case (a spawn pool of ``check.workers`` processes, 0 = one per core), in plan order."""
+    """Run every case (``check.workers`` processes, 0 = one per core, or Ray: ``check.ray_address``), in plan order."""
     cases = plan_cases(check, synth.catalog, expert.steps)
     rng = np.random.default_rng(seed)
     pictured = set(rng.choice(len(cases), size=min(check.sheet_cases, len(cases)), replace=False).tolist())
@@ -254,22 +248,8 @@ def run_suite(check: CheckKnotsParams, synth: SynthParams, expert: ExpertParams,
         first.setdefault(case.family, index)
     pictured |= set(first.values())
     jobs = [(case, synth, expert.script, robot, knot, check, seed, index in pictured) for index, case in enumerate(cases)]
-    workers = max(1, min(check.workers or os.cpu_count() or 1, len(jobs)))
-    results: dict[int, dict[str, Any]] = {}
-    with tqdm(total=len(jobs), desc="check-knots", unit="case", disable=not progress) as bar:
-        if workers == 1:
-            for index, job in enumerate(jobs):
-                results[index] = _worker(job)
-                bar.update()
-        else:
-            # spawn: a fresh interpreter per worker, so no GL or MuJoCo state is inherited by fork.
-            context = multiprocessing.get_context("spawn")
-            with ProcessPoolExecutor(max_workers=workers, mp_context=context) as pool:
-                futures = {pool.submit(_worker, job): index for index, job in enumerate(jobs)}
-                for future in as_completed(futures):
-                    results[futures[future]] = future.result()
-                    bar.update()
-    return [results[i] for i in range(len(jobs))]
+    return run_tasks(run_case, jobs, workers=check.workers, ray_address=check.ray_address, desc="check-knots",
+                     unit="case", progress=progress)
 
 
 def confusion(results: list[dict[str, Any]]) -> dict[str, Any]:

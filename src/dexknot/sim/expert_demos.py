@@ -6,7 +6,8 @@ the tug (success); ``completed``, its plan ran to the end with stable physics an
 expert attempts until ``expert.episodes_per_bag_deformation`` are kept or ``max_attempts_per_bag_deformation``
 were made; attempt ``a`` of a cell draws everything from
 ``SeedSequence([seed, crc32(cell), a])``, so the kept episodes are byte-identical whatever
-the number of workers (cells run in parallel, attempts within a cell in order). Kept
+the number of workers and the backend (cells run in parallel on local processes or Ray,
+:mod:`dexknot.core.parallel`; attempts within a cell in order). Kept
 episodes are written as ``<expert.out_dir>/<bag>_<deformation>_<k>.hdf5`` in the format
 of :mod:`dexknot.io.demo_episode`; rejected attempts are only counted. Probe
 deformations (``probe_deformations``) are simulated without rendering to measure the
@@ -16,21 +17,19 @@ expert's success there too; nothing of them is written.
 from __future__ import annotations
 
 import logging
-import multiprocessing
-import os
 import shutil
+import tempfile
 import time
 import zlib
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from tqdm import tqdm
 
 from dexknot.config import ExpertParams, KnotParams, RobotParams, SynthParams
-from dexknot.io.atomic import atomic_write_json
+from dexknot.core.parallel import iter_tasks, n_workers
+from dexknot.io.atomic import atomic_write_bytes, atomic_write_json
 from dexknot.io.demo_episode import write_demo_episode
 from dexknot.sim.catalog import Catalog, CatalogError, load_catalog
 from dexknot.sim.episode import ExpertEpisode, run_expert_episode
@@ -149,9 +148,16 @@ def run_cell(cell: DemoCell, synth: SynthParams, expert: ExpertParams, robot: Ro
             "seconds": time.perf_counter() - start}
 
 
-def _worker(args: tuple) -> dict[str, Any]:
-    cell, synth, expert, robot, knot, catalog_path, seed, demos_dir = args
-    return run_cell(cell, synth, expert, robot, knot, load_catalog(catalog_path), seed, Path(demos_dir))
+def run_cell_files(cell: DemoCell, synth: SynthParams, expert: ExpertParams, robot: RobotParams, knot: KnotParams,
+                   catalog_path: str, seed: int) -> tuple[dict[str, Any], dict[str, bytes]]:
+    """:func:`run_cell` in a worker: its summary entry and its kept episodes as ``{file name: bytes}``.
+
+    The episodes travel back to the caller, which writes them: a Ray worker on another node
+    does not write into this machine's ``expert.out_dir``.
+    """
+    with tempfile.TemporaryDirectory(prefix=f"dexknot-{cell.name}-") as tmp:
+        entry = run_cell(cell, synth, expert, robot, knot, load_catalog(catalog_path), seed, Path(tmp))
+        return entry, {name: (Path(tmp) / name).read_bytes() for name in entry["kept"]}
 
 
 def run_demos(synth: SynthParams, expert: ExpertParams, robot: RobotParams, knot: KnotParams, seed: int,
@@ -170,24 +176,16 @@ def run_demos(synth: SynthParams, expert: ExpertParams, robot: RobotParams, knot
     if demos_dir.exists():
         shutil.rmtree(demos_dir)
     demos_dir.mkdir(parents=True)
-    workers = max(1, min(expert.workers or os.cpu_count() or 1, max(len(cells), 1)))
+    workers = n_workers(expert.workers, len(cells))
     start = time.perf_counter()
-    entries: list[dict[str, Any]] = []
-    bar = tqdm(total=len(cells), desc="expert cells", unit="cell", disable=not progress)
-    if workers == 1:
-        for cell in cells:
-            entries.append(run_cell(cell, synth, expert, robot, knot, catalog, seed, demos_dir))
-            bar.update()
-    else:
-        # spawn: a fresh interpreter per worker, so no GL or MuJoCo state is inherited by fork.
-        ctx = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=workers, mp_context=ctx) as pool:
-            futures = [pool.submit(_worker, (cell, synth, expert, robot, knot, catalog.path, seed, str(demos_dir)))
-                       for cell in cells]
-            for future in as_completed(futures):
-                entries.append(future.result())
-                bar.update()
-    bar.close()
+    jobs = [(cell, synth, expert, robot, knot, str(catalog.path), seed) for cell in cells]
+    entries = []
+    # Written as each cell finishes: a run's episodes are never all in memory at once.
+    for _, (entry, files) in iter_tasks(run_cell_files, jobs, workers=expert.workers, ray_address=expert.ray_address,
+                                        desc="expert cells", unit="cell", progress=progress):
+        for name, data in files.items():
+            atomic_write_bytes(demos_dir / name, data)
+        entries.append(entry)
     wall = time.perf_counter() - start
     entries.sort(key=lambda e: (e["probe"], e["cell"]))
     seconds = {e["cell"]: e.pop("seconds") for e in entries}
