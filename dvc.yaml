@@ -8,13 +8,7 @@ stages:
       - stages/synth.py
       - src/dexknot/__init__.py
       - src/dexknot/config
-      - src/dexknot/core/__init__.py
-      - src/dexknot/core/camera.py
-      - src/dexknot/core/errors.py
-      - src/dexknot/core/joints.py
-      - src/dexknot/core/keypoints.py
-      - src/dexknot/core/labels.py
-      - src/dexknot/core/seeds.py
+      - src/dexknot/core
       - src/dexknot/experiment_tracking.py
       - src/dexknot/io/__init__.py
       - src/dexknot/io/atomic.py
@@ -166,6 +160,7 @@ stages:
       - src/dexknot/core/errors.py
       - src/dexknot/core/keypoints.py
       - src/dexknot/core/labels.py
+      - src/dexknot/core/parallel.py
       - src/dexknot/experiment_tracking.py
       - src/dexknot/io/__init__.py
       - src/dexknot/io/atomic.py
@@ -195,6 +190,7 @@ stages:
       - src/dexknot/core/errors.py
       - src/dexknot/core/keypoints.py
       - src/dexknot/core/labels.py
+      - src/dexknot/core/parallel.py
       - src/dexknot/core/seeds.py
       - src/dexknot/experiment_tracking.py
       - src/dexknot/io/__init__.py
@@ -234,6 +230,7 @@ stages:
       - src/dexknot/core/__init__.py
       - src/dexknot/core/errors.py
       - src/dexknot/core/labels.py
+      - src/dexknot/core/parallel.py
       - src/dexknot/core/seeds.py
       - src/dexknot/correspondence/__init__.py
       - src/dexknot/correspondence/pairs.py
@@ -262,6 +259,7 @@ stages:
       - src/dexknot/core/__init__.py
       - src/dexknot/core/errors.py
       - src/dexknot/core/labels.py
+      - src/dexknot/core/parallel.py
       - src/dexknot/core/seeds.py
       - src/dexknot/correspondence
       - src/dexknot/experiment_tracking.py
@@ -298,13 +296,7 @@ stages:
       - stages/demos.py
       - src/dexknot/__init__.py
       - src/dexknot/config
-      - src/dexknot/core/__init__.py
-      - src/dexknot/core/camera.py
-      - src/dexknot/core/errors.py
-      - src/dexknot/core/joints.py
-      - src/dexknot/core/keypoints.py
-      - src/dexknot/core/labels.py
-      - src/dexknot/core/seeds.py
+      - src/dexknot/core
       - src/dexknot/correspondence/__init__.py
       - src/dexknot/correspondence/identification.py
       - src/dexknot/correspondence/pointnet2.py
@@ -356,6 +348,7 @@ stages:
         - src/dexknot/core/errors.py
         - src/dexknot/core/joints.py
         - src/dexknot/core/labels.py
+        - src/dexknot/core/parallel.py
         - src/dexknot/core/seeds.py
         - src/dexknot/experiment_tracking.py
         - src/dexknot/io/__init__.py
@@ -504,6 +497,7 @@ stages:
       - src/dexknot/core/joints.py
       - src/dexknot/core/keypoints.py
       - src/dexknot/core/labels.py
+      - src/dexknot/core/parallel.py
       - src/dexknot/correspondence/__init__.py
       - src/dexknot/correspondence/bundle.py
       - src/dexknot/correspondence/identification.py

@@ -390,6 +390,9 @@ encoder:
   novel_tracks_dir: ''
   threads: 0
   accelerator: cpu
+  devices: 1
+  num_nodes: 1
+  strategy: auto         # ddp with devices > 1: data-parallel (docs/scaling.md)
   out_dir: models/encoder
   checkpoint_dir: data/encoder_checkpoints
   report: reports/encoder.json
@@ -456,6 +459,8 @@ policy:
     plot_windows: 4
     accelerator: auto
     devices: 1
+    num_nodes: 1
+    strategy: auto       # ddp with devices > 1: data-parallel (docs/scaling.md)
     bf16: false
     compile: false
     num_workers: 0

@@ -433,6 +433,42 @@ class StageRun:
         return {"mlflow_run_id": self.run_id, "mlflow_experiment_id": self.experiment_id}
 
 
+class ReplicaRun:
+    """The stand-in :class:`StageRun` of a data-parallel training replica: it logs nothing.
+
+    Only global rank 0 owns the stage's MLflow run; a replica runs the same stage body up
+    to the end of its fit (:class:`dexknot.core.parallel.ReplicaDone`).
+    """
+
+    run_id = ""
+    experiment_id = ""
+    tracking_uri = ""
+
+    def __init__(self, stage: str):
+        self.stage = stage
+
+    def log_params(self, params: Mapping[str, Any]) -> None:
+        """Nothing: rank 0 logs."""
+
+    def log_metrics(self, metrics: Mapping[str, Any], step: int | None = None) -> None:
+        """Nothing: rank 0 logs."""
+
+    def set_tags(self, tags: Mapping[str, Any]) -> None:
+        """Nothing: rank 0 logs."""
+
+    def log_artifact(self, path: str | os.PathLike[str], artifact_path: str | None = None) -> None:
+        """Nothing: rank 0 logs."""
+
+    def log_dict(self, dictionary: Mapping[str, Any], artifact_file: str) -> None:
+        """Nothing: rank 0 logs."""
+
+    def log_figure(self, figure: Any, artifact_file: str) -> None:
+        """Nothing: rank 0 logs."""
+
+    def metrics_record(self) -> dict[str, str]:
+        return {}
+
+
 @contextlib.contextmanager
 def stage_run(
     stage: str,
@@ -511,7 +547,7 @@ def stage_run(
         client.set_terminated(handle.run_id, RunStatus.to_string(RunStatus.FINISHED))
 
 
-def lightning_logger(run: StageRun, prefix: str = "") -> MLFlowLogger:
+def lightning_logger(run: StageRun | ReplicaRun, prefix: str = "") -> MLFlowLogger | bool:
     """A Lightning ``MLFlowLogger`` writing into ``run`` (same store, same run id).
 
     Lightning marks the run FINISHED/FAILED when ``fit`` ends; the enclosing
@@ -522,4 +558,6 @@ def lightning_logger(run: StageRun, prefix: str = "") -> MLFlowLogger:
     """
     from pytorch_lightning.loggers import MLFlowLogger
 
+    if isinstance(run, ReplicaRun):
+        return False
     return MLFlowLogger(tracking_uri=run.tracking_uri, run_id=run.run_id, prefix=prefix, log_model=False)

@@ -21,6 +21,7 @@ from typing import Any
 
 from dexknot.config import Params, load_params, to_container
 from dexknot.core.errors import DexKnotError
+from dexknot.core.parallel import ReplicaDone, is_training_replica
 from dexknot.io.atomic import atomic_write_json
 
 log = logging.getLogger("dexknot")
@@ -47,7 +48,7 @@ def run_stage(stage: str, body: StageBody, params_file: str | Path = "params.yam
     params section has another name (the ``train_policy@<method>`` stages read ``policy``)
     gives ``section``, and ``metrics_path(params)`` when the section has no single metrics file.
     """
-    from dexknot.experiment_tracking import stage_run
+    from dexknot.experiment_tracking import ReplicaRun, stage_run
 
     configure_logging()
     os.environ.setdefault("MUJOCO_GL", "egl")
@@ -55,6 +56,15 @@ def run_stage(stage: str, body: StageBody, params_file: str | Path = "params.yam
         params = load_params(params_file)
         section_name = section or stage
         section_params = getattr(params, section_name)
+        if is_training_replica():
+            # Lightning's ddp launcher re-runs this script per extra device: the replica trains, and
+            # rank 0 alone owns the MLflow run and writes the outputs.
+            try:
+                body(params, ReplicaRun(stage))
+            except ReplicaDone:
+                return
+            raise DexKnotError(f"stage {stage} ran as a training replica (LOCAL_RANK/NODE_RANK/RANK set) "
+                               "but has no data-parallel fit")
         logged = {"seed": params.seed, section_name: to_container(section_params)}
         for name in sections or ():
             logged[name] = to_container(getattr(params, name))

@@ -123,7 +123,13 @@ class PolicyTrainParams:
     max_val_batches: int = param(4, min=1, max=100000, help="validation batches per epoch (DDIM sampling is slow)")
     plot_windows: int = param(4, min=1, max=64, help="validation windows drawn in the sampled-trajectory plot")
     accelerator: str = param("auto", choices=("auto", "cpu", "gpu"), help="Lightning accelerator")
-    devices: int = param(1, min=1, max=1024, help="devices per node (DDP when > 1)")
+    devices: int = param(1, min=1, max=1024, help="devices per node; > 1 with strategy ddp trains data-parallel "
+                                                  "(global batch = batch_size x devices x num_nodes)")
+    num_nodes: int = param(1, min=1, max=1024, help="nodes of a multi-node run (Lightning num_nodes; set NODE_RANK, "
+                                                    "MASTER_ADDR, MASTER_PORT on each node)")
+    strategy: str = param("auto", choices=("auto", "ddp"),
+                          help="Lightning strategy: ddp re-runs the stage script per extra device; rank 0 alone "
+                               "logs to MLflow and writes the outputs (docs/scaling.md)")
     bf16: bool = param(False, help="bf16 autocast (GPU)")
     compile: bool = param(False, help="torch.compile the action head (GPU)")
     num_workers: int = param(0, min=0, max=256, help="DataLoader worker processes")

@@ -30,7 +30,8 @@ from tqdm import tqdm
 
 from dexknot.core.errors import DexKnotError
 
-__all__ = ["ParallelError", "RAY_FORWARDED_ENV", "iter_tasks", "n_workers", "run_tasks"]
+__all__ = ["ParallelError", "RAY_FORWARDED_ENV", "ReplicaDone", "is_training_replica", "iter_tasks", "n_workers",
+           "run_tasks"]
 
 T = TypeVar("T")
 
@@ -45,6 +46,24 @@ _initialized: set[Callable[[], None]] = set()
 
 class ParallelError(DexKnotError, RuntimeError):
     """The Ray backend was asked for but cannot run (package missing, cluster unreachable)."""
+
+
+class ReplicaDone(Exception):
+    """A data-parallel training replica (not global rank 0) finished its fit: rank 0 writes the outputs."""
+
+
+# Rank variables of Lightning's ddp launcher (LOCAL_RANK), a multi-node run (NODE_RANK) and torchrun/SLURM.
+_RANK_ENV = ("LOCAL_RANK", "NODE_RANK", "RANK", "SLURM_PROCID")
+
+
+def is_training_replica() -> bool:
+    """Whether this process is a data-parallel replica of a training stage (any rank variable != 0).
+
+    Lightning's ``ddp`` strategy re-runs the stage script once per extra device with
+    ``LOCAL_RANK`` set; only global rank 0 (no rank variable, or all 0) owns the MLflow run
+    and writes the stage's outputs.
+    """
+    return any(os.environ.get(name, "0").strip() not in ("", "0") for name in _RANK_ENV)
 
 
 def n_workers(requested: int, n_tasks: int) -> int:

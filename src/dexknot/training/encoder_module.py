@@ -137,11 +137,12 @@ class EncoderModule(pl.LightningModule):
         loss = self._loss(batch, feat1, feat2, self._val_generator)
         errors = identification_errors(feat1, feat2, batch["cloud2"], batch["kp_idx1"], batch["kp_idx2"],
                                        batch["valid"])
-        self.log("val_loss", loss, on_epoch=True, batch_size=n_valid)
-        self.log("val_id_error_m", errors.mean(), on_epoch=True, prog_bar=True, batch_size=n_valid)
+        # sync_dist: under DDP every rank sees one shard; checkpointing and early stopping need the mean over all.
+        self.log("val_loss", loss, on_epoch=True, batch_size=n_valid, sync_dist=True)
+        self.log("val_id_error_m", errors.mean(), on_epoch=True, prog_bar=True, batch_size=n_valid, sync_dist=True)
         for threshold in self.train_config.id_thresholds_m:
             self.log(f"val_id_within_{threshold_name(threshold)}", (errors <= threshold).float().mean(),
-                     on_epoch=True, batch_size=n_valid)
+                     on_epoch=True, batch_size=n_valid, sync_dist=True)
 
     def configure_optimizers(self) -> dict[str, Any]:
         cfg = self.train_config

@@ -127,8 +127,9 @@ class PolicyModule(pl.LightningModule):
             predicted = policy.predict_action_chunk(batch["obs"], generator=generator,
                                                     num_inference_steps=self.config.val_num_inference_steps)
         mse = torch.mean((predicted.float() - batch["action"].float()) ** 2)
-        self.log("val/loss", loss, batch_size=size)
-        self.log("val/action_mse", mse, prog_bar=True, batch_size=size)
+        # sync_dist: under DDP every rank sees one shard of the validation windows.
+        self.log("val/loss", loss, batch_size=size, sync_dist=True)
+        self.log("val/action_mse", mse, prog_bar=True, batch_size=size, sync_dist=True)
         return {"loss": loss, "action_mse": mse}
 
     def configure_optimizers(self) -> dict[str, Any]:

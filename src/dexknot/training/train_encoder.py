@@ -31,6 +31,7 @@ from pytorch_lightning.callbacks import Callback, EarlyStopping, ModelCheckpoint
 from dexknot.config.encoder import AugmentationConfig, EncoderParams
 from dexknot.correspondence.dataset import CorrespondencePair, PairDataset
 from dexknot.correspondence.pointnet2 import PointNet2Config, PointNet2Encoder
+from dexknot.core.parallel import ReplicaDone
 from dexknot.io.atomic import atomic_write_json
 from dexknot.training.encoder_module import EncoderModule, EncoderTrainConfig, make_dataloader
 
@@ -153,12 +154,15 @@ def fit_encoder(params: EncoderParams, seed: int, train_pairs: Sequence[Correspo
                                  save_last=True, save_top_k=1, enable_version_counter=False)
     history = HistoryCallback()
     trainer = pl.Trainer(
-        accelerator=params.accelerator, devices=1, max_epochs=cfg.max_epochs, deterministic=True, logger=logger,
+        accelerator=params.accelerator, devices=params.devices, num_nodes=params.num_nodes,
+        strategy=params.strategy, max_epochs=cfg.max_epochs, deterministic=True, logger=logger,
         callbacks=[checkpoint, EarlyStopping(monitor=MONITOR, mode="min", patience=params.early_stopping_patience),
                    history],
         enable_progress_bar=progress, enable_model_summary=False, num_sanity_val_steps=0, log_every_n_steps=1,
         default_root_dir=str(checkpoint_dir))
     trainer.fit(module, train_loader, val_loader, ckpt_path="last" if resumed else None)
+    if not trainer.is_global_zero:
+        raise ReplicaDone(f"train_encoder: rank {trainer.global_rank} done")
     best_path = Path(checkpoint.best_model_path) if checkpoint.best_model_path else checkpoint_dir / LAST_FILE
     best = _load_lightning_weights(best_path, model_config(params))
     atomic_write_json(checkpoint_dir / RUN_FILE, {"fingerprint": fingerprint(params, seed, train_pairs, val_pairs),

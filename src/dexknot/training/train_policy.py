@@ -32,6 +32,7 @@ from torch.utils.data import DataLoader
 
 from dexknot.config.policy import METHODS, PolicyParams
 from dexknot.core.errors import DexKnotError
+from dexknot.core.parallel import ReplicaDone
 from dexknot.core.joints import JOINT_LIMITS, JOINT_NAMES
 from dexknot.io.atomic import atomic_write_bytes, atomic_write_json
 from dexknot.io.demo_store import DemoStore
@@ -201,6 +202,7 @@ def train_policy(params: PolicyParams, method: str, store_dir: str | Path, seed:
                                               every_n_epochs=1)
     throughput = _Throughput()
     trainer = pl.Trainer(max_epochs=train_cfg.epochs, accelerator=train_cfg.accelerator, devices=train_cfg.devices,
+                         num_nodes=train_cfg.num_nodes, strategy=train_cfg.strategy,
                          logger=logger if logger is not None else False, callbacks=[checkpoint, throughput],
                          check_val_every_n_epoch=train_cfg.val_every_n_epochs,
                          limit_val_batches=train_cfg.max_val_batches if has_val else 0,
@@ -209,6 +211,8 @@ def train_policy(params: PolicyParams, method: str, store_dir: str | Path, seed:
     train_loader = _loader(windows["train"], train_cfg.batch_size, True, train_cfg.num_workers, seed)
     val_loader = _loader(windows["val"], train_cfg.batch_size, False, train_cfg.num_workers, seed) if has_val else None
     trainer.fit(module, train_loader, val_loader, ckpt_path=resume_from)
+    if not trainer.is_global_zero:
+        raise ReplicaDone(f"train_policy@{method}: rank {trainer.global_rank} done")
 
     out = Path(params.out_dir) / method
     module.export(out, metadata={"method": method, "seed": seed, "params": resolved or {},
