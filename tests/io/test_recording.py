@@ -49,6 +49,15 @@ def _edit_json(path: Path, **changes) -> None:
     path.write_text(json.dumps(data))
 
 
+def _truncated_jpeg(recording: Path, index: int) -> None:
+    """Replace a PNG colour frame by a JPEG cut to 60 % of its bytes (libjpeg still decodes it)."""
+    png = recording / "rgb" / f"{index:06d}.png"
+    ok, data = cv2.imencode(".jpg", cv2.imread(str(png)))
+    assert ok and cv2.imread(str(png)) is not None
+    png.unlink()
+    (recording / "rgb" / f"{index:06d}.jpg").write_bytes(data.tobytes()[: int(data.size * 0.6)])
+
+
 @pytest.mark.parametrize(("edit", "field", "words"), [
     (lambda r: (r / "depth" / "000002.png").unlink(), "depth/", "frame-count mismatch"),
     (lambda r: shutil.rmtree(r / "depth"), "depth/", "no depth frames"),
@@ -66,6 +75,21 @@ def _edit_json(path: Path, **changes) -> None:
     (lambda r: (r / "rgb" / "000003.png").write_bytes((r / "rgb" / "000003.png").read_bytes()[:100]),
      "rgb/000003.png", "unreadable or truncated"),
     (lambda r: (r / "meta.json").write_text("{not json"), "meta.json", "not valid JSON"),
+    # Issue 21.2: a truncated JPEG decoded with grey rows and exit 0.
+    (lambda r: _truncated_jpeg(r, 1), "rgb/000001.jpg", "truncated JPEG"),
+    (lambda r: (r / "depth" / "000002.png").write_bytes((r / "depth" / "000002.png").read_bytes()[:-20]),
+     "depth/000002.png", "unreadable or truncated"),
+    # Issue 21.5 and 21.6: meaning checked, by name.
+    (lambda r: _edit_json(r / "meta.json", format_version="one"), "meta.json:format_version", "expected 1"),
+    (lambda r: _edit_json(r / "meta.json", deformaton="TF"), "meta.json", "unknown key(s) ['deformaton']"),
+    (lambda r: _edit_json(r / "meta.json", **{"intrinsics.ppx": 3.0}), "meta.json:intrinsics", "['ppx']"),
+    (lambda r: _edit_json(r / "meta.json", depth_scale=1000), "meta.json:depth_scale", "not units per metre"),
+    (lambda r: (r / "meta.json").write_text((r / "meta.json").read_text().replace('"fps"', '"fps": 5, "fps"')),
+     "meta.json", "key 'fps' appears twice"),
+    (lambda r: _edit_json(r / "annotations.json", box=[10, 10, 70, 40]), "annotations.json:box",
+     "leaves the 64x48 image"),
+    (lambda r: _edit_json(r / "annotations.json", box=[0, 0, float("inf"), 40]), "annotations.json:box", "finite"),
+    (lambda r: _edit_json(r / "annotations.json", keypoint=[]), "annotations.json", "unknown key(s)"),
     (lambda r: _edit_json(r / "meta.json", camera_to_base=[[2, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]),
      "meta.json:camera_to_base", "not a proper rotation"),
 ])
@@ -92,3 +116,13 @@ def test_mp4_colour_is_read_and_truncation_detected(recording: Path) -> None:
     with pytest.raises(RecordingError) as info:
         FolderRecording(recording)
     assert info.value.field == "rgb.mp4"
+
+
+def test_whole_jpeg_frame_decodes_as_opencv_reads_it(recording: Path) -> None:
+    png = recording / "rgb" / "000001.png"
+    ok, data = cv2.imencode(".jpg", cv2.imread(str(png)))
+    png.unlink()
+    jpeg = recording / "rgb" / "000001.jpg"
+    jpeg.write_bytes(data.tobytes() + b"\x00\x00")  # zero padding after the end marker is allowed
+    frames = [rgb for rgb, _ in FolderRecording(recording).frames()]
+    np.testing.assert_array_equal(frames[1], cv2.cvtColor(cv2.imread(str(jpeg)), cv2.COLOR_BGR2RGB))

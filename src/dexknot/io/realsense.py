@@ -141,7 +141,8 @@ class RealSenseRecording:
                          "depth_scale": self.streams.depth_scale}
         if isinstance(sidecar_meta, dict):
             sidecar_meta = {"source": "realsense", **sidecar_meta}
-        self.meta: RecordingMeta = parse_meta(sidecar_meta, self.path, max_rotation_error, stream_values)
+        self.meta: RecordingMeta = parse_meta(sidecar_meta, self.path, max_rotation_error, stream_values,
+                                              file=meta_file.name)
         self.annotations_path = annotations_file
         self.annotations: Annotations | None = None
         if require_annotations or annotations_file.exists():

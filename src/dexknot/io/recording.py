@@ -39,8 +39,17 @@ log = logging.getLogger(__name__)
 FORMAT_VERSION = 1
 DEFORMATIONS = DEFORMATION_LABELS
 RGB_SUFFIXES = (".png", ".jpg", ".jpeg")
+JPEG_SUFFIXES = (".jpg", ".jpeg")
+_JPEG_SOI, _JPEG_EOI = b"\xff\xd8", b"\xff\xd9"
 GROUND_TRUTH_FILE = "gt/ground_truth.npz"
 _FRAME_NAME = re.compile(r"^(\d+)$")
+META_KEYS = ("format_version", "bag_id", "deformation", "fps", "intrinsics", "depth_scale", "camera_to_base",
+             "source")
+INTRINSICS_KEYS = ("fx", "fy", "cx", "cy", "width", "height")
+ANNOTATION_KEYS = ("frame", "keypoints", "box", "proposal")
+"""``proposal`` is the annotation tool's effort record (see :mod:`dexknot.annotate`), carried along."""
+DEPTH_SCALE_RANGE = (1e-6, 1e-2)
+"""Plausible metres per depth unit: librealsense's Depth Units option range (D435: 0.001 = millimetres)."""
 
 
 class RecordingError(DexKnotError, ValueError):
@@ -127,6 +136,13 @@ def _number(path: Path, field: str, value: Any, *, positive: bool = False) -> fl
     return float(value)
 
 
+def check_known_keys(path: Path, data: Mapping, known: tuple[str, ...], where: str) -> None:
+    """Refuse keys outside ``known`` (a misspelt key would otherwise be silently ignored)."""
+    unknown = sorted(str(k) for k in data if k not in known)
+    if unknown:
+        raise RecordingError(path, where, f"unknown key(s) {unknown}; expected only {list(known)}")
+
+
 def _require(path: Path, data: Mapping, key: str, where: str) -> Any:
     if key not in data:
         raise RecordingError(path, f"{where}{key}", "missing")
@@ -138,14 +154,25 @@ def load_json(path: Path, recording: Path) -> Any:
     if not path.is_file():
         raise RecordingError(recording, path.name, "file missing")
     try:
-        return json.loads(path.read_text())
+        return json.loads(path.read_text(), object_pairs_hook=lambda pairs: _unique_keys(pairs, recording, path))
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise RecordingError(recording, path.name, f"not valid JSON ({exc})") from exc
+
+
+def _unique_keys(pairs: list[tuple[str, Any]], recording: Path, path: Path) -> dict[str, Any]:
+    """A JSON object, refusing a key given twice (json keeps the last one silently)."""
+    out: dict[str, Any] = {}
+    for key, value in pairs:
+        if key in out:
+            raise RecordingError(recording, path.name, f"key {key!r} appears twice; keep one")
+        out[key] = value
+    return out
 
 
 def parse_intrinsics(data: Any, recording: Path, where: str = "meta.json:intrinsics.") -> Intrinsics:
     if not isinstance(data, Mapping):
         raise RecordingError(recording, where.rstrip("."), "expected an object with fx, fy, cx, cy, width, height")
+    check_known_keys(recording, data, INTRINSICS_KEYS, where.rstrip("."))
     values = {k: _require(recording, data, k, where) for k in ("fx", "fy", "cx", "cy", "width", "height")}
     for key in ("fx", "fy", "width", "height"):
         _number(recording, where + key, values[key], positive=True)
@@ -179,39 +206,73 @@ def parse_camera_to_base(value: Any, recording: Path, max_rotation_error: float,
 
 
 def parse_meta(data: Any, recording: Path, max_rotation_error: float = 1e-3,
-               stream_values: Mapping[str, Any] | None = None) -> RecordingMeta:
-    """Validate a ``meta.json`` object.
+               stream_values: Mapping[str, Any] | None = None, file: str = "meta.json") -> RecordingMeta:
+    """Validate a ``meta.json`` object (``file`` is its name in messages, e.g. ``X.meta.json``).
 
     ``stream_values`` supplies fields that a container already carries (a
     RealSense file has intrinsics, fps and depth scale in its streams); those
-    take precedence and need not appear in ``data``.
+    take precedence and need not appear in ``data``; a value in ``data`` that
+    contradicts them is logged as a warning.
     """
     if not isinstance(data, Mapping):
-        raise RecordingError(recording, "meta.json", "expected a JSON object")
+        raise RecordingError(recording, file, "expected a JSON object")
+    check_known_keys(recording, data, META_KEYS, file)
+    where = f"{file}:"
+    if stream_values:
+        _warn_overridden(recording, data, stream_values, file)
     merged = {**data, **(stream_values or {})}
     version = merged.get("format_version", FORMAT_VERSION)
-    if version != FORMAT_VERSION:
-        raise RecordingError(recording, "meta.json:format_version", f"expected {FORMAT_VERSION}, got {version!r}")
-    bag_id = _require(recording, merged, "bag_id", "meta.json:")
+    if isinstance(version, bool) or version != FORMAT_VERSION:
+        raise RecordingError(recording, f"{where}format_version", f"expected {FORMAT_VERSION}, got {version!r}")
+    bag_id = _require(recording, merged, "bag_id", where)
     if not isinstance(bag_id, str) or not bag_id:
-        raise RecordingError(recording, "meta.json:bag_id", f"expected a non-empty string, got {bag_id!r}")
-    deformation = _require(recording, merged, "deformation", "meta.json:")
+        raise RecordingError(recording, f"{where}bag_id", f"expected a non-empty string, got {bag_id!r}")
+    deformation = _require(recording, merged, "deformation", where)
     if deformation not in DEFORMATIONS:
-        raise RecordingError(recording, "meta.json:deformation",
+        raise RecordingError(recording, f"{where}deformation",
                              f"unknown deformation label {deformation!r}; expected one of {list(DEFORMATIONS)}")
     intrinsics = merged["intrinsics"] if isinstance(merged.get("intrinsics"), Intrinsics) else \
-        parse_intrinsics(_require(recording, merged, "intrinsics", "meta.json:"), recording)
+        parse_intrinsics(_require(recording, merged, "intrinsics", where), recording, f"{where}intrinsics.")
+    depth_scale = _number(recording, f"{where}depth_scale", _require(recording, merged, "depth_scale", where),
+                          positive=True)
+    low, high = DEPTH_SCALE_RANGE
+    if not low <= depth_scale <= high:
+        raise RecordingError(recording, f"{where}depth_scale",
+                             f"{depth_scale:g} metres per depth unit is outside the plausible [{low:g}, {high:g}] "
+                             "(0.001 = millimetres; depth_scale is metres per unit, not units per metre)")
+    source = merged.get("source", "unknown")
+    if not isinstance(source, str):
+        raise RecordingError(recording, f"{where}source", f"expected a string, got {source!r}")
     return RecordingMeta(
         bag_id=bag_id,
         deformation=deformation,
-        fps=_number(recording, "meta.json:fps", _require(recording, merged, "fps", "meta.json:"), positive=True),
+        fps=_number(recording, f"{where}fps", _require(recording, merged, "fps", where), positive=True),
         intrinsics=intrinsics,
-        depth_scale=_number(recording, "meta.json:depth_scale",
-                            _require(recording, merged, "depth_scale", "meta.json:"), positive=True),
-        camera_to_base=parse_camera_to_base(_require(recording, merged, "camera_to_base", "meta.json:"),
-                                            recording, max_rotation_error),
-        source=str(merged.get("source", "unknown")),
+        depth_scale=depth_scale,
+        camera_to_base=parse_camera_to_base(_require(recording, merged, "camera_to_base", where),
+                                            recording, max_rotation_error, field=f"{where}camera_to_base"),
+        source=source,
     )
+
+
+def _warn_overridden(recording: Path, data: Mapping, stream_values: Mapping[str, Any], file: str) -> None:
+    """Log each sidecar value that the container's own value replaces and contradicts."""
+    for key, stream_value in stream_values.items():
+        if key not in data:
+            continue
+        given = data[key]
+        if isinstance(stream_value, Intrinsics):
+            same = isinstance(given, Mapping) and all(
+                isinstance(given.get(k), (int, float)) and math.isclose(given[k], getattr(stream_value, k),
+                                                                         rel_tol=1e-6)
+                for k in INTRINSICS_KEYS)
+            shown = asdict(stream_value)
+        else:
+            same = isinstance(given, (int, float)) and math.isclose(given, stream_value, rel_tol=1e-6)
+            shown = stream_value
+        if not same:
+            log.warning("%s: %s:%s is %r but the recording's streams say %r; the streams' value is used",
+                        recording, file, key, given, shown)
 
 
 def parse_annotations(data: Any, recording: Path, intrinsics: Intrinsics, n_frames: int,
@@ -219,6 +280,7 @@ def parse_annotations(data: Any, recording: Path, intrinsics: Intrinsics, n_fram
     """Validate an annotation object: 10 keypoints inside the image, a valid frame index."""
     if not isinstance(data, Mapping):
         raise RecordingError(recording, field, "expected a JSON object with 'keypoints'")
+    check_known_keys(recording, data, ANNOTATION_KEYS, field)
     frame = data.get("frame", 0)
     if isinstance(frame, bool) or not isinstance(frame, int) or not 0 <= frame < n_frames:
         raise RecordingError(recording, f"{field}:frame",
@@ -242,11 +304,33 @@ def parse_annotations(data: Any, recording: Path, intrinsics: Intrinsics, n_fram
                              f"{keypoints[bad].tolist()}")
     box = data.get("box")
     if box is not None:
-        box_arr = np.asarray(box, dtype=float)
-        if box_arr.shape != (4,) or not (box_arr[0] < box_arr[2] and box_arr[1] < box_arr[3]):
-            raise RecordingError(recording, f"{field}:box", f"expected [u0, v0, u1, v1] with u0<u1, v0<v1, got {box}")
+        try:
+            box_arr = np.asarray(box, dtype=float)
+        except (TypeError, ValueError) as exc:
+            raise RecordingError(recording, f"{field}:box", f"expected [u0, v0, u1, v1] numbers, got {box!r}") from exc
+        if box_arr.shape != (4,) or not np.isfinite(box_arr).all() \
+                or not (box_arr[0] < box_arr[2] and box_arr[1] < box_arr[3]):
+            raise RecordingError(recording, f"{field}:box",
+                                 f"expected finite [u0, v0, u1, v1] with u0<u1, v0<v1, got {box}")
+        if box_arr[0] < 0 or box_arr[1] < 0 or box_arr[2] > intrinsics.width or box_arr[3] > intrinsics.height:
+            raise RecordingError(recording, f"{field}:box",
+                                 f"box {box_arr.tolist()} leaves the {intrinsics.width}x{intrinsics.height} image "
+                                 f"(expected 0 <= u <= {intrinsics.width}, 0 <= v <= {intrinsics.height})")
         box = tuple(float(v) for v in box_arr)
     return Annotations(keypoints_xy=keypoints, frame=frame, box=box)
+
+
+def check_jpeg_complete(data: bytes, recording: Path, field: str) -> None:
+    """Refuse a JPEG that does not start with SOI and end with EOI.
+
+    libjpeg decodes a truncated file with "Premature end of JPEG file" on stderr
+    and the missing rows grey; OpenCV returns that image as if it were whole.
+    """
+    if not data.startswith(_JPEG_SOI):
+        raise RecordingError(recording, field, "not a JPEG file (no start-of-image marker)")
+    # Some encoders pad the file with zero bytes after the end-of-image marker.
+    if not data.rstrip(b"\x00").endswith(_JPEG_EOI):
+        raise RecordingError(recording, field, f"truncated JPEG: no end-of-image marker ({len(data)} bytes)")
 
 
 def check_rgb_frame(image: np.ndarray | None, recording: Path, field: str, intrinsics: Intrinsics) -> np.ndarray:
@@ -372,8 +456,13 @@ class FolderRecording:
                 capture.release()
             return
         for file in self._rgb_files:
-            bgr = cv2.imread(str(file), cv2.IMREAD_UNCHANGED)
             field = f"rgb/{file.name}"
+            if file.suffix.lower() in JPEG_SUFFIXES:
+                data = file.read_bytes()
+                check_jpeg_complete(data, self.path, field)
+                bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+            else:
+                bgr = cv2.imread(str(file), cv2.IMREAD_UNCHANGED)
             if bgr is not None and bgr.ndim != 3:
                 raise RecordingError(self.path, field, f"expected a 3-channel colour image, got shape {bgr.shape}")
             yield cv2.cvtColor(check_rgb_frame(bgr, self.path, field, intr), cv2.COLOR_BGR2RGB)
