@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from dexknot.core.camera import Intrinsics
-from dexknot.core.joints import JOINT_LIMITS, N_JOINTS
+from dexknot.core.joints import JOINT_LIMITS, JOINT_NAMES, N_JOINTS
 from dexknot.io.demo_episode import (DemoEpisode, DemoEpisodeError, DemoEpisodeFile, DemoEpisodeMeta,
                                      read_demo_episode, write_demo_episode)
 
@@ -142,6 +142,17 @@ MALFORMED = [
      "rotation"),
     ("success not boolean", _set_attr("success", "yes"), "attrs:success", "boolean"),
     ("wrong version", _set_attr("format_version", 7), "attrs:format_version", "expected 1"),
+    # Issue 21.5: a text version raised a bare ValueError.
+    ("version as text", _set_attr("format_version", "one"), "attrs:format_version", "expected 1, got 'one'"),
+    # Issue 21.7: numpy scalars were printed as np.float64(nan).
+    ("nan depth scale", _set_attr("depth_scale", np.float64(np.nan)), "attrs:depth_scale", "got nan"),
+    # Issue 21.6: joints in another order were accepted.
+    ("joints reordered", lambda h: h["observations/qpos"].attrs.__setitem__(
+        "joint_names", np.array([JOINT_NAMES[1], JOINT_NAMES[0], *JOINT_NAMES[2:]], dtype=h5py.string_dtype())),
+     "/observations/qpos:joint_names", "column 0 is 'left_arm_j2'"),
+    ("unknown joint", lambda h: h["observations/qpos"].attrs.__setitem__(
+        "joint_names", np.array(["elbow", *JOINT_NAMES[1:]], dtype=h5py.string_dtype())),
+     "/observations/qpos:joint_names", "unknown ['elbow']"),
 ]
 
 
@@ -170,3 +181,19 @@ def test_not_hdf5_is_rejected(tmp_path: Path) -> None:
     path.write_text("not hdf5")
     with pytest.raises(DemoEpisodeError, match="not a readable HDF5 file"):
         read_demo_episode(path)
+
+
+def test_corrupt_image_chunk_is_named(episode_file: Path) -> None:
+    """Issue 21.5: a corrupt gzip chunk raised an OSError naming neither the file nor the dataset."""
+    with h5py.File(episode_file, "r") as handle:
+        info = handle["observations/images/head_rgb"].id.get_chunk_info(2)
+    with open(episode_file, "r+b") as raw:
+        raw.seek(info.byte_offset + info.size // 2)
+        raw.write(b"\xff" * 16)
+    with DemoEpisodeFile(episode_file) as episode:
+        episode.rgb(1)
+        with pytest.raises(DemoEpisodeError) as error:
+            episode.rgb(2)
+        assert error.value.field == "/observations/images/head_rgb" and "step 2" in error.value.problem
+        with pytest.raises(DemoEpisodeError, match="whole dataset"):
+            episode.read()

@@ -232,7 +232,7 @@ def _check_meta(path: Path, meta: DemoEpisodeMeta, max_rotation_error: float) ->
                         ("intrinsics_fy", meta.intrinsics.fy), ("intrinsics_width", meta.intrinsics.width),
                         ("intrinsics_height", meta.intrinsics.height)):
         if not (math.isfinite(value) and value > 0):
-            raise DemoEpisodeError(path, f"attrs:{name}", f"expected a positive number, got {value!r}")
+            raise DemoEpisodeError(path, f"attrs:{name}", f"expected a positive number, got {_plain(value)!r}")
     _camera_to_base(path, meta.camera_to_base, max_rotation_error)
 
 
@@ -262,6 +262,11 @@ def validate_demo_episode(episode: DemoEpisode, path: str | Path = "(in memory)"
 # ------------------------------------------------------------------- reading
 
 
+def _plain(value: Any) -> Any:
+    """A numpy scalar as the Python number it holds, so messages read ``2``, not ``np.int64(2)``."""
+    return value.item() if isinstance(value, np.generic) else value
+
+
 def _attr(path: Path, attrs: h5py.AttributeManager, key: str) -> Any:
     if key not in attrs:
         raise DemoEpisodeError(path, f"attrs:{key}", "missing attribute")
@@ -274,23 +279,24 @@ def _number_attr(path: Path, attrs: h5py.AttributeManager, key: str) -> float:
     try:
         number = float(value)
     except (TypeError, ValueError) as exc:
-        raise DemoEpisodeError(path, f"attrs:{key}", f"expected a number, got {value!r}") from exc
+        raise DemoEpisodeError(path, f"attrs:{key}", f"expected a number, got {_plain(value)!r}") from exc
     if not (math.isfinite(number) and number > 0) and key not in ("intrinsics_cx", "intrinsics_cy"):
-        raise DemoEpisodeError(path, f"attrs:{key}", f"expected a positive number, got {value!r}")
+        raise DemoEpisodeError(path, f"attrs:{key}", f"expected a positive number, got {_plain(value)!r}")
     return number
 
 
 def _read_meta(path: Path, attrs: h5py.AttributeManager, max_rotation_error: float) -> DemoEpisodeMeta:
     version = _attr(path, attrs, "format_version")
-    if int(version) != FORMAT_VERSION:
-        raise DemoEpisodeError(path, "attrs:format_version", f"expected {FORMAT_VERSION}, got {version!r}")
+    if isinstance(version, (bool, np.bool_)) or not isinstance(version, (int, np.integer)) \
+            or int(version) != FORMAT_VERSION:
+        raise DemoEpisodeError(path, "attrs:format_version", f"expected {FORMAT_VERSION}, got {_plain(version)!r}")
     intr = {key: _number_attr(path, attrs, f"intrinsics_{key}") for key in _INTRINSICS_ATTRS}
     for key in ("width", "height"):
         if intr[key] != int(intr[key]):
             raise DemoEpisodeError(path, f"attrs:intrinsics_{key}", f"expected an integer, got {intr[key]!r}")
     success = _attr(path, attrs, "success")
     if not isinstance(success, (bool, np.bool_)):
-        raise DemoEpisodeError(path, "attrs:success", f"expected a boolean, got {success!r}")
+        raise DemoEpisodeError(path, "attrs:success", f"expected a boolean, got {_plain(success)!r}")
     camera_to_base = _camera_to_base(path, _attr(path, attrs, "camera_to_base"), max_rotation_error)
     meta = DemoEpisodeMeta(
         bag_id=str(_attr(path, attrs, "bag_id")),
@@ -314,6 +320,31 @@ def _dataset(path: Path, handle: h5py.File, name: str) -> h5py.Dataset:
     if not isinstance(node, h5py.Dataset):
         raise DemoEpisodeError(path, f"/{name}", "expected a dataset, found a group")
     return node
+
+
+def _read_chunk(path: Path, name: str, dataset: h5py.Dataset, selection: Any) -> np.ndarray:
+    """``dataset[selection]``; a damaged (e.g. corrupt gzip) chunk raises :class:`DemoEpisodeError`."""
+    try:
+        return dataset[selection]
+    except OSError as exc:
+        where = "the whole dataset" if selection == () else f"step {selection}"
+        raise DemoEpisodeError(path, f"/{name}", f"damaged data, cannot be decoded at {where} ({exc})") from exc
+
+
+def _check_joint_names(path: Path, attrs: h5py.AttributeManager) -> None:
+    """When the file names its joints, they must be :data:`JOINT_NAMES` in that order."""
+    if "joint_names" not in attrs:
+        return
+    names = [n.decode() if isinstance(n, bytes) else str(n) for n in np.atleast_1d(attrs["joint_names"])]
+    if names != list(JOINT_NAMES):
+        if sorted(names) == sorted(JOINT_NAMES):
+            first = next(i for i, (a, b) in enumerate(zip(names, JOINT_NAMES)) if a != b)
+            problem = (f"the joints are in another order: column {first} is {names[first]!r}, expected "
+                       f"{JOINT_NAMES[first]!r} (reorder the qpos and action columns to dexknot.core.joints)")
+        else:
+            problem = (f"expected the {N_JOINTS} names of dexknot.core.joints; "
+                       f"unknown {sorted(set(names) - set(JOINT_NAMES))}, missing {sorted(set(JOINT_NAMES) - set(names))}")
+        raise DemoEpisodeError(path, f"/{QPOS}:joint_names", problem)
 
 
 class DemoEpisodeFile:
@@ -347,6 +378,7 @@ class DemoEpisodeFile:
             raise DemoEpisodeError(path, f"/{QPOS}", f"expected at least one step, got shape {qpos.shape}")
         self.n_steps = int(n_steps)
         self.qpos = _check_joints(path, f"/{QPOS}", qpos, n_steps, limit_tolerance)
+        _check_joint_names(path, _dataset(path, handle, QPOS).attrs)
         action = _dataset(path, handle, ACTION)[()]
         if action.ndim >= 1 and action.shape[0] != n_steps:
             raise DemoEpisodeError(path, f"/{ACTION}", f"length mismatch: {action.shape[0]} actions for "
@@ -369,17 +401,18 @@ class DemoEpisodeFile:
 
     def rgb(self, step: int) -> np.ndarray:
         """(H, W, 3) uint8 head colour frame at ``step``."""
-        return self._rgb[step]
+        return _read_chunk(self.path, HEAD_RGB, self._rgb, step)
 
     def depth(self, step: int) -> np.ndarray:
         """(H, W) uint16 head depth frame at ``step`` (units of ``meta.depth_scale``)."""
-        return self._depth[step]
+        return _read_chunk(self.path, HEAD_DEPTH, self._depth, step)
 
     def read(self) -> DemoEpisode:
         """The whole episode in memory."""
-        return DemoEpisode(meta=self.meta, qpos=self.qpos, action=self.action, head_rgb=self._rgb[()],
-                           head_depth=self._depth[()], timestamps=self.timestamps,
-                           keypoints_3d_gt=self.keypoints_3d_gt)
+        return DemoEpisode(meta=self.meta, qpos=self.qpos, action=self.action,
+                           head_rgb=_read_chunk(self.path, HEAD_RGB, self._rgb, ()),
+                           head_depth=_read_chunk(self.path, HEAD_DEPTH, self._depth, ()),
+                           timestamps=self.timestamps, keypoints_3d_gt=self.keypoints_3d_gt)
 
     def close(self) -> None:
         self._file.close()
