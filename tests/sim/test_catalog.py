@@ -55,3 +55,36 @@ def test_unknown_bag_in_set(tmp_path):
     bad.write_text(yaml.safe_dump(data))
     with pytest.raises(CatalogError, match="bag99"):
         load_catalog(bad)
+
+
+def test_misspelt_key_is_refused_not_defaulted(tmp_path):
+    """Issue 21.6: ``deformation: [VC]`` (for ``deformations``) silently gave the bag all five states."""
+    data = yaml.safe_load(CATALOG.read_text())
+    data["bags"]["bag03"].pop("deformations", None)
+    data["bags"]["bag03"]["deformation"] = ["VC"]
+    data["bags"]["bag04"]["handle"]["youngs"] = 1.0
+    bad = tmp_path / "bags.yaml"
+    bad.write_text(yaml.safe_dump(data))
+    with pytest.raises(CatalogError, match=r"bag 'bag03'.*unknown key\(s\) \['deformation'\]"):
+        load_catalog(bad)
+    data["bags"]["bag03"]["deformations"] = data["bags"]["bag03"].pop("deformation")
+    bad.write_text(yaml.safe_dump(data))
+    with pytest.raises(CatalogError, match=r"bag 'bag04': field 'handle': unknown key\(s\) \['youngs'\]"):
+        load_catalog(bad)
+
+
+def test_duplicate_key_is_refused(tmp_path):
+    """Issue 21.6: a key given twice took the last value."""
+    text = CATALOG.read_text()
+    bad = tmp_path / "bags.yaml"
+    bad.write_text(text.replace("bags:\n", "bags:\n  bag03: {}\n", 1))
+    with pytest.raises(CatalogError, match="duplicate key 'bag03'"):
+        load_catalog(bad)
+
+
+def test_range_message_prints_plain_numbers(tmp_path):
+    """Issue 21.7: ranges printed ``<= inf``."""
+    bad = _write_bad(tmp_path, "bag03", ("body", "mass"), -1.0)
+    with pytest.raises(CatalogError) as info:
+        load_catalog(bad)
+    assert "expected a number > 0, got -1.0" in str(info.value)

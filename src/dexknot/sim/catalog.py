@@ -128,6 +128,41 @@ class Catalog:
         return self.sets[set_name]
 
 
+_BAG_KEYS = ("body", "handle", "colour", "texture", "deformations")
+_SECTION_KEYS = {
+    "body": ("shape", "width", "height", "depth", "mass"),
+    "handle": ("length", "rim_gap", "edge_inset", "ribbon_width", "ribbon_thickness", "rope_radius", "young",
+               "damping", "mass"),
+    "colour": ("body", "body2", "handle", "handle2", "marker"),
+    "texture": ("kind", "scale", "marks"),
+}
+
+
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """PyYAML's safe loader, refusing a mapping key given twice (it keeps the last one silently)."""
+
+
+def _construct_unique_mapping(loader: _UniqueKeyLoader, node: yaml.MappingNode) -> dict:
+    seen: set = set()
+    for key_node, _ in node.value:
+        key = loader.construct_object(key_node)
+        if key in seen:
+            raise yaml.constructor.ConstructorError(None, None, f"duplicate key {key!r}", key_node.start_mark)
+        seen.add(key)
+    return loader.construct_mapping(node)
+
+
+_UniqueKeyLoader.add_constructor(yaml.resolver.BaseResolver.DEFAULT_MAPPING_TAG, _construct_unique_mapping)
+
+
+def _known(path: Path, bag: str | None, data: Any, known: tuple[str, ...], where: str) -> None:
+    """Refuse a misspelt key (``deformation:`` for ``deformations:`` would silently give all five states)."""
+    if isinstance(data, dict):
+        unknown = sorted(str(k) for k in data if k not in known)
+        if unknown:
+            raise CatalogError(path, bag, where or "<bag>", f"unknown key(s) {unknown}; expected only {list(known)}")
+
+
 def _get(path: Path, bag: str | None, data: Any, key: str, where: str) -> Any:
     if not isinstance(data, dict):
         raise CatalogError(path, bag, where.rstrip("."), f"expected a mapping, got {type(data).__name__}")
@@ -149,7 +184,8 @@ def _number(path: Path, bag: str, data: Any, key: str, where: str, *, lo: float 
         raise CatalogError(path, bag, f"{where}{key}", f"expected a finite number, got {value!r}")
     if (value <= lo if strict else value < lo) or value > hi:
         cmp = ">" if strict else ">="
-        raise CatalogError(path, bag, f"{where}{key}", f"expected a number {cmp} {lo} and <= {hi}, got {value!r}")
+        upper = f" and <= {hi:g}" if math.isfinite(hi) else ""
+        raise CatalogError(path, bag, f"{where}{key}", f"expected a number {cmp} {lo:g}{upper}, got {value!r}")
     return float(value)
 
 
@@ -162,6 +198,10 @@ def _rgb(path: Path, bag: str, data: Any, key: str) -> tuple[float, float, float
 
 
 def _parse_bag(path: Path, bag: str, data: Any) -> BagSpec:
+    _known(path, bag, data, _BAG_KEYS, "")
+    for section, keys in _SECTION_KEYS.items():
+        if isinstance(data, dict):
+            _known(path, bag, data.get(section), keys, section)
     body_d = _get(path, bag, data, "body", "")
     shape = _get(path, bag, body_d, "shape", "body.")
     if shape not in BODY_SHAPES:
@@ -225,9 +265,10 @@ def load_catalog(path: str | Path) -> Catalog:
     if not path.is_file():
         raise CatalogError(path, None, "<file>", "catalog file not found")
     try:
-        data = yaml.safe_load(path.read_text())
+        data = yaml.load(path.read_text(), Loader=_UniqueKeyLoader)  # noqa: S506 (a SafeLoader subclass)
     except yaml.YAMLError as exc:
         raise CatalogError(path, None, "<file>", f"not valid YAML: {exc}") from exc
+    _known(path, None, data, ("sets", "bags"), "<file>")
     bags_d = _get(path, None, data, "bags", "")
     if not isinstance(bags_d, dict) or not bags_d:
         raise CatalogError(path, None, "bags", "expected a non-empty mapping of bag id -> bag")
