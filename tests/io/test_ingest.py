@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from dexknot.io.ingest import IngestError, discover_recordings, ingest_recordings
-from dexknot.io.recording import read_folder_recording
+from dexknot.io.recording import RecordingError, read_folder_recording
 from dexknot.io.store import IngestedVideo, read_index, video_path
 from tests.conftest import make_recording
 
@@ -138,3 +138,20 @@ def test_realsense_recording_without_annotations_is_named(tmp_path: Path) -> Non
     with pytest.raises(IngestError, match=r"take02\.db3.*take02\.annotations\.json.*file missing"):
         _ingest(tmp_path / "recs", tmp_path / "store")
     assert not (tmp_path / "store" / "index.json").exists()
+
+
+def test_realsense_sidecar_contradicting_the_streams(tmp_path: Path, caplog) -> None:
+    """Issue 21.6 and 21.7: sidecar values the streams override are warned about; errors name X.meta.json."""
+    from dexknot.io.realsense import RealSenseRecording, sidecar_paths
+
+    path, _, _ = _write_realsense_recording(tmp_path / "recs", "take03", n_frames=2)
+    meta_file = sidecar_paths(path)[0]
+    meta = json.loads(meta_file.read_text())
+    meta_file.write_text(json.dumps({**meta, "fps": 15, "depth_scale": 0.001}))
+    assert RealSenseRecording(path).meta.fps == 30.0
+    assert "take03.meta.json:fps is 15 but the recording's streams say 30.0" in caplog.text
+    assert "depth_scale" not in caplog.text  # an agreeing value is not worth a warning
+    meta_file.write_text(json.dumps({**meta, "deformation": "ZZ"}))
+    with pytest.raises(RecordingError) as info:
+        RealSenseRecording(path)
+    assert info.value.field == "take03.meta.json:deformation"

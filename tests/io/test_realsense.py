@@ -189,3 +189,59 @@ def test_sidecar_paths(tmp_path):
     assert sidecar_paths(Path("a/take.bag")) == (Path("a/take.meta.json"), Path("a/take.annotations.json"))
     with pytest.raises(RecordingError):
         sidecar_paths(tmp_path / "take.mp4")
+
+
+def test_registered_depth_without_extrinsics_is_not_aligned(recording, tmp_path, caplog):
+    """Issue 21.3: without depth-to-colour extrinsics rs.align zeroed about 3.5 % of the depth pixels."""
+    path = _copy(recording[0], tmp_path)
+    _delete_messages(path, "%tf%")
+    rgb, depth, streams = read_realsense_recording(path)
+    assert streams.registration == "already_registered"
+    np.testing.assert_array_equal(depth, recording[2])
+    np.testing.assert_array_equal(rgb, recording[1])
+    assert "no depth-to-colour extrinsics" in caplog.text
+
+
+def test_alignment_that_changes_much_depth_is_warned_about(tmp_path, caplog):
+    rgb, depth = _pattern(2)
+    other = Intrinsics(fx=INTR.fx * 1.05, fy=INTR.fy * 1.05, cx=INTR.cx, cy=INTR.cy, width=W, height=H)
+    path = tmp_path / "recalibrated.db3"
+    write_realsense_db3(path, rgb, depth, INTR, DEPTH_SCALE, FPS, depth_intrinsics=other)
+    _, _, streams = read_realsense_recording(path)
+    assert streams.registration == "rs.align"
+    assert "rs.align changed" in caplog.text and "valid depth pixels" in caplog.text
+
+
+@pytest.mark.parametrize(("content", "words"), [
+    (b"", r"empty file \(0 bytes\)"),
+    (b"hello", "no SQLite header"),
+])
+def test_empty_or_foreign_db3_is_named(tmp_path, content, words):
+    """Issue 21.7: a 0-byte .db3 said "no such table: topics"."""
+    path = tmp_path / "bad.db3"
+    path.write_bytes(content)
+    with pytest.raises(RecordingError, match=words):
+        read_realsense_recording(path)
+
+
+def test_sqlite_without_ros_tables_is_named(tmp_path):
+    path = tmp_path / "other.db3"
+    with sqlite3.connect(path) as db:
+        db.execute("CREATE TABLE notes (x)")
+    db.close()
+    with pytest.raises(RecordingError, match="not a ROS 2 recording"):
+        read_realsense_recording(path)
+
+
+def test_corrupt_db3_report_is_one_line(recording, tmp_path):
+    """Issue 21.7: a corrupt .db3 printed a 20-line PRAGMA report."""
+    path = _copy(recording[0], tmp_path)
+    data = bytearray(path.read_bytes())
+    page = 4096
+    for start in range(2 * page, len(data) - page, 7 * page):
+        data[start + 8: start + 40] = b"\xee" * 32  # damage b-tree page headers
+    path.write_bytes(bytes(data))
+    with pytest.raises(RecordingError) as err:
+        read_realsense_recording(path)
+    assert err.value.field == "file" and "\n" not in str(err.value)
+    assert "corrupt" in err.value.problem

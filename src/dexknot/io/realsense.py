@@ -23,8 +23,12 @@ Facts found with pyrealsense2 2.59.1 (the tests check them):
 - ``rs.align`` is not the identity when depth already shares the colour camera
   (same intrinsics, identity extrinsics): its footprint rasterisation leaves holes
   and one-pixel shifts on about 5 % of the pixels. Such recordings (for example the
-  ones :func:`write_realsense_db3` writes by default) are therefore returned as
-  recorded, and ``RealSenseStreams.registration`` says which path was taken.
+  ones :func:`write_realsense_db3` writes by default), and those with identical
+  intrinsics but no depth-to-colour extrinsics at all (librealsense: "Requested
+  extrinsics are not available!"), are therefore returned as recorded, and
+  ``RealSenseStreams.registration`` says which path was taken. When alignment runs
+  on same-size streams and changes more than :data:`ALIGNMENT_WARN_SHARE` of the
+  valid depth pixels, a warning says so.
 - The recorder only writes ROS 2 ``.db3``; a ``.bag`` name is refused with "Output
   file must have .db3 extension". The ROS 1 reader is still in the wheel (a broken
   ``.bag`` fails with "Failed to create ros reader: Error reading version line"), so
@@ -77,6 +81,9 @@ _TO_RGB = {
     rs.format.rgba8: (4, [0, 1, 2]),
     rs.format.bgra8: (4, [2, 1, 0]),
 }
+ALIGNMENT_WARN_SHARE = 0.01
+"""Share of valid depth pixels that ``rs.align`` may change before a warning (same-size streams)."""
+_SQLITE_MAGIC = b"SQLite format 3\x00"
 _META_SUFFIX = ".meta.json"
 _ANNOTATIONS_SUFFIX = ".annotations.json"
 
@@ -170,14 +177,21 @@ def _intrinsics_key(intr: rs.intrinsics) -> tuple:
     return (intr.width, intr.height, intr.fx, intr.fy, intr.ppx, intr.ppy, intr.model, tuple(intr.coeffs))
 
 
-def _is_registered(depth: rs.video_stream_profile, color: rs.video_stream_profile) -> bool:
-    """True when depth is recorded in the colour camera: same intrinsics, identity extrinsics."""
+def _is_registered(path: Path, depth: rs.video_stream_profile, color: rs.video_stream_profile) -> bool:
+    """True when depth is recorded in the colour camera: same intrinsics, identity or no extrinsics.
+
+    A recording without depth-to-colour extrinsics but with identical intrinsics
+    is one whose depth was registered before recording (``rs.align`` would only
+    punch holes into it: about 3.5 % of the pixels zeroed, 2.4 % shifted).
+    """
     if _intrinsics_key(depth.get_intrinsics()) != _intrinsics_key(color.get_intrinsics()):
         return False
     try:
         ext = depth.get_extrinsics_to(color)
     except RuntimeError:
-        return False
+        log.warning("%s: no depth-to-colour extrinsics recorded; depth and colour intrinsics are identical, so "
+                    "depth is taken as already registered to colour (not aligned)", path)
+        return True
     return list(ext.rotation) == [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0] and not any(ext.translation)
 
 
@@ -227,21 +241,34 @@ def _db3_frame_counts(path: Path) -> dict[str, int]:
 
     Returns ``{topic name: message count}`` for the ``.../image/data/...`` topics.
     """
+    size = path.stat().st_size
+    if size == 0:
+        raise RecordingError(path, "file", "empty file (0 bytes): the recording was not written")
+    with open(path, "rb") as handle:
+        header = handle.read(len(_SQLITE_MAGIC))
+    if header != _SQLITE_MAGIC:
+        raise RecordingError(path, "file", f"not a ROS 2 .db3 recording: no SQLite header ({size} bytes)")
     try:
         # immutable: no journal or lock files are created beside a read-only recording.
         uri = f"{path.resolve().as_uri()}?mode=ro&immutable=1"
         with contextlib.closing(sqlite3.connect(uri, uri=True)) as db:
             pages = db.execute("PRAGMA page_count").fetchone()[0] * db.execute("PRAGMA page_size").fetchone()[0]
-            if pages > path.stat().st_size:
-                raise RecordingError(path, "file", f"truncated: {path.stat().st_size} bytes, its SQLite header "
-                                     f"declares {pages}")
-            check = db.execute("PRAGMA quick_check").fetchall()
-            if check != [("ok",)]:
-                raise RecordingError(path, "file", f"corrupt SQLite database: {check[:3]}")
+            if pages > size:
+                raise RecordingError(path, "file", f"truncated: {size} bytes, its SQLite header declares {pages}")
+            check = [row[0] for row in db.execute("PRAGMA quick_check").fetchall()]
+            if check != ["ok"]:
+                # The report can run to many lines: the first problem and the count say enough.
+                raise RecordingError(path, "file", f"corrupt SQLite database: {check[0].strip()} "
+                                     f"({len(check)} problem(s) reported by PRAGMA quick_check)")
+            tables = {row[0] for row in db.execute("SELECT name FROM sqlite_master WHERE type = 'table'")}
+            if not {"topics", "messages"} <= tables:
+                raise RecordingError(path, "file", f"an SQLite file but not a ROS 2 recording (no topics and "
+                                     f"messages tables; tables: {sorted(tables)})")
             rows = db.execute("SELECT t.name, COUNT(m.id) FROM topics t LEFT JOIN messages m ON m.topic_id = t.id "
                               "WHERE t.name LIKE '%/image/data/%' GROUP BY t.name").fetchall()
     except sqlite3.DatabaseError as exc:
-        raise RecordingError(path, "file", f"not a readable ROS 2 SQLite recording: {exc}") from exc
+        problem = "truncated or corrupt" if "malformed" in str(exc) else "unreadable"
+        raise RecordingError(path, "file", f"{problem} ROS 2 SQLite recording (sqlite: {exc})") from exc
     return dict(rows)
 
 
@@ -294,7 +321,7 @@ def read_realsense_recording(
             raise RecordingError(path, "color stream", f"format {color_format} is not one of {COLOR_FORMATS}")
         if depth_profile.format() != rs.format.z16:
             raise RecordingError(path, "depth stream", f"format {depth_profile.format()} is not z16")
-        registered = _is_registered(depth_profile, color_profile)
+        registered = _is_registered(path, depth_profile, color_profile)
         align = None if registered else rs.align(rs.stream.color)
         playback = profile.get_device().as_playback()
         depth_scale, scale_source = _sensor_depth_scale(profile)
@@ -305,6 +332,7 @@ def read_realsense_recording(
         stamps: list[float] = []
         seen: tuple[set[int], set[int]] = (set(), set())  # colour, depth frame numbers
         stalled_ms = 0
+        alignment_changes = [0, 0]  # valid depth pixels changed by rs.align, valid depth pixels (same-size streams)
         while True:
             # Checked before the wait: a slice that began after the end of the file and
             # brought nothing means every frame has been delivered.
@@ -338,8 +366,13 @@ def read_realsense_recording(
             if depth_scale is None:
                 depth_scale, scale_source = depth_frame.as_depth_frame().get_units(), "frame_metadata"
             if align is not None:
+                raw = np.asanyarray(depth_frame.get_data())
                 aligned = align.process(frames)
                 color_frame, depth_frame = aligned.get_color_frame(), aligned.get_depth_frame()
+                if raw.shape == (depth_frame.get_height(), depth_frame.get_width()):
+                    valid = raw != 0
+                    alignment_changes[0] += int((np.asanyarray(depth_frame.get_data()) != raw)[valid].sum())
+                    alignment_changes[1] += int(valid.sum())
             rgb.append(_to_rgb(color_frame, color_format))
             # Copy: librealsense reuses frame memory once the frame is released.
             depth.append(np.array(depth_frame.get_data(), dtype=np.uint16, copy=True))
@@ -362,6 +395,11 @@ def read_realsense_recording(
         if recorded is not None and delivered != recorded:
             raise RecordingError(path, "frames", f"playback delivered {delivered} of the {recorded} {name} frames "
                                  "in the file (truncated or corrupt file)")
+    changed, valid = alignment_changes
+    if valid and changed > ALIGNMENT_WARN_SHARE * valid:
+        log.warning("%s: rs.align changed %.1f %% of the valid depth pixels (same-size depth and colour streams "
+                    "with different intrinsics or extrinsics); check that the recording's calibration is right",
+                    path, 100.0 * changed / valid)
     if not depth_scale or depth_scale <= 0:
         raise RecordingError(path, "depth scale", f"depth units {depth_scale} from {scale_source}: expected > 0")
 
