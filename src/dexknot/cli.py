@@ -12,6 +12,7 @@ from pathlib import Path
 from dexknot.pipeline import configure_logging
 
 log = logging.getLogger("dexknot")
+DEFAULT_PARAMS = "params.yaml"
 
 
 def _field_help(obj, prefix: str = ""):
@@ -53,12 +54,36 @@ def _preset(args: argparse.Namespace) -> int:
     return 0
 
 
-def _ingest(args: argparse.Namespace) -> int:
+def _ingest_params(path: str):
+    """``ingest`` of the params file; its defaults outside a repository (no ./params.yaml, none named)."""
     from dexknot.config import load_params
+    from dexknot.config.ingest import IngestParams
+
+    if path == DEFAULT_PARAMS and not Path(path).is_file():
+        log.info("no %s here: ingest uses its default settings", DEFAULT_PARAMS)
+        return IngestParams()
+    return load_params(path).ingest
+
+
+def _ingest_inputs(paths: list[str]) -> list[Path]:
+    """Recordings named on the command line, absolute; a folder of recordings gives its recordings."""
+    from dexknot.io.ingest import discover_recordings
+
+    out: list[Path] = []
+    for name in paths:
+        path = Path(name).resolve()  # source_path in the store must not depend on where ingest ran
+        if path.is_dir() and not (path / "meta.json").is_file():
+            out.extend(discover_recordings(path))
+        else:
+            out.append(path)
+    return out
+
+
+def _ingest(args: argparse.Namespace) -> int:
     from dexknot.io.ingest import ingest_recordings
 
-    cfg = load_params(args.params).ingest
-    report = ingest_recordings([Path(p) for p in args.recordings], args.out or cfg.out_dir, on_error=cfg.on_error,
+    cfg = _ingest_params(args.params)
+    report = ingest_recordings(_ingest_inputs(args.recordings), args.out or cfg.out_dir, on_error=cfg.on_error,
                                workers=cfg.workers, frames_per_chunk=cfg.frames_per_chunk,
                                compression_level=cfg.compression_level,
                                max_rotation_error=cfg.max_rotation_error, merge_index=True)
@@ -287,7 +312,7 @@ def _rollback(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="dexknot", description=__doc__)
-    parser.add_argument("--params", default="params.yaml", help="params file (default: params.yaml)")
+    parser.add_argument("--params", default=DEFAULT_PARAMS, help=f"params file (default: {DEFAULT_PARAMS})")
     commands = parser.add_subparsers(dest="command", required=True)
 
     params = commands.add_parser("params", help="inspect params.yaml")
@@ -380,7 +405,20 @@ def build_parser() -> argparse.ArgumentParser:
     rollback = commands.add_parser("rollback", help="make the previous bundle of a target current again")
     rollback.add_argument("--target", required=True, help="a local target folder or a runtime's http(s)://host:port")
     rollback.set_defaults(func=_rollback)
+    _params_after_subcommand(commands)
     return parser
+
+
+def _params_after_subcommand(commands: argparse._SubParsersAction) -> None:
+    """Accept ``--params`` after the subcommand too (``dexknot ingest X --params P``), shown in its help."""
+    pending = list(commands.choices.values())
+    while pending:
+        sub = pending.pop()
+        # SUPPRESS: when absent here, the value given before the subcommand (or its default) stays.
+        sub.add_argument("--params", default=argparse.SUPPRESS, help=f"params file (default: {DEFAULT_PARAMS})")
+        for action in sub._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                pending.extend(action.choices.values())
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -397,6 +435,9 @@ def main(argv: list[str] | None = None) -> int:
     except (ParamsError, IngestError, RecordingError, BundleError, TargetError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
+    except KeyboardInterrupt:
+        print("error: interrupted (Ctrl-C)", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":
