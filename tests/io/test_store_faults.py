@@ -126,6 +126,18 @@ def test_debris_of_killed_writers_is_removed_by_the_next_run(tmp_path: Path) -> 
     assert _snapshot(tmp_path / "store") == clean
 
 
+def test_group_moved_aside_by_a_killed_writer_is_restored(tmp_path: Path) -> None:
+    """The writer before transactions, killed between its two renames, left `videos/.a.zarr.*.old` and no a."""
+    make_recording(tmp_path / "recs" / "a")
+    _ingest(tmp_path / "recs", tmp_path / "store")
+    clean = _snapshot(tmp_path / "store")
+    videos = tmp_path / "store" / "videos"
+    os.replace(videos / "a.zarr", videos / ".a.zarr.q7w8.old")
+    (videos / ".a.zarr.q7w9.tmp").mkdir()
+    assert [e["video_id"] for e in read_index(tmp_path / "store")] == ["a"]
+    assert _snapshot(tmp_path / "store") == clean
+
+
 def test_damaged_index_is_named_before_anything_is_written(tmp_path: Path) -> None:
     """Issue 21.5: a damaged index.json gave a JSONDecodeError naming no file, after a video was written."""
     make_recording(tmp_path / "recs" / "a")

@@ -154,7 +154,7 @@ def read_index(out_dir: str | Path) -> list[dict[str, Any]]:
             a writer is committing right now.
     """
     out_dir = Path(out_dir)
-    if (out_dir / WORK_DIR).exists():
+    if _has_debris(out_dir):
         try:
             with store_lock(out_dir, wait=False):
                 recover_store(out_dir)
@@ -164,6 +164,14 @@ def read_index(out_dir: str | Path) -> list[dict[str, Any]]:
                 raise StoreError(f"{out_dir}: an ingest is committing to this store; read it when it is "
                                  f"done ({exc})") from exc
     return _load_index(out_dir / INDEX_FILE)
+
+
+def _has_debris(out_dir: Path) -> bool:
+    """A pending commit, a writer's staging, or hidden temporaries in the store or its videos/."""
+    if (out_dir / WORK_DIR).exists():
+        return True
+    return any(entry.name.startswith(".") and entry.name.endswith((".tmp", ".old"))
+               for folder in (out_dir, out_dir / VIDEOS_DIR) if folder.is_dir() for entry in folder.iterdir())
 
 
 def _load_index(file: Path) -> list[dict[str, Any]]:
@@ -240,7 +248,14 @@ def recover_store(out_dir: str | Path) -> None:
         _apply(out_dir, plan)
     shutil.rmtree(out_dir / WORK_DIR, ignore_errors=True)
     for folder in (out_dir, out_dir / VIDEOS_DIR):
-        for entry in folder.iterdir() if folder.is_dir() else ():
+        # ".old" first: a writer killed between its two renames left a group there and none in its place.
+        entries = sorted(folder.iterdir(), key=lambda e: not e.name.endswith(".old")) if folder.is_dir() else []
+        for entry in entries:
+            original = folder / (entry.name[1:].split(".zarr.")[0] + ".zarr") if ".zarr." in entry.name else None
+            if entry.name.endswith(".old") and original is not None and not original.exists():
+                log.warning("%s: restoring %s, which a killed writer had moved aside", original, entry.name)
+                os.replace(entry, original)
+                continue
             if entry.name.startswith(".") and entry.name.endswith((".tmp", ".old")):
                 log.warning("%s: removing debris of an interrupted write", entry)
                 if entry.is_dir():
