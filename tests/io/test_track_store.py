@@ -95,3 +95,10 @@ def test_missing_index_says_which_stage_to_run(tmp_path: Path) -> None:
 def test_opening_a_non_track_group_fails_clearly(tmp_path: Path) -> None:
     with pytest.raises(TrackStoreError, match="not a readable track group|store_version"):
         TrackedVideo.open(tmp_path / "missing.zarr")
+
+
+def test_damaged_index_is_named(tmp_path: Path) -> None:
+    """Issue 21.5: a damaged index.json raised a JSONDecodeError naming no file."""
+    (tmp_path / "index.json").write_text('{"store_version": 1, "vid')
+    with pytest.raises(TrackStoreError, match=r"index\.json: damaged track index"):
+        read_track_index(tmp_path)

@@ -106,14 +106,21 @@ def read_track_index(out_dir: str | Path) -> list[dict[str, Any]]:
     """The index entries of a track store.
 
     Raises:
-        TrackStoreError: no index (the track stage has not run) or another store version.
+        TrackStoreError: no index (the track stage has not run), a damaged one, or another store version.
     """
     file = Path(out_dir) / INDEX_FILE
     if not file.is_file():
         raise TrackStoreError(f"{file}: track index not found (run the track stage first: dvc repro track)")
-    data = json.loads(file.read_text())
-    if data.get("store_version") != STORE_VERSION:
-        raise TrackStoreError(f"{file}: store_version {data.get('store_version')!r}, expected {STORE_VERSION}")
+    try:
+        data = json.loads(file.read_text())
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise TrackStoreError(f"{file}: damaged track index, not valid JSON ({exc}); run the track stage again "
+                              "(dvc repro track)") from exc
+    if not isinstance(data, dict) or data.get("store_version") != STORE_VERSION:
+        version = data.get("store_version") if isinstance(data, dict) else None
+        raise TrackStoreError(f"{file}: store_version {version!r}, expected {STORE_VERSION}")
+    if not isinstance(data.get("videos"), list):
+        raise TrackStoreError(f"{file}: videos: expected a list of entries")
     return list(data["videos"])
 
 
