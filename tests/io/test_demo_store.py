@@ -51,3 +51,13 @@ def test_bad_boundaries_and_missing_parts_are_named(tmp_path: Path) -> None:
         DemoStore.open(path)
     with pytest.raises(DemoStoreError, match="demo store not found"):
         DemoStore.open(tmp_path / "absent")
+
+
+def test_damaged_normaliser_file_is_named(tmp_path: Path) -> None:
+    """Issue 21.5: damaged store files raised bare JSONDecodeErrors."""
+    from dexknot.io.demo_store import NORMALIZER_FILE
+
+    path = _write(tmp_path / "demos", _arrays(7), [3, 7])
+    (path / NORMALIZER_FILE).write_text('{"fields": ')
+    with pytest.raises(DemoStoreError, match=rf"{NORMALIZER_FILE}: damaged, not valid JSON"):
+        DemoStore.open(path)

@@ -136,8 +136,15 @@ class DemoStore:
         normalizer_path = path / NORMALIZER_FILE
         if not normalizer_path.is_file():
             raise DemoStoreError(f"{normalizer_path}: missing")
+        try:
+            normalizer = json.loads(normalizer_path.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            raise DemoStoreError(f"{normalizer_path}: damaged, not valid JSON ({exc}); run the demos stage again") \
+                from exc
+        if not isinstance(attrs.get("episodes"), list):
+            raise DemoStoreError(f"{store}: attribute episodes: expected a list of episode records")
         return cls(path, data, np.asarray(root["meta/episode_ends"][:], np.int64), list(attrs["episodes"]), attrs,
-                   json.loads(normalizer_path.read_text()))
+                   normalizer)
 
     @property
     def n_steps(self) -> int:
