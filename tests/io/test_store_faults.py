@@ -234,3 +234,25 @@ def test_kill_at_random_points_leaves_old_or_new_store_and_no_debris(tmp_path: P
     assert _snapshot(store) == new
     assert json.loads((store / "index.json").read_text())["videos"][0]["n_frames"] == 3
     np.testing.assert_array_equal(IngestedVideo.open(video_path(store, "d")).depth.shape, (5, 48, 64))
+
+
+@pytest.mark.slow
+def test_ctrl_c_of_the_command_is_one_line_and_the_store_is_unchanged(tmp_path: Path) -> None:
+    """Issue 21.5: Ctrl-C (SIGINT to the whole process group, as a terminal sends it) printed tracebacks."""
+    new_recs, template, old, _ = _two_stores(tmp_path)
+    store = tmp_path / "store"
+    shutil.copytree(template, store)
+    env = {**os.environ, "PYTHONPATH": f"{REPO / 'src'}{os.pathsep}{REPO}"}
+    child = subprocess.Popen([sys.executable, "-m", "dexknot.cli", "ingest", *map(str, sorted(new_recs.iterdir())),
+                              "--out", str(store)], env=env, cwd=tmp_path, stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=True, start_new_session=True)
+    deadline = time.monotonic() + 120
+    while not (store / WORK_DIR / "staging").is_dir() and time.monotonic() < deadline and child.poll() is None:
+        time.sleep(0.02)
+    os.killpg(child.pid, signal.SIGINT)
+    _, err = child.communicate(timeout=120)
+    if child.returncode == 0:
+        pytest.skip("the ingest finished before the interrupt arrived")
+    assert child.returncode == 1, err
+    assert "interrupted (Ctrl-C)" in err and "Traceback" not in err, err
+    assert _snapshot(store) == old

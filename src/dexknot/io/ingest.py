@@ -17,6 +17,7 @@ turns into an :class:`IngestError`.
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
 import logging
 import multiprocessing
@@ -25,7 +26,7 @@ import signal
 import sys
 import threading
 import time
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
@@ -116,7 +117,8 @@ def _die_with_parent(parent_pid: int) -> None:
     Without this a worker of a ``kill -9``-ed ingest finishes its video and then
     blocks forever writing its result to a pipe nobody reads.
     """
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # discards a SIGINT pending since the start (_sigint_deferred)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
     if sys.platform.startswith("linux"):
         libc = ctypes.CDLL(None, use_errno=True)
         libc.prctl(_PR_SET_PDEATHSIG, signal.SIGKILL, 0, 0, 0)
@@ -212,8 +214,9 @@ def _run_workers(recordings: list[Path], txn: StoreTransaction, workers: int, fr
                                initargs=(os.getpid(),))
     finished = False
     try:
-        futures = {pool.submit(_ingest_one, p, txn.staged_path(_video_id(p)), frames_per_chunk,
-                               compression_level, max_rotation_error): p for p in recordings}
+        with _sigint_deferred():  # the workers are started here
+            futures = {pool.submit(_ingest_one, p, txn.staged_path(_video_id(p)), frames_per_chunk,
+                                   compression_level, max_rotation_error): p for p in recordings}
         for future in tqdm(as_completed(futures), total=len(futures), desc="ingest", unit="video",
                            disable=not progress):
             results.append(future.result())
@@ -232,6 +235,30 @@ def _run_workers(recordings: list[Path], txn: StoreTransaction, workers: int, fr
     report.ingested.sort(key=lambda e: e["video_id"])
     report.skipped.sort(key=lambda e: e["recording"])
     return report
+
+
+@contextlib.contextmanager
+def _sigint_deferred() -> Iterator[None]:
+    """Hold SIGINT back for the block; one that arrives meanwhile is raised when it ends.
+
+    Processes started in the block inherit the blocked signal and throw it away when
+    their initializer ignores SIGINT, so a Ctrl-C while they start up prints no
+    traceback per worker. The handler covers a SIGINT that the kernel hands to
+    another thread of this process (the mask is per thread).
+    """
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    arrived: list[int] = []
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: arrived.append(signum))
+    signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+        signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+    if arrived:
+        raise KeyboardInterrupt
 
 
 def _stop(pool: ProcessPoolExecutor) -> None:
