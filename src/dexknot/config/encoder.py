@@ -14,7 +14,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from dexknot.config.schema import param
+from dexknot.config.schema import DataParallelParams, param
 from dexknot.core.labels import DEFORMATION_LABELS
 
 
@@ -104,7 +104,7 @@ class EncoderOptimParams:
 
 
 @dataclass(frozen=True)
-class EncoderParams:
+class EncoderParams(DataParallelParams):
     """Correspondence encoder training, reference observation and report (``train_encoder`` stage).
 
     Reads the track store at ``track.out_dir`` and the pair list at ``pairs.out_dir``.
@@ -145,13 +145,6 @@ class EncoderParams:
                                            "empty = none")
     threads: int = param(0, min=0, max=1024, help="torch CPU threads; 0 = all cores")
     accelerator: str = param("cpu", choices=("cpu", "gpu", "auto"), help="Lightning accelerator")
-    devices: int = param(1, min=1, max=1024, help="devices per node; > 1 with strategy ddp trains data-parallel "
-                                                  "(global batch = batch_size x devices x num_nodes)")
-    num_nodes: int = param(1, min=1, max=1024, help="nodes of a multi-node run (Lightning num_nodes; set NODE_RANK, "
-                                                    "MASTER_ADDR, MASTER_PORT on each node)")
-    strategy: str = param("auto", choices=("auto", "ddp"),
-                          help="Lightning strategy: ddp re-runs the stage script per extra device; rank 0 alone "
-                               "logs to MLflow and writes the outputs (docs/scaling.md)")
     out_dir: str = param("models/encoder", help="encoder.safetensors, config.json, reference.npz")
     checkpoint_dir: str = param("data/encoder_checkpoints",
                                 help="Lightning checkpoints (an interrupted run resumes from last.ckpt)")

@@ -9,7 +9,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from dexknot.config.perception import CloudParams
-from dexknot.config.schema import param
+from dexknot.config.schema import DataParallelParams, param
 
 KEYPOINT_SOURCES = ("track", "reidentify", "ground_truth")
 METHODS = ("dexknot", "dp3", "dp")
@@ -102,7 +102,7 @@ class PolicyNetworkParams:
 
 
 @dataclass(frozen=True)
-class PolicyTrainParams:
+class PolicyTrainParams(DataParallelParams):
     """Optimisation, shared by the three methods so the comparison is fair (``policy.train``)."""
 
     epochs: int = param(4, min=1, max=100000,
@@ -123,13 +123,6 @@ class PolicyTrainParams:
     max_val_batches: int = param(4, min=1, max=100000, help="validation batches per epoch (DDIM sampling is slow)")
     plot_windows: int = param(4, min=1, max=64, help="validation windows drawn in the sampled-trajectory plot")
     accelerator: str = param("auto", choices=("auto", "cpu", "gpu"), help="Lightning accelerator")
-    devices: int = param(1, min=1, max=1024, help="devices per node; > 1 with strategy ddp trains data-parallel "
-                                                  "(global batch = batch_size x devices x num_nodes)")
-    num_nodes: int = param(1, min=1, max=1024, help="nodes of a multi-node run (Lightning num_nodes; set NODE_RANK, "
-                                                    "MASTER_ADDR, MASTER_PORT on each node)")
-    strategy: str = param("auto", choices=("auto", "ddp"),
-                          help="Lightning strategy: ddp re-runs the stage script per extra device; rank 0 alone "
-                               "logs to MLflow and writes the outputs (docs/scaling.md)")
     bf16: bool = param(False, help="bf16 autocast (GPU)")
     compile: bool = param(False, help="torch.compile the action head (GPU)")
     num_workers: int = param(0, min=0, max=256, help="DataLoader worker processes")

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from dataclasses import field
+from dataclasses import dataclass, field
 from typing import Any
 
 from dexknot.core.errors import DexKnotError
@@ -55,3 +55,14 @@ def validate(params: Any, prefix: str = "") -> None:
             _check_value(key, value, dict(f.metadata))
 
 
+@dataclass(frozen=True)
+class DataParallelParams:
+    """Lightning's data-parallel knobs, shared by the training sections (``policy.train``, ``encoder``)."""
+
+    devices: int = param(1, min=1, max=1024, help="devices per node; > 1 with strategy ddp trains data-parallel "
+                                                  "(global batch = batch_size x devices x num_nodes)")
+    num_nodes: int = param(1, min=1, max=1024, help="nodes of a multi-node run (Lightning num_nodes; set NODE_RANK, "
+                                                    "MASTER_ADDR, MASTER_PORT on each node)")
+    strategy: str = param("auto", choices=("auto", "ddp"),
+                          help="Lightning strategy: ddp re-runs the stage script per extra device; rank 0 alone "
+                               "logs to MLflow and writes the outputs (docs/scaling.md)")
