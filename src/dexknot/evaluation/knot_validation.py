@@ -206,7 +206,7 @@ def plan_cases(check: CheckKnotsParams, catalog_path: str, expert_steps: int) ->
 def _render(model: mujoco.MjModel, data: mujoco.MjData, zfar: float) -> np.ndarray:
     camera = HeadCamera(model, "head", zfar)
     try:
-        return camera.render(data).rgb
+        return camera.render(data, labels=False).rgb
     finally:
         camera.close()
 

@@ -75,11 +75,12 @@ def project(points_world: np.ndarray, intr: Intrinsics, cam_to_base: np.ndarray)
 
 @dataclass
 class Frame:
-    """One rendered frame: rgb (H, W, 3) uint8, depth (H, W) float32 metres (0 = none), labels (H, W) uint8."""
+    """One rendered frame: rgb (H, W, 3) uint8, depth (H, W) float32 metres (0 = none), labels (H, W) uint8
+    (None when the frame was rendered without labels)."""
 
     rgb: np.ndarray
     depth: np.ndarray
-    labels: np.ndarray
+    labels: np.ndarray | None
 
 
 _GL_CONTEXTS: dict[tuple[int, int], "mujoco.GLContext"] = {}
@@ -94,11 +95,15 @@ def _gl_context(width: int, height: int) -> "mujoco.GLContext":
 
 
 class HeadCamera:
-    """Renders RGB, depth and label masks from one camera with two GL passes per frame.
+    """Renders RGB, depth and (on request) label masks from one camera.
 
-    Pass 1 renders segmentation colours (flat, id-coloured) and reads the depth buffer
-    of the same pass; pass 2 renders the lit RGB image with decorations. Depth is
-    converted from the reversed-z buffer to planar metres like ``mujoco.Renderer``.
+    With labels (:meth:`render` ``labels=True``, or an overlay) a frame takes two GL passes:
+    pass 1 renders segmentation colours (flat, id-coloured) and reads the depth buffer of the
+    same pass; pass 2 renders the lit RGB image with decorations. Without labels and overlay
+    one lit pass gives both the RGB image and the depth buffer: the lit pass writes the same
+    depth as the segmentation pass (the same geometry and projection; tests/sim/test_camera.py
+    checks the two agree bitwise), at half the cost. Depth is converted from the reversed-z
+    buffer to planar metres like ``mujoco.Renderer``.
 
     Args:
         model: compiled world (built by :func:`dexknot.sim.bag_model.build_world_spec`).
@@ -160,22 +165,41 @@ class HeadCamera:
         depth[depth >= self.zfar * 0.999] = 0.0
         return depth
 
-    def render(self, data: mujoco.MjData, overlay=None) -> Frame:
+    def render(self, data: mujoco.MjData, overlay=None, labels: bool = True) -> Frame:
         """Render one frame.
 
         Args:
             overlay: optional callable ``(scene) -> None`` adding decoration geoms (markers, printed
                 bands) to the scene for the RGB image only; depth and labels show the physical world.
+            labels: whether to render the label masks (a segmentation pass); without them and
+                without an overlay the frame is one lit pass (``Frame.labels`` None).
         """
         self._gl.make_current()
         scene = self.scene
         mujoco.mjv_updateScene(self.model, data, self._opt, None, self._cam, mujoco.mjtCatBit.mjCAT_ALL, scene)
+        if not labels and overlay is None:
+            mujoco.mjr_render(self._rect, scene, self._ctx)
+            mujoco.mjr_readPixels(self._rgb, self._zbuf, self._rect, self._ctx)
+            # GL rows run bottom-up.
+            return Frame(rgb=np.flipud(self._rgb).copy(), depth=np.flipud(self._planar_depth(self._zbuf)).copy(),
+                         labels=None)
         scene.flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = True
         scene.flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = True
         mujoco.mjr_render(self._rect, scene, self._ctx)
         mujoco.mjr_readPixels(self._seg, self._zbuf, self._rect, self._ctx)
         scene.flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = False
         scene.flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = False
+        depth = self._planar_depth(self._zbuf)
+        label_image = self._labels(scene) if labels else None
+        if overlay is not None:
+            overlay(scene)
+        mujoco.mjr_render(self._rect, scene, self._ctx)
+        mujoco.mjr_readPixels(self._rgb, None, self._rect, self._ctx)
+        return Frame(rgb=np.flipud(self._rgb).copy(), depth=np.flipud(depth).copy(),
+                     labels=None if label_image is None else np.flipud(label_image).copy())
+
+    def _labels(self, scene: mujoco.MjvScene) -> np.ndarray:
+        """(H, W) uint8 labels (GL row order) of the segmentation pass just read into ``self._seg``."""
         segid = (self._seg[..., 0].astype(np.int32) | (self._seg[..., 1].astype(np.int32) << 8)
                  | (self._seg[..., 2].astype(np.int32) << 16))
         ngeom = scene.ngeom
@@ -189,12 +213,4 @@ class HeadCamera:
                 table[g.segid + 1] = self._label_of_geom[g.objid]
             elif g.objtype == OBJ_FLEX and 0 <= g.objid < len(self._label_of_flex):
                 table[g.segid + 1] = self._label_of_flex[g.objid]
-        labels = table[np.clip(segid, 0, ngeom)]
-        depth = self._planar_depth(self._zbuf)
-        if overlay is not None:
-            overlay(scene)
-        mujoco.mjr_render(self._rect, scene, self._ctx)
-        mujoco.mjr_readPixels(self._rgb, None, self._rect, self._ctx)
-        # GL rows run bottom-up.
-        return Frame(rgb=np.flipud(self._rgb).copy(), depth=np.flipud(depth).copy(),
-                     labels=np.flipud(labels).copy())
+        return table[np.clip(segid, 0, ngeom)]

@@ -153,7 +153,7 @@ def simulate_episode(bag: BagSpec, deformation: str, synth: SynthParams, robot: 
             keypoints.append(keypoints_from_handles(world.vertices("left"), world.vertices("right")))
             rgb = depth = None
             if camera is not None:
-                frame = camera.render(d)
+                frame = camera.render(d, labels=False)
                 rgb = frame.rgb
                 noisy = (apply_depth_noise(frame.depth, camera.intrinsics.fx, synth.depth_noise, noise_rng)
                          if synth.depth_noise.enabled else frame.depth)
