@@ -13,9 +13,12 @@ from dexknot.core.camera import Intrinsics
 from dexknot.perception.geometry import (
     attach_to_cloud,
     back_project,
+    box_pixels,
     build_cloud,
+    crop_to_box,
     drop_small_components,
     farthest_point_sample,
+    image_statistical_outliers,
     lift_keypoints,
     lookup_depth,
     transform_points,
@@ -168,3 +171,83 @@ def test_drop_small_components_keeps_large_areas_and_thin_long_ones() -> None:
     assert kept[5:25, 5:25].all() and kept[30, 5:55].all()
     assert kept.sum() == 400 + 50
     np.testing.assert_array_equal(drop_small_components(mask, 0), mask)
+
+
+def _outliers_by_offsets(depth, valid, intrinsics, depth_scale, r, std_ratio):
+    """The image outlier statistic computed directly: every window offset's distances with np.linalg.norm."""
+    out = np.zeros(depth.shape, bool)
+    ok = valid & (depth > 0)
+    h, w = ok.shape
+    z = depth.astype(np.float32) * np.float32(depth_scale)
+    uu = (np.arange(w, dtype=np.float32) - intrinsics.cx) / intrinsics.fx
+    vv = (np.arange(h, dtype=np.float32) - intrinsics.cy) / intrinsics.fy
+    xyz = np.stack([z * uu[None, :], z * vv[:, None], z], axis=-1)
+    pad_xyz, pad_ok = np.pad(xyz, ((r, r), (r, r), (0, 0))), np.pad(ok, r)
+    dist_sum, count = np.zeros((h, w), np.float32), np.zeros((h, w), np.int32)
+    for dv in range(-r, r + 1):
+        for du in range(-r, r + 1):
+            if dv or du:
+                n_ok = pad_ok[r + dv:r + dv + h, r + du:r + du + w] & ok
+                d = np.linalg.norm(pad_xyz[r + dv:r + dv + h, r + du:r + du + w] - xyz, axis=-1)
+                dist_sum += np.where(n_ok, d, 0.0)
+                count += n_ok
+    has = ok & (count > 0)
+    mean_d = np.where(has, dist_sum / np.maximum(count, 1), np.inf)
+    limit = mean_d[has].mean() + std_ratio * mean_d[has].std()
+    out[:] = has & (mean_d <= limit)
+    return out
+
+
+@pytest.fixture(scope="module")
+def robot_scene():
+    """A noisy head-camera depth frame of the robot world (uint16 mm), its intrinsics and camera_to_base."""
+    import dexknot.sim  # noqa: F401  (selects MUJOCO_GL=egl before mujoco is imported)
+    from dexknot.config import KnotParams, RobotParams, SynthParams
+    from dexknot.sim.camera import HeadCamera, camera_to_base
+    from dexknot.sim.catalog import load_catalog
+    from dexknot.sim.depth_noise import apply_depth_noise, to_depth_units
+    from dexknot.sim.robot_world import build_robot_world
+    from tests.conftest import CATALOG
+
+    synth = SynthParams(catalog=str(CATALOG))
+    world = build_robot_world(load_catalog(CATALOG).bags["bag04"], "VC", synth, RobotParams(), KnotParams(),
+                              np.random.default_rng(5))
+    camera = HeadCamera(world.model, "head", synth.world.zfar)
+    try:
+        frame = camera.render(world.data, labels=False)
+    finally:
+        camera.close()
+    noisy = apply_depth_noise(frame.depth, camera.intrinsics.fx, synth.depth_noise, np.random.default_rng(0))
+    return to_depth_units(noisy, SCALE), camera.intrinsics, camera_to_base(world.data, "head")
+
+
+def test_box_pixels_are_the_back_projected_transformed_and_cropped_points(robot_scene):
+    depth, intrinsics, T = robot_scene
+    params = CloudParams()
+    points, pixels = box_pixels(depth, intrinsics, SCALE, T, params.workspace_min, params.workspace_max)
+    cam, all_pixels = back_project(depth, intrinsics, SCALE)
+    base = transform_points(T, cam)
+    inside = crop_to_box(base, np.asarray(params.workspace_min), np.asarray(params.workspace_max))
+    assert 1000 < len(pixels) < inside.size / 2  # the box cuts the table away
+    np.testing.assert_array_equal(pixels, all_pixels[inside])
+    np.testing.assert_allclose(points, base[inside], rtol=0, atol=1e-12)
+    mask = np.zeros_like(depth)
+    mask[200:300] = 1
+    masked_points, masked_pixels = box_pixels(depth, intrinsics, SCALE, T, params.workspace_min,
+                                              params.workspace_max, mask)
+    np.testing.assert_array_equal(masked_pixels, pixels[(pixels // depth.shape[1] >= 200)
+                                                        & (pixels // depth.shape[1] < 300)])
+
+
+@pytest.mark.parametrize("radius", [1, 2])
+def test_image_outliers_equal_the_per_offset_statistic_bitwise(robot_scene, radius):
+    depth, intrinsics, T = robot_scene
+    params = CloudParams()
+    _, pixels = box_pixels(depth, intrinsics, SCALE, T, params.workspace_min, params.workspace_max)
+    valid = np.zeros(depth.size, bool)
+    valid[pixels] = True
+    valid = valid.reshape(depth.shape)
+    inliers = image_statistical_outliers(depth, valid, intrinsics, SCALE, radius, 2.0)
+    expected = _outliers_by_offsets(depth, valid, intrinsics, SCALE, radius, 2.0)
+    assert 0 < (valid & ~inliers).sum() < valid.sum() / 10
+    np.testing.assert_array_equal(inliers, expected)

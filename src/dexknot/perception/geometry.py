@@ -8,7 +8,7 @@ Conventions:
 - depth images are integer depth units, ``depth_scale`` metres per unit, 0 = no return.
 
 The cloud pipeline (:func:`build_cloud`) is: masked back-projection -> base frame ->
-workspace crop -> statistical outlier removal (vectorised on the image grid, or open3d)
+workspace crop (:func:`box_pixels`, height first) -> statistical outlier removal (vectorised on the image grid, or open3d)
 -> deterministic stride thinning to a point budget -> farthest point sampling to exactly ``n_points`` (``fpsample``), or,
 for clouds with fewer points than that, resampling with replacement (flagged).
 """
@@ -100,12 +100,55 @@ def crop_to_box(points: np.ndarray, box_min: np.ndarray, box_max: np.ndarray) ->
 
 
 def box_pixels(depth: np.ndarray, intrinsics: Intrinsics, depth_scale: float, camera_to_base: np.ndarray,
-               box_min: np.ndarray, box_max: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Base-frame points (N, 3) metres and flat pixel indices (N,) of the valid depth pixels inside the box."""
-    points, pixel_index = back_project(depth, intrinsics, depth_scale)
-    points = transform_points(camera_to_base, points)
-    inside = crop_to_box(points, box_min, box_max)
-    return points[inside], pixel_index[inside]
+               box_min: np.ndarray, box_max: np.ndarray,
+               mask: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Base-frame points (N, 3) float64 metres and flat pixel indices (N,) of the valid (optionally masked)
+    depth pixels inside the axis-aligned base-frame box, in row-major pixel order.
+
+    The same points as :func:`back_project`, :func:`transform_points` and :func:`crop_to_box` in
+    turn (to 1e-15 m: the rotation is summed per coordinate instead of by a matrix product), at
+    a fraction of the cost: the base-frame height is computed first, on the whole pixel grid, and
+    the box's z range, which cuts the table away, leaves few pixels to compute x and y of.
+    """
+    points, pixel_index, _ = _box_points(depth, intrinsics, depth_scale, camera_to_base, box_min, box_max, mask)
+    return points, pixel_index
+
+
+def _box_points(depth: np.ndarray, intrinsics: Intrinsics, depth_scale: float, camera_to_base: np.ndarray,
+                box_min: np.ndarray, box_max: np.ndarray,
+                mask: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, int]:
+    """:func:`box_pixels` and the number of valid (masked) pixels before the box."""
+    depth = _check_depth(depth)
+    T = _check_transform(camera_to_base)
+    if depth_scale <= 0:
+        raise ValueError(f"depth_scale: expected > 0 metres per unit, got {depth_scale}")
+    lo = np.asarray(box_min, dtype=np.float64).reshape(3)
+    hi = np.asarray(box_max, dtype=np.float64).reshape(3)
+    if np.any(hi < lo):
+        raise ValueError(f"workspace box: expected box_min <= box_max, got {lo.tolist()} and {hi.tolist()}")
+    valid = depth > 0
+    if mask is not None:
+        mask = np.asarray(mask)
+        if mask.shape != depth.shape:
+            raise ValueError(f"mask: expected shape {depth.shape} like depth, got {mask.shape}")
+        valid &= mask != 0
+    height_px, width_px = depth.shape
+    rot, shift = T[:3, :3], T[:3, 3]
+    # On the whole image grid (cheaper than gathering the valid pixels first), with the
+    # arithmetic of back_project per pixel: x = (u - cx) * z / fx.
+    z = depth.astype(np.float64) * depth_scale
+    x = (np.arange(width_px) - intrinsics.cx)[None, :] * z / intrinsics.fx
+    y = (np.arange(height_px) - intrinsics.cy)[:, None] * z / intrinsics.fy
+
+    def base(k: int, x: np.ndarray, y: np.ndarray, z: np.ndarray) -> np.ndarray:
+        return x * rot[k, 0] + y * rot[k, 1] + z * rot[k, 2] + shift[k]
+
+    height = base(2, x, y, z)
+    flat = np.flatnonzero(valid & (height >= lo[2]) & (height <= hi[2]))
+    x, y, z, height = x.ravel()[flat], y.ravel()[flat], z.ravel()[flat], height.ravel()[flat]
+    bx, by = base(0, x, y, z), base(1, x, y, z)
+    keep = np.flatnonzero((bx >= lo[0]) & (bx <= hi[0]) & (by >= lo[1]) & (by <= hi[1]))
+    return np.stack([bx[keep], by[keep], height[keep]], axis=1), flat[keep].astype(np.int64), int(valid.sum())
 
 
 def pixel_mask(pixel_index: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
@@ -179,20 +222,29 @@ def image_statistical_outliers(
     z = depth[v0:v1, u0:u1].astype(np.float32) * np.float32(depth_scale)
     uu = (np.arange(u0, u1, dtype=np.float32) - intrinsics.cx) / intrinsics.fx
     vv = (np.arange(v0, v1, dtype=np.float32) - intrinsics.cy) / intrinsics.fy
-    xyz = np.stack([z * uu[None, :], z * vv[:, None], z], axis=-1)
-    pad_xyz = np.pad(xyz, ((r, r), (r, r), (0, 0)))
-    pad_ok = np.pad(ok, r)
     h, w = ok.shape
+    # x, y, z planes padded by 2r: the distances below are computed on the r-padded grid.
+    planes = [np.pad(c, 2 * r) for c in (z * uu[None, :], z * vv[:, None], z)]
+    pad_ok = np.pad(ok, r)
+    offsets = [(dv, du) for dv in range(-r, r + 1) for du in range(-r, r + 1) if (dv, du) != (0, 0)]
+    # The distance from p to p + o is the distance from p + o to p: each of the offsets after
+    # (0, 0) is computed once, on the r-padded grid (index q = p + r), and read shifted for -o.
+    # Per channel (dx^2 + dy^2) + dz^2 in float32, the order np.linalg.norm sums them in.
+    forward = {}
+    for dv, du in offsets[len(offsets) // 2:]:
+        dx, dy, dz = (c[r + dv:r + dv + h + 2 * r, r + du:r + du + w + 2 * r] - c[r:r + h + 2 * r, r:r + w + 2 * r]
+                      for c in planes)
+        forward[(dv, du)] = np.sqrt(dx * dx + dy * dy + dz * dz)
     dist_sum = np.zeros((h, w), np.float32)
     count = np.zeros((h, w), np.int32)
-    for dv in range(-r, r + 1):
-        for du in range(-r, r + 1):
-            if dv == 0 and du == 0:
-                continue
-            n_ok = pad_ok[r + dv : r + dv + h, r + du : r + du + w] & ok
-            d = np.linalg.norm(pad_xyz[r + dv : r + dv + h, r + du : r + du + w] - xyz, axis=-1)
-            dist_sum += np.where(n_ok, d, 0.0)
-            count += n_ok
+    for dv, du in offsets:
+        n_ok = pad_ok[r + dv : r + dv + h, r + du : r + du + w] & ok
+        if (dv, du) in forward:
+            d = forward[(dv, du)][r:r + h, r:r + w]
+        else:
+            d = forward[(-dv, -du)][r + dv:r + dv + h, r + du:r + du + w]
+        dist_sum += np.where(n_ok, d, 0.0)
+        count += n_ok
     has = ok & (count > 0)
     mean_d = np.where(has, dist_sum / np.maximum(count, 1), np.inf)
     vals = mean_d[has]
@@ -288,11 +340,8 @@ def build_cloud(
     if outlier_method not in OUTLIER_METHODS:
         raise ValueError(f"track.cloud.outlier_method: expected one of {OUTLIER_METHODS}, got {outlier_method!r}")
     counts: dict[str, int] = {}
-    cam_pts, pix = back_project(depth, intrinsics, depth_scale, mask)
-    counts["masked"] = len(cam_pts)
-    base_pts = transform_points(camera_to_base, cam_pts)
-    inside = crop_to_box(base_pts, np.asarray(params.workspace_min), np.asarray(params.workspace_max))
-    base_pts, pix = base_pts[inside], pix[inside]
+    base_pts, pix, counts["masked"] = _box_points(depth, intrinsics, depth_scale, camera_to_base,
+                                                  params.workspace_min, params.workspace_max, mask)
     counts["cropped"] = len(base_pts)
     if outlier_method == "image":
         valid = np.zeros(np.asarray(depth).size, bool)
