@@ -3,14 +3,15 @@
 from __future__ import annotations
 
 import dataclasses
+import os
 
 import numpy as np
 import pytest
 
 from dexknot.config import load_params
 from dexknot.core.seeds import stage_seed
-from dexknot.evaluation.closed_loop import (PolicyCommander, TrialSpec, eval_context, plan_trials, run_trial,
-                                            run_trials)
+from dexknot.evaluation.closed_loop import (RENDER_THREADS, PolicyCommander, TrialSpec, eval_context, plan_trials,
+                                            run_trial, run_trials, worker_environment, worker_pool)
 from dexknot.policy.demo_preprocess import episode_inputs
 from dexknot.sim.episode import StepObservation
 
@@ -73,3 +74,27 @@ def test_ground_truth_keypoints_reach_the_policy_without_the_encoder(context) ->
     commander.command(StepObservation(0, np.zeros(26), truth, image, np.zeros((8, 8), np.uint16)))
     np.testing.assert_array_equal(seen[0].reshape(-1, 10, 3)[-1], truth.astype(np.float32))
     assert commander.keypoint_errors == [pytest.approx(0.0, abs=1e-6)]
+
+
+def _thread_settings() -> dict[str, str | None]:
+    """In a pool worker: the thread settings its libraries read."""
+    import cv2
+    import torch
+
+    return {**{name: os.environ.get(name) for name in worker_environment(1, 1)},
+            "cv2": cv2.getNumThreads(), "torch": torch.get_num_threads()}
+
+
+def test_workers_pin_their_render_and_library_threads() -> None:
+    assert worker_environment(2, 2)[RENDER_THREADS] == "1"
+    assert worker_environment(1, 2)[RENDER_THREADS] == "2"
+    assert worker_environment(3, 2)[RENDER_THREADS] == "1"
+    assert worker_environment(4, 16)[RENDER_THREADS] == "4"
+    before = os.environ.get(RENDER_THREADS)
+    with worker_pool(2) as pool:
+        seen = [future.result() for future in [pool.submit(_thread_settings) for _ in range(2)]]
+    expected = worker_environment(2, os.cpu_count() or 1)
+    for settings in seen:
+        assert {name: settings[name] for name in expected} == expected
+        assert settings["cv2"] == 1 and settings["torch"] == 1
+    assert os.environ.get(RENDER_THREADS) == before

@@ -17,11 +17,13 @@ uniform random joint targets, both through the same loop. Success = the knot hel
 ends at success or instability.
 
 :func:`run_trials` runs the trials in a spawn process pool (progress bar); results are
-sorted by trial, so they do not depend on the worker count.
+sorted by trial, so they do not depend on the worker count. Each worker's thread pools are
+pinned (:func:`worker_environment`): workers x render threads <= cores, one BLAS/torch thread.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import logging
@@ -29,7 +31,7 @@ import multiprocessing
 import os
 import time
 import zlib
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from pathlib import Path
@@ -313,15 +315,59 @@ def run_trial(spec: TrialSpec, ctx: EvalContext, record: bool | None = None) -> 
     return result
 
 
-def init_worker() -> None:
+# Thread pools that a worker's libraries start by themselves (llvmpipe renders with one thread per
+# core by default): read from the environment when each library starts, so set before the spawn.
+RENDER_THREADS = "LP_NUM_THREADS"
+LIBRARY_THREADS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def worker_environment(n_workers: int, cores: int) -> dict[str, str]:
+    """The thread counts of each of ``n_workers`` evaluation workers on ``cores`` cores: llvmpipe's
+    render threads ``cores // n_workers`` (at least 1), so that workers x threads <= cores, and one
+    thread for OpenMP and BLAS (torch and OpenCV are set to one thread by :func:`init_worker`)."""
+    return {RENDER_THREADS: str(max(1, cores // max(1, n_workers))), **{name: "1" for name in LIBRARY_THREADS}}
+
+
+@contextlib.contextmanager
+def _environment(values: dict[str, str]) -> Iterator[None]:
+    """``os.environ`` with ``values`` set inside the block (spawned workers inherit it), restored after."""
+    saved = {name: os.environ.get(name) for name in values}
+    os.environ.update(values)
+    try:
+        yield
+    finally:
+        for name, value in saved.items():
+            if value is None:
+                os.environ.pop(name, None)
+            else:
+                os.environ[name] = value
+
+
+@contextlib.contextmanager
+def worker_pool(n_workers: int) -> Iterator[ProcessPoolExecutor]:
+    """A spawn pool of ``n_workers`` evaluation workers with pinned thread pools (:func:`worker_environment`)."""
+    environment = worker_environment(n_workers, os.cpu_count() or 1)
+    # spawn: a fresh interpreter per worker, so no GL or MuJoCo state is inherited by fork.
+    context = multiprocessing.get_context("spawn")
+    with (_environment(environment),
+          ProcessPoolExecutor(max_workers=n_workers, mp_context=context, initializer=init_worker,
+                              initargs=(environment,)) as pool):
+        yield pool
+
+
+def init_worker(environment: dict[str, str] | None = None) -> None:
     """One thread per library, as every evaluation worker runs (and the runtime, ``deploy.server.torch_threads``).
 
     One process per core: library thread pools would only oversubscribe the cores; and torch's
     CPU kernels reduce in a thread-count-dependent order, so only equal thread counts give
-    bitwise equal actions in process and in the runtime.
+    bitwise equal actions in process and in the runtime. ``environment``
+    (:func:`worker_environment`) is set before the worker's first GL context is created, which
+    is when llvmpipe reads ``LP_NUM_THREADS``; the pool's workers also inherit it from the spawn.
     """
     import torch
 
+    if environment:
+        os.environ.update(environment)
     cv2.setNumThreads(1)
     torch.set_num_threads(1)
     # Simulated time does not pass while the policy plans: the budget is reported, not warned per step.
@@ -347,9 +393,7 @@ def run_trials(specs: Sequence[TrialSpec], ctx: EvalContext, workers: int = 0,
                 results[index] = run_trial(spec, ctx, record[index])
                 bar.update()
         else:
-            # spawn: a fresh interpreter per worker, so no GL or MuJoCo state is inherited by fork.
-            context = multiprocessing.get_context("spawn")
-            with ProcessPoolExecutor(max_workers=n_workers, mp_context=context, initializer=init_worker) as pool:
+            with worker_pool(n_workers) as pool:
                 futures = {pool.submit(run_trial, spec, ctx, record[index]): index for index, spec in enumerate(specs)}
                 for future in as_completed(futures):
                     results[futures[future]] = future.result()
