@@ -33,6 +33,8 @@ def test_oracle_gets_further_than_random_and_the_tug_decides_both(context) -> No
     specs = [TrialSpec("oracle", "seen", "bag04", "VC", 2), TrialSpec("random", "seen", "bag04", "VC", 0)]
     oracle, random = run_trials(specs, context, workers=1, progress=False)
     assert oracle["reached"]["S1"] and oracle["stage_reached"] > random["stage_reached"], oracle
+    # Recorded before the knot check's solid angles were batched (issue 20): the same stages and last tug.
+    assert oracle["stage_reached"] == 1 and oracle["steps"] == 80 and oracle["tug"]["min_distance"] == 0.0918, oracle
     assert not random["success"] and random["stage_reached"] == 0, random
     # A trial that ran to its end without a knot was tugged once more at the end, and came apart.
     for trial in (oracle, random):

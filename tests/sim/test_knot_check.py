@@ -9,7 +9,7 @@ import pytest
 
 from dexknot.config import KnotParams, RobotParams
 from dexknot.sim.knot_check import (KnotObservation, StagedKnotCheck, check_episode, close_through_rim,
-                                    eye_crossings, linking_number)
+                                    eye_crossings, linking_number, solid_angle)
 
 RIM = 1.0
 N = 25
@@ -85,6 +85,51 @@ def test_eye_crossings_count_a_move_through_the_loop_with_its_sign() -> None:
     crossings = eye_crossings(start, end, loop)
     assert crossings[1] == 0 and crossings[2] == 0 and abs(crossings[0]) == 1
     assert eye_crossings(end, start, loop)[0] == -crossings[0]
+
+
+def _solid_angle_of_vectors(points: np.ndarray, loop: np.ndarray) -> np.ndarray:
+    """The fan solid angle (P,) with numpy's vector products, one loop at a time."""
+    a = (loop.mean(axis=0) - points)[:, None, :]
+    b = loop[None] - points[:, None, :]
+    c = np.roll(b, -1, axis=1)
+    la, lb, lc = (np.linalg.norm(v, axis=-1) for v in (a, b, c))
+    numerator = np.sum(a * np.cross(b, c), axis=-1)
+    denominator = (la * lb * lc + np.sum(a * b, axis=-1) * lc + np.sum(a * c, axis=-1) * lb
+                   + np.sum(b * c, axis=-1) * la)
+    return np.sum(2.0 * np.arctan2(numerator, denominator), axis=1)
+
+
+def _crossings_per_sub_move(start, end, loop, loop_end, substeps):
+    """Eye crossings by their definition: the 4 pi jumps of the solid angle, one sub-move at a time."""
+    total = np.zeros(len(start), dtype=int)
+    previous = _solid_angle_of_vectors(start, loop)
+    for k in range(1, substeps + 1):
+        w = k / substeps
+        current = _solid_angle_of_vectors((1.0 - w) * start + w * end, (1.0 - w) * loop + w * loop_end)
+        change = current - previous
+        continuous = (change + 2.0 * np.pi) % (4.0 * np.pi) - 2.0 * np.pi
+        total += np.rint((change - continuous) / (4.0 * np.pi)).astype(int)
+        previous = current
+    return total
+
+
+def test_batched_eye_crossings_equal_the_sub_move_definition_bitwise() -> None:
+    # The knot check's verdicts (S1 and everything after it) must not change with the batched,
+    # per-coordinate computation: the solid angles are bitwise those of the vector formula.
+    rng = np.random.default_rng(0)
+    crossed = 0
+    for trial in range(60):
+        p, k = rng.integers(1, 30), rng.integers(3, 30)
+        loop = rng.normal(size=(k, 3)) * 0.1
+        loop_end = loop + rng.normal(size=(k, 3)) * 0.02
+        start = rng.normal(size=(p, 3)) * 0.15
+        end = start + rng.normal(size=(p, 3)) * rng.choice([0.01, 0.1, 0.3])
+        np.testing.assert_array_equal(solid_angle(start, loop), _solid_angle_of_vectors(start, loop))
+        for substeps in (1, 8):
+            got = eye_crossings(start, end, loop, loop_end, substeps)
+            np.testing.assert_array_equal(got, _crossings_per_sub_move(start, end, loop, loop_end, substeps))
+            crossed += bool(np.any(got != 0))
+    assert crossed > 10
 
 
 def test_eye_crossings_count_the_loop_sweeping_over_a_resting_point() -> None:

@@ -94,24 +94,33 @@ def solid_angle(points: np.ndarray, loop: np.ndarray) -> np.ndarray:
     """Solid angle (sr) a closed loop subtends at each point, through its centroid fan of triangles.
 
     Summed per triangle (Van Oosterom & Strackee 1983). The value is continuous in the point
-    and the loop except across the fan surface, where it jumps by 4 pi.
+    and the loop except across the fan surface, where it jumps by 4 pi. Leading batch axes
+    (``...``, e.g. the sub-moves of :func:`eye_crossings`) are computed in one go, each batch
+    element bitwise as on its own.
 
     Args:
-        points: (P, 3) positions (m).
-        loop: (K, 3) closed loop.
+        points: (..., P, 3) positions (m).
+        loop: (..., K, 3) closed loop.
     Returns:
-        (P,) solid angles.
+        (..., P) solid angles.
     """
     loop = np.asarray(loop, float)
-    centre = loop.mean(axis=0)
-    a = (centre - points)[:, None, :]  # (P, 1, 3)
-    b = loop[None] - points[:, None, :]  # (P, K, 3)
-    c = np.roll(b, -1, axis=1)
-    la, lb, lc = (np.linalg.norm(v, axis=-1) for v in (a, b, c))
-    numerator = np.sum(a * np.cross(b, c), axis=-1)
-    denominator = (la * lb * lc + np.sum(a * b, axis=-1) * lc + np.sum(a * c, axis=-1) * lb
-                   + np.sum(b * c, axis=-1) * la)
-    return np.sum(2.0 * np.arctan2(numerator, denominator), axis=1)
+    points = np.asarray(points, float)
+    centre = loop.mean(axis=-2)
+    # Per coordinate planes (..., P, K): the arithmetic of vectors (..., 3) with their dot and
+    # cross products written out, in the order np.sum, np.linalg.norm and np.cross use.
+    a = [(centre[..., None, i] - points[..., i])[..., None] for i in range(3)]  # (..., P, 1)
+    b = [loop[..., None, :, i] - points[..., :, None, i] for i in range(3)]  # (..., P, K)
+    c = [np.roll(v, -1, axis=-1) for v in b]
+
+    def dot(u: list[np.ndarray], v: list[np.ndarray]) -> np.ndarray:
+        return u[0] * v[0] + u[1] * v[1] + u[2] * v[2]
+
+    la, lb, lc = (np.sqrt(dot(v, v)) for v in (a, b, c))
+    cross = [b[1] * c[2] - b[2] * c[1], b[2] * c[0] - b[0] * c[2], b[0] * c[1] - b[1] * c[0]]
+    numerator = dot(a, cross)
+    denominator = la * lb * lc + dot(a, b) * lc + dot(a, c) * lb + dot(b, c) * la
+    return np.sum(2.0 * np.arctan2(numerator, denominator), axis=-1)
 
 
 def eye_crossings(start: np.ndarray, end: np.ndarray, loop: np.ndarray, loop_end: np.ndarray | None = None,
@@ -123,7 +132,9 @@ def eye_crossings(start: np.ndarray, end: np.ndarray, loop: np.ndarray, loop_end
     :func:`solid_angle` at a point within a sub-move, so the loop sweeping over a resting point
     counts exactly like the point passing through the loop. The continuous change of the solid
     angle within one sub-move must stay below 2 pi (near the middle of a loop of radius R it
-    changes by about 2 pi / R per metre of travel; faster moves need more substeps).
+    changes by about 2 pi / R per metre of travel; faster moves need more substeps). The
+    sub-moves' solid angles are one batched :func:`solid_angle` (the knot check runs this
+    every control step).
 
     Args:
         start, end: (P, 3) positions of P points at two consecutive steps (m).
@@ -135,16 +146,12 @@ def eye_crossings(start: np.ndarray, end: np.ndarray, loop: np.ndarray, loop_end
     start, end = np.asarray(start, float), np.asarray(end, float)
     loop = np.asarray(loop, float)
     loop_end = loop if loop_end is None else np.asarray(loop_end, float)
-    total = np.zeros(len(start), dtype=int)
-    previous = solid_angle(start, loop)
-    for k in range(1, substeps + 1):
-        w = k / substeps
-        current = solid_angle((1.0 - w) * start + w * end, (1.0 - w) * loop + w * loop_end)
-        change = current - previous
-        continuous = (change + 2.0 * np.pi) % (4.0 * np.pi) - 2.0 * np.pi
-        total += np.rint((change - continuous) / (4.0 * np.pi)).astype(int)
-        previous = current
-    return total
+    w = (np.arange(1, substeps + 1) / substeps)[:, None, None]
+    points = np.concatenate([start[None], (1.0 - w) * start + w * end])
+    loops = np.concatenate([loop[None], (1.0 - w) * loop + w * loop_end])
+    change = np.diff(solid_angle(points, loops), axis=0)  # (substeps, P)
+    continuous = (change + 2.0 * np.pi) % (4.0 * np.pi) - 2.0 * np.pi
+    return np.rint((change - continuous) / (4.0 * np.pi)).astype(int).sum(axis=0)
 
 
 def _polyline_distance(point: np.ndarray, polyline: np.ndarray) -> np.ndarray:
