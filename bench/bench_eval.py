@@ -1,13 +1,19 @@
-"""Benchmark of the closed-loop evaluation: simulated control steps per second per method.
+"""Benchmark of the closed-loop evaluation: per-step cost breakdown, trials per hour, the DP3 cloud.
 
-Run as ``python bench/bench_eval.py [--params params.yaml] [--steps 40]``; writes
-``reports/bench/eval.json``. A step includes physics (50 substeps), head RGB-D rendering
-with depth noise, the method's perception (online keypoints / DP3 cloud / DP image), the
-controller and DDIM sampling of a chunk every ``n_action_steps`` steps. Policies and the
-encoder have the default params' architecture; their weights are untrained (the speed does
-not depend on them) unless ``--policy-dir`` and the demos encoder files point at trained
-ones. Measured on one core (one trial per method) and with every core (one trial per core
-and method); the default evaluation's wall time is estimated from the one-core rates.
+Run as ``python bench/bench_eval.py [--params params.yaml] [--steps 40] [--trial-steps N]``;
+writes ``reports/bench/eval.json``. A step includes physics (50 substeps), head RGB-D rendering
+(one lit pass) with depth noise, the method's perception (online keypoints / DP3 cloud / DP
+image), the controller and DDIM sampling of a chunk every ``n_action_steps`` steps, and the
+knot check. Policies and the encoder have the default params' architecture; their weights are
+untrained (the speed does not depend on them) unless ``--policy-dir`` and the demos encoder
+files point at trained ones.
+
+Measured: each method's per-step milliseconds by phase on one core (one ``--steps`` trial,
+:data:`dexknot.sim.episode.PHASES`); DexKnot's throughput with one worker per core
+(``--throughput-trials`` trials of ``--trial-steps`` steps, default ``evaluate.steps``, process
+start-up included); the DP3 cloud (``demos.policy_cloud``) of a rendered robot frame. The
+default and the paper-scale evaluation (3 methods x 2 splits x 5 states x 50 trials) are
+estimated from these.
 """
 
 from __future__ import annotations
@@ -30,6 +36,7 @@ from dexknot.config import load_params  # noqa: E402
 from dexknot.core.seeds import stage_seed  # noqa: E402
 from dexknot.evaluation.closed_loop import TrialSpec, eval_context, plan_trials, run_trials  # noqa: E402
 from dexknot.policy.demo_preprocess import episode_inputs  # noqa: E402
+from dexknot.sim.episode import PHASES  # noqa: E402
 
 
 def untrained_models(params, folder: Path) -> tuple[str, str, str]:
@@ -69,6 +76,7 @@ def untrained_models(params, folder: Path) -> tuple[str, str, str]:
 
 
 def measure(params, specs, policy_dir, checkpoint, reference, steps, workers) -> dict:
+    """Run ``specs`` (``steps`` control steps each) on ``workers`` processes; rates and per-step phase costs."""
     demos = replace(params.demos, encoder_checkpoint=checkpoint, reference=reference)
     inputs = episode_inputs(demos, params.track.tracker, params.track.keypoints, 0, None,
                             similarity_threshold=params.encoder.similarity_threshold)
@@ -80,40 +88,90 @@ def measure(params, specs, policy_dir, checkpoint, reference, steps, workers) ->
     wall = time.perf_counter() - start
     n_steps = sum(r["steps"] for r in results)
     plan = [r["controller"]["step_s_max"] for r in results if "controller" in r]
+    phases = {phase: sum(r["phase_seconds"][phase] for r in results) for phase in PHASES}
+    step_ms = {phase: round(1e3 * phases[phase] / max(n_steps, 1), 2) for phase in PHASES if phase != "world"}
     return {"trials": len(results), "workers": workers, "steps": n_steps, "wall_seconds": round(wall, 2),
             "control_steps_per_second": round(n_steps / wall, 3),
+            "step_ms": {**step_ms, "total": round(sum(step_ms.values()), 2)},
+            "world_seconds_per_trial": round(phases["world"] / len(results), 3),
             "controller_step_ms_max": round(1e3 * float(np.max(plan)), 2) if plan else None}
+
+
+def cloud_ms(params, repeats: int) -> dict:
+    """Milliseconds of DP3's cloud (``demos.policy_cloud``) from a noisy head-camera frame of the robot world."""
+    from dexknot.perception.geometry import build_cloud
+    from dexknot.sim.camera import HeadCamera, camera_to_base
+    from dexknot.sim.catalog import load_catalog
+    from dexknot.sim.depth_noise import apply_depth_noise, to_depth_units
+    from dexknot.sim.manual_video import DEPTH_SCALE
+    from dexknot.sim.robot_world import build_robot_world
+
+    synth = params.synth
+    world = build_robot_world(load_catalog(params.evaluate.catalog).bags["bag04"], "VC", synth, params.robot,
+                              params.knot, np.random.default_rng(0))
+    camera = HeadCamera(world.model, "head", synth.world.zfar)
+    try:
+        frame = camera.render(world.data, labels=False)
+    finally:
+        camera.close()
+    rng = np.random.default_rng(0)
+    depth = to_depth_units(apply_depth_noise(frame.depth, camera.intrinsics.fx, synth.depth_noise, rng), DEPTH_SCALE)
+    to_base = camera_to_base(world.data, "head")
+    times = []
+    for _ in range(repeats + 1):
+        start = time.perf_counter()
+        cloud = build_cloud(depth, None, camera.intrinsics, DEPTH_SCALE, to_base, params.demos.policy_cloud, rng)
+        times.append(time.perf_counter() - start)
+    return {"median_ms": round(1e3 * float(np.median(times[1:])), 2), "repeats": repeats, "counts": cloud.counts}
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--params", default="params.yaml")
-    parser.add_argument("--steps", type=int, default=40, help="control steps per measured trial")
+    parser.add_argument("--steps", type=int, default=40, help="control steps of each method's one-core trial")
+    parser.add_argument("--trial-steps", type=int, help="control steps of the throughput trials "
+                                                        "(default evaluate.steps)")
+    parser.add_argument("--throughput-trials", type=int, help="DexKnot trials on all cores (default 2 per core)")
+    parser.add_argument("--cloud-repeats", type=int, default=20)
     parser.add_argument("--policy-dir", help="trained policies (default: untrained, default architecture)")
     args = parser.parse_args()
     params = load_params(args.params)
     cores = os.cpu_count() or 1
+    trial_steps = args.trial_steps or params.evaluate.steps
+    n_throughput = args.throughput_trials or 2 * cores
     with tempfile.TemporaryDirectory() as tmp:
         policy_dir, checkpoint, reference = untrained_models(params, Path(tmp))
         if args.policy_dir:
             policy_dir, checkpoint, reference = args.policy_dir, params.demos.encoder_checkpoint, params.demos.reference
-        per_method = {}
-        for method in ("dexknot", "dp3", "dp"):
-            one = [TrialSpec(method, "seen", "bag04", "VC", 0)]
-            every = [TrialSpec(method, "seen", "bag04", "VC", t) for t in range(cores)]
-            per_method[method] = {"one_core": measure(params, one, policy_dir, checkpoint, reference, args.steps, 1),
-                                  "all_cores": measure(params, every, policy_dir, checkpoint, reference, args.steps,
-                                                       cores)}
-    default = plan_trials(params.evaluate)
-    # Core-seconds of the default evaluation at each method's one-core rate, spread over the cores.
-    core_seconds = sum(params.evaluate.steps / per_method[s.method]["one_core"]["control_steps_per_second"]
-                       for s in default if s.method in per_method)
+        per_method = {method: {"one_core": measure(params, [TrialSpec(method, "seen", "bag04", "VC", 0)], policy_dir,
+                                                   checkpoint, reference, args.steps, 1)}
+                      for method in ("dexknot", "dp3", "dp")}
+        specs = [TrialSpec("dexknot", "seen", "bag04", "VC", t) for t in range(n_throughput)]
+        throughput = measure(params, specs, policy_dir, checkpoint, reference, trial_steps, cores)
+    # Trials that stop early (instability, an untrained policy) are shorter: the full-length rate is the bound.
+    throughput["trials_per_hour"] = round(3600 * throughput["trials"] / throughput["wall_seconds"], 1)
+    throughput["trials_per_hour_full_length"] = round(
+        3600 * throughput["control_steps_per_second"] / params.evaluate.steps, 1)
+
+    def trial_seconds(method: str, steps: int) -> float:
+        one = per_method[method]["one_core"]
+        return one["world_seconds_per_trial"] + steps * one["step_ms"]["total"] / 1e3
+
+    def estimate(specs: list[TrialSpec]) -> dict:
+        core_seconds = sum(trial_seconds(s.method, params.evaluate.steps) for s in specs if s.method in per_method)
+        return {"trials": len(specs), "steps": params.evaluate.steps, "core_seconds_estimate": round(core_seconds, 1),
+                "wall_hours_estimate": round(core_seconds / min(cores, len(specs)) / 3600, 2)}
+
+    paper = replace(params.evaluate, methods=["dexknot", "dp3", "dp"], deformations=["VC", "HC", "DC", "TF", "IF"],
+                    trials=50)
     result = {"steps_per_trial": args.steps, "trained_weights": bool(args.policy_dir), "methods": per_method,
-              "default_evaluation": {"trials": len(default), "steps": params.evaluate.steps,
-                                     "core_seconds_estimate": round(core_seconds, 1),
-                                     "wall_seconds_estimate": round(core_seconds / min(cores, len(default)), 1),
-                                     "note": "full-length trials (failing ones may stop early on instability), "
-                                             "one-core rates, no process start-up"}}
+              "dexknot_throughput": throughput, "dp3_cloud": cloud_ms(params, args.cloud_repeats),
+              "default_evaluation": estimate(plan_trials(params.evaluate)),
+              "paper_evaluation": {**estimate(plan_trials(paper)),
+                                   "overrides": "evaluate.methods=[dexknot,dp3,dp] "
+                                                "evaluate.deformations=[VC,HC,DC,TF,IF] evaluate.trials=50"},
+              "note": "estimates: full-length trials at the one-core per-step costs, spread over the cores "
+                      "(oracle and random rows at zero cost); no process start-up"}
     print(write_result("eval", result))
 
 

@@ -13,8 +13,9 @@ each step's physics. Nothing here writes files.
 
 from __future__ import annotations
 
+import time
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any, Protocol
 
 import mujoco
@@ -35,6 +36,10 @@ from dexknot.sim.robot_world import RobotWorld, build_robot_world
 
 SOURCE = "synthetic:dexknot.sim.expert"
 FINGERTIPS = ("index_tip", "thumb_tip")
+# Where an episode's time goes (SimulatedEpisode.phase_seconds): world building and settling, head
+# rendering, depth noise, the commander (perception and policy), physics (control period, grasp
+# welds, instability test), the knot check (staged predicates and tugs).
+PHASES = ("world", "render", "depth_noise", "commander", "physics", "knot_check")
 
 
 @dataclass
@@ -116,6 +121,7 @@ class SimulatedEpisode:
     unstable: str | None
     commander: Commander
     start_rejections: int = 0
+    phase_seconds: dict[str, float] = field(default_factory=dict)  # wall seconds per PHASES entry
 
 
 def simulate_episode(bag: BagSpec, deformation: str, synth: SynthParams, robot: RobotParams, knot: KnotParams,
@@ -132,8 +138,18 @@ def simulate_episode(bag: BagSpec, deformation: str, synth: SynthParams, robot: 
     steps, and it tugs once more after the last step (success = a tug held: S4). The start state
     is untied (:func:`dexknot.sim.robot_world.build_robot_world`). ``record_images`` keeps every
     rendered frame in the result (the evaluation only passes them on); ``stop_on_success`` ends
-    the episode once the knot held.
+    the episode once the knot held. The result's ``phase_seconds`` says where the wall time went
+    (:data:`PHASES`).
     """
+    seconds = dict.fromkeys(PHASES, 0.0)
+    clock = time.perf_counter()
+
+    def lap(phase: str) -> None:
+        nonlocal clock
+        now = time.perf_counter()
+        seconds[phase] += now - clock
+        clock = now
+
     rng = np.random.default_rng(seed)
     world_rng, commander_rng, noise_rng = (np.random.default_rng(s) for s in rng.bit_generator.seed_seq.spawn(3))
     world = build_robot_world(bag, deformation, synth, robot, knot, world_rng)
@@ -146,6 +162,7 @@ def simulate_episode(bag: BagSpec, deformation: str, synth: SynthParams, robot: 
     qpos, actions, rgbs, depths, keypoints = [], [], [], [], []
     unstable = None
     previous_vertices = _handle_vertices(world)
+    lap("world")
     try:
         for step in range(steps):
             # MuJoCo joint limits are soft (a few mrad of penetration); an encoder reports within range.
@@ -153,16 +170,20 @@ def simulate_episode(bag: BagSpec, deformation: str, synth: SynthParams, robot: 
             keypoints.append(keypoints_from_handles(world.vertices("left"), world.vertices("right")))
             rgb = depth = None
             if camera is not None:
+                # The segmentation pass is not needed here: one lit pass gives RGB and depth.
                 frame = camera.render(d, labels=False)
                 rgb = frame.rgb
+                lap("render")
                 noisy = (apply_depth_noise(frame.depth, camera.intrinsics.fx, synth.depth_noise, noise_rng)
                          if synth.depth_noise.enabled else frame.depth)
                 depth = to_depth_units(noisy, DEPTH_SCALE)
                 if record_images:
                     rgbs.append(rgb)
                     depths.append(depth)
+                lap("depth_noise")
             command = commander.command(StepObservation(step, qpos[-1], keypoints[-1], rgb, depth))
             actions.append(command)
+            lap("commander")
             world.robot.set_ctrl(d, command)
             for _ in range(substeps):
                 mujoco.mj_step(m, d)
@@ -170,6 +191,7 @@ def simulate_episode(bag: BagSpec, deformation: str, synth: SynthParams, robot: 
             commander.after_step(world)
             world.grasps.update(d, command)
             unstable = _instability(world, synth, previous_vertices, substeps * synth.physics.timestep)
+            lap("physics")
             if unstable is not None:
                 break
             previous_vertices = _handle_vertices(world)
@@ -179,6 +201,7 @@ def simulate_episode(bag: BagSpec, deformation: str, synth: SynthParams, robot: 
                 break
             if check.tug_due():
                 check.record_tug(tug_world(world, knot))
+            lap("knot_check")
             if stop_on_success and check.result.success:
                 break
         if unstable is None and not check.result.success and actions:
@@ -186,10 +209,12 @@ def simulate_episode(bag: BagSpec, deformation: str, synth: SynthParams, robot: 
     finally:
         if camera is not None:
             camera.close()
+    lap("knot_check")
     n = len(actions)
     return SimulatedEpisode(qpos=np.asarray(qpos[:n]), action=np.asarray(actions), rgb=rgbs[:n], depth=depths[:n],
                             keypoints_gt=np.asarray(keypoints[:n]), camera=camera_info, knot=check.result,
-                            unstable=unstable, commander=commander, start_rejections=world.start_rejections)
+                            unstable=unstable, commander=commander, start_rejections=world.start_rejections,
+                            phase_seconds={k: round(v, 4) for k, v in seconds.items()})
 
 
 class ExpertCommander:
