@@ -9,7 +9,7 @@ untrained (the speed does not depend on them) unless ``--policy-dir`` and the de
 files point at trained ones.
 
 Measured: each method's per-step milliseconds by phase on one core (one ``--steps`` trial,
-:data:`dexknot.sim.episode.PHASES`); DexKnot's throughput with one worker per core
+:data:`dexknot.sim.episode.PHASES`; world building and the tugs per trial); DexKnot's throughput with one worker per core
 (``--throughput-trials`` trials of ``--trial-steps`` steps, default ``evaluate.steps``, process
 start-up included); the DP3 cloud (``demos.policy_cloud``) of a rendered robot frame. The
 default and the paper-scale evaluation (3 methods x 2 splits x 5 states x 50 trials) are
@@ -89,11 +89,14 @@ def measure(params, specs, policy_dir, checkpoint, reference, steps, workers) ->
     n_steps = sum(r["steps"] for r in results)
     plan = [r["controller"]["step_s_max"] for r in results if "controller" in r]
     phases = {phase: sum(r["phase_seconds"][phase] for r in results) for phase in PHASES}
-    step_ms = {phase: round(1e3 * phases[phase] / max(n_steps, 1), 2) for phase in PHASES if phase != "world"}
+    # World building and the tugs (mostly the one after the last step) are per trial, the rest per step.
+    step_ms = {phase: round(1e3 * phases[phase] / max(n_steps, 1), 2) for phase in PHASES
+               if phase not in ("world", "tug")}
     return {"trials": len(results), "workers": workers, "steps": n_steps, "wall_seconds": round(wall, 2),
             "control_steps_per_second": round(n_steps / wall, 3),
             "step_ms": {**step_ms, "total": round(sum(step_ms.values()), 2)},
             "world_seconds_per_trial": round(phases["world"] / len(results), 3),
+            "tug_seconds_per_trial": round(phases["tug"] / len(results), 3),
             "controller_step_ms_max": round(1e3 * float(np.max(plan)), 2) if plan else None}
 
 
@@ -155,7 +158,7 @@ def main() -> None:
 
     def trial_seconds(method: str, steps: int) -> float:
         one = per_method[method]["one_core"]
-        return one["world_seconds_per_trial"] + steps * one["step_ms"]["total"] / 1e3
+        return one["world_seconds_per_trial"] + one["tug_seconds_per_trial"] + steps * one["step_ms"]["total"] / 1e3
 
     def estimate(specs: list[TrialSpec]) -> dict:
         core_seconds = sum(trial_seconds(s.method, params.evaluate.steps) for s in specs if s.method in per_method)

@@ -38,8 +38,8 @@ SOURCE = "synthetic:dexknot.sim.expert"
 FINGERTIPS = ("index_tip", "thumb_tip")
 # Where an episode's time goes (SimulatedEpisode.phase_seconds): world building and settling, head
 # rendering, depth noise, the commander (perception and policy), physics (control period, grasp
-# welds, instability test), the knot check (staged predicates and tugs).
-PHASES = ("world", "render", "depth_noise", "commander", "physics", "knot_check")
+# welds, instability test), the knot check's staged predicates, its tugs (on claims and at the end).
+PHASES = ("world", "render", "depth_noise", "commander", "physics", "knot_check", "tug")
 
 
 @dataclass
@@ -196,12 +196,13 @@ def simulate_episode(bag: BagSpec, deformation: str, synth: SynthParams, robot: 
                 break
             previous_vertices = _handle_vertices(world)
             check.update(knot_observation(world))
+            lap("knot_check")
             if check.result.passage is not None:
                 unstable = check.result.passage
                 break
             if check.tug_due():
                 check.record_tug(tug_world(world, knot))
-            lap("knot_check")
+                lap("tug")
             if stop_on_success and check.result.success:
                 break
         if unstable is None and not check.result.success and actions:
@@ -209,7 +210,7 @@ def simulate_episode(bag: BagSpec, deformation: str, synth: SynthParams, robot: 
     finally:
         if camera is not None:
             camera.close()
-    lap("knot_check")
+    lap("tug")
     n = len(actions)
     return SimulatedEpisode(qpos=np.asarray(qpos[:n]), action=np.asarray(actions), rgb=rgbs[:n], depth=depths[:n],
                             keypoints_gt=np.asarray(keypoints[:n]), camera=camera_info, knot=check.result,
