@@ -88,15 +88,17 @@ def measure(params, specs, policy_dir, checkpoint, reference, steps, workers) ->
     wall = time.perf_counter() - start
     n_steps = sum(r["steps"] for r in results)
     plan = [r["controller"]["step_s_max"] for r in results if "controller" in r]
-    phases = {phase: sum(r["phase_seconds"][phase] for r in results) for phase in PHASES}
     # World building and the tugs (mostly the one after the last step) are per trial, the rest per step.
-    step_ms = {phase: round(1e3 * phases[phase] / max(n_steps, 1), 2) for phase in PHASES
-               if phase not in ("world", "tug")}
-    return {"trials": len(results), "workers": workers, "steps": n_steps, "wall_seconds": round(wall, 2),
-            "control_steps_per_second": round(n_steps / wall, 3),
-            "step_ms": {**step_ms, "total": round(sum(step_ms.values()), 2)},
-            "world_seconds_per_trial": round(phases["world"] / len(results), 3),
-            "tug_seconds_per_trial": round(phases["tug"] / len(results), 3),
+    out = {"trials": len(results), "workers": workers, "steps": n_steps, "wall_seconds": round(wall, 2),
+           "control_steps_per_second": round(n_steps / wall, 3)}
+    for key, field in (("cpu", "phase_cpu_seconds"), ("wall", "phase_seconds")):
+        phases = {phase: sum(r[field][phase] for r in results) for phase in PHASES}
+        step_ms = {phase: round(1e3 * phases[phase] / max(n_steps, 1), 2) for phase in PHASES
+                   if phase not in ("world", "tug")}
+        out[f"{key}_step_ms"] = {**step_ms, "total": round(sum(step_ms.values()), 2)}
+        out[f"{key}_seconds_per_trial"] = {"world": round(phases["world"] / len(results), 3),
+                                           "tug": round(phases["tug"] / len(results), 3)}
+    return {**out,
             "controller_step_ms_max": round(1e3 * float(np.max(plan)), 2) if plan else None}
 
 
@@ -120,12 +122,15 @@ def cloud_ms(params, repeats: int) -> dict:
     rng = np.random.default_rng(0)
     depth = to_depth_units(apply_depth_noise(frame.depth, camera.intrinsics.fx, synth.depth_noise, rng), DEPTH_SCALE)
     to_base = camera_to_base(world.data, "head")
-    times = []
+    times, cpu_times = [], []
     for _ in range(repeats + 1):
-        start = time.perf_counter()
+        start, cpu_start = time.perf_counter(), time.process_time()
         cloud = build_cloud(depth, None, camera.intrinsics, DEPTH_SCALE, to_base, params.demos.policy_cloud, rng)
         times.append(time.perf_counter() - start)
-    return {"median_ms": round(1e3 * float(np.median(times[1:])), 2), "repeats": repeats, "counts": cloud.counts}
+        cpu_times.append(time.process_time() - cpu_start)
+    return {"median_ms": round(1e3 * float(np.median(times[1:])), 2),
+            "median_cpu_ms": round(1e3 * float(np.median(cpu_times[1:])), 2), "repeats": repeats,
+            "counts": cloud.counts}
 
 
 def main() -> None:
@@ -156,25 +161,30 @@ def main() -> None:
     throughput["trials_per_hour_full_length"] = round(
         3600 * throughput["control_steps_per_second"] / params.evaluate.steps, 1)
 
-    def trial_seconds(method: str, steps: int) -> float:
+    def trial_cpu_seconds(method: str, steps: int) -> float:
         one = per_method[method]["one_core"]
-        return one["world_seconds_per_trial"] + one["tug_seconds_per_trial"] + steps * one["step_ms"]["total"] / 1e3
+        return sum(one["cpu_seconds_per_trial"].values()) + steps * one["cpu_step_ms"]["total"] / 1e3
+
+    # CPU time, unlike wall time, does not count waiting for a shared core: the estimate of a quiet machine.
+    per_method_cpu = {method: round(trial_cpu_seconds(method, params.evaluate.steps), 2) for method in per_method}
+    throughput["trials_per_hour_from_cpu"] = round(3600 * cores / per_method_cpu["dexknot"], 1)
 
     def estimate(specs: list[TrialSpec]) -> dict:
-        core_seconds = sum(trial_seconds(s.method, params.evaluate.steps) for s in specs if s.method in per_method)
+        core_seconds = sum(per_method_cpu[s.method] for s in specs if s.method in per_method)
         return {"trials": len(specs), "steps": params.evaluate.steps, "core_seconds_estimate": round(core_seconds, 1),
                 "wall_hours_estimate": round(core_seconds / min(cores, len(specs)) / 3600, 2)}
 
     paper = replace(params.evaluate, methods=["dexknot", "dp3", "dp"], deformations=["VC", "HC", "DC", "TF", "IF"],
                     trials=50)
     result = {"steps_per_trial": args.steps, "trained_weights": bool(args.policy_dir), "methods": per_method,
+              "full_trial_cpu_seconds": per_method_cpu,
               "dexknot_throughput": throughput, "dp3_cloud": cloud_ms(params, args.cloud_repeats),
               "default_evaluation": estimate(plan_trials(params.evaluate)),
               "paper_evaluation": {**estimate(plan_trials(paper)),
                                    "overrides": "evaluate.methods=[dexknot,dp3,dp] "
                                                 "evaluate.deformations=[VC,HC,DC,TF,IF] evaluate.trials=50"},
-              "note": "estimates: full-length trials at the one-core per-step costs, spread over the cores "
-                      "(oracle and random rows at zero cost); no process start-up"}
+              "note": "estimates: full-length trials at the one-core CPU costs (world, steps, tugs), spread over the "
+                      "cores (oracle and random rows at zero cost); no process start-up"}
     print(write_result("eval", result))
 
 

@@ -285,15 +285,16 @@ def trial_result(spec: TrialSpec, episode: SimulatedEpisode, keypoint_errors: Se
                  seconds: float) -> dict[str, Any]:
     """A trial's result: ``success`` (the knot held the tug, stable physics), ``stage_reached``, ``reached`` per
     stage, ``unstable``, ``steps``, ``tug`` (the last tug's measurements), ``start_rejections``,
-    ``keypoint_error_m`` (mean, or None), ``seconds``, ``phase_seconds`` (where they went:
-    :data:`dexknot.sim.episode.PHASES`)."""
+    ``keypoint_error_m`` (mean, or None), ``seconds``, ``phase_seconds`` and ``phase_cpu_seconds`` (where the wall
+    and CPU time went: :data:`dexknot.sim.episode.PHASES`)."""
     knot = episode.knot
     error = float(np.mean(keypoint_errors)) if keypoint_errors else None
     return {**dataclasses.asdict(spec), "trial_id": spec.trial_id,
             "success": bool(episode.unstable is None and knot.success), "stage_reached": knot.stage_reached,
             "reached": {s: knot.reached[s] is not None for s in STAGES}, "unstable": episode.unstable,
             "steps": len(episode.action), "tug": knot.tug, "start_rejections": episode.start_rejections,
-            "keypoint_error_m": error, "seconds": seconds, "phase_seconds": episode.phase_seconds}
+            "keypoint_error_m": error, "seconds": seconds, "phase_seconds": episode.phase_seconds,
+            "phase_cpu_seconds": episode.phase_cpu_seconds}
 
 
 def run_trial(spec: TrialSpec, ctx: EvalContext, record: bool | None = None) -> dict[str, Any]:

@@ -122,6 +122,7 @@ class SimulatedEpisode:
     commander: Commander
     start_rejections: int = 0
     phase_seconds: dict[str, float] = field(default_factory=dict)  # wall seconds per PHASES entry
+    phase_cpu_seconds: dict[str, float] = field(default_factory=dict)  # CPU seconds (all threads) per entry
 
 
 def simulate_episode(bag: BagSpec, deformation: str, synth: SynthParams, robot: RobotParams, knot: KnotParams,
@@ -138,17 +139,18 @@ def simulate_episode(bag: BagSpec, deformation: str, synth: SynthParams, robot: 
     steps, and it tugs once more after the last step (success = a tug held: S4). The start state
     is untied (:func:`dexknot.sim.robot_world.build_robot_world`). ``record_images`` keeps every
     rendered frame in the result (the evaluation only passes them on); ``stop_on_success`` ends
-    the episode once the knot held. The result's ``phase_seconds`` says where the wall time went
-    (:data:`PHASES`).
+    the episode once the knot held. The result's ``phase_seconds`` and ``phase_cpu_seconds`` say
+    where the wall and the process's CPU time (renderer threads included) went (:data:`PHASES`).
     """
-    seconds = dict.fromkeys(PHASES, 0.0)
-    clock = time.perf_counter()
+    seconds, cpu_seconds = dict.fromkeys(PHASES, 0.0), dict.fromkeys(PHASES, 0.0)
+    clock, cpu_clock = time.perf_counter(), time.process_time()
 
     def lap(phase: str) -> None:
-        nonlocal clock
-        now = time.perf_counter()
+        nonlocal clock, cpu_clock
+        now, cpu_now = time.perf_counter(), time.process_time()
         seconds[phase] += now - clock
-        clock = now
+        cpu_seconds[phase] += cpu_now - cpu_clock
+        clock, cpu_clock = now, cpu_now
 
     rng = np.random.default_rng(seed)
     world_rng, commander_rng, noise_rng = (np.random.default_rng(s) for s in rng.bit_generator.seed_seq.spawn(3))
@@ -215,7 +217,8 @@ def simulate_episode(bag: BagSpec, deformation: str, synth: SynthParams, robot: 
     return SimulatedEpisode(qpos=np.asarray(qpos[:n]), action=np.asarray(actions), rgb=rgbs[:n], depth=depths[:n],
                             keypoints_gt=np.asarray(keypoints[:n]), camera=camera_info, knot=check.result,
                             unstable=unstable, commander=commander, start_rejections=world.start_rejections,
-                            phase_seconds={k: round(v, 4) for k, v in seconds.items()})
+                            phase_seconds={k: round(v, 4) for k, v in seconds.items()},
+                            phase_cpu_seconds={k: round(v, 4) for k, v in cpu_seconds.items()})
 
 
 class ExpertCommander:
