@@ -38,28 +38,34 @@ def apply_depth_noise(depth_m: np.ndarray, focal_px: float, params: SynthDepthNo
     depth = np.asarray(depth_m, dtype=np.float32)
     valid = depth > 0
     fb = np.float32(focal_px * params.baseline)
-    disparity = fb / np.where(valid, depth, np.float32(1.0))
-    disparity += np.float32(params.disparity_noise_px) * rng.standard_normal(depth.shape, dtype=np.float32)
+    # In place where a temporary is not needed: this runs on every rendered frame of an episode.
+    disparity = np.where(valid, depth, np.float32(1.0))
+    np.divide(fb, disparity, out=disparity)
+    noise = rng.standard_normal(depth.shape, dtype=np.float32)
+    noise *= np.float32(params.disparity_noise_px)
+    disparity += noise
     if params.subpixel_step_px > 0:
         step = np.float32(params.subpixel_step_px)
-        disparity = np.round(disparity / step) * step
+        disparity /= step
+        np.round(disparity, out=disparity)
+        disparity *= step
     ok = valid & (disparity > 0)
     out = np.zeros_like(depth)
     np.divide(fb, disparity, out=out, where=ok)
     # Edges: a large jump to any 4-neighbour marks a discontinuity; a band around it drops out.
-    jump = np.zeros(depth.shape, dtype=np.uint8)
-    dz_x = np.abs(np.diff(depth, axis=1)) > params.edge_threshold
-    dz_y = np.abs(np.diff(depth, axis=0)) > params.edge_threshold
+    jump = np.zeros(depth.shape, dtype=bool)
+    dz_x = cv2.absdiff(depth[:, 1:], depth[:, :-1]) > params.edge_threshold
+    dz_y = cv2.absdiff(depth[1:], depth[:-1]) > params.edge_threshold
     jump[:, 1:] |= dz_x
     jump[:, :-1] |= dz_x
     jump[1:, :] |= dz_y
     jump[:-1, :] |= dz_y
     if params.edge_width_px > 1:
         size = 2 * (params.edge_width_px - 1) + 1
-        jump = cv2.dilate(jump, np.ones((size, size), np.uint8))
+        jump = cv2.dilate(jump.view(np.uint8), np.ones((size, size), np.uint8)).view(bool)
     uniform = rng.random(depth.shape, dtype=np.float32)
     # One uniform draw serves both: edge pixels drop below edge_dropout, others below missing_rate.
-    drop = np.where(jump > 0, uniform < params.edge_dropout, uniform < params.missing_rate)
-    out[drop] = 0.0
-    out[(out < params.min_range) | (out > params.max_range)] = 0.0
+    drop = np.where(jump, uniform < params.edge_dropout, uniform < params.missing_rate)
+    drop |= (out < params.min_range) | (out > params.max_range)
+    np.copyto(out, np.float32(0.0), where=drop)
     return out
