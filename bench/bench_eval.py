@@ -9,11 +9,12 @@ untrained (the speed does not depend on them) unless ``--policy-dir`` and the de
 files point at trained ones.
 
 Measured: each method's per-step milliseconds by phase on one core (one ``--steps`` trial,
-:data:`dexknot.sim.episode.PHASES`; world building and the tugs per trial); DexKnot's throughput with one worker per core
-(``--throughput-trials`` trials of ``--trial-steps`` steps, default ``evaluate.steps``, process
-start-up included); the DP3 cloud (``demos.policy_cloud``) of a rendered robot frame. The
-default and the paper-scale evaluation (3 methods x 2 splits x 5 states x 50 trials) are
-estimated from these.
+:data:`dexknot.sim.episode.PHASES`; world building and the tugs per trial); DexKnot's
+throughput with one worker per core (``--throughput-trials`` trials of ``--trial-steps``
+steps, default ``evaluate.steps``, process start-up included); a robot frame rendered with
+and without labels, and its DP3 cloud (``demos.policy_cloud``). The default and the
+paper-scale evaluation (3 methods x 2 splits x 5 states x 50 trials) are estimated from the
+CPU time per trial.
 """
 
 from __future__ import annotations
@@ -102,8 +103,9 @@ def measure(params, specs, policy_dir, checkpoint, reference, steps, workers) ->
             "controller_step_ms_max": round(1e3 * float(np.max(plan)), 2) if plan else None}
 
 
-def cloud_ms(params, repeats: int) -> dict:
-    """Milliseconds of DP3's cloud (``demos.policy_cloud``) from a noisy head-camera frame of the robot world."""
+def frame_costs(params, repeats: int) -> dict:
+    """Milliseconds (wall and CPU, all threads) of one head-camera frame of the robot world rendered with labels
+    (two passes) and without (one lit pass, the episodes'), and of DP3's cloud (``demos.policy_cloud``) of it."""
     from dexknot.perception.geometry import build_cloud
     from dexknot.sim.camera import HeadCamera, camera_to_base
     from dexknot.sim.catalog import load_catalog
@@ -111,26 +113,33 @@ def cloud_ms(params, repeats: int) -> dict:
     from dexknot.sim.manual_video import DEPTH_SCALE
     from dexknot.sim.robot_world import build_robot_world
 
+    def median_ms(work) -> dict:
+        times, cpu_times = [], []
+        for _ in range(repeats + 1):
+            start, cpu_start = time.perf_counter(), time.process_time()
+            work()
+            times.append(time.perf_counter() - start)
+            cpu_times.append(time.process_time() - cpu_start)
+        return {"median_ms": round(1e3 * float(np.median(times[1:])), 2),
+                "median_cpu_ms": round(1e3 * float(np.median(cpu_times[1:])), 2)}
+
     synth = params.synth
     world = build_robot_world(load_catalog(params.evaluate.catalog).bags["bag04"], "VC", synth, params.robot,
                               params.knot, np.random.default_rng(0))
     camera = HeadCamera(world.model, "head", synth.world.zfar)
     try:
+        render = {"two_passes_with_labels": median_ms(lambda: camera.render(world.data)),
+                  "one_pass": median_ms(lambda: camera.render(world.data, labels=False))}
         frame = camera.render(world.data, labels=False)
     finally:
         camera.close()
     rng = np.random.default_rng(0)
     depth = to_depth_units(apply_depth_noise(frame.depth, camera.intrinsics.fx, synth.depth_noise, rng), DEPTH_SCALE)
     to_base = camera_to_base(world.data, "head")
-    times, cpu_times = [], []
-    for _ in range(repeats + 1):
-        start, cpu_start = time.perf_counter(), time.process_time()
-        cloud = build_cloud(depth, None, camera.intrinsics, DEPTH_SCALE, to_base, params.demos.policy_cloud, rng)
-        times.append(time.perf_counter() - start)
-        cpu_times.append(time.process_time() - cpu_start)
-    return {"median_ms": round(1e3 * float(np.median(times[1:])), 2),
-            "median_cpu_ms": round(1e3 * float(np.median(cpu_times[1:])), 2), "repeats": repeats,
-            "counts": cloud.counts}
+    cloud = build_cloud(depth, None, camera.intrinsics, DEPTH_SCALE, to_base, params.demos.policy_cloud, rng)
+    timed = median_ms(lambda: build_cloud(depth, None, camera.intrinsics, DEPTH_SCALE, to_base,
+                                          params.demos.policy_cloud, rng))
+    return {"repeats": repeats, "render": render, "dp3_cloud": {**timed, "counts": cloud.counts}}
 
 
 def main() -> None:
@@ -140,7 +149,7 @@ def main() -> None:
     parser.add_argument("--trial-steps", type=int, help="control steps of the throughput trials "
                                                         "(default evaluate.steps)")
     parser.add_argument("--throughput-trials", type=int, help="DexKnot trials on all cores (default 2 per core)")
-    parser.add_argument("--cloud-repeats", type=int, default=20)
+    parser.add_argument("--frame-repeats", type=int, default=20, help="repeats of the render and cloud timings")
     parser.add_argument("--policy-dir", help="trained policies (default: untrained, default architecture)")
     args = parser.parse_args()
     params = load_params(args.params)
@@ -178,7 +187,7 @@ def main() -> None:
                     trials=50)
     result = {"steps_per_trial": args.steps, "trained_weights": bool(args.policy_dir), "methods": per_method,
               "full_trial_cpu_seconds": per_method_cpu,
-              "dexknot_throughput": throughput, "dp3_cloud": cloud_ms(params, args.cloud_repeats),
+              "dexknot_throughput": throughput, "frame": frame_costs(params, args.frame_repeats),
               "default_evaluation": estimate(plan_trials(params.evaluate)),
               "paper_evaluation": {**estimate(plan_trials(paper)),
                                    "overrides": "evaluate.methods=[dexknot,dp3,dp] "
