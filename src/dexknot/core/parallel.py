@@ -19,10 +19,11 @@ inherited. ``initializer`` runs once per process before its first task (thread p
 
 from __future__ import annotations
 
+import contextlib
 import multiprocessing
 import os
 import socket
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from typing import Any, TypeVar
 
@@ -71,6 +72,21 @@ def n_workers(requested: int, n_tasks: int) -> int:
     return max(1, min(requested or os.cpu_count() or 1, n_tasks))
 
 
+@contextlib.contextmanager
+def _environment(values: Mapping[str, str]) -> Iterator[None]:
+    """``os.environ`` with ``values`` set inside the block (spawned workers inherit it), restored after."""
+    saved = {name: os.environ.get(name) for name in values}
+    os.environ.update(values)
+    try:
+        yield
+    finally:
+        for name, value in saved.items():
+            if value is None:
+                os.environ.pop(name, None)
+            else:
+                os.environ[name] = value
+
+
 def _once(initializer: Callable[[], None] | None) -> None:
     if initializer is not None and initializer not in _initialized:
         initializer()
@@ -83,27 +99,30 @@ def _call(fn: Callable[..., T], args: tuple, initializer: Callable[[], None] | N
 
 
 def run_tasks(fn: Callable[..., T], args: Sequence[tuple], *, workers: int = 0, ray_address: str = "",
-              initializer: Callable[[], None] | None = None, desc: str = "tasks", unit: str = "task",
-              progress: bool = True) -> list[T]:
+              initializer: Callable[[], None] | None = None, environment: Mapping[str, str] | None = None,
+              desc: str = "tasks", unit: str = "task", progress: bool = True) -> list[T]:
     """``[fn(*a) for a in args]`` on the chosen backend (see the module docstring), in ``args`` order."""
     results = dict(iter_tasks(fn, args, workers=workers, ray_address=ray_address, initializer=initializer,
-                              desc=desc, unit=unit, progress=progress))
+                              environment=environment, desc=desc, unit=unit, progress=progress))
     return [results[i] for i in range(len(args))]
 
 
 def iter_tasks(fn: Callable[..., T], args: Sequence[tuple], *, workers: int = 0, ray_address: str = "",
-               initializer: Callable[[], None] | None = None, desc: str = "tasks", unit: str = "task",
-               progress: bool = True) -> Iterator[tuple[int, T]]:
+               initializer: Callable[[], None] | None = None, environment: Mapping[str, str] | None = None,
+               desc: str = "tasks", unit: str = "task", progress: bool = True) -> Iterator[tuple[int, T]]:
     """``(index, fn(*args[index]))`` in the order the tasks finish (a progress bar with rate and ETA).
 
     ``fn`` and ``initializer`` must be module-level functions (they are pickled by reference).
+    ``environment``: variables every worker process starts with (thread pools a library reads
+    once at start, e.g. llvmpipe's ``LP_NUM_THREADS``); set in this process while the pool
+    spawns, and in Ray's ``runtime_env``; the in-process path leaves the environment alone.
     A task's exception is raised here, unchanged, after the pool is shut down.
     """
     if not args:
         return
     with tqdm(total=len(args), desc=desc, unit=unit, disable=not progress) as bar:
         if ray_address:
-            for index, result in _run_ray(fn, args, workers, ray_address, initializer):
+            for index, result in _run_ray(fn, args, workers, ray_address, initializer, environment or {}):
                 yield index, result
                 bar.update()
         elif n_workers(workers, len(args)) == 1:
@@ -112,8 +131,9 @@ def iter_tasks(fn: Callable[..., T], args: Sequence[tuple], *, workers: int = 0,
                 bar.update()
         else:
             context = multiprocessing.get_context("spawn")
-            with ProcessPoolExecutor(max_workers=n_workers(workers, len(args)), mp_context=context,
-                                     initializer=initializer) as pool:
+            with (_environment(environment or {}),
+                  ProcessPoolExecutor(max_workers=n_workers(workers, len(args)), mp_context=context,
+                                      initializer=initializer) as pool):
                 futures = {pool.submit(fn, *task_args): index for index, task_args in enumerate(args)}
                 try:
                     for future in as_completed(futures):
@@ -126,7 +146,7 @@ def iter_tasks(fn: Callable[..., T], args: Sequence[tuple], *, workers: int = 0,
 
 
 def _run_ray(fn: Callable[..., T], args: Sequence[tuple], workers: int, address: str,
-             initializer: Callable[[], None] | None):
+             initializer: Callable[[], None] | None, environment: Mapping[str, str]):
     """Yield ``(index, result)`` as Ray tasks finish; starts (and stops) a local cluster for ``local``."""
     try:
         import ray
@@ -134,7 +154,7 @@ def _run_ray(fn: Callable[..., T], args: Sequence[tuple], workers: int, address:
         raise ParallelError(f"ray_address={address!r} needs the ray package: pip install 'dexknot[ray]'") from exc
     started = False
     if not ray.is_initialized():
-        env = {k: os.environ[k] for k in RAY_FORWARDED_ENV if k in os.environ}
+        env = {**{k: os.environ[k] for k in RAY_FORWARDED_ENV if k in os.environ}, **environment}
         options: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False,
                                    "runtime_env": {"env_vars": env}, "logging_level": "warning"}
         if address == "local":

@@ -18,6 +18,8 @@ ends at success or instability.
 
 :func:`run_trials` runs the trials on local processes or Ray (:mod:`dexknot.core.parallel`,
 progress bar); results are sorted by trial, so they depend on neither the worker count nor the backend.
+Each worker's thread pools are pinned (:func:`worker_environment`): workers x render threads <=
+cores, one BLAS/torch thread.
 """
 
 from __future__ import annotations
@@ -40,7 +42,7 @@ from dexknot.config import EvaluateParams, ExpertScriptParams, KnotParams, Param
 from dexknot.config.policy import METHODS
 from dexknot.core.errors import DexKnotError
 from dexknot.core.joints import JOINT_LIMITS
-from dexknot.core.parallel import run_tasks
+from dexknot.core.parallel import n_workers, run_tasks
 from dexknot.core.seeds import stage_seed
 from dexknot.perception.online_keypoints import Camera, KeypointPerceptionError, OnlineKeypoints
 from dexknot.policy.closed_loop_inputs import diffusion_generator, limit_actions, policy_field
@@ -281,14 +283,16 @@ def trial_result(spec: TrialSpec, episode: SimulatedEpisode, keypoint_errors: Se
                  seconds: float) -> dict[str, Any]:
     """A trial's result: ``success`` (the knot held the tug, stable physics), ``stage_reached``, ``reached`` per
     stage, ``unstable``, ``steps``, ``tug`` (the last tug's measurements), ``start_rejections``,
-    ``keypoint_error_m`` (mean, or None), ``seconds``."""
+    ``keypoint_error_m`` (mean, or None), ``seconds``, ``phase_seconds`` and ``phase_cpu_seconds`` (where the wall
+    and CPU time went: :data:`dexknot.sim.episode.PHASES`)."""
     knot = episode.knot
     error = float(np.mean(keypoint_errors)) if keypoint_errors else None
     return {**dataclasses.asdict(spec), "trial_id": spec.trial_id,
             "success": bool(episode.unstable is None and knot.success), "stage_reached": knot.stage_reached,
             "reached": {s: knot.reached[s] is not None for s in STAGES}, "unstable": episode.unstable,
             "steps": len(episode.action), "tug": knot.tug, "start_rejections": episode.start_rejections,
-            "keypoint_error_m": error, "seconds": seconds}
+            "keypoint_error_m": error, "seconds": seconds, "phase_seconds": episode.phase_seconds,
+            "phase_cpu_seconds": episode.phase_cpu_seconds}
 
 
 def run_trial(spec: TrialSpec, ctx: EvalContext, record: bool | None = None) -> dict[str, Any]:
@@ -311,15 +315,32 @@ def run_trial(spec: TrialSpec, ctx: EvalContext, record: bool | None = None) -> 
     return result
 
 
-def init_worker() -> None:
+# Thread pools that a worker's libraries start by themselves (llvmpipe renders with one thread per
+# core by default): read from the environment when each library starts, so set before the spawn.
+RENDER_THREADS = "LP_NUM_THREADS"
+LIBRARY_THREADS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
+
+
+def worker_environment(n_workers: int, cores: int) -> dict[str, str]:
+    """The thread counts of each of ``n_workers`` evaluation workers on ``cores`` cores: llvmpipe's
+    render threads ``cores // n_workers`` (at least 1), so that workers x threads <= cores, and one
+    thread for OpenMP and BLAS (torch and OpenCV are set to one thread by :func:`init_worker`)."""
+    return {RENDER_THREADS: str(max(1, cores // max(1, n_workers))), **{name: "1" for name in LIBRARY_THREADS}}
+
+
+def init_worker(environment: dict[str, str] | None = None) -> None:
     """One thread per library, as every evaluation worker runs (and the runtime, ``deploy.server.torch_threads``).
 
     One process per core: library thread pools would only oversubscribe the cores; and torch's
     CPU kernels reduce in a thread-count-dependent order, so only equal thread counts give
-    bitwise equal actions in process and in the runtime.
+    bitwise equal actions in process and in the runtime. ``environment``
+    (:func:`worker_environment`) is set before the worker's first GL context is created, which
+    is when llvmpipe reads ``LP_NUM_THREADS``; the pool's workers also inherit it from the spawn.
     """
     import torch
 
+    if environment:
+        os.environ.update(environment)
     cv2.setNumThreads(1)
     torch.set_num_threads(1)
     # Simulated time does not pass while the policy plans: the budget is reported, not warned per step.
@@ -337,8 +358,9 @@ def run_trials(specs: Sequence[TrialSpec], ctx: EvalContext, workers: int = 0, p
         first.setdefault(spec.method, index)
     jobs = [(spec, ctx, ctx.record_rollouts and (spec.method in TRAINED_METHODS or first[spec.method] == index))
             for index, spec in enumerate(specs)]
+    environment = worker_environment(n_workers(workers, len(specs)), os.cpu_count() or 1)
     return run_tasks(run_trial, jobs, workers=workers, ray_address=ray_address, initializer=init_worker,
-                     desc="evaluate", unit="trial", progress=progress)
+                     environment=environment, desc="evaluate", unit="trial", progress=progress)
 
 
 def eval_context(params: EvaluateParams, synth: SynthParams, expert: ExpertScriptParams, robot: RobotParams,
