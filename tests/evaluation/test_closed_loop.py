@@ -103,8 +103,11 @@ def test_workers_pin_their_render_and_library_threads() -> None:
     assert os.environ.get(RENDER_THREADS) == before
 
 
+TIMING_KEYS = ("seconds", "phase_seconds", "phase_cpu_seconds")
+
+
 def _without_timing(trial: dict) -> dict:
-    return {k: (v["policy_calls"] if k == "controller" else v) for k, v in trial.items() if k != "seconds"}
+    return {k: (v["policy_calls"] if k == "controller" else v) for k, v in trial.items() if k not in TIMING_KEYS}
 
 
 @pytest.mark.slow
