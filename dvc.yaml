@@ -294,17 +294,23 @@ stages:
       - src/dexknot/config
       - src/dexknot/core
       - src/dexknot/correspondence/__init__.py
+      - src/dexknot/correspondence/bundle.py
+      - src/dexknot/correspondence/dataset.py
       - src/dexknot/correspondence/identification.py
+      - src/dexknot/correspondence/pairs.py
       - src/dexknot/correspondence/pointnet2.py
+      - src/dexknot/correspondence/track_pairs.py
       - src/dexknot/experiment_tracking.py
       - src/dexknot/io/__init__.py
       - src/dexknot/io/atomic.py
       - src/dexknot/io/demo_episode.py
       - src/dexknot/io/demo_store.py
       - src/dexknot/io/recording.py
+      - src/dexknot/io/track_store.py
       - src/dexknot/perception/__init__.py
       - src/dexknot/perception/backends.py
       - src/dexknot/perception/geometry.py
+      - src/dexknot/perception/identification_cloud.py
       - src/dexknot/perception/online_keypoints.py
       - src/dexknot/perception/point_tracking.py
       - src/dexknot/perception/segmentation.py
@@ -383,8 +389,12 @@ stages:
       - src/dexknot/config
       - src/dexknot/core
       - src/dexknot/correspondence/__init__.py
+      - src/dexknot/correspondence/bundle.py
+      - src/dexknot/correspondence/dataset.py
       - src/dexknot/correspondence/identification.py
+      - src/dexknot/correspondence/pairs.py
       - src/dexknot/correspondence/pointnet2.py
+      - src/dexknot/correspondence/track_pairs.py
       - src/dexknot/evaluation/__init__.py
       - src/dexknot/evaluation/closed_loop.py
       - src/dexknot/evaluation/eval_report.py
@@ -394,9 +404,11 @@ stages:
       - src/dexknot/io/demo_episode.py
       - src/dexknot/io/demo_store.py
       - src/dexknot/io/recording.py
+      - src/dexknot/io/track_store.py
       - src/dexknot/perception/__init__.py
       - src/dexknot/perception/backends.py
       - src/dexknot/perception/geometry.py
+      - src/dexknot/perception/identification_cloud.py
       - src/dexknot/perception/online_keypoints.py
       - src/dexknot/perception/point_tracking.py
       - src/dexknot/perception/segmentation.py
@@ -494,15 +506,20 @@ stages:
       - src/dexknot/core/labels.py
       - src/dexknot/correspondence/__init__.py
       - src/dexknot/correspondence/bundle.py
+      - src/dexknot/correspondence/dataset.py
       - src/dexknot/correspondence/identification.py
+      - src/dexknot/correspondence/pairs.py
       - src/dexknot/correspondence/pointnet2.py
+      - src/dexknot/correspondence/track_pairs.py
       - src/dexknot/deploy
       - src/dexknot/experiment_tracking.py
       - src/dexknot/io/__init__.py
       - src/dexknot/io/atomic.py
+      - src/dexknot/io/track_store.py
       - src/dexknot/perception/__init__.py
       - src/dexknot/perception/backends.py
       - src/dexknot/perception/geometry.py
+      - src/dexknot/perception/identification_cloud.py
       - src/dexknot/perception/online_keypoints.py
       - src/dexknot/perception/point_tracking.py
       - src/dexknot/perception/segmentation.py

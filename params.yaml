@@ -404,6 +404,10 @@ demos:
   keypoint_source: track          # track | reidentify (w/o TAP ablation) | ground_truth (oracle, diagnosis only)
   identify_cloud: {}                 # as `cloud`: the encoder sees clouds like the track clouds it learnt on
   robot_self_filter_margin_m: 0.02   # arms and hands out of the identification cloud (the encoder saw bags only)
+  guard:                             # tracked keypoints checked every step; lost ones re-identified
+    enabled: true
+    max_step_m: 0.05
+    reidentify_every: 3
   identify_min_component_px: 100     # depth speckle on the table top out of it too
   policy_cloud:                      # DP3's observation: a workspace crop of 1024 points (as in the DP3 paper)
     n_points: 1024

@@ -41,9 +41,11 @@ from dexknot.config.perception import KeypointParams, TrackerParams  # noqa: E40
 from dexknot.config.policy import DemosParams  # noqa: E402
 from dexknot.core.camera import Intrinsics  # noqa: E402
 from dexknot.core.joints import JOINT_LIMITS  # noqa: E402
+from dexknot.correspondence.bundle import EncoderBundle, TrainingCloud  # noqa: E402
 from dexknot.correspondence.identification import ReferenceObservation  # noqa: E402
 from dexknot.correspondence.pointnet2 import PointNet2Config, PointNet2Encoder  # noqa: E402
 from dexknot.perception.geometry import build_cloud  # noqa: E402
+from dexknot.perception.identification_cloud import identification_cloud  # noqa: E402
 from dexknot.perception.online_keypoints import Camera, KeypointSettings, OnlineKeypoints  # noqa: E402
 from dexknot.policy.diffusion_policy import DiffusionPolicy, DiffusionPolicyConfig  # noqa: E402
 
@@ -103,14 +105,17 @@ def observation_costs() -> dict[str, dict[str, float]]:
     rgb, depth = scene(2 * REPEATS + 4)
     torch.manual_seed(0)
     encoder = PointNet2Encoder(PointNet2Config()).eval()
-    first_cloud = build_cloud(depth[0], None, INTRINSICS, 0.001, CAMERA_TO_BASE, demos.identify_cloud,
-                              np.random.default_rng(0)).points
-    reference = ReferenceObservation.from_encoder(encoder, first_cloud, np.arange(0, 4000, 400))
+    # The encoder as trained: identification clouds of demos.identify_cloud reduced to encoder.model.n_points.
+    record = TrainingCloud(demos.identify_cloud, EncoderParams().model.n_points)
+    first_cloud = identification_cloud(record, depth[0], None, INTRINSICS, 0.001, CAMERA_TO_BASE,
+                                       np.random.default_rng(0)).points
+    reference = ReferenceObservation.from_encoder(encoder, first_cloud, np.arange(0, record.n_points, 100))
+    bundle = EncoderBundle(encoder, reference, record, {})
 
     def provider(source: str) -> tuple[OnlineKeypoints, Iterator[int]]:
         settings = KeypointSettings(source, demos.identify_cloud, TrackerParams(), KeypointParams(),
                                     EncoderParams().similarity_threshold)
-        online = OnlineKeypoints(encoder, reference, Camera(INTRINSICS, 0.001, CAMERA_TO_BASE), settings)
+        online = OnlineKeypoints(bundle, Camera(INTRINSICS, 0.001, CAMERA_TO_BASE), settings)
         online.step(rgb[0], depth[0], np.random.default_rng(0))  # the first step identifies (once per episode)
         return online, iter(range(1, len(rgb)))
 

@@ -17,7 +17,7 @@ from dexknot.annotate.server import AnnotationServer, AnnotationSession
 from dexknot.config import TrackParams
 from dexknot.config.perception import CloudParams, KeypointParams
 from dexknot.core.camera import Intrinsics
-from dexknot.correspondence.bundle import save_bundle
+from dexknot.correspondence.bundle import TrainingCloud, save_bundle
 from dexknot.correspondence.pointnet2 import PointNet2Config, PointNet2Encoder
 from dexknot.io.recording import Annotations, RecordingMeta, write_folder_recording
 
@@ -76,7 +76,8 @@ def encoder_dir(tmp_path: Path) -> Path:
                                                head_hidden=16)).eval()
     frame = read_first_frame(scene_recording(tmp_path / "reference" / "bag01_VC_000"))
     reference = reference_from_frame(encoder, frame, small_track_params(), seed=0)
-    return save_bundle(tmp_path / "encoder", encoder, reference, {"trained": False})
+    return save_bundle(tmp_path / "encoder", encoder, reference, {"trained": False},
+                       training_cloud=TrainingCloud(small_track_params().cloud, len(reference.cloud)))
 
 
 @pytest.fixture

@@ -15,7 +15,7 @@ import torch
 from dexknot.config import load_params
 from dexknot.config.perception import CloudParams
 from dexknot.core.joints import JOINT_LIMITS
-from dexknot.correspondence.bundle import save_bundle
+from dexknot.correspondence.bundle import TrainingCloud, save_bundle
 from dexknot.correspondence.identification import ReferenceObservation
 from dexknot.correspondence.pointnet2 import PointNet2Config, PointNet2Encoder
 from dexknot.deploy.bundle import export_bundle
@@ -73,7 +73,9 @@ def make_bundle(root: Path, seed: int = 0, policy_config: DiffusionPolicyConfig 
         reference_cloud = build_cloud(depth[0], None, intrinsics, 0.001, CAMERA_TO_BASE, identify_cloud,
                                       np.random.default_rng(0)).points
     reference = ReferenceObservation.from_encoder(encoder, reference_cloud, np.arange(0, 100, 10))
-    save_bundle(root / "encoder", encoder, reference, {"encoder": {}, "reference": {}, "training": {}})
+    # The encoder's training clouds are the runtime's identification clouds (no subsampling).
+    save_bundle(root / "encoder", encoder, reference, {"encoder": {}, "reference": {}, "training": {}},
+                training_cloud=TrainingCloud(identify_cloud, len(reference.cloud)))
     runtime = runtime_settings(load_params(REPO / "params.yaml"), "dexknot")
     runtime["identify_cloud"] = dataclasses.asdict(identify_cloud)
     runtime["safety"].update(safety or {})

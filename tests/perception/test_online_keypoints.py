@@ -8,20 +8,19 @@ import numpy as np
 import pytest
 
 from dexknot.config import RobotParams
-from dexknot.config.perception import KeypointParams, TrackerParams
-from dexknot.correspondence.identification import ReferenceObservation
-from dexknot.correspondence.pointnet2 import load_encoder
+from dexknot.config.perception import KeypointGuardParams, KeypointParams, TrackerParams
+from dexknot.correspondence.bundle import load_bundle
 from dexknot.perception.online_keypoints import Camera, KeypointPerceptionError, KeypointSettings, OnlineKeypoints
 from tests.policy.demo_data import (CAMERA_TO_BASE, INTRINSICS, SHIFT_PX, SMALL_IDENTIFY_CLOUD, base_metres_per_px,
                                     make_episode, write_encoder)
 
 
 def provider(tmp_path: Path, source: str, robot: RobotParams | None = None) -> OnlineKeypoints:
-    encoder_path, reference_path = write_encoder(tmp_path, make_episode(4, seed=0))
+    write_encoder(tmp_path, make_episode(4, seed=0))
     settings = KeypointSettings(source, SMALL_IDENTIFY_CLOUD, TrackerParams(), KeypointParams(), 0.5, robot,
                                 0.02 if robot is not None else 0.0)
-    return OnlineKeypoints(load_encoder(encoder_path), ReferenceObservation.load(reference_path),
-                           Camera(INTRINSICS, 0.001, np.asarray(CAMERA_TO_BASE, np.float64)), settings)
+    return OnlineKeypoints(load_bundle(tmp_path), Camera(INTRINSICS, 0.001, np.asarray(CAMERA_TO_BASE, np.float64)),
+                           settings)
 
 
 def test_tracking_follows_the_bag_and_holds_lost_points(tmp_path: Path) -> None:
@@ -59,3 +58,65 @@ def test_the_self_filter_needs_the_joint_state_and_keeps_a_bag_away_from_the_rob
     far = np.zeros(26)  # zero joint angles: the arms are nowhere near the synthetic scene
     filtered = online.step(episode.head_rgb[0], episode.head_depth[0], np.random.default_rng(0), far)
     np.testing.assert_array_equal(filtered.positions, plain.positions)
+
+
+def guarded(tmp_path: Path, enabled: bool, robot: RobotParams | None = None) -> OnlineKeypoints:
+    write_encoder(tmp_path, make_episode(4, seed=0))
+    settings = KeypointSettings("track", SMALL_IDENTIFY_CLOUD, TrackerParams(), KeypointParams(), 0.5, robot,
+                                0.02 if robot is not None else 0.0,
+                                guard=KeypointGuardParams(enabled=enabled, max_step_m=0.05, reidentify_every=1))
+    return OnlineKeypoints(load_bundle(tmp_path), Camera(INTRINSICS, 0.001, np.asarray(CAMERA_TO_BASE, np.float64)),
+                           settings)
+
+
+def test_the_guard_reidentifies_a_keypoint_that_jumped_instead_of_holding_it(tmp_path: Path) -> None:
+    episode = make_episode(1, seed=0)
+    # The bag moved 20 px and shows another side (another texture): the tracker loses every point.
+    jump_px = 20
+    other_side = make_episode(1, seed=1)
+    moved_rgb, moved_depth = (np.roll(other_side.head_rgb[0], jump_px, axis=1),
+                              np.roll(other_side.head_depth[0], jump_px, axis=1))
+    shift = np.array([0.0, -jump_px * base_metres_per_px(), 0.0])
+    results = {}
+    for enabled in (False, True):
+        online = guarded(tmp_path / str(enabled), enabled)
+        first = online.step(episode.head_rgb[0], episode.head_depth[0], np.random.default_rng(0))
+        assert first.valid.all() and (first.confidence >= 0).all()
+        results[enabled] = online.step(moved_rgb, moved_depth, np.random.default_rng(0))
+        error = np.linalg.norm(results[enabled].positions - (first.positions + shift), axis=1)
+        results[enabled].error = error
+    found = results[True]
+    assert found.reidentified.all() and found.valid.all(), "every lost keypoint is re-identified on the cloud"
+    # Re-identified = what the encoder finds on this frame's cloud (as a first frame would be identified).
+    fresh = guarded(tmp_path / "fresh", True).step(moved_rgb, moved_depth, np.random.default_rng(0))
+    np.testing.assert_allclose(found.positions, fresh.positions)
+    np.testing.assert_allclose(found.confidence, fresh.confidence)
+    assert (found.confidence > 0).all()
+    assert np.median(found.error) < 0.03, "near the moved bag's keypoints (an untrained encoder: roughly)"
+    plain = results[False]
+    assert not plain.reidentified.any()
+    assert not plain.valid.any(), "without the guard the keypoints lost in the jump are held stale"
+    np.testing.assert_array_equal(plain.confidence, 0.0)
+    assert np.median(plain.error) > 0.2
+
+
+def test_the_guard_rejects_keypoints_outside_the_box_on_the_robot_or_jumping(tmp_path: Path) -> None:
+    online = guarded(tmp_path, True, RobotParams())
+    episode = make_episode(1, seed=0)
+    state = np.zeros(26)
+    first = online.step(episode.head_rgb[0], episode.head_depth[0], np.random.default_rng(0), state)
+    positions = first.positions.copy()
+    ok = np.ones(10, bool)
+    np.testing.assert_array_equal(online.plausible(positions, ok, state), ok)
+    positions[0, 2] = 0.70  # under the table top: outside the identification box
+    positions[1] += [0.0, 0.08, 0.0]  # 8 cm in one step
+    online.self_filter.pose(state)
+    on_robot = [g for g in online.self_filter.geoms
+                if np.all((online.self_filter.data.geom_xpos[g] >= SMALL_IDENTIFY_CLOUD.workspace_min)
+                          & (online.self_filter.data.geom_xpos[g] <= SMALL_IDENTIFY_CLOUD.workspace_max))]
+    assert on_robot, "a robot geom inside the box"
+    positions[2] = online.self_filter.data.geom_xpos[on_robot[0]]
+    online.last[2] = positions[2]  # no jump: only the robot check can reject it
+    ok[3] = False  # not lifted (no depth)
+    expected = np.array([False, False, False, False] + [True] * 6)
+    np.testing.assert_array_equal(online.plausible(positions, ok, state), expected)

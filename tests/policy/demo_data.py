@@ -20,7 +20,9 @@ from dexknot.config.policy import DemosParams
 from dexknot.core.camera import Intrinsics
 from dexknot.core.joints import JOINT_LIMITS, N_JOINTS
 from dexknot.correspondence.identification import ReferenceObservation
-from dexknot.correspondence.pointnet2 import PointNet2Config, PointNet2Encoder, save_encoder
+from dexknot.correspondence.bundle import REFERENCE_FILE, WEIGHTS_FILE, TrainingCloud, save_bundle
+from dexknot.correspondence.pointnet2 import PointNet2Config, PointNet2Encoder
+from dexknot.correspondence.track_pairs import subsample_index
 from dexknot.io.demo_episode import DemoEpisode, DemoEpisodeMeta, write_demo_episode
 from dexknot.perception.geometry import build_cloud
 
@@ -34,6 +36,8 @@ INTRINSICS = Intrinsics(fx=FOCAL, fy=FOCAL, cx=WIDTH / 2, cy=HEIGHT / 2, width=W
 SMALL_IDENTIFY_CLOUD = CloudParams(n_points=128, workspace_min=[0.15, -0.6, 0.755], workspace_max=[1.05, 0.6, 1.5],
                                    max_points_before_filter=512, min_points=64)
 SMALL_POLICY_CLOUD = replace(SMALL_IDENTIFY_CLOUD, n_points=32, min_points=16)
+# The test encoder's training clouds: SMALL_IDENTIFY_CLOUD's points, 96 of them drawn uniformly.
+SMALL_TRAINING_CLOUD = TrainingCloud(replace(SMALL_IDENTIFY_CLOUD, workspace_min=[0.15, -0.6, 0.74]), n_points=96)
 TINY_ENCODER = PointNet2Config(feature_dim=16, sa_npoints=(64, 16), sa_radii=(0.2, 0.4), sa_nsamples=(16, 16),
                                sa_mlps=((16, 16), (32, 32)), fp_mlps=((32,), (32,)), head_hidden=32)
 
@@ -94,17 +98,22 @@ def write_episodes(folder: Path, n_episodes: int = 3, n_steps: int = 6) -> list[
 
 
 def write_encoder(folder: Path, episode: DemoEpisode) -> tuple[Path, Path]:
-    """A freshly initialised (untrained) encoder and a reference observation on ``episode``'s frame 0.
+    """A freshly initialised (untrained) encoder and a reference observation on ``episode``'s frame 0,
+    as an encoder bundle folder (the train_encoder stage's save path) trained on :data:`SMALL_TRAINING_CLOUD`.
 
-    Saved through the encoder's own save path, as the train_encoder stage writes them.
+    Returns the paths of its weights and reference files.
     """
     torch.manual_seed(0)
     encoder = PointNet2Encoder(TINY_ENCODER).eval()
     cloud = build_cloud(episode.head_depth[0], None, INTRINSICS, 0.001, CAMERA_TO_BASE, SMALL_IDENTIFY_CLOUD,
                         np.random.default_rng(0))
-    reference = ReferenceObservation.from_encoder(encoder, cloud.points, np.arange(0, 100, 10))
-    return (save_encoder(folder / "encoder.safetensors", encoder),
-            reference.save(folder / "reference.npz"))
+    kept = subsample_index(len(cloud.points), SMALL_TRAINING_CLOUD.n_points, np.random.default_rng(0),
+                           np.arange(0, 100, 10))
+    reference = ReferenceObservation.from_encoder(encoder, cloud.points[kept],
+                                                  np.searchsorted(kept, np.arange(0, 100, 10)))
+    save_bundle(folder, encoder, reference, {"encoder": {}, "reference": {}, "training": {}},
+                training_cloud=SMALL_TRAINING_CLOUD)
+    return folder / WEIGHTS_FILE, folder / REFERENCE_FILE
 
 
 def demos_params(root: Path, **overrides) -> DemosParams:

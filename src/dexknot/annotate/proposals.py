@@ -4,8 +4,10 @@ The first frame is segmented (``track.segmentation``; prompt: the recording's sa
 the whole image), its masked depth becomes a cloud exactly as the ``track`` stage builds it
 (``track.cloud``), keypoint i is the cloud point most similar to the reference keypoint i
 (:func:`dexknot.correspondence.identification.identify_keypoints`), and its pixel is the
-pixel that point came from (exact, no re-projection error). The cloud is first subsampled
-to the reference cloud's size (``encoder.model.n_points``, as the encoder was trained).
+pixel that point came from (exact, no re-projection error). The cloud is first reduced to the
+encoder's training cloud (the bundle's record: ``encoder.model.n_points`` drawn uniformly,
+:func:`dexknot.perception.identification_cloud.to_training_cloud`), and ``track.cloud`` must be
+the record's source cloud.
 Points below ``encoder.similarity_threshold`` are marked for attention.
 
 The encoder folder is the ``train_encoder`` stage's bundle (``models/encoder/``, read with
@@ -27,7 +29,7 @@ from tqdm import tqdm
 from dexknot.annotate.recordings import FirstFrame
 from dexknot.config import TrackParams
 from dexknot.core.errors import CheckpointError, DexKnotError
-from dexknot.correspondence.bundle import load_bundle
+from dexknot.correspondence.bundle import TrainingCloud, load_bundle
 from dexknot.correspondence.identification import (
     ReferenceObservation,
     identify_keypoints,
@@ -36,6 +38,7 @@ from dexknot.correspondence.identification import (
 from dexknot.correspondence.pointnet2 import PointNet2Encoder
 from dexknot.perception.backends import make_segmenter
 from dexknot.perception.geometry import Cloud, attach_to_cloud, build_cloud, lift_keypoints
+from dexknot.perception.identification_cloud import IdentificationCloudError, check_cloud_settings, to_training_cloud
 from dexknot.perception.segmentation import SegmentationPrompt
 
 log = logging.getLogger(__name__)
@@ -78,6 +81,7 @@ class Proposer:
     track: TrackParams
     similarity_threshold: float
     seed: int
+    training_cloud: TrainingCloud
 
 
 def load_proposer(encoder_dir: str | Path, track: TrackParams, similarity_threshold: float, seed: int,
@@ -88,8 +92,12 @@ def load_proposer(encoder_dir: str | Path, track: TrackParams, similarity_thresh
     except CheckpointError as exc:
         raise ProposalError(f"{exc} (--encoder expects the train_encoder stage's folder, e.g. models/encoder)") \
             from exc
+    try:
+        check_cloud_settings(track.cloud, bundle.training_cloud, "track.cloud")
+    except IdentificationCloudError as exc:
+        raise ProposalError(f"{encoder_dir}: {exc}") from exc
     return Proposer(bundle.encoder, bundle.reference, str(encoder_dir), bundle.config, track, similarity_threshold,
-                    seed)
+                    seed, bundle.training_cloud)
 
 
 def _cloud_rng(seed: int, video_id: str) -> np.random.Generator:
@@ -156,8 +164,7 @@ def propose(proposer: Proposer, frame: FirstFrame, cloud: Cloud | None = None,
     if not cloud.valid:
         raise ProposalError(f"{frame.path}: frame 0 gives a bag cloud of {cloud.n_unique} points "
                             f"(< track.cloud.min_points={proposer.track.cloud.min_points}); no proposal")
-    cloud = take(cloud, subsample_index(len(cloud.points), len(proposer.reference.cloud), proposer.seed,
-                                        frame.video_id))
+    cloud = to_training_cloud(cloud, proposer.training_cloud, _cloud_rng(proposer.seed + 1, frame.video_id))
     found = identify_keypoints(proposer.encoder, proposer.reference, cloud.points, proposer.similarity_threshold,
                                _colours(proposer.encoder, frame, cloud))
     return Proposal(_pixels(cloud, found.point_index, frame.meta.intrinsics.width), found.similarity,

@@ -236,6 +236,22 @@ class KeypointParams:
         }, "depth_min_valid must be at most (2 * depth_window_radius + 1)^2")
 
 
+@dataclass(frozen=True)
+class KeypointGuardParams:
+    """The misidentification and occlusion guard of online keypoints (``demos.guard``; demos,
+    evaluation and runtime): every tracked keypoint is checked each step, a lost or implausible
+    one is re-identified by the encoder (:class:`dexknot.perception.online_keypoints.OnlineKeypoints`)."""
+
+    enabled: bool = param(True, help="check tracked keypoints every step and re-identify lost ones; false: the "
+                                     "paper's identify-then-track, a lost keypoint holds its last value")
+    max_step_m: float = param(0.05, min=0.0, max=1.0,
+                              help="a tracked keypoint that moved farther than this per step since it was last "
+                                   "valid is implausible (m; the handles move a few cm per control step)")
+    reidentify_every: int = param(3, min=1, max=10000,
+                                  help="least steps between two re-identifications while a keypoint is lost "
+                                       "(amortises the encoder's cost over the control steps)")
+
+
 def _track_cloud() -> CloudParams:
     # The videos' bag mask already cuts the table away, so the box reaches 1 cm below the table
     # top (0.75 m) and keeps the bag's lowest points; robot scenes have no mask (``cloud``).

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from dexknot.config.perception import CloudParams
+from dexknot.config.perception import CloudParams, KeypointGuardParams
 from dexknot.config.schema import param
 
 KEYPOINT_SOURCES = ("track", "reidentify", "ground_truth")
@@ -47,6 +47,7 @@ class DemosParams:
     robot_self_filter_margin_m: float = param(
         0.02, min=0.0, max=0.5, help="identification cloud: drop points this close to the robot model posed at the "
                                      "frame's joint state (m; covers depth noise); 0 = no self-filter")
+    guard: KeypointGuardParams = field(default_factory=KeypointGuardParams)
     identify_min_component_px: int = param(
         100, min=0, max=1000000, help="identification cloud: drop connected pixel areas smaller than this "
                                       "(depth speckle above the table); 0 = keep all")

@@ -70,6 +70,25 @@ class VideoInfo:
     deformation: str
 
 
+def subsample_index(n: int, n_points: int, rng: np.random.Generator, keep: np.ndarray | None = None) -> np.ndarray:
+    """Sorted indices (n_points,) of ``n_points`` of ``n`` cloud points: every index of ``keep`` and
+    the rest drawn uniformly without replacement with ``rng``; how the encoder's training clouds
+    are reduced to ``encoder.model.n_points`` (and so every identification cloud, the bundle's
+    ``training_cloud`` record). All ``n`` when ``n == n_points``.
+
+    Raises:
+        EncoderDataError: ``n < n_points``.
+    """
+    if n < n_points:
+        raise EncoderDataError(f"a track cloud has {n} points but encoder.model.n_points={n_points}; lower "
+                               "encoder.model.n_points or raise track.cloud.n_points")
+    if n == n_points:
+        return np.arange(n)
+    must = np.unique(np.asarray(keep if keep is not None else [], np.int64))
+    others = np.setdiff1d(np.arange(n), must)
+    return np.sort(np.concatenate([must, rng.choice(others, n_points - len(must), replace=False)]))
+
+
 def subsample_cloud(cloud: np.ndarray, keypoint_idx: np.ndarray, n_points: int, rng: np.random.Generator,
                     color: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
     """Keep ``n_points`` of the N points of ``cloud`` (N, 3), every labelled keypoint point among them.
@@ -81,12 +100,7 @@ def subsample_cloud(cloud: np.ndarray, keypoint_idx: np.ndarray, n_points: int, 
     n = len(cloud)
     if n == n_points:
         return cloud, keypoint_idx, color
-    if n < n_points:
-        raise EncoderDataError(f"a track cloud has {n} points but encoder.model.n_points={n_points}; lower "
-                               "encoder.model.n_points or raise track.cloud.n_points")
-    labelled = np.unique(keypoint_idx[keypoint_idx >= 0])
-    others = np.setdiff1d(np.arange(n), labelled)
-    keep = np.sort(np.concatenate([labelled, rng.choice(others, n_points - len(labelled), replace=False)]))
+    keep = subsample_index(n, n_points, rng, keypoint_idx[keypoint_idx >= 0])
     new_index = np.full(n, -1, np.int64)
     new_index[keep] = np.arange(n_points)
     remapped = np.where(keypoint_idx >= 0, new_index[np.maximum(keypoint_idx, 0)], -1)

@@ -14,7 +14,7 @@ from omegaconf import OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from dexknot.config import RobotParams
-from dexknot.config.perception import CloudParams, KeypointParams, TrackerParams
+from dexknot.config.perception import CloudParams, KeypointGuardParams, KeypointParams, TrackerParams
 from dexknot.core.errors import DexKnotError
 from dexknot.core.joints import JOINT_LIMITS, JOINT_NAMES
 from dexknot.perception.online_keypoints import ONLINE_SOURCES, KeypointSettings
@@ -42,6 +42,7 @@ def runtime_settings(params: Any, method: str) -> dict[str, Any]:
         "segmentation": dataclasses.asdict(track.segmentation),
         "robot": dataclasses.asdict(params.robot), "robot_self_filter_margin_m": demos.robot_self_filter_margin_m,
         "identify_min_component_px": demos.identify_min_component_px,
+        "guard": dataclasses.asdict(demos.guard),
         "joint_names": list(JOINT_NAMES), "joint_limits": JOINT_LIMITS.tolist(),
         # The runtime's DDIM steps are the policy's own (one knob: policy.network.num_inference_steps).
         "safety": {**dataclasses.asdict(deploy.safety),
@@ -64,7 +65,9 @@ def keypoint_settings(runtime: dict[str, Any], where: str = "runtime.json") -> K
     return KeypointSettings(runtime["keypoint_source"], typed(CloudParams, runtime["identify_cloud"], where),
                             typed(TrackerParams, runtime["tracker"], where),
                             typed(KeypointParams, runtime["keypoints"], where), float(runtime["similarity_threshold"]),
-                            robot, margin, int(runtime.get("identify_min_component_px", 0)))
+                            robot, margin, int(runtime.get("identify_min_component_px", 0)),
+                            # Bundles written before the guard have no key: identify-then-track as then.
+                            typed(KeypointGuardParams, runtime.get("guard", {"enabled": False}), where))
 
 
 def cloud_settings(runtime: dict[str, Any], where: str = "runtime.json") -> CloudParams:

@@ -174,8 +174,8 @@ class PolicyCommander:
         # from policy errors and is never a reported result.
         self.true_keypoints = obs_type == "keypoints" and perception.keypoint_source == "ground_truth"
         if obs_type == "keypoints" and not self.true_keypoints:
-            encoder, reference = load_identifier(perception.encoder_checkpoint, perception.reference)
-            self.online = OnlineKeypoints(encoder, reference, self.camera, perception.keypoint_settings())
+            self.online = OnlineKeypoints(load_identifier(perception.encoder_checkpoint, perception.reference),
+                                          self.camera, perception.keypoint_settings())
         self.keypoint_errors: list[float] = []
         self._observation: dict[str, np.ndarray] = {}
         self.controller = RecedingHorizonController(chunk_policy, lambda step: self._observation, horizon=horizon,

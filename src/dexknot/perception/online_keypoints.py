@@ -1,11 +1,17 @@
 """The policy's keypoints x_t step by step, as the robot sees them (demos stage and robot runtime).
 
 ``track`` (the paper): on the first step identify the 10 keypoints with the trained encoder
-(argmax feature similarity to the reference observation) on the identification cloud, then
+(argmax feature similarity to the reference observation) on the identification cloud (built
+from the bundle's training cloud record, :mod:`dexknot.perception.identification_cloud`), then
 follow their pixels with the online point tracker and lift them to 3-D with depth.
 ``reidentify`` (the "w/o TAP" ablation): identify on every step's cloud.
-A keypoint that cannot be found at a step (occluded, no depth) keeps its last value and is
-marked invalid, so the policy always gets finite input.
+The guard (``demos.guard``) checks every tracked keypoint each step: the tracker's
+forward-backward and appearance checks, then in 3-D the identification box, the robot's own
+arms and hands (the robot model at the step's joint state) and the step length; a lost or
+implausible keypoint is re-identified by the encoder on the current cloud (amortised: at most
+every ``reidentify_every`` steps) and the tracker restarts it there. A keypoint that cannot be
+found at a step keeps its last value and is marked invalid (confidence 0), so the policy
+always gets finite input; every keypoint carries a confidence in [0, 1] (:class:`KeypointStep`).
 With ``robot`` settings the identification cloud leaves out the robot's own arms and hands
 (:class:`dexknot.perception.self_filter.RobotSelfFilter` at the step's joint state): the
 encoder only ever saw bags.
@@ -13,18 +19,18 @@ encoder only ever saw bags.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Any
-
+from dataclasses import dataclass, field
 import numpy as np
 
 from dexknot.config import RobotParams
-from dexknot.config.perception import CloudParams, KeypointParams, TrackerParams
+from dexknot.config.perception import CloudParams, KeypointGuardParams, KeypointParams, TrackerParams
 from dexknot.core.camera import Intrinsics
 from dexknot.core.errors import DexKnotError
 from dexknot.core.keypoints import N_KEYPOINTS
+from dexknot.correspondence.bundle import EncoderBundle
 from dexknot.perception.backends import make_point_tracker
-from dexknot.perception.geometry import box_pixels, build_cloud, drop_small_components, lift_keypoints, pixel_mask
+from dexknot.perception.geometry import box_pixels, drop_small_components, lift_keypoints, pixel_mask
+from dexknot.perception.identification_cloud import check_cloud_settings, identification_cloud
 
 ONLINE_SOURCES = ("track", "reidentify")
 
@@ -56,26 +62,45 @@ class KeypointSettings:
     robot: RobotParams | None = None
     self_filter_margin_m: float = 0.0
     min_component_px: int = 0
+    guard: KeypointGuardParams = field(default_factory=KeypointGuardParams)
 
 
 @dataclass
 class KeypointStep:
-    """One step: (10, 3) float64 metres base frame (last value held where invalid), (10,) bool valid,
-    and on identification steps the (10,) bool reliable flags (similarity above the threshold)."""
+    """One step of keypoints.
+
+    Attributes:
+        positions: (10, 3) float64 metres, base frame (the last value held where invalid).
+        valid: (10,) bool, found at this step (tracked and passing the guard, or identified reliably).
+        reliable: (10,) bool similarity-above-threshold flags of the first identification (on that
+            step and in ``reidentify`` mode; else None).
+        confidence: (10,) float32 in [0, 1]: 1 for a tracked keypoint that passed the guard, the
+            feature similarity (cosine, clipped at 0) for an identified one, 0 where invalid.
+        reidentified: (10,) bool, re-identified by the encoder at this step after a loss (guard).
+    """
 
     positions: np.ndarray
     valid: np.ndarray
     reliable: np.ndarray | None
+    confidence: np.ndarray
+    reidentified: np.ndarray
 
 
 class OnlineKeypoints:
-    """Keypoints of one episode from RGB-D frames; ``encoder``/``reference`` as in
-    :func:`dexknot.correspondence.identification.identify_keypoints`."""
+    """Keypoints of one episode from RGB-D frames with the encoder bundle ``bundle``
+    (:func:`dexknot.correspondence.bundle.load_bundle`: encoder, reference, training cloud record).
 
-    def __init__(self, encoder: Any, reference: Any, camera: Camera, settings: KeypointSettings) -> None:
+    Raises:
+        IdentificationCloudError: ``settings.identify_cloud`` differs from the cloud the encoder was
+            trained on (its point count, FPS or outlier settings; the box may differ).
+    """
+
+    def __init__(self, bundle: EncoderBundle, camera: Camera, settings: KeypointSettings) -> None:
         if settings.source not in ONLINE_SOURCES:
             raise ValueError(f"keypoint source must be one of {ONLINE_SOURCES}, got {settings.source!r}")
-        self.encoder, self.reference, self.camera, self.settings = encoder, reference, camera, settings
+        check_cloud_settings(settings.identify_cloud, bundle.training_cloud, "demos.identify_cloud")
+        self.bundle, self.camera, self.settings = bundle, camera, settings
+        self.encoder, self.reference = bundle.encoder, bundle.reference
         self.tracker = make_point_tracker(settings.tracker, camera.depth_scale) if settings.source == "track" else None
         self.self_filter = None
         if settings.robot is not None and settings.self_filter_margin_m > 0:
@@ -84,6 +109,10 @@ class OnlineKeypoints:
             self.self_filter = RobotSelfFilter(settings.robot, settings.self_filter_margin_m)
         self.last = np.full((N_KEYPOINTS, 3), np.nan)
         self.started = False
+        self.since_valid = np.zeros(N_KEYPOINTS, np.int64)  # steps since each keypoint was last valid
+        self.since_reidentify = 0
+        self.n_reidentifications = 0
+        self.tracker_pixels = np.zeros((N_KEYPOINTS, 2), np.float32)  # the tracker's latest (10, 2) pixels
 
     def identification_mask(self, depth: np.ndarray, state: np.ndarray | None) -> np.ndarray | None:
         """(H, W) uint8 mask of the workspace-box pixels off the robot, in components of at least
@@ -104,15 +133,18 @@ class OnlineKeypoints:
         return drop_small_components(mask, settings.min_component_px)
 
     def identify(self, rgb: np.ndarray, depth: np.ndarray, rng: np.random.Generator,
-                 state: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(10, 3) positions, (10,) reliable, (10, 2) pixels identified on this frame's cloud (NaN without a cloud)."""
+                 state: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(10, 3) positions, (10,) reliable, (10, 2) pixels and (10,) similarity identified on this
+        frame's cloud (NaN positions and pixels, similarity -1 without a cloud)."""
         from dexknot.correspondence.identification import identify_keypoints
 
-        cam = self.camera
-        cloud = build_cloud(depth, self.identification_mask(depth, state), cam.intrinsics, cam.depth_scale,
-                            cam.camera_to_base, self.settings.identify_cloud, rng)
+        cam, box = self.camera, self.settings.identify_cloud
+        cloud = identification_cloud(self.bundle.training_cloud, depth, self.identification_mask(depth, state),
+                                     cam.intrinsics, cam.depth_scale, cam.camera_to_base, rng,
+                                     box.workspace_min, box.workspace_max)
         if not cloud.valid:
-            return np.full((N_KEYPOINTS, 3), np.nan), np.zeros(N_KEYPOINTS, bool), np.full((N_KEYPOINTS, 2), np.nan)
+            return (np.full((N_KEYPOINTS, 3), np.nan), np.zeros(N_KEYPOINTS, bool), np.full((N_KEYPOINTS, 2), np.nan),
+                    np.full(N_KEYPOINTS, -1.0, np.float32))
         color = None
         if self.encoder.config.use_color:
             color = rgb.reshape(-1, 3)[cloud.pixel_index].astype(np.float32) / 255.0
@@ -121,35 +153,107 @@ class OnlineKeypoints:
         pixel = cloud.pixel_index[found.point_index]
         width = depth.shape[1]
         pixels = np.stack([pixel % width, pixel // width], axis=1).astype(np.float32)
-        return found.positions.astype(np.float64), found.reliable, pixels
+        return found.positions.astype(np.float64), found.reliable, pixels, found.similarity
+
+    def plausible(self, positions: np.ndarray, valid: np.ndarray, state: np.ndarray | None,
+                  check_step: bool = True) -> np.ndarray:
+        """(10,) bool: the guard's 3-D checks of tracked keypoints (10, 3) base-frame metres.
+
+        A keypoint is implausible when it is not ``valid``, lies outside the identification box
+        (the handles are on the table, inside it), on the robot's own arms or hands (the robot
+        model at ``state``: the tracker followed a hand that covered the handle), or moved more
+        than ``guard.max_step_m`` per step since it was last valid (a jump to another surface).
+        """
+        box = self.settings.identify_cloud
+        finite = valid & np.isfinite(positions).all(axis=1)
+        safe = np.where(finite[:, None], positions, 0.0)
+        inside = (safe >= np.asarray(box.workspace_min)).all(axis=1) & (safe <= np.asarray(box.workspace_max)).all(axis=1)
+        ok = finite & inside
+        if self.self_filter is not None and state is not None:
+            ok &= ~self.self_filter.on_robot(safe, state)
+        if check_step:
+            known = np.isfinite(self.last).all(axis=1)
+            step = np.linalg.norm(safe - np.where(known[:, None], self.last, safe), axis=1)
+            ok &= ~known | (step <= self.settings.guard.max_step_m * (self.since_valid + 1))
+        return ok
+
+    def _first_step(self, rgb: np.ndarray, depth: np.ndarray, rng: np.random.Generator,
+                    state: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        positions, reliable, pixels, similarity = self.identify(rgb, depth, rng, state)
+        valid = np.isfinite(positions).all(axis=1)
+        if not self.started:
+            if not valid.all():
+                cloud = self.settings.identify_cloud
+                raise KeypointPerceptionError(
+                    f"first frame: the identification cloud has fewer than min_points={cloud.min_points} "
+                    f"points inside the workspace box {cloud.workspace_min}..{cloud.workspace_max} (base frame)"
+                    f"{' off the robot' if self.self_filter is not None else ''}; "
+                    "check the camera_to_base transform and the box")
+            if self.tracker is not None:
+                self.tracker.init(rgb, pixels, depth, None)
+                self.tracker_pixels = pixels
+            self.started = True
+        confidence = np.where(valid, np.clip(similarity, 0.0, 1.0), 0.0).astype(np.float32)
+        return positions, valid, reliable, confidence
+
+    def _reidentify(self, rgb: np.ndarray, depth: np.ndarray, rng: np.random.Generator, state: np.ndarray | None,
+                    positions: np.ndarray, valid: np.ndarray, confidence: np.ndarray) -> np.ndarray:
+        """Re-identify the invalid keypoints on this frame's cloud (in place); (10,) bool of those taken.
+
+        Only reliable identifications (similarity >= the threshold) that pass the guard's 3-D checks
+        are taken, and the tracker restarts them there; the others stay lost (held, invalid)."""
+        found, reliable, pixels, similarity = self.identify(rgb, depth, rng, state)
+        self.n_reidentifications += 1
+        self.since_reidentify = 0
+        lost = ~valid
+        # No step limit for a re-identification: the keypoint may have moved while it was hidden.
+        take = lost & reliable & self.plausible(found, np.isfinite(found).all(axis=1), state, check_step=False)
+        if take.any():
+            positions[take], valid[take] = found[take], True
+            confidence[take] = np.clip(similarity[take], 0.0, 1.0)
+            index = np.flatnonzero(take)
+            if hasattr(self.tracker, "reseed"):
+                self.tracker.reseed(rgb, index, pixels[take], depth)
+            else:
+                # Back-ends without per-point restarts start again on the current pixels of all points.
+                current = self.tracker_pixels.copy()
+                current[index] = pixels[take]
+                self.tracker.init(rgb, current, depth, None)
+        return take
 
     def step(self, rgb: np.ndarray, depth: np.ndarray, rng: np.random.Generator,
              state: np.ndarray | None = None) -> KeypointStep:
         """Keypoints of the next frame ((H, W, 3) uint8 RGB, (H, W) depth units); ``rng`` fills small clouds;
         ``state`` (26,) rad is the frame's joint state (needed with the robot self-filter).
 
+        ``track``: the tracked keypoints are lifted to 3-D; with ``guard.enabled`` each is checked
+        (the tracker's forward-backward and appearance checks, then :meth:`plausible`), a rejected
+        one is marked lost in the tracker, and lost keypoints are re-identified by the encoder on
+        the current cloud at most every ``guard.reidentify_every`` steps (not held stale).
+
         Raises:
             KeypointPerceptionError: the first frame has no valid identification cloud.
         """
         reliable = None
+        reidentified = np.zeros(N_KEYPOINTS, bool)
         if self.settings.source == "reidentify" or not self.started:
-            positions, reliable, pixels = self.identify(rgb, depth, rng, state)
-            valid = np.isfinite(positions).all(axis=1)
-            if not self.started:
-                if not valid.all():
-                    cloud = self.settings.identify_cloud
-                    raise KeypointPerceptionError(
-                        f"first frame: the identification cloud has fewer than min_points={cloud.min_points} "
-                        f"points inside the workspace box {cloud.workspace_min}..{cloud.workspace_max} (base frame)"
-                        f"{' off the robot' if self.self_filter is not None else ''}; "
-                        "check the camera_to_base transform and the box")
-                if self.tracker is not None:
-                    self.tracker.init(rgb, pixels, depth, None)
-                self.started = True
+            positions, valid, reliable, confidence = self._first_step(rgb, depth, rng, state)
         else:
             pixels, visible = self.tracker.step(rgb, depth, None)
-            kp, cam = self.settings.keypoints, self.camera
+            self.tracker_pixels = pixels
+            kp, cam, guard = self.settings.keypoints, self.camera, self.settings.guard
             positions, valid = lift_keypoints(pixels, visible, depth, cam.intrinsics, cam.depth_scale,
                                               cam.camera_to_base, kp.depth_window_radius, kp.depth_min_valid)
+            if guard.enabled:
+                checked = self.plausible(positions, valid, state)
+                rejected = valid & ~checked
+                if rejected.any() and hasattr(self.tracker, "mark_lost"):
+                    self.tracker.mark_lost(np.flatnonzero(rejected))
+                valid = checked
+            confidence = valid.astype(np.float32)
+            self.since_reidentify += 1
+            if guard.enabled and not valid.all() and self.since_reidentify >= guard.reidentify_every:
+                reidentified = self._reidentify(rgb, depth, rng, state, positions, valid, confidence)
+        self.since_valid = np.where(valid, 0, self.since_valid + 1)
         self.last = np.where(valid[:, None], positions, self.last)
-        return KeypointStep(self.last.copy(), valid, reliable)
+        return KeypointStep(self.last.copy(), valid, reliable, confidence, reidentified)

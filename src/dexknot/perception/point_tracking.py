@@ -236,6 +236,32 @@ class LucasKanadeTracker:
         self._last_depth = self._depth(depth, pts)
         self._since_visible = np.zeros(len(pts), np.int64)
 
+    def mark_lost(self, index: np.ndarray) -> None:
+        """Treat the points ``index`` as occluded from now on (an outside check rejected them): they
+        stop updating their appearance and are searched for by recovery, like points LK lost."""
+        index = np.asarray(index, np.int64)
+        self._visible[index] = False
+
+    def reseed(self, frame: np.ndarray, index: np.ndarray, points_xy: np.ndarray,
+               depth: np.ndarray | None = None) -> None:
+        """Restart the points ``index`` at pixels (M, 2) (u, v) of ``frame``, the current frame (the one
+        last given to ``step``): e.g. re-identified by the encoder. Their first-frame appearance is
+        kept (the keypoint's identity); the recent appearance becomes the patch at the new pixel."""
+        if self._prev_gray is None:
+            raise RuntimeError("LucasKanadeTracker.reseed called before init")
+        index = np.asarray(index, np.int64)
+        pts = np.asarray(points_xy, np.float32).reshape(-1, 2)
+        if len(pts) != len(index) or not np.all(np.isfinite(pts)):
+            raise ValueError(f"reseed: expected {len(index)} finite pixels, got shape {pts.shape}")
+        gray = self._image(frame)
+        self._points[index] = pts
+        self._visible[index] = True
+        z = self._depth(depth, pts)
+        for i, p, zi in zip(index.tolist(), pts, z):
+            self._recent[i] = self._patch(gray, p)
+            self._last_depth[i] = zi
+        self._since_visible[index] = 0
+
     def step(
         self, frame: np.ndarray, depth: np.ndarray | None = None, mask: np.ndarray | None = None
     ) -> tuple[np.ndarray, np.ndarray]:

@@ -37,13 +37,14 @@ import numpy as np
 from tqdm import tqdm
 
 from dexknot.config import RobotParams
-from dexknot.config.perception import CloudParams, KeypointParams, TrackerParams
+from dexknot.config.perception import CloudParams, KeypointGuardParams, KeypointParams, TrackerParams
 from dexknot.config.policy import DemosParams
 from dexknot.core.errors import DexKnotError
 from dexknot.core.keypoints import N_KEYPOINTS
 from dexknot.io.demo_episode import DemoEpisodeFile
 from dexknot.io.demo_store import normalizer_stats, write_demo_store
 from dexknot.perception.geometry import build_cloud
+from dexknot.perception.identification_cloud import IdentificationCloudError
 from dexknot.perception.online_keypoints import Camera, KeypointPerceptionError, KeypointSettings, OnlineKeypoints
 
 log = logging.getLogger(__name__)
@@ -75,11 +76,13 @@ class EpisodeInputs:
     robot: RobotParams | None = None
     self_filter_margin_m: float = 0.0
     min_component_px: int = 0
+    guard: KeypointGuardParams = field(default_factory=KeypointGuardParams)
 
     def keypoint_settings(self) -> KeypointSettings:
         """The online keypoint settings of these inputs."""
         return KeypointSettings(self.keypoint_source, self.identify_cloud, self.tracker, self.keypoints,
-                                self.similarity_threshold, self.robot, self.self_filter_margin_m, self.min_component_px)
+                                self.similarity_threshold, self.robot, self.self_filter_margin_m, self.min_component_px,
+                                self.guard)
 
 
 @dataclass
@@ -94,8 +97,10 @@ class EpisodeResult:
     seconds: float = 0.0
 
 
-def load_identifier(encoder_checkpoint: str, reference: str) -> tuple[Any, Any]:
-    """The trained encoder (eval mode) and the reference observation, loaded once per process per file version."""
+def load_identifier(encoder_checkpoint: str, reference: str) -> Any:
+    """The encoder bundle (:class:`dexknot.correspondence.bundle.EncoderBundle`) of ``encoder_checkpoint``'s
+    folder, read through :func:`~dexknot.correspondence.bundle.load_bundle` (its checks, its training
+    cloud record) with the reference observation ``reference``; loaded once per process per file version."""
     stamps = []
     for path, what in ((encoder_checkpoint, "encoder checkpoint"), (reference, "reference observation")):
         if not Path(path).is_file():
@@ -107,14 +112,17 @@ def load_identifier(encoder_checkpoint: str, reference: str) -> tuple[Any, Any]:
 
 
 @functools.lru_cache(maxsize=2)
-def _load_identifier(encoder_stamp: tuple[str, int, int], reference_stamp: tuple[str, int, int]) -> tuple[Any, Any]:
+def _load_identifier(encoder_stamp: tuple[str, int, int], reference_stamp: tuple[str, int, int]) -> Any:
     from dexknot.core.errors import CheckpointError
-    from dexknot.correspondence.identification import KeypointReferenceError, ReferenceObservation
-    from dexknot.correspondence.pointnet2 import load_encoder
+    from dexknot.correspondence.bundle import WEIGHTS_FILE, load_bundle
 
+    weights = Path(encoder_stamp[0])
+    if weights.name != WEIGHTS_FILE:
+        raise DemoPreprocessError(f"{weights}: demos.encoder_checkpoint must be the {WEIGHTS_FILE} of an encoder "
+                                  "bundle folder (the train_encoder stage's encoder.out_dir, with config.json)")
     try:
-        return load_encoder(encoder_stamp[0]), ReferenceObservation.load(reference_stamp[0])
-    except (CheckpointError, KeypointReferenceError) as exc:
+        return load_bundle(weights.parent, reference_path=reference_stamp[0])
+    except CheckpointError as exc:
         raise DemoPreprocessError(str(exc)) from exc
 
 
@@ -154,9 +162,12 @@ class _KeypointSource:
                                           "demos.keypoint_source=ground_truth needs it (synthetic episodes only)")
         else:
             meta = episode.meta
-            encoder, reference = load_identifier(inputs.encoder_checkpoint, inputs.reference)
+            bundle = load_identifier(inputs.encoder_checkpoint, inputs.reference)
             camera = Camera(meta.intrinsics, meta.depth_scale, np.asarray(meta.camera_to_base, np.float64))
-            self.online = OnlineKeypoints(encoder, reference, camera, inputs.keypoint_settings())
+            try:
+                self.online = OnlineKeypoints(bundle, camera, inputs.keypoint_settings())
+            except IdentificationCloudError as exc:
+                raise DemoPreprocessError(f"{inputs.encoder_checkpoint}: {exc}") from exc
 
     def step(self, step: int, rgb: np.ndarray, depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(10, 3) float64 keypoints (last value held where invalid) and (10,) bool valid."""
@@ -302,7 +313,7 @@ def episode_inputs(params: DemosParams, tracker: TrackerParams, keypoints: Keypo
                          keypoints=keypoints, image_size=(int(params.image_size[0]), int(params.image_size[1])),
                          limit_tolerance=params.limit_tolerance, skip_failed=params.skip_failed, seed=seed,
                          robot=robot, self_filter_margin_m=params.robot_self_filter_margin_m,
-                         min_component_px=params.identify_min_component_px)
+                         min_component_px=params.identify_min_component_px, guard=params.guard)
 
 
 def discover_episodes(demos_dir: str | Path) -> list[Path]:

@@ -107,9 +107,8 @@ class PolicySession:
                                                     config.n_action_steps, config.n_obs_steps)
         self.keypoints = None
         if config.obs_type == "keypoints":
-            encoder = bundle.encoder
             settings = keypoint_settings(bundle.runtime)
-            self.keypoints = OnlineKeypoints(encoder.encoder, encoder.reference, self._camera(obs), settings)
+            self.keypoints = OnlineKeypoints(bundle.encoder, self._camera(obs), settings)
 
     @staticmethod
     def _camera(obs: Observation) -> Camera:

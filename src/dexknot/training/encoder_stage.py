@@ -7,7 +7,8 @@
 3. Train (:func:`dexknot.training.train_encoder.fit_encoder`) on the pairs whose two frames lie in
    training videos of non-excluded deformations; validate by identifying the reference
    keypoints in evenly spaced frames of the held-out videos; keep the best epoch.
-4. Write ``encoder.out_dir`` (:mod:`dexknot.correspondence.bundle`), the report
+4. Write ``encoder.out_dir`` (:mod:`dexknot.correspondence.bundle`, with the record of the
+   training cloud: ``track.cloud`` subsampled to ``encoder.model.n_points``), the report
    (``encoder.report``) and the figures; return the DVC metrics (identification per
    deformation, learned vs geometric, on held-out videos and, if given, on novel bags).
 """
@@ -24,7 +25,7 @@ from typing import Any
 import torch
 
 from dexknot.config import Params
-from dexknot.correspondence.bundle import save_bundle
+from dexknot.correspondence.bundle import TrainingCloud, save_bundle
 from dexknot.correspondence.identification import ReferenceObservation
 from dexknot.correspondence.pairs_stage import PAIRS_FILE, read_pairs
 from dexknot.correspondence.report import aggregate, evaluate_frames, plot_report_figures
@@ -119,7 +120,8 @@ def run_train_encoder(params: Params, seed: int, run: Any = None, progress: bool
                       "keypoints_3d": reference_frame.keypoints_3d.tolist()},
         "training": {**split, "n_training_pairs": len(train), "n_validation_frames": len(val),
                      "best_epoch": fit.best_epoch, "best_val_id_error_m": fit.best_val_id_error_m,
-                     "epochs_run": fit.epochs_run, "seed": seed}})
+                     "epochs_run": fit.epochs_run, "seed": seed}},
+                training_cloud=TrainingCloud(params.track.cloud, cfg.model.n_points))
 
     results = evaluate_frames(encoder, reference, eval_frames, cfg.similarity_threshold, progress)
     summary = aggregate(results, cfg.id_thresholds_cm)
