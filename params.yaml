@@ -407,6 +407,7 @@ demos:
   guard:                             # tracked keypoints checked every step; lost ones re-identified
     enabled: true
     max_step_m: 0.05
+    local_radius_m: 0.1
     reidentify_every: 3
   identify_min_component_px: 100     # depth speckle on the table top out of it too
   policy_cloud:                      # DP3's observation: a workspace crop of 1024 points (as in the DP3 paper)

@@ -147,3 +147,20 @@ def test_project_keypoints_pinhole():
     np.testing.assert_allclose(project_keypoints(ahead[None], camera_to_base, k), [[320, 240]], atol=1e-9)
     with pytest.raises(ValueError, match="camera_to_base"):
         project_keypoints(points, np.eye(3), k)
+
+
+def test_a_local_search_keeps_each_keypoint_among_its_candidates(encoder, reference_cloud):
+    cloud, kp = reference_cloud
+    ref = ReferenceObservation.from_encoder(encoder, cloud, kp)
+    candidates = np.zeros((10, len(cloud)), bool)
+    candidates[:5, :] = True  # keypoints 0-4 anywhere: their own point wins, as without candidates
+    others = np.setdiff1d(np.arange(len(cloud)), kp)
+    candidates[5:8, others[:20]] = True  # 5-7 only among 20 non-keypoint points
+    found = identify_keypoints(encoder, ref, cloud, 0.5, candidates=candidates)  # 8-9: none, whole cloud
+    np.testing.assert_array_equal(found.point_index[:5], kp[:5])
+    assert set(found.point_index[5:8].tolist()) <= set(others[:20].tolist())
+    scores = ref.keypoint_features[5:8] @ encode_cloud(encoder, cloud)[others[:20]].T
+    np.testing.assert_array_equal(found.point_index[5:8], others[:20][scores.argmax(axis=1)])
+    np.testing.assert_array_equal(found.point_index[8:], kp[8:])
+    with pytest.raises(ValueError, match="candidates must be"):
+        identify_keypoints(encoder, ref, cloud, 0.5, candidates=candidates[:, :5])

@@ -10,6 +10,7 @@ import pytest
 from dexknot.config import RobotParams
 from dexknot.config.perception import KeypointGuardParams, KeypointParams, TrackerParams
 from dexknot.correspondence.bundle import load_bundle
+from dexknot.perception.identification_cloud import identification_cloud
 from dexknot.perception.online_keypoints import Camera, KeypointPerceptionError, KeypointSettings, OnlineKeypoints
 from tests.policy.demo_data import (CAMERA_TO_BASE, INTRINSICS, SHIFT_PX, SMALL_IDENTIFY_CLOUD, base_metres_per_px,
                                     make_episode, write_encoder)
@@ -60,11 +61,13 @@ def test_the_self_filter_needs_the_joint_state_and_keeps_a_bag_away_from_the_rob
     np.testing.assert_array_equal(filtered.positions, plain.positions)
 
 
-def guarded(tmp_path: Path, enabled: bool, robot: RobotParams | None = None) -> OnlineKeypoints:
+def guarded(tmp_path: Path, enabled: bool, robot: RobotParams | None = None,
+            local_radius_m: float = 0.0) -> OnlineKeypoints:
     write_encoder(tmp_path, make_episode(4, seed=0))
     settings = KeypointSettings("track", SMALL_IDENTIFY_CLOUD, TrackerParams(), KeypointParams(), 0.5, robot,
                                 0.02 if robot is not None else 0.0,
-                                guard=KeypointGuardParams(enabled=enabled, max_step_m=0.05, reidentify_every=1))
+                                guard=KeypointGuardParams(enabled=enabled, max_step_m=0.05,
+                                                          local_radius_m=local_radius_m, reidentify_every=1))
     return OnlineKeypoints(load_bundle(tmp_path), Camera(INTRINSICS, 0.001, np.asarray(CAMERA_TO_BASE, np.float64)),
                            settings)
 
@@ -93,6 +96,19 @@ def test_the_guard_reidentifies_a_keypoint_that_jumped_instead_of_holding_it(tmp
     np.testing.assert_allclose(found.confidence, fresh.confidence)
     assert (found.confidence > 0).all()
     assert np.median(found.error) < 0.03, "near the moved bag's keypoints (an untrained encoder: roughly)"
+    # A local re-identification searches near the last positions (10 cm): the moved bag still reaches there.
+    local = guarded(tmp_path / "local", True, local_radius_m=0.1)
+    local.step(episode.head_rgb[0], episode.head_depth[0], np.random.default_rng(0))
+    last = local.last.copy()
+    near = local.step(moved_rgb, moved_depth, np.random.default_rng(0))
+    assert near.reidentified.all()
+    cloud = identification_cloud(local.bundle.training_cloud, moved_depth, None, INTRINSICS, 0.001, CAMERA_TO_BASE,
+                                 np.random.default_rng(0), SMALL_IDENTIFY_CLOUD.workspace_min,
+                                 SMALL_IDENTIFY_CLOUD.workspace_max)
+    reachable = (np.linalg.norm(cloud.points[None] - last[:, None], axis=-1) <= 0.1).any(axis=1)
+    assert 0 < reachable.sum() < 10
+    moved_by = np.linalg.norm(near.positions - last, axis=1)
+    assert (moved_by[reachable] <= 0.1 + 1e-6).all(), "found among the points near where it was last valid"
     plain = results[False]
     assert not plain.reidentified.any()
     assert not plain.valid.any(), "without the guard the keypoints lost in the jump are held stale"

@@ -247,6 +247,9 @@ class KeypointGuardParams:
     max_step_m: float = param(0.05, min=0.0, max=1.0,
                               help="a tracked keypoint that moved farther than this per step since it was last "
                                    "valid is implausible (m; the handles move a few cm per control step)")
+    local_radius_m: float = param(0.1, min=0.0, max=10.0,
+                                  help="a lost keypoint is re-identified among the cloud points this close to where "
+                                       "it was last valid (m; none there: the whole cloud); 0 = the whole cloud")
     reidentify_every: int = param(3, min=1, max=10000,
                                   help="least steps between two re-identifications while a keypoint is lost "
                                        "(amortises the encoder's cost over the control steps)")

@@ -133,9 +133,12 @@ class Identification:
 
 
 def identify_keypoints(encoder: PointNet2Encoder, reference: ReferenceObservation, cloud: np.ndarray,
-                       similarity_threshold: float, color: np.ndarray | None = None) -> Identification:
+                       similarity_threshold: float, color: np.ndarray | None = None,
+                       candidates: np.ndarray | None = None) -> Identification:
     """Keypoint i = argmax_j F(p_j) . f_i^ref over the points of ``cloud`` (N, 3) metres.
 
+    ``candidates``: optional (K, N) bool, the points keypoint i may be found at (a local search,
+    e.g. near where it was last seen); a keypoint without any candidate searches the whole cloud.
     A keypoint whose best similarity is below ``similarity_threshold`` is marked unreliable
     (still returned, so the caller decides: skip, re-track, or fall back).
     """
@@ -147,6 +150,12 @@ def identify_keypoints(encoder: PointNet2Encoder, reference: ReferenceObservatio
         raise KeypointReferenceError(f"identify_keypoints: encoder gives d={feats.shape[1]} but the reference keypoint "
                              f"features have d={reference.keypoint_features.shape[1]}")
     scores = np.asarray(reference.keypoint_features, np.float32) @ feats.T
+    if candidates is not None:
+        allowed = np.asarray(candidates, bool)
+        if allowed.shape != scores.shape:
+            raise ValueError(f"identify_keypoints: candidates must be (K, N) = {scores.shape}, got {allowed.shape}")
+        allowed = allowed | ~allowed.any(axis=1, keepdims=True)
+        scores = np.where(allowed, scores, -np.inf)
     index = scores.argmax(axis=1)
     similarity = scores[np.arange(len(index)), index].astype(np.float32)
     return Identification(cloud[index], similarity, index.astype(np.int64), similarity >= similarity_threshold)

@@ -133,9 +133,13 @@ class OnlineKeypoints:
         return drop_small_components(mask, settings.min_component_px)
 
     def identify(self, rgb: np.ndarray, depth: np.ndarray, rng: np.random.Generator,
-                 state: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+                 state: np.ndarray | None = None, near: np.ndarray | None = None,
+                 radius_m: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """(10, 3) positions, (10,) reliable, (10, 2) pixels and (10,) similarity identified on this
-        frame's cloud (NaN positions and pixels, similarity -1 without a cloud)."""
+        frame's cloud (NaN positions and pixels, similarity -1 without a cloud).
+
+        ``near`` (10, 3) base-frame metres (NaN rows: anywhere) with ``radius_m`` > 0: keypoint i is
+        searched among the cloud points within ``radius_m`` of ``near[i]`` (local re-identification)."""
         from dexknot.correspondence.identification import identify_keypoints
 
         cam, box = self.camera, self.settings.identify_cloud
@@ -148,8 +152,12 @@ class OnlineKeypoints:
         color = None
         if self.encoder.config.use_color:
             color = rgb.reshape(-1, 3)[cloud.pixel_index].astype(np.float32) / 255.0
+        candidates = None
+        if near is not None and radius_m > 0:
+            distance = np.linalg.norm(cloud.points[None] - np.nan_to_num(near, nan=np.inf)[:, None], axis=-1)
+            candidates = distance <= radius_m
         found = identify_keypoints(self.encoder, self.reference, cloud.points, self.settings.similarity_threshold,
-                                   color)
+                                   color, candidates)
         pixel = cloud.pixel_index[found.point_index]
         width = depth.shape[1]
         pixels = np.stack([pixel % width, pixel // width], axis=1).astype(np.float32)
@@ -202,7 +210,8 @@ class OnlineKeypoints:
 
         Only reliable identifications (similarity >= the threshold) that pass the guard's 3-D checks
         are taken, and the tracker restarts them there; the others stay lost (held, invalid)."""
-        found, reliable, pixels, similarity = self.identify(rgb, depth, rng, state)
+        found, reliable, pixels, similarity = self.identify(rgb, depth, rng, state, self.last,
+                                                            self.settings.guard.local_radius_m)
         self.n_reidentifications += 1
         self.since_reidentify = 0
         lost = ~valid
