@@ -402,7 +402,7 @@ demos:
   encoder_checkpoint: models/encoder/encoder.safetensors
   reference: models/encoder/reference.npz
   keypoint_source: track          # track | reidentify (w/o TAP ablation) | ground_truth (oracle, diagnosis only)
-  identify_cloud: {}                 # as `cloud`: the encoder sees clouds like the track clouds it learnt on
+  identify_cloud: {}                 # as `cloud`; point count, FPS, outliers must be the encoder bundle's training cloud (its box is the scene's)
   robot_self_filter_margin_m: 0.02   # arms and hands out of the identification cloud (the encoder saw bags only)
   guard:                             # tracked keypoints checked every step; lost ones re-identified
     enabled: true

@@ -41,7 +41,8 @@ class DemosParams:
     keypoint_source: str = param("track", choices=KEYPOINT_SOURCES,
                                  help="track: identify on frame 0 then track (paper); reidentify: encoder every "
                                       "step (w/o TAP ablation); ground_truth: oracle, diagnosis only")
-    # The encoder sees clouds like those it was trained on (the track clouds' n_pc).
+    # The encoder sees clouds as it was trained on: the point count, FPS and outlier settings must be
+    # the bundle's training cloud record (track.cloud); the box crops the robot scene (no bag mask).
     identify_cloud: CloudParams = field(default_factory=CloudParams)
     policy_cloud: CloudParams = field(default_factory=_policy_cloud)
     robot_self_filter_margin_m: float = param(

@@ -20,6 +20,12 @@ without replacement (:func:`dexknot.correspondence.track_pairs.subsample_index`,
 training subsamples the track clouds); the encoder itself centres and scales every cloud
 (``normalisation``, from the architecture).
 
+What the users give the policy: per step 10 keypoints (metres, base frame) with a validity flag
+and a confidence in [0, 1] (:class:`dexknot.perception.online_keypoints.KeypointStep`: 1 for a
+tracked keypoint that passed the guard, the feature similarity for an identified one, 0 for one
+still lost, which holds its last value). The demos store keeps the flag (``keypoints_valid``);
+the policy network does not read it yet.
+
 :func:`load_bundle` rebuilds the encoder and the reference, and refuses a bundle whose
 architecture differs from the expected one, whose reference features do not come from
 an encoder of the same feature size, or whose training cloud record is missing or does not
