@@ -95,3 +95,17 @@ def test_the_rendered_robot_is_masked_and_the_bag_kept(self_filter) -> None:
     assert robot.sum() > 1000 and bag.sum() > 1000
     assert mask[bag & in_box].mean() > 0.95
     assert mask[robot].mean() < 0.02
+
+
+def test_the_kd_tree_search_gives_the_plain_distances_below_the_cutoff(self_filter) -> None:
+    self_filter.pose(home_posture(RobotParams()))
+    centres = self_filter.data.geom_xpos[self_filter.geoms]
+    rng = np.random.default_rng(0)
+    points = np.concatenate([centres[rng.integers(0, len(centres), 3000)] + rng.normal(0, 0.05, (3000, 3)),
+                             rng.uniform(-1, 1.5, (2000, 3))])
+    plain = self_filter.signed_distance(points)  # no cutoff: every geom against every point
+    cut = self_filter.signed_distance(points, cutoff=0.03)  # > KD_TREE_MIN_POINTS points: the tree path
+    close = plain < 0.03
+    assert close.sum() > 1000 and (~close).sum() > 1000
+    np.testing.assert_allclose(cut[close], plain[close], atol=1e-12)
+    assert (cut[~close] >= 0.03).all()

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import mujoco
 import numpy as np
+from scipy.spatial import cKDTree
 
 from dexknot.config import RobotParams
 from dexknot.core.camera import Intrinsics
@@ -24,6 +25,8 @@ from dexknot.robot.model import attach_arms, distal_joint
 _SPHERE, _CAPSULE, _CYLINDER, _BOX = (int(t) for t in (mujoco.mjtGeom.mjGEOM_SPHERE, mujoco.mjtGeom.mjGEOM_CAPSULE,
                                                          mujoco.mjtGeom.mjGEOM_CYLINDER, mujoco.mjtGeom.mjGEOM_BOX))
 
+
+KD_TREE_MIN_POINTS = 256  # below this the plain distance test is cheaper than building a tree
 
 def _box_sdf(local: np.ndarray, half: np.ndarray) -> np.ndarray:
     q = np.abs(local) - half
@@ -92,9 +95,16 @@ class RobotSelfFilter:
         """
         points = np.asarray(points, float)
         best = np.full(len(points), np.inf)
+        # With a finite cutoff, a KD-tree finds each geom's nearby points (the centre-distance test over
+        # all points for every geom dominated the cost on a 640x480 frame: ~250 ms -> tens of ms).
+        tree = cKDTree(points) if np.isfinite(cutoff) and len(points) > KD_TREE_MIN_POINTS else None
         for g in self.geoms:
-            centre_distance = np.linalg.norm(points - self.data.geom_xpos[g], axis=1)
-            near = np.flatnonzero(centre_distance < self.model.geom_rbound[g] + cutoff)
+            if tree is not None:
+                near = np.sort(np.asarray(tree.query_ball_point(self.data.geom_xpos[g],
+                                                                self.model.geom_rbound[g] + cutoff), np.int64))
+            else:
+                centre_distance = np.linalg.norm(points - self.data.geom_xpos[g], axis=1)
+                near = np.flatnonzero(centre_distance < self.model.geom_rbound[g] + cutoff)
             if len(near) == 0:
                 continue
             rot = self.data.geom_xmat[g].reshape(3, 3)
