@@ -407,6 +407,7 @@ demos:
   guard:                             # tracked keypoints checked every step; lost ones re-identified
     enabled: true
     max_step_m: 0.05
+    neighbour_stretch: 0.5
     local_radius_m: 0.1
     reidentify_every: 3
   identify_min_component_px: 100     # depth speckle on the table top out of it too

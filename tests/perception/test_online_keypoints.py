@@ -136,3 +136,19 @@ def test_the_guard_rejects_keypoints_outside_the_box_on_the_robot_or_jumping(tmp
     ok[3] = False  # not lifted (no depth)
     expected = np.array([False, False, False, False] + [True] * 6)
     np.testing.assert_array_equal(online.plausible(positions, ok, state), expected)
+
+
+def test_a_keypoint_off_its_handle_is_rejected_by_its_neighbours(tmp_path: Path) -> None:
+    online = guarded(tmp_path, True)
+    # The reference keypoints themselves, moved rigidly: every handle as long as in the reference.
+    reference = online.reference
+    positions = reference.cloud[reference.keypoint_idx].astype(np.float64) + [0.1, -0.2, 0.05]
+    valid = np.ones(10, bool)
+    n_far, n_valid = online.stretched(positions, valid)
+    np.testing.assert_array_equal(n_far, 0)
+    np.testing.assert_array_equal(n_valid, [1, 2, 2, 2, 1, 1, 2, 2, 2, 1])  # chains 0-4 and 5-9
+    reach = online.neighbour_distance.max()
+    positions[2] += [0.0, 0.0, 3 * reach + 0.05]  # far off the left handle
+    n_far, n_valid = online.stretched(positions, valid)
+    np.testing.assert_array_equal(np.flatnonzero(n_far), [1, 2, 3])
+    assert n_far[2] == n_valid[2] == 2, "both neighbours disagree with 2: it is the wrong one"

@@ -247,6 +247,11 @@ class KeypointGuardParams:
     max_step_m: float = param(0.05, min=0.0, max=1.0,
                               help="a tracked keypoint that moved farther than this per step since it was last "
                                    "valid is implausible (m; the handles move a few cm per control step)")
+    neighbour_stretch: float = param(0.5, min=0.0, max=100.0,
+                                     help="a keypoint farther from a valid neighbour on its handle than (1 + this) "
+                                          "times their distance in the reference is implausible (handles bend but "
+                                          "do not stretch); tracked: when it fails every valid neighbour (>= 2), "
+                                          "re-identified: when it fails any")
     local_radius_m: float = param(0.1, min=0.0, max=10.0,
                                   help="a lost keypoint is re-identified among the cloud points this close to where "
                                        "it was last valid (m; none there: the whole cloud); 0 = the whole cloud")

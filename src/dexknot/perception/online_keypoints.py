@@ -7,7 +7,8 @@ follow their pixels with the online point tracker and lift them to 3-D with dept
 ``reidentify`` (the "w/o TAP" ablation): identify on every step's cloud.
 The guard (``demos.guard``) checks every tracked keypoint each step: the tracker's
 forward-backward and appearance checks, then in 3-D the identification box, the robot's own
-arms and hands (the robot model at the step's joint state) and the step length; a lost or
+arms and hands (the robot model at the step's joint state), the step length and the distance
+to its neighbours on the handle (against the reference; handles bend, they do not stretch); a lost or
 implausible keypoint is re-identified by the encoder on the current cloud (amortised: at most
 every ``reidentify_every`` steps) and the tracker restarts it there. A keypoint that cannot be
 found at a step keeps its last value and is marked invalid (confidence 0), so the policy
@@ -26,7 +27,7 @@ from dexknot.config import RobotParams
 from dexknot.config.perception import CloudParams, KeypointGuardParams, KeypointParams, TrackerParams
 from dexknot.core.camera import Intrinsics
 from dexknot.core.errors import DexKnotError
-from dexknot.core.keypoints import N_KEYPOINTS
+from dexknot.core.keypoints import KEYPOINTS_PER_HANDLE, N_KEYPOINTS
 from dexknot.correspondence.bundle import EncoderBundle
 from dexknot.perception.backends import make_point_tracker
 from dexknot.perception.geometry import box_pixels, drop_small_components, lift_keypoints, pixel_mask
@@ -101,6 +102,12 @@ class OnlineKeypoints:
         check_cloud_settings(settings.identify_cloud, bundle.training_cloud, "demos.identify_cloud")
         self.bundle, self.camera, self.settings = bundle, camera, settings
         self.encoder, self.reference = bundle.encoder, bundle.reference
+        # Neighbouring keypoints on one handle (i, i + 1) and their distance in the reference (m).
+        pairs = [(i, i + 1) for i in range(N_KEYPOINTS - 1) if (i + 1) % KEYPOINTS_PER_HANDLE]
+        self.neighbours = np.array(pairs, np.int64)
+        ref_points = np.asarray(bundle.reference.cloud)[np.asarray(bundle.reference.keypoint_idx)]
+        self.neighbour_distance = np.linalg.norm(ref_points[self.neighbours[:, 0]] - ref_points[self.neighbours[:, 1]],
+                                                 axis=1)
         self.tracker = make_point_tracker(settings.tracker, camera.depth_scale) if settings.source == "track" else None
         self.self_filter = None
         if settings.robot is not None and settings.self_filter_margin_m > 0:
@@ -175,7 +182,8 @@ class OnlineKeypoints:
         box = self.settings.identify_cloud
         finite = valid & np.isfinite(positions).all(axis=1)
         safe = np.where(finite[:, None], positions, 0.0)
-        inside = (safe >= np.asarray(box.workspace_min)).all(axis=1) & (safe <= np.asarray(box.workspace_max)).all(axis=1)
+        low, high = np.asarray(box.workspace_min), np.asarray(box.workspace_max)
+        inside = (safe >= low).all(axis=1) & (safe <= high).all(axis=1)
         ok = finite & inside
         if self.self_filter is not None and state is not None:
             ok &= ~self.self_filter.on_robot(safe, state)
@@ -184,6 +192,18 @@ class OnlineKeypoints:
             step = np.linalg.norm(safe - np.where(known[:, None], self.last, safe), axis=1)
             ok &= ~known | (step <= self.settings.guard.max_step_m * (self.since_valid + 1))
         return ok
+
+    def stretched(self, positions: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Handle consistency of (10, 3) keypoints, ``valid`` (10,) bool: per keypoint, how many of its
+        valid neighbours on the same handle lie farther than (1 + ``guard.neighbour_stretch``) times
+        their reference distance, and how many valid neighbours it has; both (10,) int."""
+        a, b = self.neighbours[:, 0], self.neighbours[:, 1]
+        both = valid[a] & valid[b]
+        distance = np.linalg.norm(np.nan_to_num(positions[a] - positions[b]), axis=1)
+        far = both & (distance > (1 + self.settings.guard.neighbour_stretch) * self.neighbour_distance)
+        n_far = np.bincount(a[far], minlength=N_KEYPOINTS) + np.bincount(b[far], minlength=N_KEYPOINTS)
+        n_valid = np.bincount(a[both], minlength=N_KEYPOINTS) + np.bincount(b[both], minlength=N_KEYPOINTS)
+        return n_far, n_valid
 
     def _first_step(self, rgb: np.ndarray, depth: np.ndarray, rng: np.random.Generator,
                     state: np.ndarray | None) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -217,6 +237,12 @@ class OnlineKeypoints:
         lost = ~valid
         # No step limit for a re-identification: the keypoint may have moved while it was hidden.
         take = lost & reliable & self.plausible(found, np.isfinite(found).all(axis=1), state, check_step=False)
+        # A re-identified keypoint must sit on its handle next to the keypoints found valid (tracked).
+        for i in np.flatnonzero(take):
+            trial = valid.copy()
+            trial[i] = True
+            n_far, _ = self.stretched(np.where(np.arange(N_KEYPOINTS)[:, None] == i, found, positions), trial)
+            take[i] = n_far[i] == 0
         if take.any():
             positions[take], valid[take] = found[take], True
             confidence[take] = np.clip(similarity[take], 0.0, 1.0)
@@ -255,6 +281,10 @@ class OnlineKeypoints:
                                               cam.camera_to_base, kp.depth_window_radius, kp.depth_min_valid)
             if guard.enabled:
                 checked = self.plausible(positions, valid, state)
+                # A tracked keypoint off its handle: far from every valid neighbour (two needed to tell
+                # which of a stretched pair is wrong).
+                n_far, n_valid = self.stretched(positions, checked)
+                checked &= ~((n_valid >= 2) & (n_far == n_valid))
                 rejected = valid & ~checked
                 if rejected.any() and hasattr(self.tracker, "mark_lost"):
                     self.tracker.mark_lost(np.flatnonzero(rejected))
