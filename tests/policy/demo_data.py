@@ -97,9 +97,11 @@ def write_episodes(folder: Path, n_episodes: int = 3, n_steps: int = 6) -> list[
             for i in range(n_episodes)]
 
 
-def write_encoder(folder: Path, episode: DemoEpisode) -> tuple[Path, Path]:
+def write_encoder(folder: Path, episode: DemoEpisode,
+                  training_cloud: TrainingCloud | None = None) -> tuple[Path, Path]:
     """A freshly initialised (untrained) encoder and a reference observation on ``episode``'s frame 0,
-    as an encoder bundle folder (the train_encoder stage's save path) trained on :data:`SMALL_TRAINING_CLOUD`.
+    as an encoder bundle folder (the train_encoder stage's save path) recorded as trained on
+    ``training_cloud`` (default :data:`SMALL_TRAINING_CLOUD`; its ``n_points`` must be 96).
 
     Returns the paths of its weights and reference files.
     """
@@ -112,7 +114,7 @@ def write_encoder(folder: Path, episode: DemoEpisode) -> tuple[Path, Path]:
     reference = ReferenceObservation.from_encoder(encoder, cloud.points[kept],
                                                   np.searchsorted(kept, np.arange(0, 100, 10)))
     save_bundle(folder, encoder, reference, {"encoder": {}, "reference": {}, "training": {}},
-                training_cloud=SMALL_TRAINING_CLOUD)
+                training_cloud=training_cloud or SMALL_TRAINING_CLOUD)
     return folder / WEIGHTS_FILE, folder / REFERENCE_FILE
 
 

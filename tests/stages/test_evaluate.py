@@ -2,12 +2,14 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import pytest
 from mlflow import MlflowClient
 
-from dexknot.config import load_params
+from dexknot.config import TrackParams, load_params
+from dexknot.correspondence.bundle import TrainingCloud
 from dexknot.pipeline import run_stage
 from dexknot.training.train_policy import train_policy
 from tests.conftest import REPO_ROOT
@@ -27,7 +29,9 @@ def trained(tmp_path_factory: pytest.TempPathFactory) -> Path:
     root = tmp_path_factory.mktemp("trained")
     store = write_tiny_store(root / "work")
     (root / "encoder").mkdir()
-    write_encoder(root / "encoder", make_episode(2, seed=0))
+    # Recorded as trained on the clouds TINY_EVAL identifies on (params.yaml's cloud at 128 points), 96 of them.
+    source = dataclasses.replace(TrackParams().cloud, n_points=128, min_points=64)
+    write_encoder(root / "encoder", make_episode(2, seed=0), TrainingCloud(source, 96))
     params = load_params(prepare_params(root, TINY_POLICY + [f"policy.out_dir={root / 'policy'}",
                                                              f"policy.train.checkpoint_dir={root / 'ckpt'}",
                                                              f"policy.figures_dir={root / 'figures'}"]))
