@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from dexknot.config.perception import CloudParams
+from dexknot.config.perception import CloudParams, KeypointGuardParams
 from dexknot.config.schema import DataParallelParams, param
 
 KEYPOINT_SOURCES = ("track", "reidentify", "ground_truth")
@@ -41,12 +41,14 @@ class DemosParams:
     keypoint_source: str = param("track", choices=KEYPOINT_SOURCES,
                                  help="track: identify on frame 0 then track (paper); reidentify: encoder every "
                                       "step (w/o TAP ablation); ground_truth: oracle, diagnosis only")
-    # The encoder sees clouds like those it was trained on (the track clouds' n_pc).
+    # The encoder sees clouds as it was trained on: the point count, FPS and outlier settings must be
+    # the bundle's training cloud record (track.cloud); the box crops the robot scene (no bag mask).
     identify_cloud: CloudParams = field(default_factory=CloudParams)
     policy_cloud: CloudParams = field(default_factory=_policy_cloud)
     robot_self_filter_margin_m: float = param(
         0.02, min=0.0, max=0.5, help="identification cloud: drop points this close to the robot model posed at the "
                                      "frame's joint state (m; covers depth noise); 0 = no self-filter")
+    guard: KeypointGuardParams = field(default_factory=KeypointGuardParams)
     identify_min_component_px: int = param(
         100, min=0, max=1000000, help="identification cloud: drop connected pixel areas smaller than this "
                                       "(depth speckle above the table); 0 = keep all")
