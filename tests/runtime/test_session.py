@@ -74,3 +74,25 @@ def test_same_seed_same_actions(active: ActiveBundle) -> None:
         replies.append([session.step(_obs(raw))["actions"] for raw in observations(3)])
     for a, b in zip(*replies):
         np.testing.assert_array_equal(a, b)
+
+
+def test_a_finished_session_is_freed_without_the_garbage_collector(active: ActiveBundle) -> None:
+    # A reference cycle (session <-> controller closures) kept each closed session's ~8 MB until a
+    # full collection, which a torch-heavy server rarely runs: the runtime reached 2.6 GB idle.
+    import gc
+    import weakref
+
+    episode = observations(6)
+    gc.collect()
+    gc.disable()
+    try:
+        session = PolicySession(lambda: active, seed=3)
+        for raw in episode:
+            session.step(_obs(raw))
+        alive = weakref.ref(session)
+        controller = weakref.ref(session.controller)
+        del session
+        assert alive() is None, gc.get_referrers(alive())
+        assert controller() is None
+    finally:
+        gc.enable()

@@ -4,7 +4,10 @@ Arrays travel as maps ``{"__ndarray__": True, "data": bytes, "dtype": dtype.str,
 and numpy scalars as ``{"__npgeneric__": True, "data": value, "dtype": dtype.str}``; the keys are
 msgpack binary strings, as the public ``openpi-client`` writes and expects them (text keys are
 accepted too). Decoding builds arrays from plain bytes only (numeric and bool dtypes), never
-objects, so a frame cannot run code.
+objects, so a frame cannot run code. Before anything is built, :func:`check_structure` walks the
+frame's msgpack headers (payloads are skipped, not read) and refuses a frame with more than
+``MAX_OBJECTS`` values or nesting deeper than ``MAX_DEPTH``: an observation has about 40 values
+and depth 3, while 16 MiB of empty maps would otherwise become 16.7 M Python dicts (1.2 GB, 15 s).
 
 Observation (one binary frame, a map):
     ``state``          (26,) float, joint angles in radians (:mod:`dexknot.core.joints` order)
@@ -37,6 +40,18 @@ ALLOWED_DTYPE_KINDS = "biuf"  # bool, signed, unsigned, float: plain bytes with 
 _ND, _NG = b"__ndarray__", b"__npgeneric__"
 MAX_EPISODE_SEED = 2**63 - 1  # torch.Generator.manual_seed takes a signed 64-bit seed
 _KIND_NAMES = {"b": "bool", "i": "int", "u": "unsigned int", "f": "float"}
+# Structural limits of one frame: an observation is ~40 values at depth 3; a list-valued
+# ``state`` of 26 numbers fits easily. Far above any real frame, far below a costly one.
+MAX_OBJECTS = 4096
+MAX_DEPTH = 16
+# msgpack header byte -> bytes of payload that follow it (fixed-size scalars).
+_FIXED = {0xC0: 0, 0xC2: 0, 0xC3: 0, 0xCA: 4, 0xCB: 8, 0xCC: 1, 0xCD: 2, 0xCE: 4, 0xCF: 8,
+          0xD0: 1, 0xD1: 2, 0xD2: 4, 0xD3: 8, 0xD4: 2, 0xD5: 3, 0xD6: 5, 0xD7: 9, 0xD8: 17}
+# header byte -> (bytes of the length field, extra bytes after it) for bin, str and ext.
+_SIZED = {0xC4: (1, 0), 0xC5: (2, 0), 0xC6: (4, 0), 0xC7: (1, 1), 0xC8: (2, 1), 0xC9: (4, 1),
+          0xD9: (1, 0), 0xDA: (2, 0), 0xDB: (4, 0)}
+# header byte -> bytes of the element count of arrays (count) and maps (2 * count).
+_CONTAINERS = {0xDC: (2, 1), 0xDD: (4, 1), 0xDE: (2, 2), 0xDF: (4, 2)}
 
 
 class ProtocolError(DexKnotError, ValueError):
@@ -88,10 +103,69 @@ def _object_hook(obj: dict) -> Any:
     return obj
 
 
+def check_structure(data: bytes, max_objects: int = MAX_OBJECTS, max_depth: int = MAX_DEPTH) -> int:
+    """Count the values of one msgpack frame from its headers alone; returns the count.
+
+    Raises :class:`ProtocolError` past ``max_objects`` values or ``max_depth`` nested containers,
+    for a truncated frame or bytes after the first value. Cost: O(values), at most
+    ``max_objects`` header reads, whatever the frame's size (bin and str payloads are skipped).
+    """
+    size, pos, objects = len(data), 0, 0
+    pending = [1]  # values still to read in each open container, outermost first
+    while pending:
+        if pending[-1] == 0:
+            pending.pop()
+            continue
+        pending[-1] -= 1
+        objects += 1
+        if objects > max_objects:
+            raise ProtocolError(f"frame has more than {max_objects} msgpack values (an observation has about 40)")
+        if pos >= size:
+            raise ProtocolError("not a msgpack-numpy frame (truncated)")
+        head = data[pos]
+        pos += 1
+        count = 0
+        if head <= 0x7F or head >= 0xE0:
+            continue
+        if head <= 0x8F:
+            count = 2 * (head & 0x0F)
+        elif head <= 0x9F:
+            count = head & 0x0F
+        elif head <= 0xBF:
+            pos += head & 0x1F
+        elif head in _FIXED:
+            pos += _FIXED[head]
+        elif head in _SIZED:
+            width, extra = _SIZED[head]
+            pos += width + extra + int.from_bytes(data[pos:pos + width], "big")
+        elif head in _CONTAINERS:
+            width, per = _CONTAINERS[head]
+            count = per * int.from_bytes(data[pos:pos + width], "big")
+            pos += width
+        else:
+            raise ProtocolError(f"not a msgpack-numpy frame (invalid byte 0x{head:02x} at offset {pos - 1})")
+        if count:
+            if len(pending) >= max_depth:
+                raise ProtocolError(f"frame nests deeper than {max_depth} levels")
+            pending.append(count)
+    if pos > size:
+        raise ProtocolError("not a msgpack-numpy frame (truncated)")
+    if pos < size:
+        raise ProtocolError(f"not a msgpack-numpy frame ({size - pos} bytes after the first value)")
+    return objects
+
+
 def unpackb(data: bytes, max_bytes: int | None = None) -> Any:
-    """Decode one frame; raises :class:`ProtocolError` for anything that is not valid msgpack-numpy."""
+    """Decode one frame; raises :class:`ProtocolError` for anything that is not valid msgpack-numpy.
+
+    The frame's structure is checked first (:func:`check_structure`), so a hostile frame costs
+    at most ``MAX_OBJECTS`` header reads and no Python objects.
+    """
     if max_bytes is not None and len(data) > max_bytes:
         raise ProtocolError(f"frame of {len(data)} bytes exceeds the limit of {max_bytes}")
+    if not isinstance(data, bytes | bytearray | memoryview):
+        raise ProtocolError(f"expected a binary frame, got {type(data).__name__}")
+    check_structure(bytes(data) if not isinstance(data, bytes) else data)
     try:
         return msgpack.unpackb(data, object_hook=_object_hook, raw=False, strict_map_key=False)
     except ProtocolError:

@@ -87,6 +87,18 @@ class PolicySession:
         self.hold = False
         self.episode = 0
         self.episode_seed = 0
+        self._latest: dict[str, dict[str, np.ndarray]] = {}  # the policy field of this step, for the controller
+
+    def needs_episode_start(self, obs: Observation) -> bool:
+        """True when ``obs`` starts an episode (keypoint identification: the costly step)."""
+        return obs.episode_start or self.controller is None
+
+    def close(self) -> None:
+        """Drop the episode's state (controller, tracker, bundle reference) when the connection ends."""
+        self.controller = None
+        self.keypoints = None
+        self.active = None
+        self._latest.clear()
 
     def _start_episode(self, obs: Observation) -> None:
         self.active = self._active_source()
@@ -98,12 +110,16 @@ class PolicySession:
         self.episode_seed = (obs.episode_seed if obs.episode_seed is not None
                              else zlib.crc32(f"{self.seed}/{self.episode}".encode()) % MAX_EPISODE_SEED)
         generator = diffusion_generator(self.episode_seed)
+        # The controller's callables close over locals, never over ``self``: a session <-> controller
+        # cycle outlives the connection until a full garbage collection, which torch-heavy sessions
+        # (few Python objects, megabytes each) rarely trigger -- 8 MB per closed session.
+        pool, steps, latest = self.active.pool, int(safety["num_inference_steps"]), self._latest
 
         def predict(history: dict[str, np.ndarray]) -> np.ndarray:
-            with self.active.pool.borrow() as policy, torch.inference_mode():
-                return policy_chunk_fn(policy, generator, int(safety["num_inference_steps"]))(history)
+            with pool.borrow() as policy, torch.inference_mode():
+                return policy_chunk_fn(policy, generator, steps)(history)
 
-        self.controller = RecedingHorizonController(predict, lambda _t: self._observation, config.horizon,
+        self.controller = RecedingHorizonController(predict, lambda _t: latest["field"], config.horizon,
                                                     config.n_action_steps, config.n_obs_steps)
         self.keypoints = None
         if config.obs_type == "keypoints":
@@ -151,7 +167,7 @@ class PolicySession:
         violation = self.state_violation(obs.state)
         if violation:
             raise ProtocolError(violation)
-        if obs.episode_start or self.controller is None:
+        if self.needs_episode_start(obs):
             self._start_episode(obs)
             self.hold = False
         elif self.watchdog_expired():
@@ -166,7 +182,7 @@ class PolicySession:
             actions = limit_actions(obs.state[None], obs.state, limits, float(safety["max_joint_step"]))
             return self._reply(actions, True, start, 0.0, 0.0)
         t0 = time.perf_counter()
-        self._observation = self._perceive(obs)
+        self._latest["field"] = self._perceive(obs)
         t1 = time.perf_counter()
         self.controller.step()
         planned = self.controller.planned_actions()
