@@ -523,6 +523,8 @@ deploy:
     deploy_port: 8001
     inference_threads: 2
     torch_threads: 1
+    max_sessions: 16
+    max_pending_starts: 4
     max_message_bytes: 16777216
     max_upload_bytes: 2147483648
     token_env: DEXKNOT_DEPLOY_TOKEN

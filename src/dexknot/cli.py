@@ -203,6 +203,7 @@ def _serve(args: argparse.Namespace) -> int:
                           deploy_port=args.deploy_port or server.deploy_port,
                           inference_threads=args.inference_threads or server.inference_threads,
                           torch_threads=args.torch_threads or server.torch_threads,
+                          max_sessions=server.max_sessions, max_pending_starts=server.max_pending_starts,
                           max_message_bytes=server.max_message_bytes, max_upload_bytes=server.max_upload_bytes,
                           token=token)
     bundle = args.bundle

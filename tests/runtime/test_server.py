@@ -240,3 +240,51 @@ def test_healthz_and_unknown_paths(served) -> None:
     connection.request("GET", "/nothing")
     assert connection.getresponse().status == 404
     assert not math.isnan(server.health()["sessions"])
+
+
+# A healthy robot's replies during a hostile frame: the issue saw every connection stop for 15.5 s.
+HOSTILE_REPLY_LIMIT_S = 0.5  # 10 Hz robots; slack for a shared CI host, 30x below the freeze
+
+
+def _hostile_frames() -> dict[str, bytes]:
+    n = 16 * 1024 * 1024 - 16
+    return {"16.7 M empty maps": b"\xdd" + n.to_bytes(4, "big") + b"\x80" * n,
+            "16.7 M empty arrays in a map": b"\x81\xa1k\xdd" + n.to_bytes(4, "big") + b"\x90" * n,
+            "nested 100000 deep": b"\x91" * 100000 + b"\xc0"}
+
+
+def test_a_hostile_frame_does_not_stall_a_healthy_robot(served) -> None:
+    import threading
+
+    server, _ = served
+    healthy = WebsocketClientPolicy(host="127.0.0.1", port=server.port)
+    episode = observations(40)
+    healthy.infer(episode[0])
+    latencies: list[float] = []
+    stop = threading.Event()
+
+    def robot() -> None:
+        t = 1
+        while not stop.is_set():
+            t0 = time.perf_counter()
+            healthy.infer(episode[t % len(episode)] if t % len(episode) else episode[1])
+            latencies.append(time.perf_counter() - t0)
+            t += 1
+            time.sleep(max(0.0, 0.1 - (time.perf_counter() - t0)))
+
+    thread = threading.Thread(target=robot)
+    thread.start()
+    try:
+        time.sleep(0.5)
+        for name, frame in _hostile_frames().items():
+            start = time.perf_counter()
+            reply, code = _raw_frame_reply(server, frame)
+            assert code == 1011 and ("msgpack values" in reply or "deeper than" in reply), f"{name}: {reply}"
+            assert time.perf_counter() - start < 5.0, name
+        time.sleep(0.5)
+    finally:
+        stop.set()
+        thread.join(timeout=60)
+    assert len(latencies) >= 10
+    assert max(latencies) < HOSTILE_REPLY_LIMIT_S, sorted(latencies)[-5:]
+    assert server.health()["resident_mb"] < 2000

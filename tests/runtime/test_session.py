@@ -96,3 +96,22 @@ def test_a_finished_session_is_freed_without_the_garbage_collector(active: Activ
         assert controller() is None
     finally:
         gc.enable()
+
+
+def test_non_finite_policy_output_holds_instead_of_moving(active: ActiveBundle) -> None:
+    import copy
+
+    import torch
+
+    policy = copy.deepcopy(active.bundle.policy)
+    with torch.no_grad():
+        for parameter in policy.parameters():
+            parameter.fill_(float("nan"))
+    bundle = copy.copy(active.bundle)
+    bundle.policy = policy
+    broken = ActiveBundle(bundle, PolicyPool(policy, 1))
+    session = PolicySession(lambda: broken, seed=0)
+    raw = observations(1)[0]
+    reply = session.step(_obs(raw))
+    assert reply["hold"] is True and np.isfinite(reply["actions"]).all()
+    assert np.allclose(reply["actions"][0], np.clip(raw["state"], JOINT_LIMITS[:, 0], JOINT_LIMITS[:, 1]))

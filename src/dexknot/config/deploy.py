@@ -41,6 +41,11 @@ class DeployServerParams:
     deploy_port: int = param(8001, min=1, max=65535, help="HTTP deploy endpoint port (PUT /deploy, POST /rollback)")
     inference_threads: int = param(2, min=1, max=64, help="observations processed in parallel")
     torch_threads: int = param(1, min=1, max=256, help="intra-op threads of each inference")
+    max_sessions: int = param(16, min=1, max=4096,
+                              help="open websocket sessions at most; one more gets HTTP 503 with the reason")
+    max_pending_starts: int = param(4, min=0, max=4096,
+                                    help="episode starts waiting for an inference thread at most; one more gets a "
+                                         "text reason and close 1013 (running robots' steps always go first)")
     max_message_bytes: int = param(16 * 1024 * 1024, min=1024, help="largest observation frame accepted")
     max_upload_bytes: int = param(2 * 1024 * 1024 * 1024, min=1024, help="largest bundle upload accepted")
     token_env: str = param("DEXKNOT_DEPLOY_TOKEN", help="environment variable holding the deploy token")

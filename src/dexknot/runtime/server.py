@@ -5,8 +5,15 @@ Two listeners, both bound to 127.0.0.1 unless an address is given:
 - ``port``: the openpi websocket policy protocol (:mod:`dexknot.runtime.protocol`). On connect
   the server sends an msgpack metadata map; each binary frame is an observation and gets a
   binary reply with the action chunk; a bad frame gets a text frame with the reason and the
-  connection is closed with code 1011 (other connections are unaffected). ``GET /healthz``
-  on the same port answers 200 with a JSON status (active version, sessions, holds).
+  connection is closed with code 1011 (other connections are unaffected). Frames are decoded
+  and checked on decode threads, never on the event loop, after a structural check of their
+  headers (:func:`dexknot.runtime.protocol.check_structure`), so one hostile frame cannot stall
+  the other robots. Admission (:mod:`dexknot.runtime.scheduler`): at most ``max_sessions``
+  connections (one more gets HTTP 503 with the reason at the handshake); a running episode's
+  step goes before every episode start; an episode start beyond ``max_pending_starts``
+  waiting ones gets a text reason and close code 1013 (try again later). ``GET /healthz``
+  on the same port answers 200 with a JSON status (active version, sessions, holds, queues,
+  resident memory).
 - ``deploy_port``: HTTP. ``PUT /deploy`` (body: the bundle as a tar), ``POST /rollback`` and
   ``POST /reload`` (serve the folder's ``current``, after a local or ssh push) need ``Authorization: Bearer <token>`` (token from the environment or a token file; 401
   otherwise); ``GET /status`` is open. An upload is unpacked into ``staging/`` (plain files
@@ -20,12 +27,14 @@ from __future__ import annotations
 
 import asyncio
 import hmac
+import os
 import json
 import logging
 import shutil
 import tarfile
 import threading
 import time
+import weakref
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from http import HTTPStatus
@@ -43,11 +52,14 @@ from dexknot.core.joints import N_JOINTS
 from dexknot.deploy.bundle import BundleError, load_bundle, verify_bundle, warm_up
 from dexknot.deploy.releases import ReleaseStore
 from dexknot.runtime.protocol import ProtocolError, packb, parse_observation, unpackb
+from dexknot.runtime.scheduler import InferenceScheduler, Overloaded
 from dexknot.runtime.session import ActiveBundle, PolicyPool, PolicySession
 
 log = logging.getLogger(__name__)
 
 ERROR_CLOSE_CODE = 1011  # "internal error" in RFC 6455; the openpi client's error convention
+BUSY_CLOSE_CODE = 1013  # "try again later" in RFC 6455: an episode start refused under overload
+DECODE_THREADS = 2  # decoding is a copy of the frame's buffers (~1 ms at 640x480): two keep up with any load
 UPLOAD_CHUNK = 1 << 20
 
 
@@ -62,10 +74,21 @@ class ServerConfig:
     deploy_port: int = 8001
     inference_threads: int = 2
     torch_threads: int = 1
+    max_sessions: int = 16
+    max_pending_starts: int = 4
     max_message_bytes: int = 16 * 1024 * 1024
     max_upload_bytes: int = 2 * 1024 * 1024 * 1024
     token: str | None = None
     seed: int = 0
+
+
+def resident_mb() -> float | None:
+    """This process's resident memory (MB) from ``/proc/self/statm``; None where there is no /proc."""
+    try:
+        pages = int(Path("/proc/self/statm").read_text().split()[1])
+    except (OSError, IndexError, ValueError):
+        return None
+    return round(pages * os.sysconf("SC_PAGE_SIZE") / 1e6, 1)
 
 
 def prepare(path: str | Path, copies: int) -> ActiveBundle:
@@ -97,6 +120,9 @@ class Runtime:
         self.store = ReleaseStore(path) if ReleaseStore.is_store(path) else None
         self._lock = threading.Lock()
         self.sessions: set[PolicySession] = set()
+        # Every session object still in memory, open or closed: a closed one that stays here leaks.
+        self.session_objects: weakref.WeakSet[PolicySession] = weakref.WeakSet()
+        self.scheduler: InferenceScheduler | None = None
         self.deploys = 0
         self.connections = 0
         torch.set_num_threads(config.torch_threads)
@@ -145,7 +171,10 @@ class Runtime:
         now = time.monotonic()
         sessions = list(self.sessions)
         return {"status": "ok", "bundle_version": self.get_active().version, "sessions": len(sessions),
-                "holding": sum(session.watchdog_expired(now) for session in sessions), "deploys": self.deploys}
+                "max_sessions": self.config.max_sessions, "session_objects": len(self.session_objects),
+                "holding": sum(session.watchdog_expired(now) for session in sessions), "deploys": self.deploys,
+                "queued": self.scheduler.pending() if self.scheduler is not None else {},
+                "resident_mb": resident_mb()}
 
     # deploy endpoint -------------------------------------------------------------------------------
     def authorised(self, header: str | None) -> bool:
@@ -217,10 +246,18 @@ class Runtime:
         return {"active_version": candidate.version, "previous_version": previous.version}
 
     # websocket protocol ----------------------------------------------------------------------------
-    async def handle(self, connection: ServerConnection, executor: ThreadPoolExecutor) -> None:
+    def _decode(self, message: bytes) -> Any:
+        return parse_observation(unpackb(message, self.config.max_message_bytes), N_JOINTS, True)
+
+    async def handle(self, connection: ServerConnection, decoder: ThreadPoolExecutor) -> None:
+        if len(self.sessions) >= self.config.max_sessions:
+            # Two handshakes passed process_request's check at once: refuse the later one in words.
+            await self._fail(connection, self._full_text(), BUSY_CLOSE_CODE)
+            return
         self.connections += 1
         session = PolicySession(self.get_active, seed=self.config.seed + self.connections)
         self.sessions.add(session)
+        self.session_objects.add(session)
         loop = asyncio.get_running_loop()
         try:
             await connection.send(packb(self.metadata()))
@@ -228,10 +265,17 @@ class Runtime:
                 try:
                     if isinstance(message, str):
                         raise ProtocolError("expected a binary msgpack frame, got text")
-                    obs = parse_observation(unpackb(message, self.config.max_message_bytes), N_JOINTS, True)
-                    reply = await loop.run_in_executor(executor, session.step, obs)
+                    obs = await loop.run_in_executor(decoder, self._decode, message)
+                    del message
+                    future = self.scheduler.submit(lambda obs=obs: session.step(obs),
+                                                   session.needs_episode_start(obs))
+                    reply = await asyncio.wrap_future(future)
+                    del obs, future
                 except ProtocolError as exc:
                     await self._fail(connection, f"observation rejected: {exc}")
+                    return
+                except Overloaded as exc:
+                    await self._fail(connection, str(exc), BUSY_CLOSE_CODE)
                     return
                 except Exception as exc:  # an unexpected failure ends this connection only
                     log.exception("inference failed")
@@ -242,18 +286,29 @@ class Runtime:
             pass
         finally:
             self.sessions.discard(session)
+            session.close()
+
+    def _full_text(self) -> str:
+        return (f"runtime full: {len(self.sessions)} of deploy.server.max_sessions = {self.config.max_sessions} "
+                f"sessions open; retry later")
 
     @staticmethod
-    async def _fail(connection: ServerConnection, text: str) -> None:
+    async def _fail(connection: ServerConnection, text: str, code: int = ERROR_CLOSE_CODE) -> None:
         log.warning("%s: %s", connection.remote_address, text)
-        await connection.send(text)
-        await connection.close(ERROR_CLOSE_CODE, "policy error")
+        try:
+            await connection.send(text)
+            await connection.close(code, "policy error" if code == ERROR_CLOSE_CODE else "try again later")
+        except ConnectionClosed:
+            pass
 
     def process_request(self, connection: ServerConnection, request: Request) -> Response | None:
         if request.path == "/healthz":
             response = connection.respond(HTTPStatus.OK, json.dumps(self.health()) + "\n")
             response.headers["Content-Type"] = "application/json"
             return response
+        if len(self.sessions) >= self.config.max_sessions:
+            log.warning("%s: refused: %s", connection.remote_address, self._full_text())
+            return connection.respond(HTTPStatus.SERVICE_UNAVAILABLE, self._full_text() + "\n")
         return None
 
     async def serve(self, ready: threading.Event | None = None) -> None:
@@ -261,8 +316,9 @@ class Runtime:
         deploy_server = self._deploy_server()
         thread = threading.Thread(target=deploy_server.serve_forever, name="deploy-endpoint", daemon=True)
         thread.start()
-        with ThreadPoolExecutor(cfg.inference_threads, thread_name_prefix="inference") as executor:
-            async with serve(lambda connection: self.handle(connection, executor), cfg.host, cfg.port,
+        self.scheduler = InferenceScheduler(cfg.inference_threads, cfg.max_pending_starts)
+        with ThreadPoolExecutor(DECODE_THREADS, thread_name_prefix="decode") as decoder:
+            async with serve(lambda connection: self.handle(connection, decoder), cfg.host, cfg.port,
                              process_request=self.process_request, max_size=cfg.max_message_bytes,
                              compression=None) as server:
                 log.info("serving %s on ws://%s:%d (deploy endpoint http://%s:%d)", self.active.version, cfg.host,
@@ -273,6 +329,7 @@ class Runtime:
                     await server.serve_forever()
                 finally:
                     deploy_server.shutdown()
+                    self.scheduler.shutdown()
 
     def _deploy_server(self) -> ThreadingHTTPServer:
         runtime = self

@@ -11,11 +11,13 @@ A :class:`PolicySession` belongs to one websocket connection. Per observation it
 4. filters the remaining chunk: joint limits, then at most ``safety.max_joint_step`` change
    per step, starting from the measured state.
 A gap between observations longer than ``safety.watchdog_s`` answers with a hold (the state
-itself, so the robot stays put) and re-plans from the next observation.
+itself, so the robot stays put) and re-plans from the next observation; so does a chunk with a
+non-finite value after the filter (a last check: ``np.clip`` keeps NaN).
 """
 
 from __future__ import annotations
 
+import logging
 import queue
 import time
 import zlib
@@ -36,6 +38,8 @@ from dexknot.perception.online_keypoints import Camera, KeypointPerceptionError,
 from dexknot.policy.closed_loop_inputs import diffusion_generator, limit_actions, policy_field
 from dexknot.policy.controller import RecedingHorizonController, policy_chunk_fn
 from dexknot.runtime.protocol import MAX_EPISODE_SEED, Observation, ProtocolError
+
+log = logging.getLogger(__name__)
 
 __all__ = ["ActiveBundle", "PolicyPool", "PolicySession", "limit_actions"]
 
@@ -188,6 +192,13 @@ class PolicySession:
         planned = self.controller.planned_actions()
         t2 = time.perf_counter()
         actions = limit_actions(planned, obs.state, limits, float(safety["max_joint_step"]))
+        if not np.isfinite(actions).all():
+            # np.clip keeps NaN: a policy that produced NaN must never move the robot. Hold and re-plan.
+            log.error("episode %d step %d: the policy produced non-finite actions; holding", self.episode,
+                      self.controller.t)
+            self.controller.reset()
+            actions = limit_actions(obs.state[None], obs.state, limits, float(safety["max_joint_step"]))
+            return self._reply(actions, True, start, t1 - t0, t2 - t1)
         return self._reply(actions, False, start, t1 - t0, t2 - t1)
 
     def _reply(self, actions: np.ndarray, hold: bool, start: float, perception_s: float,
