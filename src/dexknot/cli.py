@@ -193,6 +193,9 @@ def _serve(args: argparse.Namespace) -> int:
     from dexknot.runtime.server import RuntimeStartError, ServerConfig, run_server
 
     configure_logging(logging.INFO)
+    # main() configured the root logger at WARNING first and basicConfig does not reconfigure:
+    # without this, deploys, rollbacks and refused tokens were never logged.
+    logging.getLogger().setLevel(logging.INFO)
     deploy = _server_params(args.params)
     server = deploy.server
     token = read_token(server.token_env, server.token_file_env)
@@ -205,6 +208,7 @@ def _serve(args: argparse.Namespace) -> int:
                           torch_threads=args.torch_threads or server.torch_threads,
                           max_sessions=server.max_sessions, max_pending_starts=server.max_pending_starts,
                           max_message_bytes=server.max_message_bytes, max_upload_bytes=server.max_upload_bytes,
+                          keep_releases=deploy.keep_releases,
                           token=token)
     bundle = args.bundle
     if args.registry:

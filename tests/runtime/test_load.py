@@ -1,15 +1,30 @@
-"""Load on the runtime process: 4 concurrent openpi clients at 10 Hz for a bounded time (slow)."""
+"""Load on the runtime process (slow): 4 robots at 10 Hz plus 50 episode starts, then memory after they close.
+
+The issue's numbers before admission control: 50 episode starts left a running robot without a
+reply for 17-27 s, and every closed session kept ~8 MB. Here every running robot's reply must
+come within ``MAX_WAIT_S``, every episode start gets a reply or a documented refusal (HTTP 503
+``runtime full`` at the handshake, or a text reason with close 1013), never silence, and after
+the connections close no session object is left and the resident memory is back near its start.
+
+Duration and frame size are parameters (environment) so that the test can run short while
+iterating: ``DEXKNOT_LOAD_S`` (default 60 s) and ``DEXKNOT_LOAD_SCALE`` (10: 640 x 480 frames).
+Loopback only.
+"""
 
 from __future__ import annotations
 
 import logging
+import os
 import threading
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
+from openpi_client import msgpack_numpy
 from openpi_client.websocket_client_policy import WebsocketClientPolicy
+from websockets.exceptions import ConnectionClosed, InvalidStatus
+from websockets.sync.client import connect
 
 from dexknot.deploy.bundle import read_manifest
 from dexknot.deploy.targets import LocalTarget, push
@@ -17,55 +32,118 @@ from tests.deploy.bundle_data import make_bundle, observations
 from tests.runtime.server_process import ServerProcess
 
 log = logging.getLogger(__name__)
-CLIENTS, RATE_HZ, DURATION_S, EPISODE_STEPS = 4, 10.0, 20.0, 40
+ROBOTS, RATE_HZ, EPISODE_STEPS = 4, 10.0, 40
+STARTS = int(os.environ.get("DEXKNOT_LOAD_STARTS", "50"))  # 0: the baseline without episode starts
+DURATION_S = float(os.environ.get("DEXKNOT_LOAD_S", "60"))
+SCALE = int(os.environ.get("DEXKNOT_LOAD_SCALE", "10"))
+MAX_WAIT_S = 0.2  # the issue's bound for a running robot
+MEMORY_SLACK_MB = 100.0  # allocator noise; the leak was ~8 MB per closed session (54 sessions here)
+START_TIMEOUT_S = 60.0  # an episode start that gets neither a reply nor a refusal in this time is "silence"
+
+
+def _rss_settled(server: ServerProcess, timeout_s: float = 30.0) -> dict:
+    """Health once no session is open and no session object is left (or the timeout)."""
+    deadline = time.monotonic() + timeout_s
+    health = server.health()
+    while (health["sessions"] or health["session_objects"]) and time.monotonic() < deadline:
+        time.sleep(0.2)
+        health = server.health()
+    return health
 
 
 @pytest.mark.slow
-def test_four_clients_at_10hz(tmp_path: Path, record_property) -> None:
+def test_four_robots_at_10hz_plus_50_episode_starts(tmp_path: Path, record_property) -> None:
     bundle = make_bundle(tmp_path / "b")
     version = read_manifest(bundle)["bundle_version"]
     push(LocalTarget(tmp_path / "deployed"), bundle)
     server = ServerProcess(tmp_path / "deployed", tmp_path / "server.log")
-    latencies: list[list[float]] = [[] for _ in range(CLIENTS)]
+    episodes = [observations(EPISODE_STEPS, seed=i, scale=SCALE) for i in range(ROBOTS)]
+    start_frame = msgpack_numpy.packb(observations(1, seed=99, scale=SCALE)[0])
+    latencies: list[list[float]] = [[] for _ in range(ROBOTS)]
     failures: list[str] = []
+    outcomes: list[str] = []
+    go = threading.Event()
 
-    def client(index: int) -> None:
-        policy = WebsocketClientPolicy(host="127.0.0.1", port=server.port)
-        episode = observations(EPISODE_STEPS, seed=index)
-        start = time.monotonic()
-        sent = 0
+    def robot(index: int, policy: WebsocketClientPolicy) -> None:
+        # One long episode: after its start every frame is a step (cycled frames, episode_start False).
+        frames = [{**obs, "episode_start": False} for obs in episodes[index]]
+        go.wait()
+        start, sent = time.monotonic(), 0
         while time.monotonic() - start < DURATION_S:
-            obs = episode[sent % EPISODE_STEPS]
             t0 = time.perf_counter()
             try:
-                reply = policy.infer(obs)
+                reply = policy.infer(frames[1 + sent % (EPISODE_STEPS - 1)])
             except Exception as exc:  # a dropped reply or closed connection fails the test below
-                failures.append(f"client {index} step {sent}: {exc}")
+                failures.append(f"robot {index} step {sent}: {exc}")
                 return
             latencies[index].append(time.perf_counter() - t0)
-            expected_step = sent % EPISODE_STEPS + 1
-            if reply["step"] != expected_step or reply["bundle_version"] != version or \
-                    reply["actions"].shape[1] != 26 or not np.isfinite(reply["actions"]).all() or reply["hold"]:
-                failures.append(f"client {index} step {sent}: wrong reply (step {reply['step']}, "
-                                f"expected {expected_step}, hold {reply['hold']})")
+            # The first step may hold: the wait from the episode start to the go is beyond the watchdog.
+            if reply["bundle_version"] != version or not np.isfinite(reply["actions"]).all() or \
+                    (reply["hold"] and sent > 0):
+                failures.append(f"robot {index} step {sent}: wrong reply (hold {reply['hold']})")
             sent += 1
             time.sleep(max(0.0, start + sent / RATE_HZ - time.monotonic()))
 
+    def starter(index: int) -> None:
+        go.wait()
+        time.sleep((index % 10) * DURATION_S / 20)  # five waves of starts over the first half
+        try:
+            with connect(server.ws_url, compression=None, max_size=None, open_timeout=START_TIMEOUT_S) as ws:
+                ws.recv(timeout=START_TIMEOUT_S)  # metadata
+                ws.send(start_frame)
+                reply = ws.recv(timeout=START_TIMEOUT_S)
+                if isinstance(reply, str):
+                    assert "runtime busy" in reply or "runtime full" in reply, reply
+                    ws.recv(timeout=START_TIMEOUT_S)  # the close that follows
+                    outcomes.append("refused: busy")
+                else:
+                    outcomes.append("served")
+        except ConnectionClosed as exc:
+            outcomes.append("refused: busy" if exc.rcvd is not None and exc.rcvd.code == 1013 else f"closed {exc}")
+        except InvalidStatus as exc:
+            ok = exc.response.status_code == 503 and b"runtime full" in exc.response.body
+            outcomes.append("refused: full" if ok else f"handshake {exc.response.status_code}")
+        except Exception as exc:  # silence (a timeout) or anything unexpected fails the test below
+            outcomes.append(f"error {type(exc).__name__}: {exc}")
+
     try:
         server.wait_ready()
-        threads = [threading.Thread(target=client, args=(i,)) for i in range(CLIENTS)]
+        # Warm the allocator with one episode, so that the baseline is a served runtime's.
+        warm = WebsocketClientPolicy(host="127.0.0.1", port=server.port)
+        for obs in observations(8, seed=7, scale=SCALE):
+            warm.infer(obs)
+        warm._ws.close()
+        baseline = _rss_settled(server)["resident_mb"]
+        policies = [WebsocketClientPolicy(host="127.0.0.1", port=server.port) for _ in range(ROBOTS)]
+        for policy, episode in zip(policies, episodes, strict=True):
+            policy.infer(episode[0])
+        threads = [threading.Thread(target=robot, args=(i, p)) for i, p in enumerate(policies)]
+        threads += [threading.Thread(target=starter, args=(i,)) for i in range(STARTS)]
         for thread in threads:
             thread.start()
+        go.set()
         for thread in threads:
-            thread.join(timeout=DURATION_S + 120)
+            thread.join(timeout=DURATION_S + 2 * START_TIMEOUT_S)
+        peak = server.health()["resident_mb"]
+        for policy in policies:
+            policy._ws.close()
+        after = _rss_settled(server)
     finally:
         server.kill()
     assert not failures, failures[:5]
     all_ms = 1e3 * np.concatenate([np.asarray(x) for x in latencies])
-    p50, p99 = float(np.percentile(all_ms, 50)), float(np.percentile(all_ms, 99))
-    record_property("round_trip_p50_ms", round(p50, 2))
-    record_property("round_trip_p99_ms", round(p99, 2))
-    log.warning("4 clients x 10 Hz for %.0f s: %d replies, round trip p50 %.1f ms, p99 %.1f ms", DURATION_S,
-                len(all_ms), p50, p99)
-    # Every client got a reply to every observation it sent (bounded by the pacing, with slack for a busy host).
-    assert all(len(x) >= 0.5 * DURATION_S * RATE_HZ for x in latencies), [len(x) for x in latencies]
+    p50, p99, worst = (float(np.percentile(all_ms, 50)), float(np.percentile(all_ms, 99)), float(all_ms.max()))
+    counts = {name: outcomes.count(name) for name in sorted(set(outcomes))}
+    for name, value in {"round_trip_p50_ms": p50, "round_trip_p99_ms": p99, "round_trip_max_ms": worst,
+                        "rss_baseline_mb": baseline, "rss_peak_mb": peak, "rss_after_mb": after["resident_mb"]}.items():
+        record_property(name, round(value, 1))
+    log.warning("%d robots x %.0f Hz for %.0f s (%dx%d frames) + %d episode starts %s: %d replies, p50 %.1f ms, "
+                "p99 %.1f ms, max %.1f ms; resident %.0f MB -> peak %.0f -> %.0f MB after close", ROBOTS, RATE_HZ,
+                DURATION_S, 64 * SCALE, 48 * SCALE, STARTS, counts, len(all_ms), p50, p99, worst, baseline, peak,
+                after["resident_mb"])
+    assert len(outcomes) == STARTS and set(outcomes) <= {"served", "refused: busy", "refused: full"}, counts
+    assert counts.get("served", 0) > 0 or not STARTS, counts
+    assert all(len(x) >= 0.8 * DURATION_S * RATE_HZ for x in latencies), [len(x) for x in latencies]
+    assert worst <= 1e3 * MAX_WAIT_S, f"a running robot waited {worst:.0f} ms (p99 {p99:.0f} ms)"
+    assert after["sessions"] == 0 and after["session_objects"] == 0, after
+    assert after["resident_mb"] <= baseline + MEMORY_SLACK_MB, (baseline, after["resident_mb"])

@@ -288,3 +288,89 @@ def test_a_hostile_frame_does_not_stall_a_healthy_robot(served) -> None:
     assert len(latencies) >= 10
     assert max(latencies) < HOSTILE_REPLY_LIMIT_S, sorted(latencies)[-5:]
     assert server.health()["resident_mb"] < 2000
+
+
+def _raw_http(port: int, head: str, body: bytes = b"", timeout: float = 30.0) -> tuple[int, bytes]:
+    """Send ``head`` (request line and headers, no blank line) and ``body``; the status and the response body."""
+    with socket.create_connection(("127.0.0.1", port), timeout=timeout) as sock:
+        sock.sendall(head.encode() + b"\r\n\r\n" + body)
+        data = b""
+        while b"\r\n\r\n" not in data or len(data.split(b"\r\n\r\n", 1)[1]) < int(
+                next((line.split(b":")[1] for line in data.split(b"\r\n") if line.lower().startswith(b"content-length")),
+                     b"0")):
+            block = sock.recv(65536)
+            if not block:
+                break
+            data += block
+    status = int(data.split(b" ", 2)[1])
+    return status, data.split(b"\r\n\r\n", 1)[1]
+
+
+def test_unauthenticated_upload_is_refused_before_its_body(served) -> None:
+    server, _ = served
+    start = time.monotonic()
+    # 2 GiB announced, none sent: the 401 must come at once, not after reading the body.
+    status, body = _raw_http(server.deploy_port, "PUT /deploy HTTP/1.1\r\nHost: x\r\nContent-Length: 2147483648")
+    assert status == 401 and b"deploy token" in body
+    assert time.monotonic() - start < 10
+    status, body = _raw_http(server.deploy_port, f"PUT /deploy HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {TOKEN}\r\n"
+                                                 "Content-Length: twelve")
+    assert status == 400 and b"Content-Length 'twelve'" in body
+    assert "refused: missing or wrong deploy token" in server.log_path.read_text()
+
+
+def test_deploy_connections_are_bounded(served) -> None:
+    server, _ = served
+    idle = [socket.create_connection(("127.0.0.1", server.deploy_port)) for _ in range(4)]
+    try:
+        time.sleep(0.5)
+        status, body = _raw_http(server.deploy_port, "GET /status HTTP/1.1\r\nHost: x")
+        assert status == 503 and b"busy" in body
+    finally:
+        for sock in idle:
+            sock.close()
+    deadline = time.monotonic() + 10
+    while time.monotonic() < deadline:
+        status, _ = _raw_http(server.deploy_port, "GET /status HTTP/1.1\r\nHost: x")
+        if status == 200:
+            break
+        time.sleep(0.2)
+    assert status == 200
+
+
+def test_concurrent_uploads_both_deploy_and_old_releases_are_pruned(served, bundles, tmp_path: Path) -> None:
+    import threading
+
+    server, root = served
+    extra = [make_bundle(tmp_path / str(seed), seed=seed, safety={"max_joint_step": MAX_STEP}) for seed in (2, 3)]
+    bodies = [bundle_tar(b) for b in (*bundles, *extra)]
+    results: list[tuple[int, bytes]] = []
+    socks = [socket.create_connection(("127.0.0.1", server.deploy_port), timeout=300) for _ in range(2)]
+    # Both uploads are half sent before either finishes: they used to share one staging/incoming.tar.
+    for sock, body in zip(socks, bodies[2:], strict=True):
+        sock.sendall(f"PUT /deploy HTTP/1.1\r\nHost: x\r\nAuthorization: Bearer {TOKEN}\r\n"
+                     f"Content-Length: {len(body)}\r\n\r\n".encode() + body[: len(body) // 2])
+    time.sleep(0.5)
+
+    def finish(sock: socket.socket, body: bytes) -> None:
+        sock.sendall(body[len(body) // 2:])
+        data = b""
+        while b"}" not in data:
+            block = sock.recv(65536)
+            if not block:
+                break
+            data += block
+        results.append((int(data.split(b" ", 2)[1]), data))
+        sock.close()
+
+    threads = [threading.Thread(target=finish, args=(s, b)) for s, b in zip(socks, bodies[2:], strict=True)]
+    for thread in threads:
+        thread.start()
+    for thread in threads:
+        thread.join(timeout=300)
+    assert [status for status, _ in results] == [200, 200], results
+    for body in bodies[:2]:  # two more deploys: five releases seen, deploy.keep_releases = 3 kept
+        assert _put(server.deploy_url, body, TOKEN)[0] == 200
+    assert len(list((root / "releases").iterdir())) == 3
+    assert not any((root / "staging").iterdir())
+    assert "deployed" in server.log_path.read_text()

@@ -6,8 +6,10 @@ for its reply at ``robot.control_rate``. One first-come queue let 50 episode sta
 running robot without a reply for 17-27 s. Here:
 
 - steps wait in their own queue and are always taken first;
-- at most ``threads - 1`` episode starts run at once (all of them with one thread), so one
-  thread stays free for steps;
+- episode starts run only on the first ``threads // 2`` threads (the one thread when there is
+  one), which take a waiting step before a start and run at a lower CPU priority (nice
+  ``START_NICE``, where the system allows it), so the other threads stay free for steps and a
+  start's computation yields the cores to them;
 - at most ``max_pending_starts`` episode starts wait; one more is refused at once with
   :class:`Overloaded` (the server sends its text and closes with 1013 "try again later")
   rather than leaving the client without an answer.
@@ -15,6 +17,8 @@ running robot without a reply for 17-27 s. Here:
 
 from __future__ import annotations
 
+import logging
+import os
 import threading
 from collections import deque
 from collections.abc import Callable
@@ -22,6 +26,9 @@ from concurrent.futures import Future
 from typing import Any
 
 from dexknot.core.errors import DexKnotError
+
+log = logging.getLogger(__name__)
+START_NICE = 10  # CFS weight ~10x below a nice-0 step thread: a start yields the cores to the steps
 
 
 class Overloaded(DexKnotError, RuntimeError):
@@ -35,14 +42,15 @@ class InferenceScheduler:
         if threads < 1 or max_pending_starts < 0:
             raise ValueError(f"scheduler: need threads >= 1 and max_pending_starts >= 0, got {threads}, "
                              f"{max_pending_starts}")
-        self.start_slots = max(1, threads - 1)
+        self.start_slots = max(1, threads // 2)
         self.max_pending_starts = max_pending_starts
         self._cond = threading.Condition()
         self._steps: deque[tuple[Future, Callable[[], Any]]] = deque()
         self._starts: deque[tuple[Future, Callable[[], Any]]] = deque()
         self._running_starts = 0
         self._closed = False
-        self._threads = [threading.Thread(target=self._work, name=f"{name}-{i}", daemon=True) for i in range(threads)]
+        self._threads = [threading.Thread(target=self._work, args=(i < self.start_slots and threads > 1,),
+                                          name=f"{name}-{i}", daemon=True) for i in range(threads)]
         for thread in self._threads:
             thread.start()
 
@@ -59,7 +67,7 @@ class InferenceScheduler:
                 self._starts.append((future, work))
             else:
                 self._steps.append((future, work))
-            self._cond.notify()
+            self._cond.notify_all()  # a step-only worker must not swallow the wake-up of a start
         return future
 
     def pending(self) -> dict[str, int]:
@@ -67,20 +75,26 @@ class InferenceScheduler:
             return {"steps": len(self._steps), "episode_starts": len(self._starts),
                     "running_episode_starts": self._running_starts}
 
-    def _next(self) -> tuple[Future, Callable[[], Any], bool] | None:
+    def _next(self, takes_starts: bool) -> tuple[Future, Callable[[], Any], bool] | None:
         with self._cond:
             while True:
                 if self._steps:
                     return (*self._steps.popleft(), False)
-                if self._starts and self._running_starts < self.start_slots:
+                if takes_starts and self._starts:
                     self._running_starts += 1
                     return (*self._starts.popleft(), True)
                 if self._closed:
                     return None
                 self._cond.wait()
 
-    def _work(self) -> None:
-        while (item := self._next()) is not None:
+    def _work(self, start_thread: bool) -> None:
+        takes_starts = start_thread or len(self._threads) == 1
+        if start_thread:
+            try:
+                os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), START_NICE)
+            except (AttributeError, OSError) as exc:  # not Linux, or not allowed: starts keep the normal priority
+                log.info("cannot lower the episode-start thread's priority: %s", exc)
+        while (item := self._next(takes_starts)) is not None:
             future, work, is_start = item
             if future.set_running_or_notify_cancel():
                 try:
@@ -91,7 +105,6 @@ class InferenceScheduler:
             if is_start:
                 with self._cond:
                     self._running_starts -= 1
-                    self._cond.notify_all()
 
     def shutdown(self) -> None:
         """Refuse new work, cancel what waits and let the threads end."""

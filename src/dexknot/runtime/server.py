@@ -61,6 +61,9 @@ ERROR_CLOSE_CODE = 1011  # "internal error" in RFC 6455; the openpi client's err
 BUSY_CLOSE_CODE = 1013  # "try again later" in RFC 6455: an episode start refused under overload
 DECODE_THREADS = 2  # decoding is a copy of the frame's buffers (~1 ms at 640x480): two keep up with any load
 UPLOAD_CHUNK = 1 << 20
+DEPLOY_SOCKET_TIMEOUT_S = 30.0  # a silent deploy client loses its connection (and its thread) after this
+DEPLOY_CONNECTIONS = 4  # deploy-port connections served at once; one more gets 503 at once
+REFUSED_BODY_DRAIN = 64 * 1024  # bytes of a refused upload read so that the client sees the answer
 
 
 class RuntimeStartError(DexKnotError, RuntimeError):
@@ -78,6 +81,7 @@ class ServerConfig:
     max_pending_starts: int = 4
     max_message_bytes: int = 16 * 1024 * 1024
     max_upload_bytes: int = 2 * 1024 * 1024 * 1024
+    keep_releases: int = 3
     token: str | None = None
     seed: int = 0
 
@@ -119,6 +123,8 @@ class Runtime:
         path = Path(bundle_path)
         self.store = ReleaseStore(path) if ReleaseStore.is_store(path) else None
         self._lock = threading.Lock()
+        self._deploy_lock = threading.Lock()
+        self._deploy_slots = threading.BoundedSemaphore(DEPLOY_CONNECTIONS)
         self.sessions: set[PolicySession] = set()
         # Every session object still in memory, open or closed: a closed one that stays here leaks.
         self.session_objects: weakref.WeakSet[PolicySession] = weakref.WeakSet()
@@ -191,8 +197,10 @@ class Runtime:
         if length <= 0 or length > self.config.max_upload_bytes:
             raise BundleError(f"upload: Content-Length {length} outside 1..{self.config.max_upload_bytes}")
         staged = self.store.staging_dir()
+        # Beside its own staging folder: ``with_suffix`` mapped every ``incoming.XXXX`` to one
+        # ``incoming.tar`` that concurrent uploads overwrote.
+        tar_path = staged.parent / f"{staged.name}.tar"
         try:
-            tar_path = staged.with_suffix(".tar")
             with open(tar_path, "wb") as handle:
                 remaining = length
                 while remaining:
@@ -205,17 +213,19 @@ class Runtime:
             tar_path.unlink()
             verify_bundle(staged)
             candidate = prepare(staged, self.config.inference_threads)
-            release = self.store.add(staged)
-            candidate.bundle.path = release
-            with self._lock:
-                previous = self.active
-                self.store.activate(release)
-                self.active = candidate
-                self.deploys += 1
+            with self._deploy_lock:  # one switch at a time: releases/, current, previous and pruning
+                release = self.store.add(staged)
+                candidate.bundle.path = release
+                with self._lock:
+                    previous = self.active
+                    self.store.activate(release)
+                    self.active = candidate
+                    self.deploys += 1
+                pruned = self.store.prune(self.config.keep_releases)
         finally:
             shutil.rmtree(staged, ignore_errors=True)
-            staged.with_suffix(".tar").unlink(missing_ok=True)
-        log.info("deployed %s (previous %s)", candidate.version, previous.version)
+            tar_path.unlink(missing_ok=True)
+        log.info("deployed %s (previous %s; pruned %s)", candidate.version, previous.version, pruned or "none")
         return {"active_version": candidate.version, "previous_version": previous.version}
 
     def reload(self) -> dict[str, Any]:
@@ -230,6 +240,7 @@ class Runtime:
             with self._lock:
                 self.active = candidate
                 self.deploys += 1
+            log.info("reloaded %s (previous %s)", candidate.version, previous.version)
         return {"active_version": self.get_active().version, "previous_version": previous.version}
 
     def rollback(self) -> dict[str, Any]:
@@ -239,10 +250,11 @@ class Runtime:
         if target is None:
             raise BundleError(f"{self.store.root}: no previous release")
         candidate = prepare(target, self.config.inference_threads)
-        with self._lock:
+        with self._deploy_lock, self._lock:
             previous = self.active
             self.store.rollback()
             self.active = candidate
+        log.info("rolled back to %s (from %s)", candidate.version, previous.version)
         return {"active_version": candidate.version, "previous_version": previous.version}
 
     # websocket protocol ----------------------------------------------------------------------------
@@ -282,8 +294,10 @@ class Runtime:
                     await self._fail(connection, f"inference failed: {type(exc).__name__}: {exc}")
                     return
                 await connection.send(packb(reply))
-        except ConnectionClosed:
-            pass
+        except ConnectionClosed as exc:
+            # websockets raises its one stored close exception: with this frame in its traceback it
+            # would hold the session in a cycle with the connection until a full collection.
+            exc.__traceback__ = None
         finally:
             self.sessions.discard(session)
             session.close()
@@ -335,6 +349,53 @@ class Runtime:
         runtime = self
 
         class DeployHandler(BaseHTTPRequestHandler):
+            timeout = DEPLOY_SOCKET_TIMEOUT_S  # StreamRequestHandler sets it on the socket
+
+            def handle(self) -> None:
+                # Bounded threads: ThreadingHTTPServer starts one per connection, so refuse past the slots.
+                if not runtime._deploy_slots.acquire(blocking=False):
+                    self.close_connection = True
+                    try:
+                        self.raw_requestline = self.rfile.readline(65537)
+                        if self.parse_request():
+                            self._json(HTTPStatus.SERVICE_UNAVAILABLE,
+                                       {"error": f"deploy endpoint busy ({DEPLOY_CONNECTIONS} connections)"})
+                    except OSError:
+                        pass
+                    return
+                try:
+                    super().handle()
+                except TimeoutError:
+                    log.warning("deploy endpoint: %s timed out after %.0f s", self.client_address[0], self.timeout)
+                finally:
+                    runtime._deploy_slots.release()
+
+            def handle_expect_100(self) -> bool:
+                # ``Expect: 100-continue``: answer 401 before the client sends the body.
+                if self.command == "PUT" and not runtime.authorised(self.headers.get("Authorization")):
+                    self._refuse()
+                    return False
+                return super().handle_expect_100()
+
+            def _refuse(self) -> None:
+                log.warning("deploy endpoint: %s %s from %s refused: missing or wrong deploy token", self.command,
+                            self.path, self.client_address[0])
+                self._json(HTTPStatus.UNAUTHORIZED, {"error": "missing or wrong deploy token"})
+                self.close_connection = True
+
+            def _length(self) -> int | None:
+                text = self.headers.get("Content-Length")
+                try:
+                    length = int(text or 0)
+                except ValueError:
+                    length = -1
+                if length < 0:
+                    self._json(HTTPStatus.BAD_REQUEST,
+                               {"error": f"Content-Length {text!r}: expected a non-negative integer"})
+                    self.close_connection = True
+                    return None
+                return length
+
             def _json(self, status: HTTPStatus, body: dict[str, Any]) -> None:
                 data = (json.dumps(body) + "\n").encode()
                 self.send_response(status)
@@ -343,21 +404,20 @@ class Runtime:
                 self.end_headers()
                 self.wfile.write(data)
 
-            def _drain(self) -> None:
-                # Read (and drop) a refused upload so the client sees the 401, not a reset connection.
-                length = int(self.headers.get("Content-Length") or 0)
-                if 0 < length <= runtime.config.max_upload_bytes:
-                    while length:
-                        block = self.rfile.read(min(UPLOAD_CHUNK, length))
-                        if not block:
-                            break
-                        length -= len(block)
+            def _drain(self, length: int) -> None:
+                # Read at most a little of a refused body (never the 2 GiB it may announce), so that
+                # a small request's client sees the 401 rather than a reset; then close.
+                length = min(length, REFUSED_BODY_DRAIN)
+                while length:
+                    block = self.rfile.read(min(UPLOAD_CHUNK, length))
+                    if not block:
+                        break
+                    length -= len(block)
 
-            def _guarded(self, action: Any) -> None:
+            def _guarded(self, action: Any, length: int = 0) -> None:
                 if not runtime.authorised(self.headers.get("Authorization")):
-                    self._drain()
-                    self._json(HTTPStatus.UNAUTHORIZED, {"error": "missing or wrong deploy token"})
-                    self.close_connection = True
+                    self._drain(length)
+                    self._refuse()
                     return
                 try:
                     self._json(HTTPStatus.OK, action())
@@ -365,6 +425,11 @@ class Runtime:
                     log.error("deploy refused: %s", exc)
                     self._json(HTTPStatus.UNPROCESSABLE_ENTITY,
                                {"error": str(exc), "active_version": runtime.get_active().version})
+                except Exception as exc:  # anything else still gets an answer; the active bundle stays
+                    log.exception("deploy failed")
+                    self._json(HTTPStatus.INTERNAL_SERVER_ERROR,
+                               {"error": f"{type(exc).__name__}: {exc}", "active_version": runtime.get_active().version})
+                    self.close_connection = True
 
             def do_GET(self) -> None:  # noqa: N802 (http.server naming)
                 if self.path in ("/status", "/healthz"):
@@ -376,15 +441,18 @@ class Runtime:
                 if self.path != "/deploy":
                     self._json(HTTPStatus.NOT_FOUND, {"error": f"no endpoint {self.path}"})
                     return
-                length = int(self.headers.get("Content-Length") or 0)
-                self._guarded(lambda: runtime.deploy_upload(self.rfile.read, length))
+                length = self._length()
+                if length is not None:
+                    self._guarded(lambda: runtime.deploy_upload(self.rfile.read, length), length)
 
             def do_POST(self) -> None:  # noqa: N802
                 actions = {"/rollback": runtime.rollback, "/reload": runtime.reload}
                 if self.path not in actions:
                     self._json(HTTPStatus.NOT_FOUND, {"error": f"no endpoint {self.path}"})
                     return
-                self._guarded(actions[self.path])
+                length = self._length()
+                if length is not None:
+                    self._guarded(actions[self.path], length)
 
             def log_message(self, format: str, *args: Any) -> None:  # noqa: A002 (base-class signature)
                 log.info("deploy endpoint: " + format, *args)
