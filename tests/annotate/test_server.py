@@ -136,3 +136,48 @@ def test_proposing_without_an_encoder_is_refused(recordings_dir, serve):
     server = serve(recordings_dir)
     status, body = request(server, "POST", "/api/recording/bag01_VC_000/propose", {"box": [0, 0, 50, 50]})
     assert status == 409 and "--encoder" in json.loads(body)["error"]
+
+
+def _raw_post(server, path: str, body: bytes, headers: dict[str, str]) -> tuple[int, bytes]:
+    connection = http.client.HTTPConnection(*server.server_address, timeout=30)
+    connection.request("POST", path, body=body, headers={"Host": f"127.0.0.1:{server.server_address[1]}", **headers})
+    response = connection.getresponse()
+    data = response.read()
+    connection.close()
+    return response.status, data
+
+
+def test_cross_site_posts_are_refused(recordings_dir, serve):
+    # A page elsewhere can send a text/plain "simple" POST without a preflight: it overwrote annotations.json.
+    server = serve(recordings_dir)
+    file = recordings_dir / "bag01_VC_001" / "annotations.json"
+    before = file.read_bytes()
+    body = json.dumps({"keypoints": (KEYPOINTS + 1.5).tolist()}).encode()
+    port = server.server_address[1]
+    for headers in ({"Content-Type": "text/plain"}, {},
+                    {"Content-Type": "application/json", "Origin": "http://attacker.example"},
+                    {"Content-Type": "application/json", "Sec-Fetch-Site": "cross-site"}):
+        status, reply = _raw_post(server, "/api/recording/bag01_VC_001/save", body, headers)
+        assert status == 403 and json.loads(reply)["error"], headers
+        assert file.read_bytes() == before
+    status, _ = _raw_post(server, "/api/recording/bag01_VC_001/save", body,
+                          {"Content-Type": "application/json", "Origin": f"http://127.0.0.1:{port}",
+                           "Sec-Fetch-Site": "same-origin"})
+    assert status == 200
+
+
+def test_a_non_finite_or_outside_box_is_refused(recordings_dir, serve):
+    server = serve(recordings_dir)
+    file = recordings_dir / "bag01_VC_001" / "annotations.json"
+    before = file.read_bytes()
+    keypoints = KEYPOINTS.tolist()
+    for box in ("[0, 0, Infinity, 10]", "[0, 0, NaN, 10]", "[-5, 0, 10, 10]", "[0, 0, 100000, 10]",
+                "[0, 0, 10]", '[0, 0, "a", 10]'):
+        payload = f'{{"keypoints": {json.dumps(keypoints)}, "box": {box}}}'.encode()
+        status, reply = request(server, "POST", "/api/recording/bag01_VC_001/save", payload)
+        assert status == 400 and json.loads(reply)["error"], box
+        assert file.read_bytes() == before
+    status, _ = request(server, "POST", "/api/recording/bag01_VC_001/save",
+                        {"keypoints": keypoints, "box": [1, 2, 30, 20]})
+    assert status == 200
+    assert json.loads(request(server, "GET", "/api/recording/bag01_VC_001")[1])["annotations"]["box"] == [1, 2, 30, 20]

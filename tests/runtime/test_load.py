@@ -6,8 +6,10 @@ come within ``MAX_WAIT_S``, every episode start gets a reply or a documented ref
 ``runtime full`` at the handshake, or a text reason with close 1013), never silence, and after
 the connections close no session object is left and the resident memory is back near its start.
 
-Duration and frame size are parameters (environment) so that the test can run short while
-iterating: ``DEXKNOT_LOAD_S`` (default 60 s) and ``DEXKNOT_LOAD_SCALE`` (10: 640 x 480 frames).
+Duration, frame size, starts and the bound are parameters (environment) so that the test can
+run short while iterating: ``DEXKNOT_LOAD_S`` (default 60 s), ``DEXKNOT_LOAD_SCALE`` (10: 640 x
+480 frames), ``DEXKNOT_LOAD_STARTS`` (50; 0 gives the baseline) and ``DEXKNOT_LOAD_MAX_WAIT_S``
+(0.2). The latency bound assumes a host with cores to spare (CI), not one shared with other jobs.
 Loopback only.
 """
 
@@ -36,7 +38,7 @@ ROBOTS, RATE_HZ, EPISODE_STEPS = 4, 10.0, 40
 STARTS = int(os.environ.get("DEXKNOT_LOAD_STARTS", "50"))  # 0: the baseline without episode starts
 DURATION_S = float(os.environ.get("DEXKNOT_LOAD_S", "60"))
 SCALE = int(os.environ.get("DEXKNOT_LOAD_SCALE", "10"))
-MAX_WAIT_S = 0.2  # the issue's bound for a running robot
+MAX_WAIT_S = float(os.environ.get("DEXKNOT_LOAD_MAX_WAIT_S", "0.2"))  # the issue's bound for a running robot
 MEMORY_SLACK_MB = 100.0  # allocator noise; the leak was ~8 MB per closed session (54 sessions here)
 START_TIMEOUT_S = 60.0  # an episode start that gets neither a reply nor a refusal in this time is "silence"
 
@@ -144,6 +146,6 @@ def test_four_robots_at_10hz_plus_50_episode_starts(tmp_path: Path, record_prope
     assert len(outcomes) == STARTS and set(outcomes) <= {"served", "refused: busy", "refused: full"}, counts
     assert counts.get("served", 0) > 0 or not STARTS, counts
     assert all(len(x) >= 0.8 * DURATION_S * RATE_HZ for x in latencies), [len(x) for x in latencies]
-    assert worst <= 1e3 * MAX_WAIT_S, f"a running robot waited {worst:.0f} ms (p99 {p99:.0f} ms)"
     assert after["sessions"] == 0 and after["session_objects"] == 0, after
     assert after["resident_mb"] <= baseline + MEMORY_SLACK_MB, (baseline, after["resident_mb"])
+    assert worst <= 1e3 * MAX_WAIT_S, f"a running robot waited {worst:.0f} ms (p99 {p99:.0f} ms)"

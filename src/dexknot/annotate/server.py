@@ -12,7 +12,12 @@ request reaches a file outside it):
 - ``POST /api/recording/<id>/save`` ``{"keypoints", "box"?}``: validate and write atomically.
 
 Requests whose ``Host`` header is not this server's loopback address are refused (a web
-page elsewhere cannot reach it through DNS rebinding).
+page elsewhere cannot reach it through DNS rebinding). A POST must be ``Content-Type:
+application/json`` (which a cross-site page cannot send without a CORS preflight, never
+answered here) and, where the browser names one, come from this server's own ``Origin``:
+otherwise any page open in the browser could overwrite ``annotations.json`` with a
+``text/plain`` form post. Bodies with ``NaN``/``Infinity`` are refused, and a box must be four
+finite pixel coordinates inside the image (a saved ``Infinity`` box made the recording unloadable).
 """
 
 from __future__ import annotations
@@ -79,6 +84,18 @@ class AnnotationSession:
                     self._proposals[frame.video_id] = {"error": str(exc)}
             return self._proposals[frame.video_id]
 
+    @staticmethod
+    def checked_box(frame: FirstFrame, box: Any) -> list[float]:
+        """``box`` as [u0, v0, u1, v1] pixels inside ``frame``'s image; ValueError naming what is wrong."""
+        intr = frame.meta.intrinsics
+        values = np.asarray(box, np.float64) if isinstance(box, list) and \
+            all(isinstance(v, int | float) and not isinstance(v, bool) for v in box) else np.zeros(0)
+        if values.shape != (4,) or not np.isfinite(values).all() or not (values[0] < values[2] and values[1] < values[3]):
+            raise ValueError(f"box: expected [u0, v0, u1, v1] with u0 < u1 and v0 < v1, got {box!r}")
+        if values.min() < 0 or values[2] > intr.width or values[3] > intr.height:
+            raise ValueError(f"box: {values.tolist()} is outside the {intr.width} x {intr.height} image")
+        return values.tolist()
+
     def repropose(self, frame: FirstFrame, box: Any) -> dict[str, Any]:
         """A new proposal for ``frame`` with the segmentation prompted by ``box`` (u0, v0, u1, v1);
         it replaces the one shown (and the one a save compares against).
@@ -86,10 +103,7 @@ class AnnotationSession:
         Raises ValueError for a malformed box and :class:`ProposalError` without encoder or cloud.
         """
         intr = frame.meta.intrinsics
-        values = np.asarray(box, np.float64) if isinstance(box, list) else np.zeros(0)
-        if values.shape != (4,) or not np.isfinite(values).all() or not (values[0] < values[2] and values[1] < values[3]):
-            raise ValueError(f"box: expected [u0, v0, u1, v1] with u0 < u1 and v0 < v1, got {box!r}")
-        values = np.clip(values, 0, [intr.width - 1, intr.height - 1, intr.width - 1, intr.height - 1])
+        values = np.clip(self.checked_box(frame, box), 0, [intr.width - 1, intr.height - 1, intr.width - 1, intr.height - 1])
         if self.proposer is None:
             raise ProposalError("no encoder: start with --encoder models/encoder for proposals")
         with self._lock:
@@ -131,6 +145,10 @@ def rgb_png(frame: FirstFrame) -> bytes:
     return cv2.imencode(".png", cv2.cvtColor(frame.rgb, cv2.COLOR_RGB2BGR))[1].tobytes()
 
 
+def _no_constant(name: str) -> Any:
+    raise ValueError(f"{name} is not a number JSON allows")
+
+
 class AnnotationHandler(BaseHTTPRequestHandler):
     """Serves one :class:`AnnotationSession` (``server.session``)."""
 
@@ -158,6 +176,19 @@ class AnnotationHandler(BaseHTTPRequestHandler):
     def _host_ok(self) -> bool:
         port = self.server.server_address[1]
         return self.headers.get("Host", "") in {f"{LOOPBACK}:{port}", f"localhost:{port}"}
+
+    def _same_origin_json(self) -> str | None:
+        """Why a POST is refused as possibly cross-site, or None."""
+        port = self.server.server_address[1]
+        content_type = self.headers.get("Content-Type", "").split(";")[0].strip().lower()
+        if content_type != "application/json":
+            return f"expected Content-Type application/json, got {content_type or 'none'!r}"
+        origin = self.headers.get("Origin")
+        if origin is not None and origin not in {f"http://{LOOPBACK}:{port}", f"http://localhost:{port}"}:
+            return f"cross-origin request from {origin!r} refused"
+        if self.headers.get("Sec-Fetch-Site", "same-origin") not in ("same-origin", "none"):
+            return f"cross-site request refused (Sec-Fetch-Site {self.headers['Sec-Fetch-Site']})"
+        return None
 
     def _route(self) -> tuple[list[str], FirstFrame | None] | None:
         """Path parts and, for /api/recording/<id>/..., the recording; None after an error reply."""
@@ -212,13 +243,21 @@ class AnnotationHandler(BaseHTTPRequestHandler):
         if frame is None or len(parts) != 4 or parts[3] not in ("check", "propose", "save"):
             self._error(HTTPStatus.NOT_FOUND, "not found")
             return
-        length = int(self.headers.get("Content-Length") or 0)
+        refused = self._same_origin_json()
+        if refused is not None:
+            log.warning("annotation page: %s", refused)
+            self._error(HTTPStatus.FORBIDDEN, refused)
+            return
+        try:
+            length = int(self.headers.get("Content-Length") or 0)
+        except ValueError:
+            length = -1
         if not 0 < length <= MAX_BODY_BYTES:
             self._error(HTTPStatus.BAD_REQUEST, f"expected a JSON body of 1..{MAX_BODY_BYTES} bytes")
             return
         try:
-            body = json.loads(self.rfile.read(length))
-        except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+            body = json.loads(self.rfile.read(length), parse_constant=_no_constant)
+        except (json.JSONDecodeError, UnicodeDecodeError, ValueError) as exc:
             self._error(HTTPStatus.BAD_REQUEST, f"body is not valid JSON ({exc})")
             return
         if not isinstance(body, dict):
@@ -232,6 +271,8 @@ class AnnotationHandler(BaseHTTPRequestHandler):
             if parts[3] == "propose":
                 self._json({"proposal": session.repropose(frame, body.get("box"))})
                 return
+            if body.get("box") is not None:
+                body = {**body, "box": session.checked_box(frame, body["box"])}
             proposal = session.proposal(frame)
             usable = proposal if proposal is not None and "keypoints" in proposal else None
             saved = session.recordings.save(frame.video_id, body, usable, session.move_threshold_px)
