@@ -63,7 +63,10 @@ DECODE_THREADS = 2  # decoding is a copy of the frame's buffers (~1 ms at 640x48
 UPLOAD_CHUNK = 1 << 20
 DEPLOY_SOCKET_TIMEOUT_S = 30.0  # a silent deploy client loses its connection (and its thread) after this
 DEPLOY_CONNECTIONS = 4  # deploy-port connections served at once; one more gets 503 at once
-REFUSED_BODY_DRAIN = 64 * 1024  # bytes of a refused upload read so that the client sees the answer
+# After a 401, at most this much of the refused body is read (and dropped) for at most this long, so
+# that a client still sending sees the answer rather than a reset; never the 2 GiB it may announce.
+REFUSED_BODY_DRAIN = 16 * 1024 * 1024
+REFUSED_DRAIN_S = 2.0
 
 
 class RuntimeStartError(DexKnotError, RuntimeError):
@@ -405,19 +408,24 @@ class Runtime:
                 self.wfile.write(data)
 
             def _drain(self, length: int) -> None:
-                # Read at most a little of a refused body (never the 2 GiB it may announce), so that
-                # a small request's client sees the 401 rather than a reset; then close.
+                # After the answer: drop a bounded part of the refused body (see REFUSED_BODY_DRAIN).
+                self.wfile.flush()
                 length = min(length, REFUSED_BODY_DRAIN)
-                while length:
-                    block = self.rfile.read(min(UPLOAD_CHUNK, length))
-                    if not block:
-                        break
-                    length -= len(block)
+                deadline = time.monotonic() + REFUSED_DRAIN_S
+                try:
+                    while length and time.monotonic() < deadline:
+                        self.connection.settimeout(max(0.01, deadline - time.monotonic()))
+                        block = self.connection.recv(min(UPLOAD_CHUNK, length))
+                        if not block:
+                            break
+                        length -= len(block)
+                except OSError:
+                    pass
 
             def _guarded(self, action: Any, length: int = 0) -> None:
                 if not runtime.authorised(self.headers.get("Authorization")):
-                    self._drain(length)
                     self._refuse()
+                    self._drain(length)
                     return
                 try:
                     self._json(HTTPStatus.OK, action())
