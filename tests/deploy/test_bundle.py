@@ -101,3 +101,17 @@ def test_crafted_pickle_in_place_of_a_model_file_is_refused_not_executed(bundle:
     with pytest.raises(BundleError):
         load_bundle(root)
     assert not marker.exists()
+
+
+def test_a_resealed_manifest_listing_a_file_outside_the_layout_is_refused(bundle: Path, tmp_path: Path) -> None:
+    # A token holder could list any file with a correct sum and have it placed under releases/.
+    root = _copy(bundle, tmp_path)
+    (root / "policy" / "extra.pkl").write_bytes(pickle.dumps({"a": 1}))
+    _reseal(root)
+    with pytest.raises(BundleError, match=r"outside the bundle layout.*policy/extra.pkl"):
+        verify_bundle(root)
+    root = Path(shutil.copytree(bundle, tmp_path / "half-encoder"))
+    (root / "encoder" / "reference.npz").unlink()
+    _reseal(root)
+    with pytest.raises(BundleError, match="encoder's files all or none"):
+        verify_bundle(root)

@@ -68,3 +68,14 @@ def test_deep_nesting_truncation_and_trailing_bytes_are_refused() -> None:
         unpackb(msgpack.packb({"a": 1}) + b"\x01")
     with pytest.raises(ProtocolError, match="invalid byte 0xc1"):
         unpackb(b"\xc1")
+
+
+@pytest.mark.parametrize("shape", [(0, 0, 3), (0, 64, 3), (4, 4, 3)])
+def test_an_empty_or_tiny_image_is_refused_by_name(shape) -> None:
+    from dexknot.runtime.protocol import parse_observation
+
+    obs = observations(1)[0]
+    obs["rgb"] = np.zeros(shape, np.uint8)
+    obs["depth"] = np.zeros(shape[:2], np.uint16)
+    with pytest.raises(ProtocolError, match=r"observation\['rgb'\]: image of"):
+        parse_observation(unpackb(msgpack_numpy.packb(obs)), 26, True)

@@ -43,6 +43,9 @@ POLICY_DIR = "policy"
 ENCODER_DIR = "encoder"
 POLICY_FILES = ("model.safetensors", "config.json", "normalizer.json")
 ENCODER_FILES = ("encoder.safetensors", "reference.npz", "config.json")
+# Every file a bundle may hold besides the manifest and SHA256SUMS (the encoder only for keypoint methods).
+BUNDLE_LAYOUT = (RUNTIME_FILE, *(f"{POLICY_DIR}/{name}" for name in POLICY_FILES),
+                 *(f"{ENCODER_DIR}/{name}" for name in ENCODER_FILES))
 RUNTIME_FORMAT_VERSION = 1
 VERSION_HEX = 12  # digits of the content hash in the version: collisions are out of reach for a robot's releases
 RECORDED_PACKAGES = ("dexknot", "torch", "numpy", "safetensors", "diffusers", "opencv-python-headless", "fpsample")
@@ -175,6 +178,16 @@ def verify_bundle(path: str | Path) -> dict[str, Any]:
     root = Path(path)
     manifest = read_manifest(root)
     listed = manifest["files"]
+    # The layout is fixed: a manifest that lists other files (a token holder's ``.pkl``) is refused
+    # even with correct sums, so that nothing but these files ever reaches ``releases/``.
+    unknown = sorted(set(listed) - set(BUNDLE_LAYOUT))
+    if unknown:
+        raise BundleError(f"{root / MANIFEST_FILE}: files outside the bundle layout {list(BUNDLE_LAYOUT)}: {unknown}")
+    missing = sorted(name for name in BUNDLE_LAYOUT if name not in listed and not name.startswith(ENCODER_DIR + "/"))
+    encoder = [name for name in BUNDLE_LAYOUT if name.startswith(ENCODER_DIR + "/")]
+    if missing or (any(name in listed for name in encoder) and not all(name in listed for name in encoder)):
+        raise BundleError(f"{root / MANIFEST_FILE}: the bundle layout needs {missing or encoder} "
+                          "(the encoder's files all or none)")
     for name, entry in listed.items():
         target = root / name
         if Path(name).is_absolute() or ".." in Path(name).parts:

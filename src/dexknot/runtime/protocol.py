@@ -42,6 +42,7 @@ MAX_EPISODE_SEED = 2**63 - 1  # torch.Generator.manual_seed takes a signed 64-bi
 _KIND_NAMES = {"b": "bool", "i": "int", "u": "unsigned int", "f": "float"}
 # Structural limits of one frame: an observation is ~40 values at depth 3; a list-valued
 # ``state`` of 26 numbers fits easily. Far above any real frame, far below a costly one.
+MIN_IMAGE_SIDE = 8  # smaller images have no room for a keypoint patch (a (0, 0, 3) one reached OpenCV)
 MAX_OBJECTS = 4096
 MAX_DEPTH = 16
 # msgpack header byte -> bytes of payload that follow it (fixed-size scalars).
@@ -230,6 +231,9 @@ def parse_observation(obs: Any, state_dim: int, needs_camera: bool) -> Observati
     rgb = _array(obs, "rgb", (None, None, 3), "u")
     if rgb.dtype != np.uint8:
         raise ProtocolError(f"observation['rgb']: expected uint8, got {rgb.dtype}")
+    if min(rgb.shape[:2]) < MIN_IMAGE_SIDE:
+        raise ProtocolError(f"observation['rgb']: image of {rgb.shape[1]} x {rgb.shape[0]} pixels, expected at "
+                            f"least {MIN_IMAGE_SIDE} x {MIN_IMAGE_SIDE}")
     depth = _array(obs, "depth", rgb.shape[:2], "u")
     intrinsics = _array(obs, "intrinsics", (4,), "fi").astype(np.float64)
     scale = float(_array(obs, "depth_scale", (), "fi"))
