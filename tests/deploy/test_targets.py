@@ -73,7 +73,7 @@ def test_ssh_commands(bundles: list[Path]) -> None:
     assert remote[:6] == ["ssh", "-o", "BatchMode=yes", "-p", "2222", "robot@10.0.0.5"]
     script = shlex.split(remote[6])[2]
     assert script == target.switch_script(version)
-    assert "sha256sum --quiet -c SHA256SUMS" in script and "mv -T .current.tmp current" in script
+    assert "sha256sum --quiet -c SHA256SUMS" in script and "mv -T .current.$$.tmp current" in script and "mkdir .deploy.lock" in script
 
 
 def _run_remote_half(target: SshTarget, bundle: Path) -> subprocess.CompletedProcess:
@@ -130,3 +130,27 @@ def test_cli_push_and_rollback_local(bundles: list[Path], tmp_path: Path, capsys
     assert capsys.readouterr().out.strip() == f"active: {_version(bundles[0])}"
     assert main(["--params", str(tmp_path / "none.yaml"), "push", str(tmp_path), "--target", str(target)]) == 1
     assert "manifest.json: missing" in capsys.readouterr().err
+
+
+def test_two_ssh_switches_at_once_take_turns_and_a_damaged_release_is_replaced(bundles: list[Path],
+                                                                                tmp_path: Path) -> None:
+    target = SshTarget("robot", "host.invalid", None, str(tmp_path / "remote"), keep_releases=3)
+    (tmp_path / "remote").mkdir()
+    for bundle in bundles[:2]:
+        shutil.copytree(bundle, Path(target.path) / "staging" / _version(bundle))
+    # Both scripts at once: they shared .current.tmp and had no lock.
+    runs = [subprocess.Popen(["sh", "-c", target.switch_script(_version(b))], stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=True) for b in bundles[:2]]
+    results = [(run.wait(timeout=120), run.stderr.read()) for run in runs]
+    assert [code for code, _ in results] == [0, 0], results
+    store = ReleaseStore(target.path)
+    assert {store.current.name, store.previous.name} == {_version(b) for b in bundles[:2]}
+    assert not (Path(target.path) / ".deploy.lock").exists()
+    # An existing release with a damaged file is not switched to as it is: the staged copy replaces it.
+    version = _version(bundles[0])
+    damaged = Path(target.path) / "releases" / version / "runtime.json"
+    damaged.write_text("{}")
+    done = _run_remote_half(target, bundles[0])
+    assert done.returncode == 0, done.stderr
+    assert damaged.read_bytes() == (bundles[0] / "runtime.json").read_bytes()
+    assert store.current.name == version

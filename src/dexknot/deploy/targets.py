@@ -36,6 +36,10 @@ DEFAULT_TOKEN_ENV = "DEXKNOT_DEPLOY_TOKEN"
 DEFAULT_TOKEN_FILE_ENV = "DEXKNOT_DEPLOY_TOKEN_FILE"
 
 
+SSH_LOCK = ".deploy.lock"  # a folder: mkdir is atomic on every POSIX host
+SSH_LOCK_WAIT_S = 120.0
+
+
 class TargetError(DexKnotError, RuntimeError):
     """A target that cannot be parsed or reached, or a push that failed (names the target)."""
 
@@ -121,19 +125,32 @@ class SshTarget:
                 remote]
 
     def switch_script(self, version: str) -> str:
-        """The remote shell script: verify the staged copy, move it into releases, switch ``current`` atomically."""
+        """The remote shell script: verify the staged copy, move it into releases, switch ``current`` atomically.
+
+        Two pushes at once take turns on a ``mkdir`` lock (``.deploy.lock``, portable where
+        ``flock`` is missing; it waits up to ``SSH_LOCK_WAIT_S`` and then names the lock to remove
+        after a killed push) and use temporary link names with the shell's pid. An existing
+        ``releases/<v>`` is used only after its own ``sha256sum -c``; else the staged copy replaces it.
+        """
         q = shlex.quote
+        release, staged = f"{RELEASES}/{q(version)}", f"{STAGING}/{q(version)}"
+        tries = int(SSH_LOCK_WAIT_S * 10)
         return "\n".join([
             "set -eu",
             f"cd {q(self.path)}",
             f"mkdir -p {RELEASES}",
-            f"(cd {STAGING}/{q(version)} && sha256sum --quiet -c {SUMS_FILE})",
-            f"if [ -d {RELEASES}/{q(version)} ]; then rm -rf {STAGING}/{q(version)}; "
-            f"else mv {STAGING}/{q(version)} {RELEASES}/{q(version)}; fi",
+            "i=0",
+            f"until mkdir {SSH_LOCK} 2>/dev/null; do i=$((i + 1)); if [ $i -ge {tries} ]; then "
+            f"echo \"$(pwd)/{SSH_LOCK}: another push holds the lock for {SSH_LOCK_WAIT_S:.0f} s; remove it if none "
+            f"runs\" >&2; exit 75; fi; sleep 0.1; done",
+            f"trap 'rmdir {SSH_LOCK}' EXIT",
+            f"(cd {staged} && sha256sum --quiet -c {SUMS_FILE})",
+            f"if [ -d {release} ] && (cd {release} && sha256sum --quiet -c {SUMS_FILE}) >/dev/null 2>&1; then "
+            f"rm -rf {staged}; else rm -rf {release}; mv {staged} {release}; fi",
             f"old=$(readlink {CURRENT} || true)",
-            f"if [ -n \"$old\" ] && [ \"$old\" != {RELEASES}/{q(version)} ]; then "
-            f"ln -sfn \"$old\" .{PREVIOUS}.tmp && mv -T .{PREVIOUS}.tmp {PREVIOUS}; fi",
-            f"ln -sfn {RELEASES}/{q(version)} .{CURRENT}.tmp && mv -T .{CURRENT}.tmp {CURRENT}",
+            f"if [ -n \"$old\" ] && [ \"$old\" != {release} ]; then "
+            f"ln -sfn \"$old\" .{PREVIOUS}.$$.tmp && mv -T .{PREVIOUS}.$$.tmp {PREVIOUS}; fi",
+            f"ln -sfn {release} .{CURRENT}.$$.tmp && mv -T .{CURRENT}.$$.tmp {CURRENT}",
             f"keep=\"$(readlink {CURRENT}) $(readlink {PREVIOUS} 2>/dev/null || true)\"",
             f"ls -1t {RELEASES} | tail -n +{self.keep_releases + 1} | while read -r r; do "
             f"case \" $keep \" in *\" {RELEASES}/$r \"*) ;; *) rm -rf {RELEASES}/\"$r\";; esac; done",
