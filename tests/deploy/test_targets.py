@@ -73,7 +73,8 @@ def test_ssh_commands(bundles: list[Path]) -> None:
     assert remote[:6] == ["ssh", "-o", "BatchMode=yes", "-p", "2222", "robot@10.0.0.5"]
     script = shlex.split(remote[6])[2]
     assert script == target.switch_script(version)
-    assert "sha256sum --quiet -c SHA256SUMS" in script and "mv -T .current.$$.tmp current" in script and "mkdir .deploy.lock" in script
+    assert "sha256sum --quiet -c SHA256SUMS" in script and "mv -T .current.$$.tmp current" in script
+    assert "mkdir .deploy.lock" in script
 
 
 def _run_remote_half(target: SshTarget, bundle: Path) -> subprocess.CompletedProcess:

@@ -295,9 +295,12 @@ def _raw_http(port: int, head: str, body: bytes = b"", timeout: float = 30.0) ->
     with socket.create_connection(("127.0.0.1", port), timeout=timeout) as sock:
         sock.sendall(head.encode() + b"\r\n\r\n" + body)
         data = b""
-        while b"\r\n\r\n" not in data or len(data.split(b"\r\n\r\n", 1)[1]) < int(
-                next((line.split(b":")[1] for line in data.split(b"\r\n") if line.lower().startswith(b"content-length")),
-                     b"0")):
+        while True:  # until the headers and Content-Length bytes of body, or the close
+            header, _, rest = data.partition(b"\r\n\r\n")
+            lengths = [line.split(b":")[1] for line in header.split(b"\r\n")
+                       if line.lower().startswith(b"content-length")]
+            if _ and len(rest) >= int(lengths[0] if lengths else 0):
+                break
             block = sock.recv(65536)
             if not block:
                 break

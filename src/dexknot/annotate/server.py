@@ -90,7 +90,8 @@ class AnnotationSession:
         intr = frame.meta.intrinsics
         values = np.asarray(box, np.float64) if isinstance(box, list) and \
             all(isinstance(v, int | float) and not isinstance(v, bool) for v in box) else np.zeros(0)
-        if values.shape != (4,) or not np.isfinite(values).all() or not (values[0] < values[2] and values[1] < values[3]):
+        if values.shape != (4,) or not np.isfinite(values).all() or \
+                not (values[0] < values[2] and values[1] < values[3]):
             raise ValueError(f"box: expected [u0, v0, u1, v1] with u0 < u1 and v0 < v1, got {box!r}")
         if values.min() < 0 or values[2] > intr.width or values[3] > intr.height:
             raise ValueError(f"box: {values.tolist()} is outside the {intr.width} x {intr.height} image")
@@ -103,7 +104,8 @@ class AnnotationSession:
         Raises ValueError for a malformed box and :class:`ProposalError` without encoder or cloud.
         """
         intr = frame.meta.intrinsics
-        values = np.clip(self.checked_box(frame, box), 0, [intr.width - 1, intr.height - 1, intr.width - 1, intr.height - 1])
+        values = np.clip(self.checked_box(frame, box), 0,
+                         [intr.width - 1, intr.height - 1, intr.width - 1, intr.height - 1])
         if self.proposer is None:
             raise ProposalError("no encoder: start with --encoder models/encoder for proposals")
         with self._lock:

@@ -436,7 +436,8 @@ class Runtime:
                 except Exception as exc:  # anything else still gets an answer; the active bundle stays
                     log.exception("deploy failed")
                     self._json(HTTPStatus.INTERNAL_SERVER_ERROR,
-                               {"error": f"{type(exc).__name__}: {exc}", "active_version": runtime.get_active().version})
+                               {"error": f"{type(exc).__name__}: {exc}",
+                                "active_version": runtime.get_active().version})
                     self.close_connection = True
 
             def do_GET(self) -> None:  # noqa: N802 (http.server naming)
