@@ -132,7 +132,6 @@ def test_four_robots_at_10hz_plus_50_episode_starts(tmp_path: Path, record_prope
         after = _rss_settled(server)
     finally:
         server.kill()
-    assert not failures, failures[:5]
     all_ms = 1e3 * np.concatenate([np.asarray(x) for x in latencies])
     p50, p99, worst = (float(np.percentile(all_ms, 50)), float(np.percentile(all_ms, 99)), float(all_ms.max()))
     counts = {name: outcomes.count(name) for name in sorted(set(outcomes))}
@@ -143,6 +142,7 @@ def test_four_robots_at_10hz_plus_50_episode_starts(tmp_path: Path, record_prope
                 "p99 %.1f ms, max %.1f ms; resident %.0f MB -> peak %.0f -> %.0f MB after close", ROBOTS, RATE_HZ,
                 DURATION_S, 64 * SCALE, 48 * SCALE, STARTS, counts, len(all_ms), p50, p99, worst, baseline, peak,
                 after["resident_mb"])
+    assert not failures, failures[:5]
     assert len(outcomes) == STARTS and set(outcomes) <= {"served", "refused: busy", "refused: full"}, counts
     assert counts.get("served", 0) > 0 or not STARTS, counts
     assert all(len(x) >= 0.8 * DURATION_S * RATE_HZ for x in latencies), [len(x) for x in latencies]

@@ -115,3 +115,17 @@ def test_non_finite_policy_output_holds_instead_of_moving(active: ActiveBundle) 
     reply = session.step(_obs(raw))
     assert reply["hold"] is True and np.isfinite(reply["actions"]).all()
     assert np.allclose(reply["actions"][0], np.clip(raw["state"], JOINT_LIMITS[:, 0], JOINT_LIMITS[:, 1]))
+
+
+def test_the_watchdog_counts_to_the_frame_arrival_not_to_its_processing(active: ActiveBundle) -> None:
+    # A frame that waited in the queue under load is not the robot's silence.
+    clock = FakeClock()
+    session = PolicySession(lambda: active, seed=1, clock=clock)
+    episode = observations(3)
+    session.step(_obs(episode[0]))
+    clock.now = 0.3
+    received = clock.now
+    clock.now = 0.9  # processed 0.6 s after it arrived: beyond watchdog_s = 0.5 from the last reply
+    assert session.step(_obs(episode[1]), received)["hold"] is False
+    clock.now = 2.0
+    assert session.step(_obs(episode[2]), clock.now)["hold"] is True

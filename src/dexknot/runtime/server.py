@@ -280,9 +280,10 @@ class Runtime:
                 try:
                     if isinstance(message, str):
                         raise ProtocolError("expected a binary msgpack frame, got text")
+                    received = session.clock()
                     obs = await loop.run_in_executor(decoder, self._decode, message)
                     del message
-                    future = self.scheduler.submit(lambda obs=obs: session.step(obs),
+                    future = self.scheduler.submit(lambda obs=obs: session.step(obs, received),
                                                    session.needs_episode_start(obs))
                     reply = await asyncio.wrap_future(future)
                     del obs, future

@@ -165,8 +165,12 @@ class PolicySession:
         now = self.clock() if now is None else now
         return now - self.last_seen > float(self.active.bundle.runtime["safety"]["watchdog_s"])
 
-    def step(self, obs: Observation) -> dict[str, Any]:
-        """The reply to one observation (see :mod:`dexknot.runtime.protocol`); raises ``ProtocolError``."""
+    def step(self, obs: Observation, received: float | None = None) -> dict[str, Any]:
+        """The reply to one observation (see :mod:`dexknot.runtime.protocol`); raises ``ProtocolError``.
+
+        ``received``: when the frame arrived (``clock`` time); the watchdog measures the robot's
+        silence up to then, not the time the frame waited for an inference thread.
+        """
         start = time.perf_counter()
         violation = self.state_violation(obs.state)
         if violation:
@@ -174,7 +178,7 @@ class PolicySession:
         if self.needs_episode_start(obs):
             self._start_episode(obs)
             self.hold = False
-        elif self.watchdog_expired():
+        elif self.watchdog_expired(received):
             # Too long without observations: the plan is stale. Hold here, re-plan from the next one.
             self.hold = True
         runtime = self.active.bundle.runtime
