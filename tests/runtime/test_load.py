@@ -139,9 +139,9 @@ def test_four_robots_at_10hz_plus_50_episode_starts(tmp_path: Path, record_prope
                         "rss_baseline_mb": baseline, "rss_peak_mb": peak, "rss_after_mb": after["resident_mb"]}.items():
         record_property(name, round(value, 1))
     log.warning("%d robots x %.0f Hz for %.0f s (%dx%d frames) + %d episode starts %s: %d replies, p50 %.1f ms, "
-                "p99 %.1f ms, max %.1f ms; resident %.0f MB -> peak %.0f -> %.0f MB after close", ROBOTS, RATE_HZ,
-                DURATION_S, 64 * SCALE, 48 * SCALE, STARTS, counts, len(all_ms), p50, p99, worst, baseline, peak,
-                after["resident_mb"])
+                "p99 %.1f ms, max %.1f ms; resident %.0f MB -> peak %.0f -> %.0f MB after close, %d session objects left",
+                ROBOTS, RATE_HZ, DURATION_S, 64 * SCALE, 48 * SCALE, STARTS, counts, len(all_ms), p50, p99, worst,
+                baseline, peak, after["resident_mb"], after["session_objects"])
     assert not failures, failures[:5]
     assert len(outcomes) == STARTS and set(outcomes) <= {"served", "refused: busy", "refused: full"}, counts
     assert counts.get("served", 0) > 0 or not STARTS, counts

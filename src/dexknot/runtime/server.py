@@ -26,6 +26,7 @@ Two listeners, both bound to 127.0.0.1 unless an address is given:
 from __future__ import annotations
 
 import asyncio
+import gc
 import hmac
 import os
 import json
@@ -305,6 +306,10 @@ class Runtime:
         finally:
             self.sessions.discard(session)
             session.close()
+            if not self.sessions:
+                # Backstop for cycles through library objects (a connection and its stored
+                # exception): with no robot connected a full collection costs nobody a reply.
+                gc.collect()
 
     def _full_text(self) -> str:
         return (f"runtime full: {len(self.sessions)} of deploy.server.max_sessions = {self.config.max_sessions} "
