@@ -74,3 +74,58 @@ def test_same_seed_same_actions(active: ActiveBundle) -> None:
         replies.append([session.step(_obs(raw))["actions"] for raw in observations(3)])
     for a, b in zip(*replies):
         np.testing.assert_array_equal(a, b)
+
+
+def test_a_finished_session_is_freed_without_the_garbage_collector(active: ActiveBundle) -> None:
+    # A reference cycle (session <-> controller closures) kept each closed session's ~8 MB until a
+    # full collection, which a torch-heavy server rarely runs: the runtime reached 2.6 GB idle.
+    import gc
+    import weakref
+
+    episode = observations(6)
+    gc.collect()
+    gc.disable()
+    try:
+        session = PolicySession(lambda: active, seed=3)
+        for raw in episode:
+            session.step(_obs(raw))
+        alive = weakref.ref(session)
+        controller = weakref.ref(session.controller)
+        del session
+        assert alive() is None, gc.get_referrers(alive())
+        assert controller() is None
+    finally:
+        gc.enable()
+
+
+def test_non_finite_policy_output_holds_instead_of_moving(active: ActiveBundle) -> None:
+    import copy
+
+    import torch
+
+    policy = copy.deepcopy(active.bundle.policy)
+    with torch.no_grad():
+        for parameter in policy.parameters():
+            parameter.fill_(float("nan"))
+    bundle = copy.copy(active.bundle)
+    bundle.policy = policy
+    broken = ActiveBundle(bundle, PolicyPool(policy, 1))
+    session = PolicySession(lambda: broken, seed=0)
+    raw = observations(1)[0]
+    reply = session.step(_obs(raw))
+    assert reply["hold"] is True and np.isfinite(reply["actions"]).all()
+    assert np.allclose(reply["actions"][0], np.clip(raw["state"], JOINT_LIMITS[:, 0], JOINT_LIMITS[:, 1]))
+
+
+def test_the_watchdog_counts_to_the_frame_arrival_not_to_its_processing(active: ActiveBundle) -> None:
+    # A frame that waited in the queue under load is not the robot's silence.
+    clock = FakeClock()
+    session = PolicySession(lambda: active, seed=1, clock=clock)
+    episode = observations(3)
+    session.step(_obs(episode[0]))
+    clock.now = 0.3
+    received = clock.now
+    clock.now = 0.9  # processed 0.6 s after it arrived: beyond watchdog_s = 0.5 from the last reply
+    assert session.step(_obs(episode[1]), received)["hold"] is False
+    clock.now = 2.0
+    assert session.step(_obs(episode[2]), clock.now)["hold"] is True

@@ -11,11 +11,13 @@ A :class:`PolicySession` belongs to one websocket connection. Per observation it
 4. filters the remaining chunk: joint limits, then at most ``safety.max_joint_step`` change
    per step, starting from the measured state.
 A gap between observations longer than ``safety.watchdog_s`` answers with a hold (the state
-itself, so the robot stays put) and re-plans from the next observation.
+itself, so the robot stays put) and re-plans from the next observation; so does a chunk with a
+non-finite value after the filter (a last check: ``np.clip`` keeps NaN).
 """
 
 from __future__ import annotations
 
+import logging
 import queue
 import time
 import zlib
@@ -36,6 +38,8 @@ from dexknot.perception.online_keypoints import Camera, KeypointPerceptionError,
 from dexknot.policy.closed_loop_inputs import diffusion_generator, limit_actions, policy_field
 from dexknot.policy.controller import RecedingHorizonController, policy_chunk_fn
 from dexknot.runtime.protocol import MAX_EPISODE_SEED, Observation, ProtocolError
+
+log = logging.getLogger(__name__)
 
 __all__ = ["ActiveBundle", "PolicyPool", "PolicySession", "limit_actions"]
 
@@ -87,6 +91,18 @@ class PolicySession:
         self.hold = False
         self.episode = 0
         self.episode_seed = 0
+        self._latest: dict[str, dict[str, np.ndarray]] = {}  # the policy field of this step, for the controller
+
+    def needs_episode_start(self, obs: Observation) -> bool:
+        """True when ``obs`` starts an episode (keypoint identification: the costly step)."""
+        return obs.episode_start or self.controller is None
+
+    def close(self) -> None:
+        """Drop the episode's state (controller, tracker, bundle reference) when the connection ends."""
+        self.controller = None
+        self.keypoints = None
+        self.active = None
+        self._latest.clear()
 
     def _start_episode(self, obs: Observation) -> None:
         self.active = self._active_source()
@@ -98,12 +114,16 @@ class PolicySession:
         self.episode_seed = (obs.episode_seed if obs.episode_seed is not None
                              else zlib.crc32(f"{self.seed}/{self.episode}".encode()) % MAX_EPISODE_SEED)
         generator = diffusion_generator(self.episode_seed)
+        # The controller's callables close over locals, never over ``self``: a session <-> controller
+        # cycle outlives the connection until a full garbage collection, which torch-heavy sessions
+        # (few Python objects, megabytes each) rarely trigger -- 8 MB per closed session.
+        pool, steps, latest = self.active.pool, int(safety["num_inference_steps"]), self._latest
 
         def predict(history: dict[str, np.ndarray]) -> np.ndarray:
-            with self.active.pool.borrow() as policy, torch.inference_mode():
-                return policy_chunk_fn(policy, generator, int(safety["num_inference_steps"]))(history)
+            with pool.borrow() as policy, torch.inference_mode():
+                return policy_chunk_fn(policy, generator, steps)(history)
 
-        self.controller = RecedingHorizonController(predict, lambda _t: self._observation, config.horizon,
+        self.controller = RecedingHorizonController(predict, lambda _t: latest["field"], config.horizon,
                                                     config.n_action_steps, config.n_obs_steps)
         self.keypoints = None
         if config.obs_type == "keypoints":
@@ -144,16 +164,20 @@ class PolicySession:
         now = self.clock() if now is None else now
         return now - self.last_seen > float(self.active.bundle.runtime["safety"]["watchdog_s"])
 
-    def step(self, obs: Observation) -> dict[str, Any]:
-        """The reply to one observation (see :mod:`dexknot.runtime.protocol`); raises ``ProtocolError``."""
+    def step(self, obs: Observation, received: float | None = None) -> dict[str, Any]:
+        """The reply to one observation (see :mod:`dexknot.runtime.protocol`); raises ``ProtocolError``.
+
+        ``received``: when the frame arrived (``clock`` time); the watchdog measures the robot's
+        silence up to then, not the time the frame waited for an inference thread.
+        """
         start = time.perf_counter()
         violation = self.state_violation(obs.state)
         if violation:
             raise ProtocolError(violation)
-        if obs.episode_start or self.controller is None:
+        if self.needs_episode_start(obs):
             self._start_episode(obs)
             self.hold = False
-        elif self.watchdog_expired():
+        elif self.watchdog_expired(received):
             # Too long without observations: the plan is stale. Hold here, re-plan from the next one.
             self.hold = True
         runtime = self.active.bundle.runtime
@@ -165,12 +189,19 @@ class PolicySession:
             actions = limit_actions(obs.state[None], obs.state, limits, float(safety["max_joint_step"]))
             return self._reply(actions, True, start, 0.0, 0.0)
         t0 = time.perf_counter()
-        self._observation = self._perceive(obs)
+        self._latest["field"] = self._perceive(obs)
         t1 = time.perf_counter()
         self.controller.step()
         planned = self.controller.planned_actions()
         t2 = time.perf_counter()
         actions = limit_actions(planned, obs.state, limits, float(safety["max_joint_step"]))
+        if not np.isfinite(actions).all():
+            # np.clip keeps NaN: a policy that produced NaN must never move the robot. Hold and re-plan.
+            log.error("episode %d step %d: the policy produced non-finite actions; holding", self.episode,
+                      self.controller.t)
+            self.controller.reset()
+            actions = limit_actions(obs.state[None], obs.state, limits, float(safety["max_joint_step"]))
+            return self._reply(actions, True, start, t1 - t0, t2 - t1)
         return self._reply(actions, False, start, t1 - t0, t2 - t1)
 
     def _reply(self, actions: np.ndarray, hold: bool, start: float, perception_s: float,
