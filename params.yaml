@@ -8,6 +8,7 @@ trained_methods: [dexknot, dp3, dp]
 
 mlflow:
   experiment: dexknot
+  system_metrics_interval_s: 10.0   # training stages' system/* metrics (CPU, memory, GPU)
 
 synth:
   enabled: true           # false when a lab brings its own recordings (ingest.recordings_dir)

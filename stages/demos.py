@@ -30,4 +30,5 @@ def demos_stage(params: Params, run) -> dict:
 
 
 if __name__ == "__main__":
-    run_stage("demos", demos_stage, sections=("track",))
+    run_stage("demos", demos_stage, sections=("track",),
+              datasets=lambda params: {"demonstrations": params.demos.demos_dir})

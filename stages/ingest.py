@@ -18,4 +18,4 @@ def ingest_stage(params: Params, run) -> dict:
 
 
 if __name__ == "__main__":
-    run_stage("ingest", ingest_stage)
+    run_stage("ingest", ingest_stage, datasets=lambda params: {"recordings": params.ingest.recordings_dir})

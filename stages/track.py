@@ -30,4 +30,4 @@ def track_stage(params: Params, run) -> dict:
 
 
 if __name__ == "__main__":
-    run_stage("track", track_stage)
+    run_stage("track", track_stage, datasets=lambda params: {"ingested": params.ingest.out_dir})

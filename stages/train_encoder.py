@@ -18,4 +18,6 @@ def train_encoder_stage(params: Params, run) -> dict:
 
 
 if __name__ == "__main__":
-    run_stage("train_encoder", train_encoder_stage, sections=("track", "pairs"), section="encoder")
+    run_stage("train_encoder", train_encoder_stage, sections=("track", "pairs"), section="encoder",
+              datasets=lambda params: {"tracks": params.track.out_dir, "pairs": params.pairs.out_dir},
+              system_metrics=True)

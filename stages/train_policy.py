@@ -39,7 +39,8 @@ def main(argv: list[str]) -> None:
         sys.exit(f"usage: python stages/train_policy.py {{{','.join(METHODS)}}}")
     method = argv[1]
     run_stage(f"train_policy@{method}", partial(train_policy_stage, method=method), section="policy",
-              sections=("demos",), metrics_path=lambda params: metrics_file(params, method))
+              sections=("demos",), metrics_path=lambda params: metrics_file(params, method),
+              datasets=lambda params: {"replay": params.demos.out_dir}, system_metrics=True)
 
 
 if __name__ == "__main__":

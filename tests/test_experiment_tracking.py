@@ -89,7 +89,11 @@ def test_stage_run_logs_params_metrics_tags_artifacts(repo, monkeypatch):
     client = _client(run.tracking_uri)
     got = client.get_run(run.run_id)
     assert got.info.status == "FINISHED"
-    assert got.info.run_name == "exp-alpha"
+    assert got.info.run_name == "train"
+    parent = client.get_run(got.data.tags["mlflow.parentRunId"])
+    assert parent.info.run_name == "exp-alpha" and parent.info.status == "FINISHED"
+    assert parent.data.tags["dexknot.pipeline_key"] == "exp:exp-alpha@0123abcd"
+    assert parent.data.tags["dvc.exp_name"] == "exp-alpha" and "dexknot.stage" not in parent.data.tags
     assert got.data.params == {
         "encoder.lr": "0.001",
         "encoder.dims": "[64, 128]",
@@ -155,6 +159,98 @@ def test_existing_experiment_is_reused(repo):
         pass
     assert first.experiment_id == second.experiment_id
     assert first.run_id != second.run_id
+
+
+def test_stages_of_one_pipeline_run_nest_under_one_parent(repo, monkeypatch):
+    """Stages of one `dvc exp run` share a parent; another experiment, or a plain repro, gets its own."""
+    commit = _git(repo, "rev-parse", "HEAD")
+    monkeypatch.setenv("DVC_EXP_BASELINE_REV", commit)
+
+    def stages(exp_name: str | None, names: tuple[str, ...]) -> list[str]:
+        if exp_name:
+            monkeypatch.setenv("DVC_EXP_NAME", exp_name)
+        else:
+            monkeypatch.delenv("DVC_EXP_NAME", raising=False)
+            monkeypatch.delenv("DVC_EXP_BASELINE_REV", raising=False)
+        ids = []
+        for name in names:
+            with tracking.stage_run(name, {}, experiment="nesting", repo_root=repo) as run:
+                run.log_metrics({"m": 1.0})
+            ids.append(run.run_id)
+        return ids
+
+    first = stages("exp-a", ("ingest", "track"))
+    second = stages("exp-b", ("ingest",))
+    again = stages("exp-a", ("train_encoder",))  # a later stage of exp-a (e.g. `dvc exp run` resumed)
+    plain = stages(None, ("ingest",))
+    client = _client(f"sqlite:///{repo / 'mlflow.db'}")
+    parent_of = {run_id: client.get_run(run_id).data.tags["mlflow.parentRunId"] for run_id in
+                 first + second + again + plain}
+    assert parent_of[first[0]] == parent_of[first[1]] == parent_of[again[0]]
+    assert len({parent_of[first[0]], parent_of[second[0]], parent_of[plain[0]]}) == 3
+    names = {client.get_run(parent_of[i]).info.run_name for i in (first[0], second[0], plain[0])}
+    assert names == {"exp-a", "exp-b", f"repro {commit[:8]}"}
+    experiment = client.get_experiment_by_name("nesting")
+    assert experiment.tags["mlflow.experimentKind"] == "custom_model_development"
+    children = client.search_runs([experiment.experiment_id],
+                                  filter_string=f"tags.`mlflow.parentRunId` = '{parent_of[first[0]]}'")
+    assert sorted(r.info.run_name for r in children) == ["ingest", "track", "train_encoder"]
+
+
+def test_experiment_kind_chosen_by_the_user_is_kept(repo):
+    with tracking.stage_run("a", {}, experiment="genai", repo_root=repo) as run:
+        pass
+    client = _client(run.tracking_uri)
+    client.set_experiment_tag(run.experiment_id, "mlflow.experimentKind", "genai_development")
+    with tracking.stage_run("b", {}, experiment="genai", repo_root=repo):
+        pass
+    assert client.get_experiment(run.experiment_id).tags["mlflow.experimentKind"] == "genai_development"
+
+
+def test_input_datasets_carry_their_dvc_hash(repo, tmp_path):
+    """The ingested store (an out in dvc.lock) and the demonstrations (a .dvc file) as MLflow datasets."""
+    (repo / "data" / "ingested").mkdir(parents=True)
+    (repo / "data" / "demos").mkdir(parents=True)
+    (repo / "data" / "loose.txt").write_text("x")
+    (repo / "dvc.lock").write_text(textwrap.dedent("""
+        schema: '2.0'
+        stages:
+          ingest:
+            cmd: python stages/ingest.py
+            outs:
+            - path: data/ingested
+              hash: md5
+              md5: e4a71b0dcd6ee9cebbb0b1aedd8bdda8.dir
+              size: 10
+        """))
+    (repo / "data" / "demos.dvc").write_text("outs:\n- md5: 55902a686f3454385695cdb053d8f2c3.dir\n  path: demos\n")
+    with tracking.stage_run("track", {}, experiment="datasets", repo_root=repo) as run:
+        assert run.log_input_dataset("ingested", "data/ingested", repo) == "e4a71b0dcd6ee9cebbb0b1aedd8bdda8.dir"
+        assert run.log_input_dataset("demonstrations", repo / "data" / "demos", repo) == (
+            "55902a686f3454385695cdb053d8f2c3.dir")
+        assert run.log_input_dataset("loose", "data/loose.txt", repo) is None
+        with pytest.raises(FileNotFoundError, match="absent"):
+            run.log_input_dataset("absent", "data/absent", repo)
+    inputs = _client(run.tracking_uri).get_run(run.run_id).inputs.dataset_inputs
+    by_name = {d.dataset.name: d for d in inputs}
+    assert set(by_name) == {"ingested", "demonstrations", "loose"}
+    assert by_name["ingested"].dataset.digest == "e4a71b0dcd6ee9cebbb0b1aedd8bdda8.dir"
+    assert json.loads(by_name["ingested"].dataset.source)["uri"] == (repo / "data" / "ingested").as_uri()
+    tags = {t.key: t.value for t in by_name["demonstrations"].tags}
+    assert tags == {"mlflow.data.context": "input", "dvc.hash": "55902a686f3454385695cdb053d8f2c3.dir"}
+    assert "dvc.hash" not in {t.key for t in by_name["loose"].tags}
+
+
+def test_system_metrics_are_logged_while_the_stage_runs(repo):
+    with tracking.stage_run("train_policy@dp", {}, experiment="system", repo_root=repo,
+                            system_metrics_interval_s=0.2) as run:
+        time.sleep(1.5)
+    with tracking.stage_run("evaluate", {}, experiment="system", repo_root=repo) as quiet:
+        time.sleep(0.5)
+    client = _client(run.tracking_uri)
+    assert "system/cpu_utilization_percentage" in client.get_run(run.run_id).data.metrics
+    assert "system/system_memory_usage_megabytes" in client.get_run(run.run_id).data.metrics
+    assert not [k for k in client.get_run(quiet.run_id).data.metrics if k.startswith("system/")]
 
 
 def test_telemetry_defaults_only_when_unset(monkeypatch):
@@ -289,7 +385,7 @@ def test_lightning_logger_writes_into_the_stage_run(repo):
     assert {"direct", "train_loss", "after_fit"} <= set(got.data.metrics)
     assert [(m.step, m.value) for m in client.get_metric_history(run.run_id, "direct")] == [(3, 5.0)]
     assert got.info.status == "FINISHED"
-    assert len(client.search_runs([run.experiment_id])) == 1
+    assert len(client.search_runs([run.experiment_id], filter_string="tags.`dexknot.stage` = 'train'")) == 1
 
 
 def _free_port() -> int:
@@ -423,8 +519,10 @@ def test_dvc_temp_experiment_logs_into_main_store(tmp_path):
     assert not list((main / ".dvc" / "tmp" / "exps" / "standalone").glob("tmp*")), "temp copy left behind"
     client = _client(f"sqlite:///{main}/mlflow.db")
     experiment = client.get_experiment_by_name("queued")
-    (run,) = client.search_runs([experiment.experiment_id])
-    assert run.info.run_name == "probe-exp"
+    (run,) = client.search_runs([experiment.experiment_id], filter_string="tags.`dexknot.stage` = 'probe'")
+    assert run.info.run_name == "probe"
+    parent = client.get_run(run.data.tags["mlflow.parentRunId"])
+    assert parent.info.run_name == "probe-exp"
     assert run.data.tags["dvc.exp_name"] == "probe-exp"
     assert run.data.tags["mlflow.source.git.commit"] == run.data.tags["dvc.baseline_rev"]
     assert run.data.metrics == {"m": 1.0}
@@ -457,4 +555,9 @@ def test_parallel_first_use_of_a_new_store(tmp_path):
     assert [p.returncode for p in procs] == [0, 0, 0], "\n".join(outputs)
     client = _client(f"sqlite:///{tmp_path}/mlflow.db")
     runs = client.search_runs([client.get_experiment_by_name("dexknot").experiment_id])
-    assert sorted(r.info.run_name for r in runs) == ["s0", "s1", "s2"]
+    stages = [r for r in runs if "dexknot.stage" in r.data.tags]
+    assert sorted(r.info.run_name for r in stages) == ["s0", "s1", "s2"]
+    # No git here: all three belong to the one "workspace" pipeline run, created once despite the race.
+    (parent,) = [r for r in runs if "dexknot.stage" not in r.data.tags]
+    assert parent.info.run_name == "workspace"
+    assert {r.data.tags["mlflow.parentRunId"] for r in stages} == {parent.info.run_id}

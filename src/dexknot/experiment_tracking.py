@@ -33,6 +33,7 @@ import os
 import re
 import subprocess
 import time
+import warnings
 from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -64,6 +65,17 @@ TAG_GIT_COMMIT = "mlflow.source.git.commit"
 TAG_DVC_EXP_NAME = "dvc.exp_name"
 TAG_DVC_BASELINE_REV = "dvc.baseline_rev"
 TAG_DVC_STAGE = "dvc.stage"
+# The MLflow UI (3.x) opens an experiment tagged with this kind on its runs table ("Model training");
+# untagged experiments open in GenAI mode on "Send your first trace". Accepted values are the UI's
+# ExperimentKind enum (genai_development, custom_model_development, finetuning, ...).
+TAG_EXPERIMENT_KIND = "mlflow.experimentKind"
+EXPERIMENT_KIND = "custom_model_development"
+# The UI nests a run under the run whose id this tag holds.
+TAG_PARENT_RUN_ID = "mlflow.parentRunId"
+# The stable key of one pipeline run (one `dvc exp run` / `dvc repro`): its stages find their parent by it.
+TAG_PIPELINE_KEY = "dexknot.pipeline_key"
+TAG_DVC_HASH = "dvc.hash"
+DATASET_CONTEXT_TAG = "mlflow.data.context"
 
 # DVC's temporary experiment workspaces live below this relative path of the
 # main repository (queued: tmpXXXX directly below it; --temp: standalone/tmpXXXX).
@@ -314,6 +326,14 @@ def _store_init_lock(db_path: str | None) -> Iterator[None]:
 
 
 def _get_or_create_experiment(client: MlflowClient, name: str, artifact_location: str | None) -> str:
+    """The id of experiment ``name`` (created if missing), tagged for model development unless the user chose a kind."""
+    experiment_id = _find_or_create_experiment(client, name, artifact_location)
+    if TAG_EXPERIMENT_KIND not in client.get_experiment(experiment_id).tags:
+        client.set_experiment_tag(experiment_id, TAG_EXPERIMENT_KIND, EXPERIMENT_KIND)
+    return experiment_id
+
+
+def _find_or_create_experiment(client: MlflowClient, name: str, artifact_location: str | None) -> str:
     from mlflow.exceptions import MlflowException
     from mlflow.protos.databricks_pb2 import RESOURCE_ALREADY_EXISTS, ErrorCode
 
@@ -342,6 +362,74 @@ def _get_or_create_experiment(client: MlflowClient, name: str, artifact_location
             location,
         )
     return experiment.experiment_id
+
+
+def pipeline_identity(commit: str | None) -> tuple[str, str]:
+    """(key, run name) of the pipeline run the current stage belongs to.
+
+    Under ``dvc exp run`` every stage process sees the same ``$DVC_EXP_NAME`` and
+    ``$DVC_EXP_BASELINE_REV``: the key is ``exp:<name>@<baseline rev>`` and the name the
+    experiment's. A plain ``dvc repro`` (or a stage script run by hand) belongs to the
+    commit it runs on: key ``commit:<sha>``, name ``repro <sha[:8]>``; so all ``dvc repro``
+    runs on one commit share a parent. Without git: key and name ``workspace``.
+    """
+    exp_name = os.environ.get("DVC_EXP_NAME")
+    if exp_name:
+        baseline = os.environ.get("DVC_EXP_BASELINE_REV") or commit or "workspace"
+        return f"exp:{exp_name}@{baseline}", exp_name
+    if commit:
+        return f"commit:{commit}", f"repro {commit[:8]}"
+    return "workspace", "workspace"
+
+
+def _parent_run_id(client: MlflowClient, experiment_id: str, key: str, name: str, tags: Mapping[str, str],
+                   db_path: str | None) -> str:
+    """The id of the pipeline's parent run (tag ``dexknot.pipeline_key`` = ``key``), created on first use.
+
+    Stages run one after another in separate processes; the store lock makes find-or-create
+    atomic for a sqlite store (parallel queued experiments have different keys anyway).
+    """
+    from mlflow.entities import RunStatus
+
+    quoted = key.replace("'", "\\'")
+    with _store_init_lock(db_path):
+        found = client.search_runs([experiment_id], filter_string=f"tags.`{TAG_PIPELINE_KEY}` = '{quoted}'",
+                                   max_results=1, order_by=["attributes.start_time ASC"])
+        if found:
+            run_id = found[0].info.run_id
+            client.update_run(run_id, status=RunStatus.to_string(RunStatus.RUNNING))
+            return run_id
+        run = client.create_run(experiment_id, tags={**tags, TAG_PIPELINE_KEY: key}, run_name=name)
+        return run.info.run_id
+
+
+def dvc_hash(path: str | os.PathLike[str], repo_root: str | os.PathLike[str]) -> str | None:
+    """DVC's md5 of ``path`` (``<md5>.dir`` for a folder): an out in ``dvc.lock``, else ``<path>.dvc``; else None.
+
+    ``dvc repro`` rewrites ``dvc.lock`` after each stage, so the outputs of earlier stages
+    carry their new hashes when a later stage starts.
+    """
+    import yaml
+
+    root = Path(repo_root).resolve()
+    target = Path(path)
+    try:
+        rel = (target if target.is_absolute() else root / target).resolve().relative_to(root).as_posix()
+    except ValueError:
+        return None
+    lock = root / "dvc.lock"
+    if lock.is_file():
+        stages = (yaml.safe_load(lock.read_text()) or {}).get("stages", {})
+        for entry in stages.values():
+            for out in entry.get("outs", []) or []:
+                if out.get("path") == rel and out.get("md5"):
+                    return str(out["md5"])
+    pointer = root / f"{rel}.dvc"
+    if pointer.is_file():
+        outs = (yaml.safe_load(pointer.read_text()) or {}).get("outs", []) or []
+        if outs and outs[0].get("md5"):
+            return str(outs[0]["md5"])
+    return None
 
 
 class StageRun:
@@ -428,6 +516,39 @@ class StageRun:
         """Store a matplotlib or plotly figure as an artifact (``.png``, ``.svg``, ``.html``...)."""
         self.client.log_figure(self.run_id, figure, artifact_file)
 
+    def log_input_dataset(self, name: str, path: str | os.PathLike[str], repo_root: str | os.PathLike[str],
+                          context: str = "input") -> str | None:
+        """Log the file or folder ``path`` as an MLflow dataset input (the UI's Datasets column).
+
+        The dataset's digest is its DVC hash (:func:`dvc_hash`; also tag ``dvc.hash``) so two
+        runs on the same data show the same digest; data DVC does not track gets MLflow's own
+        digest of name and source. Returns the DVC hash or None.
+
+        Raises:
+            FileNotFoundError: ``path`` does not exist.
+        """
+        from mlflow.data.dataset_source_registry import resolve_dataset_source
+        from mlflow.data.meta_dataset import MetaDataset
+        from mlflow.entities import DatasetInput, InputTag
+
+        root = Path(repo_root)
+        target = Path(path) if Path(path).is_absolute() else root / path
+        if not target.exists():
+            raise FileNotFoundError(f"dataset {name!r} of stage {self.stage!r}: {target} does not exist")
+        digest = dvc_hash(target, root)
+        with warnings.catch_warnings():
+            # MLflow registers its local-file source for both "" and "file" schemes and warns that the
+            # path "can be interpreted in multiple ways" (both are LocalArtifactDatasetSource).
+            warnings.filterwarnings("ignore", message="The specified dataset source can be interpreted")
+            source = resolve_dataset_source(target.resolve().as_uri())
+        # MLflow keeps at most 36 digest characters; a DVC md5 is 32 (+ ".dir").
+        dataset = MetaDataset(source, name=name, digest=digest[:36] if digest else None)
+        tags = [InputTag(DATASET_CONTEXT_TAG, context)]
+        if digest:
+            tags.append(InputTag(TAG_DVC_HASH, digest))
+        self.client.log_inputs(self.run_id, datasets=[DatasetInput(dataset._to_mlflow_entity(), tags=tags)])
+        return digest
+
     def metrics_record(self) -> dict[str, str]:
         """What the stage puts into its DVC metrics file to link the experiment to this run."""
         return {"mlflow_run_id": self.run_id, "mlflow_experiment_id": self.experiment_id}
@@ -465,6 +586,11 @@ class ReplicaRun:
     def log_figure(self, figure: Any, artifact_file: str) -> None:
         """Nothing: rank 0 logs."""
 
+    def log_input_dataset(self, name: str, path: str | os.PathLike[str], repo_root: str | os.PathLike[str],
+                          context: str = "input") -> str | None:
+        """Nothing: rank 0 logs."""
+        return None
+
     def metrics_record(self) -> dict[str, str]:
         return {}
 
@@ -475,25 +601,32 @@ def stage_run(
     params: Mapping[str, Any],
     experiment: str = DEFAULT_EXPERIMENT,
     repo_root: str | os.PathLike[str] | None = None,
+    system_metrics_interval_s: float | None = None,
 ) -> Iterator[StageRun]:
-    """Open the MLflow run of one pipeline stage; end it when the block exits.
+    """Open the MLflow run of one pipeline stage, nested under its pipeline run; end it when the block exits.
 
-    The run is named ``$DVC_EXP_NAME`` under ``dvc exp run`` and ``stage``
-    otherwise, tagged ``dexknot.stage``, ``mlflow.source.git.commit`` (HEAD of
-    the working copy, when it is a git checkout), ``dvc.exp_name``,
-    ``dvc.baseline_rev`` (``$DVC_EXP_BASELINE_REV``) and ``dvc.stage``
-    (``$DVC_STAGE``) where set, and gets ``params`` flattened. A new experiment
-    is created with its artifacts beside a sqlite store
-    (``<main>/mlruns/<experiment>/<run id>/artifacts``).
+    The run is named ``stage`` and nested (tag ``mlflow.parentRunId``) under the parent run
+    of the pipeline run it belongs to, found or created by :func:`pipeline_identity`'s key
+    (named after ``$DVC_EXP_NAME`` under ``dvc exp run``, ``repro <commit>`` otherwise).
+    Both carry ``mlflow.source.git.commit`` (HEAD of the working copy, when it is a git
+    checkout), ``dvc.exp_name`` and ``dvc.baseline_rev`` (``$DVC_EXP_BASELINE_REV``) where
+    set; the stage run also ``dexknot.stage`` and ``dvc.stage`` (``$DVC_STAGE``), and gets
+    ``params`` flattened. A new experiment is created with its artifacts beside a sqlite
+    store (``<main>/mlruns/<experiment>/<run id>/artifacts``) and tagged
+    ``mlflow.experimentKind=custom_model_development`` so the UI opens on its runs.
 
     The run ends FINISHED; if the block raises it ends FAILED (KILLED on
     Ctrl-C) with the error in tag ``dexknot.error``, and the exception propagates.
+    The parent takes the status of its latest stage.
 
     Args:
         stage: stage name (as in dvc.yaml).
         params: the stage's params (nested mappings allowed).
         experiment: MLflow experiment name.
         repo_root: any path inside the repository; default ``$DVC_ROOT`` or cwd.
+        system_metrics_interval_s: log CPU, memory, disk, network (and GPU where
+            ``nvidia-ml-py`` is installed) as ``system/*`` metrics every so many seconds
+            while the block runs; None: none.
     """
     disable_usage_reports()
     from mlflow import MlflowClient
@@ -514,37 +647,56 @@ def stage_run(
         )
 
     workspace = Path(repo_root) if repo_root is not None else Path.cwd()
-    own_tags = {TAG_STAGE: stage}
+    pipeline_tags: dict[str, str] = {}
     commit = _git_commit(workspace)
     if commit:
-        own_tags[TAG_GIT_COMMIT] = commit
-    for tag, env in (
-        (TAG_DVC_EXP_NAME, "DVC_EXP_NAME"),
-        (TAG_DVC_BASELINE_REV, "DVC_EXP_BASELINE_REV"),
-        (TAG_DVC_STAGE, "DVC_STAGE"),
-    ):
+        pipeline_tags[TAG_GIT_COMMIT] = commit
+    for tag, env in ((TAG_DVC_EXP_NAME, "DVC_EXP_NAME"), (TAG_DVC_BASELINE_REV, "DVC_EXP_BASELINE_REV")):
         if os.environ.get(env):
-            own_tags[tag] = os.environ[env]
+            pipeline_tags[tag] = os.environ[env]
     # MLflow's git context looks at sys.argv[0]'s repository (pytest's, dvc's): ours is right.
+    key, parent_name = pipeline_identity(commit)
+    parent_id = _parent_run_id(client, experiment_id, key, parent_name,
+                               resolve_tags(pipeline_tags, ignore=[GitRunContext]), sqlite[0] if sqlite else None)
+    own_tags = {**pipeline_tags, TAG_STAGE: stage, TAG_PARENT_RUN_ID: parent_id}
+    if os.environ.get("DVC_STAGE"):
+        own_tags[TAG_DVC_STAGE] = os.environ["DVC_STAGE"]
     tags = resolve_tags(own_tags, ignore=[GitRunContext])
-    run_name = os.environ.get("DVC_EXP_NAME") or stage
-    run = client.create_run(experiment_id, tags=tags, run_name=run_name)
+    run = client.create_run(experiment_id, tags=tags, run_name=stage)
     handle = StageRun(client, run.info.run_id, experiment_id, tracking_uri, stage)
-    logger.info("stage %s: MLflow run %s (%s) in %s", stage, handle.run_id, run_name, tracking_uri)
+    logger.info("stage %s: MLflow run %s under %s (%s) in %s", stage, handle.run_id, parent_name, parent_id,
+                tracking_uri)
+    monitor = None
     try:
         handle.log_params(params)
+        if system_metrics_interval_s is not None:
+            from mlflow.system_metrics.system_metrics_monitor import SystemMetricsMonitor
+
+            monitor = SystemMetricsMonitor(handle.run_id, sampling_interval=system_metrics_interval_s,
+                                           tracking_uri=tracking_uri)
+            monitor.start()
         yield handle
     except BaseException as exc:
         status = RunStatus.KILLED if isinstance(exc, KeyboardInterrupt) else RunStatus.FAILED
         # Recording the failure must never hide the stage's own exception.
         try:
+            _stop_monitor(monitor)
             handle.set_tags({TAG_ERROR: f"{type(exc).__name__}: {exc}"[:MAX_TAG_VAL_LENGTH]})
             client.set_terminated(handle.run_id, RunStatus.to_string(status))
+            client.set_terminated(parent_id, RunStatus.to_string(status))
         except Exception:
             logger.exception("could not mark MLflow run %s as %s", handle.run_id, RunStatus.to_string(status))
         raise
     else:
+        _stop_monitor(monitor)
         client.set_terminated(handle.run_id, RunStatus.to_string(RunStatus.FINISHED))
+        client.set_terminated(parent_id, RunStatus.to_string(RunStatus.FINISHED))
+
+
+def _stop_monitor(monitor: Any) -> None:
+    """Stop a ``SystemMetricsMonitor`` (it logs its last sample) before the run ends."""
+    if monitor is not None:
+        monitor.finish()
 
 
 def lightning_logger(run: StageRun | ReplicaRun, prefix: str = "") -> MLFlowLogger | bool:

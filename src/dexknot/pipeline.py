@@ -15,7 +15,7 @@ from __future__ import annotations
 import logging
 import os
 import sys
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -40,8 +40,14 @@ def configure_logging(level: int = logging.INFO) -> None:
 
 def run_stage(stage: str, body: StageBody, params_file: str | Path = "params.yaml",
               sections: tuple[str, ...] | None = None, section: str | None = None,
-              metrics_path: Callable[[Params], str | Path] | None = None) -> None:
+              metrics_path: Callable[[Params], str | Path] | None = None,
+              datasets: Callable[[Params], Mapping[str, str | Path]] | None = None,
+              system_metrics: bool = False) -> None:
     """Run one DVC stage: load params, open its MLflow run, call ``body``, write its metrics.
+
+    ``datasets(params)`` names the stage's data inputs (``{"ingested": "data/ingested"}``): each is
+    logged as an MLflow dataset with its DVC hash before ``body`` runs. ``system_metrics`` logs the
+    machine's load every ``mlflow.system_metrics_interval_s`` (the training stages).
 
     ``body`` returns the stage's metrics; they are logged to MLflow (text entries as tags) and written,
     with the MLflow run id, to the path at ``params.<stage>.metrics``. A stage whose
@@ -68,7 +74,14 @@ def run_stage(stage: str, body: StageBody, params_file: str | Path = "params.yam
         logged = {"seed": params.seed, section_name: to_container(section_params)}
         for name in sections or ():
             logged[name] = to_container(getattr(params, name))
-        with stage_run(stage, logged, experiment=params.mlflow.experiment) as run:
+        interval = params.mlflow.system_metrics_interval_s if system_metrics else None
+        with stage_run(stage, logged, experiment=params.mlflow.experiment,
+                       system_metrics_interval_s=interval) as run:
+            for name, path in (datasets(params) if datasets is not None else {}).items():
+                if Path(path).exists():
+                    run.log_input_dataset(name, path, Path.cwd())
+                else:
+                    log.warning("stage %s: input %s (%s) does not exist; not logged as a dataset", stage, name, path)
             metrics = body(params, run)
             # Top-level text entries (e.g. which knot check scored the numbers) are run tags in MLflow.
             labels = {key: value for key, value in metrics.items() if isinstance(value, str)}

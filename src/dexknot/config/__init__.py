@@ -52,6 +52,8 @@ class MlflowParams:
     """MLflow tracking (shared by every stage)."""
 
     experiment: str = param("dexknot", help="MLflow experiment name")
+    system_metrics_interval_s: float = param(10.0, min=0.1, help="the training stages log CPU/memory/disk/"
+                                                                 "network/GPU as system/* metrics this often (s)")
 
 
 @dataclass(frozen=True)
