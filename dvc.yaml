@@ -525,6 +525,9 @@ stages:
       - src/dexknot/training/checkpoint.py
       - ${deploy.policy_dir}/${deploy.method}
       - ${deploy.encoder_dir}
+      - ${evaluate.metrics}
+      - ${evaluate.tables_dir}/seen.md
+      - ${evaluate.tables_dir}/unseen.md
     params:
       - seed
       - deploy

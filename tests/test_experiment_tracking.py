@@ -449,7 +449,10 @@ def test_stage_run_against_mlflow_server(tmp_path, monkeypatch):
                            {"experiment_ids": [run.experiment_id], "filter": "tags.`dexknot.stage` = 'evaluate'"})
         (remote,) = found["runs"]
         assert remote["info"]["run_id"] == run.run_id
-        assert remote["info"]["run_name"] == "served-exp"
+        assert remote["info"]["run_name"] == "evaluate"
+        parent_id = {t["key"]: t["value"] for t in remote["data"]["tags"]}["mlflow.parentRunId"]
+        parent = _http_json(f"{base}/api/2.0/mlflow/runs/get?run_id={parent_id}")["run"]
+        assert parent["info"]["run_name"] == "served-exp"
         assert remote["info"]["status"] == "FINISHED"
         assert {p["key"]: p["value"] for p in remote["data"]["params"]} == {"eval.n": "3"}
         history = _http_json(f"{base}/api/2.0/mlflow/metrics/get-history?run_id={run.run_id}&metric_key=success_rate")

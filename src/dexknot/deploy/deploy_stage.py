@@ -9,7 +9,9 @@
 3. push to ``deploy.target``;
 4. the bundle goes to the MLflow run's artifacts (``bundle/``) and becomes a version of the
    registered model ``deploy.registered_model`` (source ``runs:/<id>/bundle``, no pickle),
-   tagged with its bundle version, and gets the alias ``deploy.alias``;
+   tagged with its bundle version and the method's evaluation (``dexknot.eval.<split>.success_rate``
+   and ``.successes`` from ``evaluate.metrics``; the success tables ``evaluate.tables_dir/{seen,unseen}.md``
+   as its description), and gets the alias ``deploy.alias``;
 5. with ``deploy.runtime_url`` set, the runtime's ``/status`` must report the new version active
    (an http target pushed it there; after a local or ssh push to the folder the runtime serves,
    the stage first asks it to ``POST /reload``); otherwise the stage fails.
@@ -33,6 +35,8 @@ log = logging.getLogger(__name__)
 
 BUNDLE_ARTIFACT = "bundle"
 TAG_BUNDLE_VERSION = "dexknot.bundle_version"
+TAG_EVAL_PREFIX = "dexknot.eval"
+EVAL_SPLITS = ("seen", "unseen")
 
 
 class DeployError(DexKnotError, RuntimeError):
@@ -62,8 +66,38 @@ def provenance(params: Any, run: Any, method: str) -> dict[str, Any]:
             "mlflow_run_ids": {"deploy": run.run_id, **training_run_ids(params, method)}}
 
 
-def register(run: Any, bundle_dir: Path, name: str, alias: str, version: str) -> str:
-    """Log the bundle to the run, add a registered model version and point ``alias`` at it; returns the version."""
+def evaluation_summary(params: Any, method: str) -> tuple[dict[str, str], str]:
+    """(model version tags, description) of ``method``'s evaluation: overall success per split and the tables.
+
+    Raises:
+        DeployError: ``evaluate.metrics`` is missing or unreadable, or has no results for ``method``.
+    """
+    path = Path(params.evaluate.metrics)
+    try:
+        results = json.loads(path.read_text())["methods"]
+    except (OSError, json.JSONDecodeError, KeyError, TypeError) as exc:
+        raise DeployError(f"{path} (evaluate.metrics): no evaluation results to register with the policy "
+                          f"({type(exc).__name__}: {exc}); run the evaluate stage first") from None
+    if method not in results:
+        raise DeployError(f"{path}: no evaluation of deploy.method {method!r} (evaluated: {sorted(results)}); "
+                          "add it to evaluate.methods")
+    tags = {}
+    for split, table in results[method].items():
+        overall = table.get("all")
+        if overall:
+            tags[f"{TAG_EVAL_PREFIX}.{split}.success_rate"] = str(overall["success_rate"])
+            tags[f"{TAG_EVAL_PREFIX}.{split}.successes"] = f"{overall['successes']}/{overall['trials']}"
+    tables = [Path(params.evaluate.tables_dir) / f"{split}.md" for split in EVAL_SPLITS]
+    description = "\n".join(table.read_text() for table in tables if table.is_file())
+    return tags, description
+
+
+def register(run: Any, bundle_dir: Path, name: str, alias: str, version: str,
+             evaluation: tuple[dict[str, str], str] = ({}, "")) -> str:
+    """Log the bundle to the run, add a registered model version and point ``alias`` at it; returns the version.
+
+    ``evaluation``: (tags, description) of the version, from :func:`evaluation_summary`.
+    """
     from mlflow.exceptions import MlflowException
 
     run.log_artifact(bundle_dir, BUNDLE_ARTIFACT)
@@ -74,7 +108,8 @@ def register(run: Any, bundle_dir: Path, name: str, alias: str, version: str) ->
         client.create_registered_model(name, description="DexKnot policy bundles deployed to the robot "
                                                          "(safetensors + JSON, verified by manifest.json)")
     model_version = client.create_model_version(name, f"runs:/{run.run_id}/{BUNDLE_ARTIFACT}", run_id=run.run_id,
-                                                tags={TAG_BUNDLE_VERSION: version})
+                                                tags={TAG_BUNDLE_VERSION: version, **evaluation[0]},
+                                                description=evaluation[1] or None)
     client.set_registered_model_alias(name, alias, model_version.version)
     return str(model_version.version)
 
@@ -119,6 +154,8 @@ def deploy(params: Any, run: Any) -> dict[str, Any]:
 
     cfg = params.deploy
     method = cfg.method
+    # Before anything is pushed: a policy without evaluation results is not deployed.
+    evaluation = evaluation_summary(params, method)
     obs_type = getattr(params.policy, method).obs_type
     start = time.perf_counter()
     manifest = export_bundle(cfg.bundle_dir, Path(cfg.policy_dir) / method,
@@ -134,7 +171,7 @@ def deploy(params: Any, run: Any) -> dict[str, Any]:
     push_s = time.perf_counter() - start
     if result.active_version is not None and result.active_version != version:
         raise DeployError(f"target {cfg.target}: active version is {result.active_version}, expected {version}")
-    model_version = register(run, Path(cfg.bundle_dir), cfg.registered_model, cfg.alias, version)
+    model_version = register(run, Path(cfg.bundle_dir), cfg.registered_model, cfg.alias, version, evaluation)
     run.set_tags({TAG_BUNDLE_VERSION: version, "dexknot.deploy_target": cfg.target,
                   "dexknot.registered_model": f"{cfg.registered_model}/{model_version}@{cfg.alias}"})
     runtime_confirmed = False
