@@ -364,6 +364,17 @@ def _find_or_create_experiment(client: MlflowClient, name: str, artifact_locatio
     return experiment.experiment_id
 
 
+def training_view_url(base_url: str, experiment_id: str) -> str:
+    """The MLflow 3.18 UI's link to ``experiment_id``'s runs table in its "Model training" view.
+
+    The UI's landing view is a per-browser setting (local storage ``mlflow.workflowType``,
+    default "genai": "Send your first trace"), which overrides the experiment's
+    ``mlflow.experimentKind``; the ``workflowType=machine_learning`` query opens the runs
+    table whatever the browser had chosen. ``base_url``: e.g. ``http://127.0.0.1:5000``.
+    """
+    return f"{base_url.rstrip('/')}/#/experiments/{experiment_id}/runs?workflowType=machine_learning"
+
+
 def pipeline_identity(commit: str | None) -> tuple[str, str]:
     """(key, run name) of the pipeline run the current stage belongs to.
 

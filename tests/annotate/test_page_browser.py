@@ -1,15 +1,13 @@
 """The annotation page in a real browser: Debian's chromium driven by Playwright.
 
 Playwright never downloads a browser here: it launches /usr/bin/chromium, which the
-fixture installs with apt-get when missing (as root); without it the test is skipped.
+``chromium`` fixture of tests/browser.py installs with apt-get when missing (as root);
+without it the test is skipped.
 """
 
 from __future__ import annotations
 
 import json
-import os
-import shutil
-import subprocess
 from pathlib import Path
 
 import numpy as np
@@ -17,24 +15,9 @@ import pytest
 
 from dexknot.annotate.proposals import load_proposer
 
+from tests.browser import CHROMIUM_ARGS, chromium  # noqa: F401 (the fixture)
+
 from .conftest import KEYPOINTS, scene_recording, small_track_params
-
-CHROMIUM = Path("/usr/bin/chromium")
-CHROMIUM_ARGS = ["--no-sandbox", "--disable-background-networking", "--disable-component-update",
-                 "--disable-default-apps", "--disable-sync", "--no-first-run", "--disable-gpu"]
-
-
-@pytest.fixture(scope="module")
-def chromium() -> Path:
-    if not CHROMIUM.exists():
-        if os.geteuid() != 0 or shutil.which("apt-get") is None:
-            pytest.skip("Debian chromium is missing and cannot be installed here (needs root and apt-get)")
-        env = {**os.environ, "DEBIAN_FRONTEND": "noninteractive"}
-        result = subprocess.run(["apt-get", "install", "-y", "--no-install-recommends", "chromium"], env=env,
-                                capture_output=True, text=True)
-        if result.returncode != 0 or not CHROMIUM.exists():
-            pytest.skip(f"apt-get install chromium failed: {result.stderr.strip()[-300:]}")
-    return CHROMIUM
 
 
 @pytest.mark.slow
