@@ -1,5 +1,6 @@
-"""The `dexknot` command: params, preset (named params overrides), ingest, annotate, report, doctor, serve
-(the robot runtime), robot-client (the simulated robot through the runtime), push and rollback of bundles."""
+"""The `dexknot` command: params, preset (named params overrides), ingest, annotate, view (an episode in
+Rerun), report, doctor, serve (the robot runtime), robot-client (the simulated robot through the runtime),
+push and rollback of bundles."""
 
 from __future__ import annotations
 
@@ -89,6 +90,21 @@ def _ingest(args: argparse.Namespace) -> int:
                                max_rotation_error=cfg.max_rotation_error, merge_index=True)
     for entry in report.ingested:
         print(f"ingested {entry['video_id']}: {entry['n_frames']} frames, {entry['bag_id']} {entry['deformation']}")
+    return 0
+
+
+def _view(args: argparse.Namespace) -> int:
+    from dexknot.annotate.episode_view import view_episode
+    from dexknot.config import load_params
+    from dexknot.config.perception import CloudParams
+
+    if args.params == DEFAULT_PARAMS and not Path(args.params).is_file():
+        log.info("no %s here: the bag cloud uses the default cloud settings", DEFAULT_PARAMS)
+        cloud = CloudParams()
+    else:
+        cloud = load_params(args.params).cloud
+    written = view_episode(args.episode, cloud, out=args.out, connect=args.connect)
+    print(f"wrote {written}; open it with: rerun {written}" if written else f"streamed {args.episode} to Rerun")
     return 0
 
 
@@ -349,6 +365,14 @@ def build_parser() -> argparse.ArgumentParser:
                                           "(default: the export uses our names)")
     annotate.set_defaults(func=_annotate)
 
+    view = commands.add_parser("view", help="log an episode (demonstration HDF5) to Rerun: images, bag cloud, "
+                                            "keypoints, joints; an .rrd file when no viewer runs")
+    view.add_argument("episode", help="a demonstration episode file (.h5/.hdf5)")
+    view.add_argument("--out", help="write this .rrd file (default: stream to a running viewer, "
+                                    "else reports/view/<episode>.rrd)")
+    view.add_argument("--connect", help="stream to the Rerun viewer at this gRPC URL (rerun+http://HOST:9876/proxy)")
+    view.set_defaults(func=_view)
+
     report = commands.add_parser("report", help="reports collected across DVC experiments")
     report_cmds = report.add_subparsers(dest="report_command", required=True)
     ablation = report_cmds.add_parser("ablation", help="the ablation table from `dvc exp show --json` "
@@ -422,6 +446,7 @@ def _params_after_subcommand(commands: argparse._SubParsersAction) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from dexknot.annotate.episode_view import EpisodeViewError
     from dexknot.config import ParamsError
     from dexknot.deploy.bundle import BundleError
     from dexknot.deploy.targets import TargetError
@@ -432,7 +457,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         return args.func(args)
-    except (ParamsError, IngestError, RecordingError, BundleError, TargetError) as exc:
+    except (ParamsError, IngestError, RecordingError, BundleError, TargetError, EpisodeViewError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
