@@ -21,7 +21,8 @@ TINY = ["policy.network.d_model=32", "policy.network.horizon=8", "policy.network
 def test_train_policy_stage_logs_to_mlflow_and_writes_outputs(tmp_path: Path,
                                                               monkeypatch: pytest.MonkeyPatch) -> None:
     store = write_tiny_store(tmp_path / "work")
-    prepare_workspace(tmp_path, TINY + [f"demos.out_dir={store}"], monkeypatch)
+    prepare_workspace(tmp_path, TINY + [f"demos.out_dir={store}", "mlflow.system_metrics_interval_s=0.2"],
+                      monkeypatch)
     stage = load_stage("train_policy")
     stage.main(["train_policy.py", "dp3"])
     metrics = read_json(tmp_path / "reports" / "metrics" / "train_policy_dp3.json")
@@ -35,6 +36,12 @@ def test_train_policy_stage_logs_to_mlflow_and_writes_outputs(tmp_path: Path,
     assert run.data.params["policy.dp3.obs_type"] == "pointcloud"
     assert len(client.get_metric_history(run.info.run_id, "train/loss")) == 2
     assert "val/action_mse" in run.data.metrics
+    # The training stage samples the machine's load and logs the replay store it read as a dataset.
+    assert "system/cpu_utilization_percentage" in run.data.metrics
+    (replay,) = [d for d in run.inputs.dataset_inputs if d.dataset.name == "replay"]
+    assert replay.dataset.source_type == "local"
+    parent = client.get_run(run.data.tags["mlflow.parentRunId"])
+    assert parent.info.run_name == "workspace"  # no git checkout in tmp_path: the workspace pipeline run
     artifacts = {a.path for a in client.list_artifacts(run.info.run_id, "policy")}
     assert "policy/model.safetensors" in artifacts
 
