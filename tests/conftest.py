@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import os
+import shutil
+import subprocess
 from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -17,6 +19,24 @@ from dexknot.io.recording import Annotations, RecordingMeta, write_folder_record
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 CATALOG = REPO_ROOT / "configs" / "bags.yaml"
+# Debian's chromium for the Playwright browser tests (the annotation page, the MLflow UI): Playwright never
+# downloads a browser here; the `chromium` fixture installs the Debian package when missing (as root) or skips.
+CHROMIUM = Path("/usr/bin/chromium")
+CHROMIUM_ARGS = ["--no-sandbox", "--disable-background-networking", "--disable-component-update",
+                 "--disable-default-apps", "--disable-sync", "--no-first-run", "--disable-gpu"]
+
+
+@pytest.fixture(scope="module")
+def chromium() -> Path:
+    if not CHROMIUM.exists():
+        if os.geteuid() != 0 or shutil.which("apt-get") is None:
+            pytest.skip("Debian chromium is missing and cannot be installed here (needs root and apt-get)")
+        env = {**os.environ, "DEBIAN_FRONTEND": "noninteractive"}
+        result = subprocess.run(["apt-get", "install", "-y", "--no-install-recommends", "chromium"], env=env,
+                                capture_output=True, text=True)
+        if result.returncode != 0 or not CHROMIUM.exists():
+            pytest.skip(f"apt-get install chromium failed: {result.stderr.strip()[-300:]}")
+    return CHROMIUM
 
 
 def make_recording(path: Path, n_frames: int = 4, width: int = 64, height: int = 48, seed: int = 0,

@@ -21,7 +21,7 @@ from pathlib import Path
 import pytest
 
 from dexknot import experiment_tracking as tracking
-from tests.browser import CHROMIUM_ARGS, chromium  # noqa: F401 (the fixture)
+from tests.conftest import CHROMIUM_ARGS
 
 # `mlflow server` took ~60 s to answer /health on the shared 2-core box; generous for CI.
 SERVER_START_TIMEOUT_S = 240.0

@@ -16,6 +16,15 @@ is deleted afterwards), so a store relative to the working directory would be
 lost with it. :func:`main_repo_root` maps any path inside such a copy back to
 ``<main>``.
 
+Pipeline runs
+-------------
+Each stage's run is nested under one parent run per pipeline run (:func:`pipeline_identity`:
+the DVC experiment, or the commit of a plain ``dvc repro``), so the UI's runs table has one
+row per pipeline run to expand or compare. The experiment is tagged for model development
+(``mlflow.experimentKind``); :func:`training_view_url` is the link that opens MLflow 3.18's
+runs table. Stage inputs are MLflow datasets whose digest is their DVC hash
+(:meth:`StageRun.log_input_dataset`).
+
 ``import mlflow`` (~1.3 s) and ``import pytorch_lightning`` (~3.5 s) happen
 inside the functions that need them; MLflow decides about usage reports when it
 is imported, so :func:`disable_usage_reports` must run first (``stage_run``

@@ -1,21 +1,20 @@
 """The annotation page in a real browser: Debian's chromium driven by Playwright.
 
 Playwright never downloads a browser here: it launches /usr/bin/chromium, which the
-``chromium`` fixture of tests/browser.py installs with apt-get when missing (as root);
+``chromium`` fixture of tests/conftest.py installs with apt-get when missing (as root);
 without it the test is skipped.
 """
 
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from dexknot.annotate.proposals import load_proposer
 
-from tests.browser import CHROMIUM_ARGS, chromium  # noqa: F401 (the fixture)
+from tests.conftest import CHROMIUM_ARGS
 
 from .conftest import KEYPOINTS, scene_recording, small_track_params
 

@@ -56,5 +56,7 @@ def test_the_policy_stage_trains_on_two_cpu_processes_with_one_run_and_one_outpu
     assert (tmp_path / "models" / "policy" / "dexknot" / "model.safetensors").is_file()
     client = MlflowClient(tracking_uri=f"sqlite:///{tmp_path}/mlflow.db")
     runs = client.search_runs([e.experiment_id for e in client.search_experiments()])
-    assert [r.info.run_name for r in runs] == ["train_policy@dexknot"]
-    assert runs[0].info.run_id == metrics["mlflow_run_id"]
+    # One stage run (rank 0's) and its pipeline's parent run: the replica logged nothing.
+    stages = [r for r in runs if "dexknot.stage" in r.data.tags]
+    assert [r.info.run_name for r in stages] == ["train_policy@dexknot"] and len(runs) == 2
+    assert stages[0].info.run_id == metrics["mlflow_run_id"]
