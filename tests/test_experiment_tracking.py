@@ -134,6 +134,13 @@ def test_failed_stage_ends_failed_and_reraises(repo):
     assert got.info.end_time is not None
     assert got.data.tags["dexknot.error"].startswith("ZeroDivisionError")
     assert got.data.metrics == {"loss": 3.0}
+    # The pipeline run shows its failed stage; the next stage that succeeds makes it FINISHED again.
+    parent_id = got.data.tags["mlflow.parentRunId"]
+    assert _client(run.tracking_uri).get_run(parent_id).info.status == "FAILED"
+    with tracking.stage_run("fit", {"x": 1}, experiment="failing", repo_root=repo) as again:
+        pass
+    assert _client(run.tracking_uri).get_run(parent_id).info.status == "FINISHED"
+    assert _client(run.tracking_uri).get_run(again.run_id).data.tags["mlflow.parentRunId"] == parent_id
 
 
 def test_log_metrics_rejects_non_scalars_naming_the_key(repo):

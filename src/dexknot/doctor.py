@@ -80,7 +80,8 @@ def _open3d() -> Check:
 
 
 def _mlflow_store() -> Check:
-    from dexknot.experiment_tracking import disable_usage_reports, resolve_tracking_uri, training_view_url
+    from dexknot.experiment_tracking import (DEFAULT_EXPERIMENT, disable_usage_reports, resolve_tracking_uri,
+                                             training_view_url)
 
     disable_usage_reports()
     from mlflow import MlflowClient
@@ -90,7 +91,8 @@ def _mlflow_store() -> Check:
         experiments = MlflowClient(tracking_uri=uri).search_experiments()
     except Exception as exc:  # any backend failure is what the user needs to see
         return Check("mlflow store", False, f"{uri}: {exc}")
-    tracked = [e for e in experiments if e.name != "Default"]
+    # The project's experiment first (params mlflow.experiment defaults to it), else any but MLflow's "Default".
+    tracked = sorted((e for e in experiments if e.name != "Default"), key=lambda e: e.name != DEFAULT_EXPERIMENT)
     view = f", then open {training_view_url('http://127.0.0.1:5000', tracked[0].experiment_id)}" if tracked else ""
     return Check("mlflow store", True, f"{uri} ({len(experiments)} experiments); "
                                        f"UI: mlflow ui --backend-store-uri {uri}{view}")
