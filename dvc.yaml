@@ -353,6 +353,7 @@ stages:
         - src/dexknot/policy/__init__.py
         - src/dexknot/policy/diffusion_policy.py
         - src/dexknot/policy/dit.py
+        - src/dexknot/policy/fast_inference.py
         - src/dexknot/policy/normalizer.py
         - src/dexknot/policy/obs_encoders.py
         - src/dexknot/policy/unet1d.py
@@ -408,6 +409,7 @@ stages:
       - src/dexknot/policy/demo_preprocess.py
       - src/dexknot/policy/diffusion_policy.py
       - src/dexknot/policy/dit.py
+      - src/dexknot/policy/fast_inference.py
       - src/dexknot/policy/normalizer.py
       - src/dexknot/policy/obs_encoders.py
       - src/dexknot/policy/unet1d.py
@@ -511,6 +513,7 @@ stages:
       - src/dexknot/policy/__init__.py
       - src/dexknot/policy/diffusion_policy.py
       - src/dexknot/policy/dit.py
+      - src/dexknot/policy/fast_inference.py
       - src/dexknot/policy/normalizer.py
       - src/dexknot/policy/obs_encoders.py
       - src/dexknot/policy/unet1d.py

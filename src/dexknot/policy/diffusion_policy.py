@@ -36,6 +36,7 @@ from torch import nn
 
 from dexknot.core.errors import DexKnotError
 from dexknot.policy.dit import DiT
+from dexknot.policy.fast_inference import FastSampler
 from dexknot.policy.normalizer import PolicyNormalizer
 from dexknot.policy.obs_encoders import DP3PointEncoder, KeypointEncoder, ObsEncoder, ResNetImageEncoder
 from dexknot.policy.unet1d import ConditionalUnet1D
@@ -239,6 +240,8 @@ class DiffusionPolicy(nn.Module):
         self.net = build_head(config)
         self.noise_scheduler = DDPMScheduler(**_scheduler_kwargs(config))
         self.inference_scheduler = DDIMScheduler(**_scheduler_kwargs(config), set_alpha_to_one=True, steps_offset=0)
+        # Inference-layout weights and per-timestep conditioning, rebuilt whenever the weights change.
+        self.fast_sampler = FastSampler()
 
     # normalisation -----------------------------------------------------------------
     def set_normalizer_stats(self, stats: Mapping[str, Mapping[str, Any]]) -> None:
@@ -286,10 +289,14 @@ class DiffusionPolicy(nn.Module):
     # inference ---------------------------------------------------------------------
     @torch.no_grad()
     def predict_action_chunk(self, obs: Mapping[str, torch.Tensor], generator: torch.Generator | None = None,
-                             num_inference_steps: int | None = None) -> torch.Tensor:
+                             num_inference_steps: int | None = None, reference: bool = False) -> torch.Tensor:
         """DDIM-denoise a chunk: obs dict (batched) -> actions (B, H, A) in radians, clamped to the joint limits.
 
-        ``generator`` seeds the initial noise, so the same seed gives the same chunk.
+        ``generator`` seeds the initial noise, so the same seed gives the same chunk. The denoising
+        runs through :class:`dexknot.policy.fast_inference.FastSampler` (the same math with the
+        per-timestep and per-observation work hoisted out of the loop; equal to float32 rounding);
+        ``reference=True``, a head in training mode (dropout) or autocast run the reference loop:
+        the head's ``forward`` and diffusers' ``DDIMScheduler.step`` at every step.
         """
         cond = self.encoder(self.normalize_obs(obs))
         b = cond.shape[0]
@@ -299,9 +306,12 @@ class DiffusionPolicy(nn.Module):
         sample = randn_tensor((b, self.config.horizon, self.config.action_dim), generator=generator,
                               device=cond.device, dtype=torch.float32)
         scheduler = self.inference_scheduler
-        scheduler.set_timesteps(steps, device=cond.device)
-        for t in scheduler.timesteps:
-            output = self.predict_noise(sample, t, cond).float()
-            sample = scheduler.step(output, t, sample).prev_sample
+        if reference or self.net.training or torch.is_autocast_enabled(cond.device.type):
+            scheduler.set_timesteps(steps, device=cond.device)
+            for t in scheduler.timesteps:
+                output = self.predict_noise(sample, t, cond).float()
+                sample = scheduler.step(output, t, sample).prev_sample
+        else:
+            sample = self.fast_sampler.sample(self.net, scheduler, cond, sample, steps)
         actions = self.normalizer["action"].unnormalize(sample)
         return torch.clamp(actions, min=self.joint_limits[:, 0], max=self.joint_limits[:, 1])
