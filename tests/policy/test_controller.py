@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import time
+
 import numpy as np
 import pytest
 import torch
@@ -101,3 +103,84 @@ def test_over_budget_steps_are_reported() -> None:
 def test_controller_refuses_bad_settings() -> None:
     with pytest.raises(ValueError, match="n_action_steps"):
         RecedingHorizonController(RecordingPolicy(), observe, horizon=16, n_action_steps=17)
+    with pytest.raises(ValueError, match="plan_ahead_steps"):
+        RecedingHorizonController(RecordingPolicy(), observe, horizon=16, n_action_steps=8, plan_ahead_steps=8)
+    with pytest.raises(ValueError, match="plan_ahead_steps"):
+        RecedingHorizonController(RecordingPolicy(), observe, horizon=16, n_action_steps=12, plan_ahead_steps=5)
+
+
+# planning ahead ------------------------------------------------------------------------
+class SlowPolicy(RecordingPolicy):
+    """The recording policy, taking ``delay_s`` per plan and logging the thread it ran on."""
+
+    def __init__(self, delay_s: float) -> None:
+        super().__init__()
+        self.delay_s = delay_s
+        self.threads: list[str] = []
+
+    def __call__(self, history: dict[str, np.ndarray]) -> np.ndarray:
+        import threading
+
+        self.threads.append(threading.current_thread().name)
+        time.sleep(self.delay_s)
+        return super().__call__(history)
+
+
+def test_plan_ahead_keeps_the_boundaries_and_indexes_from_the_planned_observation() -> None:
+    policy = RecordingPolicy()
+    controller = RecedingHorizonController(policy, observe, horizon=16, n_action_steps=8, plan_ahead_steps=3)
+    executed: list[np.ndarray] = []
+    report = controller.run(20, executed.append)
+    controller.close()
+    assert report.plan_steps == [0, 8, 16]
+    # the chunks taking over at 8 and 16 were planned from the observations of steps 5 and 13
+    assert [h["keypoints"][0, 0, 0] for h in policy.histories] == pytest.approx([0.0, 0.5, 1.3])
+    starts = [0, 5, 13]
+    for t, action in enumerate(executed):
+        chunk_index = t // 8
+        assert np.array_equal(action, policy.chunks[chunk_index][t - starts[chunk_index]])
+    rest = controller.planned_actions()
+    assert np.array_equal(rest[1:], policy.chunks[2][20 - 13:])
+
+
+def test_plan_ahead_is_bitwise_reproducible_whatever_the_thread_timing() -> None:
+    runs = []
+    for delay_s, execute_s in ((0.0, 0.0), (0.05, 0.0), (0.0, 0.01)):
+        policy = SlowPolicy(delay_s)
+        controller = RecedingHorizonController(policy, observe, horizon=16, n_action_steps=4, n_obs_steps=1,
+                                               plan_ahead_steps=2, budget_s=10.0)
+        executed: list[np.ndarray] = []
+        controller.run(18, lambda action: (executed.append(action), time.sleep(execute_s)))  # noqa: B023
+        controller.close()
+        runs.append(np.stack(executed))
+        assert policy.threads[0] == "MainThread" and all(n.startswith("chunk-planner") for n in policy.threads[1:])
+    assert np.array_equal(runs[0], runs[1]) and np.array_equal(runs[0], runs[2])
+
+
+def test_plan_ahead_step_does_not_wait_for_the_plan() -> None:
+    # A plan takes 0.15 s; each step's execution 0.06 s: 3 steps ahead leave 0.18 s for it.
+    policy = SlowPolicy(0.15)
+    controller = RecedingHorizonController(policy, observe, horizon=16, n_action_steps=8, plan_ahead_steps=3)
+    report = controller.run(17, lambda action: time.sleep(0.06))
+    controller.close()
+    assert report.plan_steps == [0, 8, 16]
+    assert report.step_times[0] >= 0.15  # the first plan is synchronous
+    assert max(report.step_times[1:]) < 0.1, report.step_times
+    synchronous = RecedingHorizonController(SlowPolicy(0.15), observe, horizon=16, n_action_steps=8)
+    assert min(synchronous.run(9, lambda action: None).step_times[i] for i in (0, 8)) >= 0.15
+
+
+def test_reset_drops_a_plan_in_flight() -> None:
+    policy = SlowPolicy(0.05)
+    controller = RecedingHorizonController(policy, observe, horizon=16, n_action_steps=4, plan_ahead_steps=1)
+    controller.run(3, lambda action: None)  # step 3 launched the plan for step 4
+    controller.reset()
+    executed: list[np.ndarray] = []
+    controller.run(5, executed.append)
+    controller.close()
+    assert controller.report.plan_steps == [0, 4]
+    # a fresh synchronous first plan (the dropped one ran, or was cancelled before it started)
+    assert len(policy.chunks) in (3, 4) and np.array_equal(executed[0], policy.chunks[-2][0])
+    assert np.array_equal(executed[4], policy.chunks[-1][4 - 3])
+    with pytest.raises(RuntimeError, match="closed"):
+        controller.run(4, lambda action: None)

@@ -13,6 +13,20 @@ tracker, re-identification, simulator), keeps the last ``n_obs_steps`` of them, 
 times each step (observation + planning + ensembling, not the execution callback,
 which is the simulator's or the robot driver's business); steps over ``budget_s`` are
 logged and reported.
+
+Planning ahead (``plan_ahead_steps = k > 0``): the chunk that takes over at a boundary step
+``b`` (a multiple of ``n_action_steps``, as without planning ahead) is planned from the
+observation history of step ``b - k``, on a planner thread that starts at step ``b - k`` and runs
+while steps ``b - k .. b - 1`` execute the previous chunk; step ``b`` collects it (waiting only if it
+is not done) and executes its row ``k``, the action for step ``b`` counted from the observation
+the chunk was planned on (as Diffusion Policy skips the actions whose time has passed). So a
+control step costs observation plus bookkeeping, the chunk boundaries are the same as with
+``k = 0``, and the result depends on ``k`` but not on thread timing: the history is copied at
+``b - k``, one plan is in flight at a time and the policy (with its seeded generator) is called in
+the same order, so two runs with the same ``k`` and seed (the evaluation and the runtime) give the
+same actions bit for bit. ``k = 0`` is the synchronous behaviour (the plan at ``b`` sees ``b``'s
+observation). The first chunk (step 0) is always planned synchronously: there is no earlier
+observation.
 """
 
 from __future__ import annotations
@@ -20,6 +34,7 @@ from __future__ import annotations
 import logging
 import time
 from collections import deque
+from concurrent.futures import Future, ThreadPoolExecutor
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -91,15 +106,23 @@ class RecedingHorizonController:
         temporal_ensemble: average overlapping chunks (ACT) instead of executing the latest.
         ensemble_k: ACT's k in ``exp(-k i)``.
         budget_s: per-step time budget (default 100 ms = 10 Hz control).
+        plan_ahead_steps: k, steps before each boundary at which its chunk is planned on the
+            planner thread (0: at the boundary, synchronously); ``0 <= k < n_action_steps`` and
+            ``k + n_action_steps <= horizon`` (the chunk must cover the steps it executes).
         clock: time source (seconds), replaceable for tests.
+
+    With ``plan_ahead_steps > 0`` call :meth:`close` (or :meth:`reset`) when done, to wait for a plan in flight.
     """
 
     def __init__(self, policy: ChunkPolicy, observe: Callable[[int], Observation], horizon: int = 16,
                  n_action_steps: int = 8, n_obs_steps: int = 1, temporal_ensemble: bool = False,
-                 ensemble_k: float = 0.01, budget_s: float = 0.1,
+                 ensemble_k: float = 0.01, budget_s: float = 0.1, plan_ahead_steps: int = 0,
                  clock: Callable[[], float] = time.perf_counter) -> None:
         if not 1 <= n_action_steps <= horizon:
             raise ValueError(f"controller: n_action_steps must be in 1..horizon ({horizon}), got {n_action_steps}")
+        if not 0 <= plan_ahead_steps < n_action_steps or plan_ahead_steps + n_action_steps > horizon:
+            raise ValueError(f"controller: plan_ahead_steps must be in 0..n_action_steps - 1 ({n_action_steps - 1}) "
+                             f"with plan_ahead_steps + n_action_steps <= horizon ({horizon}), got {plan_ahead_steps}")
         if n_obs_steps < 1:
             raise ValueError(f"controller: n_obs_steps must be >= 1, got {n_obs_steps}")
         if budget_s <= 0:
@@ -112,11 +135,32 @@ class RecedingHorizonController:
         self.temporal_ensemble = temporal_ensemble
         self.ensemble_k = ensemble_k
         self.budget_s = budget_s
+        self.plan_ahead_steps = plan_ahead_steps
         self.clock = clock
+        self._planner = (ThreadPoolExecutor(max_workers=1, thread_name_prefix="chunk-planner")
+                         if plan_ahead_steps else None)
+        self._pending: tuple[int, Future] | None = None
         self.reset()
 
+    def _drop_pending(self) -> None:
+        if self._pending is not None:
+            _, future = self._pending
+            self._pending = None
+            future.cancel()
+            # A plan already running is let finish (the policy is not thread-safe); its result is dropped.
+            if not future.cancelled() and future.exception() is not None:
+                logger.debug("dropped plan failed: %s", future.exception())
+
+    def close(self) -> None:
+        """Wait for a plan in flight and stop the planner thread."""
+        self._drop_pending()
+        if self._planner is not None:
+            self._planner.shutdown(wait=True)
+            self._planner = None
+
     def reset(self) -> None:
-        """Forget observations, chunks and timings (start of an episode)."""
+        """Forget observations, chunks and timings (start of an episode); a plan in flight is waited for and dropped."""
+        self._drop_pending()
         self.t = 0
         self._history: deque[Observation] = deque(maxlen=self.n_obs_steps)
         # (planning step, chunk (H, A)) for every chunk that may still cover a future step
@@ -128,11 +172,29 @@ class RecedingHorizonController:
         frames = [frames[0]] * (self.n_obs_steps - len(frames)) + frames
         return {name: np.stack([np.asarray(frame[name]) for frame in frames]) for name in frames[-1]}
 
-    def _plan(self) -> None:
-        chunk = np.asarray(self.policy(self._stacked_history()))
+    def _checked(self, chunk: Any) -> np.ndarray:
+        chunk = np.asarray(chunk)
         if chunk.ndim != 2 or chunk.shape[0] < self.horizon:
             raise ValueError(f"controller: policy returned shape {chunk.shape}, expected ({self.horizon}, action_dim)")
-        self._chunks.append((self.t, chunk[: self.horizon]))
+        return chunk[: self.horizon]
+
+    def _plan(self) -> None:
+        self._chunks.append((self.t, self._checked(self.policy(self._stacked_history()))))
+        self.report.plan_steps.append(self.t)
+
+    def _plan_ahead(self) -> None:
+        """At step ``b - k``: launch, on the planner thread, the plan of the chunk that takes over at ``b``."""
+        if self._planner is None:
+            raise RuntimeError("controller: closed; create a new one to plan ahead")
+        self._pending = (self.t, self._planner.submit(self.policy, self._stacked_history()))
+
+    def _collect(self) -> None:
+        """At boundary ``b``: the chunk planned at ``b - k`` (waits if it is not done), indexed from ``b - k``."""
+        if self._pending is None:
+            raise RuntimeError(f"controller: no plan in flight at boundary step {self.t}")
+        planned_at, future = self._pending
+        self._pending = None
+        self._chunks.append((planned_at, self._checked(future.result())))
         self.report.plan_steps.append(self.t)
 
     def _action(self) -> np.ndarray:
@@ -160,8 +222,13 @@ class RecedingHorizonController:
         """Observe, re-plan if due, and return the action ``(action_dim,)`` for this step."""
         start = self.clock()
         self._history.append(self.observe(self.t))
-        if self.t % self.n_action_steps == 0:
+        boundary = self.t % self.n_action_steps == 0
+        if boundary and (self.plan_ahead_steps == 0 or self.t == 0):
             self._plan()
+        elif boundary:
+            self._collect()
+        if self.plan_ahead_steps and (self.t + self.plan_ahead_steps) % self.n_action_steps == 0:
+            self._plan_ahead()
         action = self._action()
         self._last_action = action
         elapsed = self.clock() - start
