@@ -9,8 +9,12 @@ Per method, at paper sizes (D = 256, H = 16, 640x480 RGB-D head camera):
 - policy inference (DDIM 10 and 16 steps, one chunk per re-plan) and the control step it
   gives: ``replan_step_ms`` = observation + inference (the step that re-plans, the one that
   must fit the budget) and ``amortised_step_ms`` = observation + inference / n_action_steps;
-- training throughput (samples/s, batch 16; not for the U-Net variant of DP3).
-Goal for DexKnot: a full re-planning step <= 25 ms on 2 CPU cores (the 10 Hz loop allows 100 ms).
+- training throughput (samples/s, batch 16; not for the U-Net variant of DP3);
+- fast against reference inference (issue 20): one DDIM-10 re-plan through ``predict_action_chunk``
+  (the fast sampler, ``dexknot.policy.fast_inference``) and with ``reference=True`` (the head's
+  ``forward`` and diffusers' ``step`` at every step), at 1 and 2 intra-op threads, and their ratio.
+Goals for DexKnot: a full re-planning step <= 25 ms on 2 CPU cores (the 10 Hz loop allows 100 ms);
+a DDIM-10 re-plan <= 35 ms on one core.
 Writes reports/bench/policy.json.
 
 Runs with torch and OpenCV on ``BENCH_THREADS`` threads (default 2). On a machine whose 2 cores
@@ -56,6 +60,9 @@ TRAIN_STEPS = 2
 REPEATS = 5
 DDIM_STEPS = (10, 16)
 GOAL_MS = 25.0
+FAST_GOAL_MS = 35.0  # issue 20: DDIM-10 re-plan of the DexKnot DiT on one core
+FAST_THREADS = (1, 2)
+FAST_STEPS = 10
 METHODS = {"dexknot": {"obs_type": "keypoints"},
            "dp3": {"obs_type": "pointcloud", "n_points": 1024},
            "dp3_unet": {"obs_type": "pointcloud", "n_points": 1024, "head": "unet"},
@@ -139,7 +146,8 @@ def make_obs(config: DiffusionPolicyConfig, batch: int) -> dict[str, torch.Tenso
     return obs
 
 
-def bench_method(config: DiffusionPolicyConfig, observation_ms: float, train: bool = True) -> dict:
+def bench_method(config: DiffusionPolicyConfig, observation_ms: float, train: bool = True,
+                 compare: bool = True) -> dict:
     torch.manual_seed(0)
     policy = DiffusionPolicy(config, JOINT_LIMITS)
     result: dict = {"parameters_M": round(sum(p.numel() for p in policy.parameters()) / 1e6, 2),
@@ -154,6 +162,8 @@ def bench_method(config: DiffusionPolicyConfig, observation_ms: float, train: bo
         timing["replan_step_ms"] = round(observation_ms + timing["median_ms"], 2)
         timing["amortised_step_ms"] = round(observation_ms + timing["median_ms"] / config.n_action_steps, 2)
         result[f"ddim{steps}"] = timing
+    if compare:
+        result["fast_vs_reference"] = fast_vs_reference(policy, obs)
     log.info("inference of %s/%s done", config.obs_type, config.head)
     if not train:
         return result
@@ -173,6 +183,28 @@ def bench_method(config: DiffusionPolicyConfig, observation_ms: float, train: bo
     return result
 
 
+def fast_vs_reference(policy: DiffusionPolicy, obs: dict[str, torch.Tensor]) -> dict[str, dict]:
+    """DDIM-10 re-plan ms, fast sampler and reference loop, per intra-op thread count (``THREADS`` restored after)."""
+    out = {}
+    repeats = REPEATS if policy.config.head == "dit" else 3  # the U-Net's reference re-plan takes about 1 s
+    try:
+        for threads in FAST_THREADS:
+            torch.set_num_threads(threads)
+            timings = {}
+            for name, reference in (("reference", True), ("fast", False)):
+                generator = torch.Generator().manual_seed(0)
+                timings[name] = median_ms(lambda: policy.predict_action_chunk(  # noqa: B023
+                    obs, generator=generator, num_inference_steps=FAST_STEPS, reference=reference)),  # noqa: B023
+                    repeats)
+            fast, reference = timings["fast"], timings["reference"]
+            out[f"threads_{threads}"] = {
+                **timings, "fast_over_reference": round(fast["median_ms"] / reference["median_ms"], 3),
+                "fast_over_reference_cpu": round(fast["cpu_median_ms"] / reference["cpu_median_ms"], 3)}
+    finally:
+        torch.set_num_threads(THREADS)
+    return out
+
+
 def main() -> None:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", stream=sys.stderr)
     load_before = os.getloadavg()[0]
@@ -186,7 +218,8 @@ def main() -> None:
                for name, overrides in METHODS.items()}
     dexknot = results["dexknot"]
     depth_sweep = {f"n_layers_{depth}": bench_method(DiffusionPolicyConfig(n_layers=depth),
-                                                     observation["dexknot"]["median_ms"], train=False)
+                                                     observation["dexknot"]["median_ms"], train=False,
+                                                     compare=False)
                    for depth in DEPTH_SWEEP}
     reidentify_ms = observation["dexknot_reidentify"]["median_ms"]
     default = DiffusionPolicyConfig()
@@ -205,6 +238,14 @@ def main() -> None:
         "dexknot_depth_sweep": depth_sweep,
         "dexknot_reidentify_replan_step_ms": {f"ddim{s}": round(reidentify_ms + dexknot[f"ddim{s}"]["median_ms"], 2)
                                               for s in DDIM_STEPS},
+        "fast_inference": {
+            "ddim_steps": FAST_STEPS,
+            "replan_ms": {name: {key: {"reference_ms": v["reference"]["median_ms"], "fast_ms": v["fast"]["median_ms"],
+                                       "fast_over_reference": v["fast_over_reference"]}
+                                 for key, v in result["fast_vs_reference"].items()}
+                          for name, result in results.items()},
+            "goal_dexknot_1_thread_ms_max": FAST_GOAL_MS,
+            "met": dexknot["fast_vs_reference"]["threads_1"]["fast"]["median_ms"] <= FAST_GOAL_MS},
         "goal": {"dexknot_replan_step_ms_max": GOAL_MS,
                  "met_ddim10": dexknot["ddim10"]["replan_step_ms"] <= GOAL_MS,
                  "met_ddim16": dexknot["ddim16"]["replan_step_ms"] <= GOAL_MS}})
