@@ -194,7 +194,7 @@ def fast_vs_reference(policy: DiffusionPolicy, obs: dict[str, torch.Tensor]) -> 
             for name, reference in (("reference", True), ("fast", False)):
                 generator = torch.Generator().manual_seed(0)
                 timings[name] = median_ms(lambda: policy.predict_action_chunk(  # noqa: B023
-                    obs, generator=generator, num_inference_steps=FAST_STEPS, reference=reference)),  # noqa: B023
+                    obs, generator=generator, num_inference_steps=FAST_STEPS, reference=reference),  # noqa: B023
                     repeats)
             fast, reference = timings["fast"], timings["reference"]
             out[f"threads_{threads}"] = {
