@@ -457,6 +457,7 @@ stages:
       - track.tracker
       - track.keypoints
       - deploy.safety.max_joint_step
+      - policy.control.plan_ahead_steps
     outs:
       - ${evaluate.report}:
           cache: false

@@ -460,6 +460,8 @@ policy:
     torch_threads: 0
     resume: true
     checkpoint_dir: models/policy_checkpoints
+  control:
+    plan_ahead_steps: 0
   dexknot: {obs_type: keypoints, head: dit}
   dp3: {obs_type: pointcloud, head: dit}
   dp: {obs_type: image, head: dit}

@@ -9,8 +9,8 @@ import pytest
 
 from dexknot.config import load_params
 from dexknot.core.seeds import stage_seed
-from dexknot.evaluation.closed_loop import (PolicyCommander, TrialSpec, eval_context, plan_trials, run_trial,
-                                            run_trials)
+from dexknot.evaluation.closed_loop import (PolicyCommander, TrialSpec, eval_context, params_context, plan_trials,
+                                            run_trial, run_trials)
 from dexknot.policy.demo_preprocess import episode_inputs
 from dexknot.sim.episode import StepObservation
 
@@ -73,3 +73,12 @@ def test_ground_truth_keypoints_reach_the_policy_without_the_encoder(context) ->
     commander.command(StepObservation(0, np.zeros(26), truth, image, np.zeros((8, 8), np.uint16)))
     np.testing.assert_array_equal(seen[0].reshape(-1, 10, 3)[-1], truth.astype(np.float32))
     assert commander.keypoint_errors == [pytest.approx(0.0, abs=1e-6)]
+
+
+def test_plan_ahead_steps_reach_the_controller() -> None:
+    params = load_params("params.yaml", ORACLE_OVERRIDES + ["policy.control.plan_ahead_steps=3"])
+    assert params_context(params, record_rollouts=False).plan_ahead_steps == 3
+    commander = PolicyCommander(lambda history: np.zeros((4, 26), np.float32), None, 4, 2, 1, False, 10.0,
+                                plan_ahead_steps=1)
+    assert commander.controller.plan_ahead_steps == 1
+    commander.controller.close()

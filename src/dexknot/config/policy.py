@@ -134,6 +134,17 @@ class PolicyTrainParams:
 
 
 @dataclass(frozen=True)
+class PolicyControlParams:
+    """How the trained policy is run in closed loop, the same in the evaluation and the runtime (``policy.control``)."""
+
+    plan_ahead_steps: int = param(0, min=0, max=255,
+                                  help="plan each chunk on a thread from the observation this many steps before "
+                                       "its boundary, so no control step waits for a plan (0: plan at the boundary, "
+                                       "synchronously); < network.n_action_steps, + n_action_steps <= horizon; "
+                                       "docs/architecture.md")
+
+
+@dataclass(frozen=True)
 class PolicyMethodParams:
     """One method of the comparison: its observation encoder and action head."""
 
@@ -147,9 +158,17 @@ class PolicyParams:
 
     network: PolicyNetworkParams = field(default_factory=PolicyNetworkParams)
     train: PolicyTrainParams = field(default_factory=PolicyTrainParams)
+    control: PolicyControlParams = field(default_factory=PolicyControlParams)
     dexknot: PolicyMethodParams = field(default_factory=lambda: PolicyMethodParams("keypoints", "dit"))
     dp3: PolicyMethodParams = field(default_factory=lambda: PolicyMethodParams("pointcloud", "dit"))
     dp: PolicyMethodParams = field(default_factory=lambda: PolicyMethodParams("image", "dit"))
     out_dir: str = param("models/policy", help="one folder per method: EMA weights, normaliser, resolved config")
     metrics_dir: str = param("reports/metrics", help="train_policy_<method>.json DVC metrics files")
     figures_dir: str = param("reports/figures", help="policy_<method>_samples.png sampled-trajectory plots")
+
+    def __post_init__(self) -> None:
+        ahead, network = self.control.plan_ahead_steps, self.network
+        if ahead >= network.n_action_steps or ahead + network.n_action_steps > network.horizon:
+            raise ValueError(f"policy.control.plan_ahead_steps: expected < network.n_action_steps "
+                             f"({network.n_action_steps}) and + n_action_steps <= network.horizon "
+                             f"({network.horizon}), got {ahead}")

@@ -43,9 +43,11 @@ def runtime_settings(params: Any, method: str) -> dict[str, Any]:
         "robot": dataclasses.asdict(params.robot), "robot_self_filter_margin_m": demos.robot_self_filter_margin_m,
         "identify_min_component_px": demos.identify_min_component_px,
         "joint_names": list(JOINT_NAMES), "joint_limits": JOINT_LIMITS.tolist(),
-        # The runtime's DDIM steps are the policy's own (one knob: policy.network.num_inference_steps).
+        # The runtime's DDIM steps are the policy's own (one knob: policy.network.num_inference_steps),
+        # its controller plans ahead as the evaluation does (policy.control.plan_ahead_steps).
         "safety": {**dataclasses.asdict(deploy.safety),
-                   "num_inference_steps": params.policy.network.num_inference_steps},
+                   "num_inference_steps": params.policy.network.num_inference_steps,
+                   "plan_ahead_steps": params.policy.control.plan_ahead_steps},
     }
 
 

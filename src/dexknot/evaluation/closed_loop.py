@@ -101,6 +101,7 @@ class EvalContext:
     record_rollouts: bool = True
     max_joint_step: float = 0.0
     num_inference_steps: int = 0  # 0 = the policy's own (the robot client sets the runtime's)
+    plan_ahead_steps: int = 0  # policy.control.plan_ahead_steps: chunks planned on a thread k steps early
 
 
 def plan_trials(params: EvaluateParams) -> list[TrialSpec]:
@@ -163,7 +164,7 @@ class PolicyCommander:
     def __init__(self, chunk_policy, obs_type: str | None, horizon: int, n_action_steps: int, n_obs_steps: int,
                  temporal_ensemble: bool, budget_s: float, perception: EpisodeInputs | None = None,
                  camera: HeadCameraInfo | None = None, trial_id: str = "", recorder: FrameRecorder | None = None,
-                 episode_seed: int = 0, max_joint_step: float = 0.0):
+                 episode_seed: int = 0, max_joint_step: float = 0.0, plan_ahead_steps: int = 0):
         from dexknot.policy.controller import RecedingHorizonController
 
         self.obs_type, self.perception, self.trial_id = obs_type, perception, trial_id
@@ -180,7 +181,8 @@ class PolicyCommander:
         self._observation: dict[str, np.ndarray] = {}
         self.controller = RecedingHorizonController(chunk_policy, lambda step: self._observation, horizon=horizon,
                                                     n_action_steps=n_action_steps, n_obs_steps=n_obs_steps,
-                                                    temporal_ensemble=temporal_ensemble, budget_s=budget_s)
+                                                    temporal_ensemble=temporal_ensemble, budget_s=budget_s,
+                                                    plan_ahead_steps=plan_ahead_steps)
 
     def _observe(self, observation: StepObservation) -> dict[str, np.ndarray]:
         if self.obs_type is not None and observation.rgb is None:
@@ -264,7 +266,8 @@ def commander_factory(spec: TrialSpec, ctx: EvalContext, recorder: FrameRecorder
     chunk_policy = policy_chunk_fn(policy, diffusion_generator(seed), ctx.num_inference_steps or None)
     return lambda world, rng, camera: PolicyCommander(
         chunk_policy, config.obs_type, config.horizon, config.n_action_steps, config.n_obs_steps,
-        ctx.temporal_ensemble, budget_s, ctx.perception, camera, spec.trial_id, recorder, seed, ctx.max_joint_step)
+        ctx.temporal_ensemble, budget_s, ctx.perception, camera, spec.trial_id, recorder, seed, ctx.max_joint_step,
+        ctx.plan_ahead_steps)
 
 
 def simulate_trial(spec: TrialSpec, ctx: EvalContext, make_commander: CommanderFactory,
@@ -359,9 +362,10 @@ def run_trials(specs: Sequence[TrialSpec], ctx: EvalContext, workers: int = 0,
 
 def eval_context(params: EvaluateParams, synth: SynthParams, expert: ExpertScriptParams, robot: RobotParams,
                  knot: KnotParams, perception: EpisodeInputs, seed: int, record_rollouts: bool = True, *,
-                 max_joint_step: float) -> EvalContext:
-    """The worker context from the ``evaluate`` params (perception keypoint source set from them) and the
-    runtime's safety filter ``max_joint_step`` (``deploy.safety.max_joint_step``; 0 = off)."""
+                 max_joint_step: float, plan_ahead_steps: int = 0) -> EvalContext:
+    """The worker context from the ``evaluate`` params (perception keypoint source set from them), the
+    runtime's safety filter ``max_joint_step`` (``deploy.safety.max_joint_step``; 0 = off) and the
+    controller's ``plan_ahead_steps`` (``policy.control.plan_ahead_steps``)."""
     try:
         load_catalog(params.catalog)
     except CatalogError as exc:
@@ -371,7 +375,7 @@ def eval_context(params: EvaluateParams, synth: SynthParams, expert: ExpertScrip
                        policy_dir=params.policy_dir, temporal_ensemble=params.temporal_ensemble,
                        rollout_size=(int(params.rollout_size[0]), int(params.rollout_size[1])),
                        rollout_stride=params.rollout_stride, record_rollouts=record_rollouts,
-                       max_joint_step=max_joint_step)
+                       max_joint_step=max_joint_step, plan_ahead_steps=plan_ahead_steps)
 
 
 def params_context(params: Params, record_rollouts: bool = True) -> EvalContext:
@@ -381,4 +385,5 @@ def params_context(params: Params, record_rollouts: bool = True) -> EvalContext:
                                 similarity_threshold=params.encoder.similarity_threshold)
     return eval_context(params.evaluate, params.synth, params.expert.script, params.robot, params.knot, perception,
                         stage_seed(params.seed, "evaluate"), record_rollouts,
-                        max_joint_step=params.deploy.safety.max_joint_step)
+                        max_joint_step=params.deploy.safety.max_joint_step,
+                        plan_ahead_steps=params.policy.control.plan_ahead_steps)
