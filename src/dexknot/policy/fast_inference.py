@@ -7,12 +7,14 @@ head's ``forward`` at every denoising step. Much of that work does not change be
   every block's adaLN-Zero shifts, scales and gates (a 2304 x 256 GEMV per block per step in the
   reference); for the U-Net, the timestep half of every FiLM layer;
 - per re-plan (one observation): the DiT's cross-attention keys and values of the observation
-  tokens, and the observation half of every U-Net FiLM layer;
+  tokens, folded through the query and output projections (:meth:`FastDiT.observe`), and the
+  observation half of every U-Net FiLM layer;
 - per weights: the layout. Linear weights are stored transposed and contiguous, ``(in, out)``,
   so each projection is one ``addmm`` without a transposed operand; the DiT's LayerNorm and
   adaLN modulation ``LN(x) * (1 + scale) + shift`` become one ``layer_norm`` with that weight and
   bias (the modulation does not depend on the sample, so it is the same for every batch row);
-  ``x + gate * branch`` is one ``addcmul``.
+  ``x + gate * branch`` is one ``addcmul``; the U-Net's convolutions are one GEMM over unfolded
+  windows each (:func:`_conv1d_gemm`).
 
 Each step then runs functional ops on precomputed tensors in a plain Python loop (``torch.compile``
 was not used: its CPU backend compiles C++ for tens of seconds at the first call, per shape, which
