@@ -191,7 +191,11 @@ def fast_vs_reference(policy: DiffusionPolicy, obs: dict[str, torch.Tensor]) -> 
         for threads in FAST_THREADS:
             torch.set_num_threads(threads)
             timings = {}
-            for name, reference in (("reference", True), ("fast", False)):
+            variants = [("reference", True, False), ("fast", False, False)]
+            if policy.config.head == "dit":
+                variants.append(("fast_traced", False, True))  # opt-in torch.jit.trace of the loop
+            for name, reference, trace in variants:
+                policy.fast_sampler.trace = trace
                 generator = torch.Generator().manual_seed(0)
                 timings[name] = median_ms(lambda: policy.predict_action_chunk(  # noqa: B023
                     obs, generator=generator, num_inference_steps=FAST_STEPS, reference=reference),  # noqa: B023
@@ -202,6 +206,7 @@ def fast_vs_reference(policy: DiffusionPolicy, obs: dict[str, torch.Tensor]) -> 
                 "fast_over_reference_cpu": round(fast["cpu_median_ms"] / reference["cpu_median_ms"], 3)}
     finally:
         torch.set_num_threads(THREADS)
+        policy.fast_sampler.trace = False
     return out
 
 
@@ -241,6 +246,7 @@ def main() -> None:
         "fast_inference": {
             "ddim_steps": FAST_STEPS,
             "replan_ms": {name: {key: {"reference_ms": v["reference"]["median_ms"], "fast_ms": v["fast"]["median_ms"],
+                                       "fast_traced_ms": v.get("fast_traced", {}).get("median_ms"),
                                        "fast_over_reference": v["fast_over_reference"]}
                                  for key, v in result["fast_vs_reference"].items()}
                           for name, result in results.items()},

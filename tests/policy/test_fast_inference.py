@@ -171,3 +171,19 @@ def test_untrained_policy_fast_path_gives_the_reference_chunk() -> None:
     obs = make_obs(policy.config, 2)
     fast, reference = _both(policy, obs)
     assert (fast - reference).abs().max() <= TOLERANCE
+
+
+def test_traced_loop_equals_the_reference_and_follows_the_weights() -> None:
+    policy = _policy()
+    policy.fast_sampler.trace = True
+    obs = make_obs(policy.config, 1, seed=2)
+    fast, reference = _both(policy, obs, steps=3)
+    assert (fast - reference).abs().max() <= TOLERANCE
+    with torch.no_grad():
+        list(policy.net.parameters())[-1].add_(0.5)
+    updated, reference = _both(policy, obs, steps=3)
+    assert (updated - reference).abs().max() <= TOLERANCE
+    assert (updated - fast).abs().max() > 1e3 * TOLERANCE
+    with torch.inference_mode():  # as the runtime calls it
+        again = policy.predict_action_chunk(obs, generator=torch.Generator().manual_seed(7), num_inference_steps=3)
+    assert torch.equal(again, updated)

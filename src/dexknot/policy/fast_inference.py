@@ -16,9 +16,14 @@ head's ``forward`` at every denoising step. Much of that work does not change be
   ``x + gate * branch`` is one ``addcmul``; the U-Net's convolutions are one GEMM over unfolded
   windows each (:func:`_conv1d_gemm`).
 
-Each step then runs functional ops on precomputed tensors in a plain Python loop (``torch.compile``
-was not used: its CPU backend compiles C++ for tens of seconds at the first call, per shape, which
-the controller and the evaluation would pay once per process; see docs/architecture.md).
+Each step then runs functional ops on precomputed tensors in a plain Python loop. ``trace=True``
+traces the whole K-step loop once per (weights, schedule, input shapes) with ``torch.jit.trace``,
+which removes the Python dispatch between the ~1300 small ops of a DDIM-10 re-plan (measured on
+the loaded development machine: 12.5 -> 7.5 ms per re-plan at a tiny width, 62 -> 53 ms CPU at the
+paper's size), but it is off by default: each trace costs one to several seconds (the policy tests
+went from 9 s to 7 min, every new batch size, step count or weight update re-traces) and its
+results differ from the untraced loop by float32 rounding (4e-6), not bitwise. ``torch.compile``
+was not used: its CPU backend compiles C++ per process and shape, longer still.
 
 The results equal the reference to float32 rounding (reassociated sums; tests/policy/test_fast_inference.py
 holds them within 1e-5 on random weights and inputs). The DDIM update is diffusers' ``DDIMScheduler.step``
@@ -33,6 +38,7 @@ Inference only: eval mode (no dropout) and no autograd.
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -379,25 +385,27 @@ class FastSampler:
     Not thread-safe (as the policy): one sampler per policy, used by one thread at a time.
     """
 
-    def __init__(self) -> None:
-        self._cache: dict[tuple[int, torch.device], tuple[tuple, DDIMPlan, FastDiT | FastUnet]] = {}
+    def __init__(self, trace: bool = False) -> None:
+        self.trace = trace
+        # (steps, device) -> (weights key, plan, fast head, traced loops by (sample shape, cond shape))
+        self._cache: dict[tuple[int, torch.device], tuple[tuple, DDIMPlan, FastDiT | FastUnet, dict]] = {}
 
     def __deepcopy__(self, memo: dict) -> FastSampler:
         # A copied policy (the EMA's) has other tensors: its cache would never match, so do not copy it.
-        return FastSampler()
+        return FastSampler(self.trace)
 
     def clear(self) -> None:
         """Drop every cached schedule."""
         self._cache.clear()
 
     def prepare(self, net: nn.Module, scheduler: DDIMScheduler, num_inference_steps: int,
-                device: torch.device) -> tuple[DDIMPlan, FastDiT | FastUnet]:
-        """The schedule's coefficients and the head's inference form, rebuilt if the weights changed."""
+                device: torch.device) -> tuple[DDIMPlan, FastDiT | FastUnet, dict]:
+        """The schedule's coefficients, the head's inference form and its traced loops, rebuilt if the weights changed."""
         key = (num_inference_steps, device)
         weights = _weights_key(net)
         cached = self._cache.get(key)
         if cached is not None and cached[0] == weights:
-            return cached[1], cached[2]
+            return cached[1], cached[2], cached[3]
         plan = ddim_plan(scheduler, num_inference_steps, device)
         if isinstance(net, DiT):
             fast: FastDiT | FastUnet = FastDiT(net, plan.timesteps)
@@ -406,14 +414,28 @@ class FastSampler:
         else:
             raise TypeError(f"fast DDIM: no fast path for head {type(net).__name__}")
         self._cache = {k: v for k, v in self._cache.items() if v[0] == weights}  # stale weights: drop
-        self._cache[key] = (weights, plan, fast)
-        return plan, fast
+        loops: dict = {}
+        self._cache[key] = (weights, plan, fast, loops)
+        return plan, fast, loops
 
     def sample(self, net: nn.Module, scheduler: DDIMScheduler, cond: torch.Tensor, sample: torch.Tensor,
                num_inference_steps: int) -> torch.Tensor:
         """DDIM-denoise ``sample`` (B, H, A) conditioned on ``cond`` (B, S, D); the reference loop's result."""
-        plan, fast = self.prepare(net, scheduler, num_inference_steps, sample.device)
-        memory = fast.observe(cond)
-        for index in range(len(plan.timesteps)):
-            sample = plan.step(index, fast(index, sample, memory).float(), sample)
-        return sample
+        plan, fast, loops = self.prepare(net, scheduler, num_inference_steps, sample.device)
+
+        def denoise(sample: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:
+            memory = fast.observe(cond)
+            for index in range(len(plan.timesteps)):
+                sample = plan.step(index, fast(index, sample, memory).float(), sample)
+            return sample
+
+        if not self.trace:
+            return denoise(sample, cond)
+        shapes = (tuple(sample.shape), sample.dtype, tuple(cond.shape), cond.dtype)
+        loop = loops.get(shapes)
+        if loop is None:
+            with warnings.catch_warnings():
+                # The trace fixes the shapes and the Python control flow; it is keyed on the shapes.
+                warnings.simplefilter("ignore", torch.jit.TracerWarning)
+                loop = loops[shapes] = torch.jit.trace(denoise, (sample, cond), check_trace=False)
+        return loop(sample, cond)
