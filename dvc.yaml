@@ -364,6 +364,7 @@ stages:
         - src/dexknot/policy/__init__.py
         - src/dexknot/policy/diffusion_policy.py
         - src/dexknot/policy/dit.py
+        - src/dexknot/policy/fast_inference.py
         - src/dexknot/policy/normalizer.py
         - src/dexknot/policy/obs_encoders.py
         - src/dexknot/policy/unet1d.py
@@ -425,6 +426,7 @@ stages:
       - src/dexknot/policy/demo_preprocess.py
       - src/dexknot/policy/diffusion_policy.py
       - src/dexknot/policy/dit.py
+      - src/dexknot/policy/fast_inference.py
       - src/dexknot/policy/normalizer.py
       - src/dexknot/policy/obs_encoders.py
       - src/dexknot/policy/unet1d.py
@@ -472,6 +474,7 @@ stages:
       - track.tracker
       - track.keypoints
       - deploy.safety.max_joint_step
+      - policy.control.plan_ahead_steps
     outs:
       - ${evaluate.report}:
           cache: false
@@ -534,6 +537,7 @@ stages:
       - src/dexknot/policy/__init__.py
       - src/dexknot/policy/diffusion_policy.py
       - src/dexknot/policy/dit.py
+      - src/dexknot/policy/fast_inference.py
       - src/dexknot/policy/normalizer.py
       - src/dexknot/policy/obs_encoders.py
       - src/dexknot/policy/unet1d.py

@@ -12,7 +12,7 @@ from dexknot.config import load_params
 from dexknot.core.parallel import run_tasks
 from dexknot.core.seeds import stage_seed
 from dexknot.evaluation.closed_loop import (RENDER_THREADS, PolicyCommander, TrialSpec, eval_context, init_worker,
-                                            plan_trials, run_trial, run_trials, worker_environment)
+                                            params_context, plan_trials, run_trial, run_trials, worker_environment)
 from dexknot.policy.demo_preprocess import episode_inputs
 from dexknot.sim.episode import StepObservation
 
@@ -118,3 +118,12 @@ def test_a_local_ray_cluster_gives_the_process_pool_table(context) -> None:
     pool = run_trials(specs, context, workers=2, progress=False)
     on_ray = run_trials(specs, context, workers=2, progress=False, ray_address="local")
     assert [_without_timing(t) for t in on_ray] == [_without_timing(t) for t in pool]
+
+
+def test_plan_ahead_steps_reach_the_controller() -> None:
+    params = load_params("params.yaml", ORACLE_OVERRIDES + ["policy.control.plan_ahead_steps=3"])
+    assert params_context(params, record_rollouts=False).plan_ahead_steps == 3
+    commander = PolicyCommander(lambda history: np.zeros((4, 26), np.float32), None, 4, 2, 1, False, 10.0,
+                                plan_ahead_steps=1)
+    assert commander.controller.plan_ahead_steps == 1
+    commander.controller.close()

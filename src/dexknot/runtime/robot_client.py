@@ -157,7 +157,8 @@ def run_sim_episode(params: Params, client: RobotClientParams, policy: Any,
 def deployed_context(ctx: EvalContext, safety: dict[str, Any]) -> EvalContext:
     """The in-process context that runs what the runtime runs: its DDIM steps and safety filter, no ensembling."""
     return dataclasses.replace(ctx, num_inference_steps=int(safety["num_inference_steps"]),
-                               max_joint_step=float(safety["max_joint_step"]), temporal_ensemble=False)
+                               max_joint_step=float(safety["max_joint_step"]), temporal_ensemble=False,
+                               plan_ahead_steps=int(safety.get("plan_ahead_steps", 0)))
 
 
 def compare_in_process(params: Params, client: RobotClientParams, safety: dict[str, Any],

@@ -99,6 +99,8 @@ class PolicySession:
 
     def close(self) -> None:
         """Drop the episode's state (controller, tracker, bundle reference) when the connection ends."""
+        if self.controller is not None:
+            self.controller.close()  # waits for a plan still in flight (plan_ahead_steps > 0)
         self.controller = None
         self.keypoints = None
         self.active = None
@@ -123,8 +125,12 @@ class PolicySession:
             with pool.borrow() as policy, torch.inference_mode():
                 return policy_chunk_fn(policy, generator, steps)(history)
 
+        if self.controller is not None:
+            self.controller.close()
+        # Bundles written before planning ahead existed plan at the boundary (0), as they were evaluated.
         self.controller = RecedingHorizonController(predict, lambda _t: latest["field"], config.horizon,
-                                                    config.n_action_steps, config.n_obs_steps)
+                                                    config.n_action_steps, config.n_obs_steps,
+                                                    plan_ahead_steps=int(safety.get("plan_ahead_steps", 0)))
         self.keypoints = None
         if config.obs_type == "keypoints":
             settings = keypoint_settings(bundle.runtime)
