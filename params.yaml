@@ -168,6 +168,21 @@ expert:
     t_regrasp: 0.76
     t_pull: 0.95
     close_fraction: 0.03
+    plan: thread_hook           # clasp ties knots that hold the tug in 2/18 VC/HC probes, 3/18 with rim_clearance 0.002 (docs/knot_check.md)
+    clasp_grasp_fraction: 0.6
+    clasp_lean: 0.12
+    clasp_lower: 0.05
+    clasp_over_fraction: 0.6
+    clasp_over_height: 0.03
+    clasp_offset: 0.03
+    clasp_rest_height: 0.01
+    clasp_pull_back: 0.06
+    clasp_pull_up: 0.03
+    t_clasp_lower: 0.55
+    t_clasp_up: 0.63
+    t_clasp_over: 0.71
+    t_clasp_down: 0.79
+    t_clasp_pull: 0.9
 
 robot:
   mount_position: [0.05, 0.2, 1.0]

@@ -54,3 +54,27 @@ def test_the_hook_stays_above_the_left_inner_pin(catalog) -> None:
     expert._through_eye()
     assert params.hook_min_height > 0
     assert expert._hook_point()[2] >= world.vertices("left")[-1, 2] + params.hook_min_height - 1e-9
+
+
+@pytest.mark.slow
+def test_clasp_plan_ties_a_knot_that_holds_the_tug(catalog) -> None:
+    # Measured start (docs/knot_check.md, "Toward an expert that knots"): the clasp holds the tug and its
+    # confirmation with the handles untied (linking number 0: no rope passed through), where the
+    # thread_hook plan's state comes apart under the same tug.
+    import dataclasses
+
+    from dexknot.config import ExpertParams
+    from dexknot.sim.episode import run_expert_episode
+
+    results = {}
+    for plan in ("clasp", "thread_hook"):
+        expert = dataclasses.replace(ExpertParams(workers=1), script=ExpertScriptParams(plan=plan))
+        results[plan] = run_expert_episode(catalog.bags["bag04"], "VC", SynthParams(catalog=str(CATALOG)), expert,
+                                           RobotParams(), KnotParams(), np.random.SeedSequence([0]), render=False)
+    clasp = results["clasp"]
+    assert clasp.unstable is None and clasp.knot.passage is None
+    assert abs(clasp.knot.final_linking) < KnotParams().link_threshold
+    assert clasp.knot.success and clasp.episode.meta.success
+    assert clasp.knot.tug["holds"] and clasp.knot.tug["confirm"]["holds"]
+    assert clasp.knot.tug["min_distance"] < KnotParams().tug_contact_distance
+    assert not results["thread_hook"].knot.success

@@ -179,6 +179,37 @@ class ExpertScriptParams:
     t_regrasp: float = param(0.76, min=0.05, max=0.95, help="left hand holds the right outer part")
     t_pull: float = param(0.95, min=0.05, max=1.0, help="tightening pull done")
     close_fraction: float = param(0.03, min=0.0, max=0.2, help="duration of a hand closing or opening (episode fraction)")
+    plan: str = param("thread_hook", choices=("thread_hook", "clasp"),
+                      help="thread_hook = thread the right bight through the left eye and hold it behind the left "
+                           "inner leg (ties no knot that holds the tug); clasp = thread it through the left eye "
+                           "leaned towards the right handle, carry it back over the left inner leg and pull the left "
+                           "apex upright (docs/knot_check.md, 'Toward an expert that knots')")
+    clasp_grasp_fraction: float = param(0.6, min=0.05, max=0.95,
+                                        help="clasp: right-handle vertex (arc fraction from its outer pin) the right "
+                                             "hand threads (0.7 left too little rope to reach back over the left leg)")
+    clasp_lean: float = param(0.12, min=0.0, max=0.3,
+                              help="clasp: the presented left apex is moved this far towards the right inner pin (m), "
+                                   "so the right handle has the slack to wrap the left leg (upright: stretched past 10 %)")
+    clasp_lower: float = param(0.05, min=0.0, max=0.2, help="clasp: the left apex is lowered this far after the "
+                                                            "threading (m), so the wrap needs less rope")
+    clasp_over_fraction: float = param(0.6, min=0.5, max=0.95,
+                                       help="clasp: the left-handle point (arc fraction from its outer pin) the bight is "
+                                            "carried over (beside the left pinch: over the fingers it was pushed through)")
+    clasp_over_height: float = param(0.03, min=0.0, max=0.1, help="clasp: the bight passes this far above that point (m)")
+    clasp_offset: float = param(0.03, min=0.0, max=0.1,
+                                help="clasp: behind / in front of the left handle along the threading normal (m)")
+    clasp_rest_height: float = param(0.01, min=-0.1, max=0.1,
+                                     help="clasp: the bight rests this far above the over point once back in front (m; "
+                                          "lower, the tightening dragged the wrap under the left inner pin)")
+    clasp_pull_back: float = param(0.06, min=0.0, max=0.3,
+                                   help="clasp: the left apex is then moved this far away from the right handle (m) "
+                                        "before the release; 0.12-0.15 dragged the wrap under the left inner pin")
+    clasp_pull_up: float = param(0.03, min=0.0, max=0.2, help="clasp: ... and this far up (m)")
+    t_clasp_lower: float = param(0.55, min=0.05, max=0.95, help="clasp: left apex lowered")
+    t_clasp_up: float = param(0.63, min=0.05, max=0.95, help="clasp: bight above the left leg, behind it")
+    t_clasp_over: float = param(0.71, min=0.05, max=0.95, help="clasp: bight carried over to the front")
+    t_clasp_down: float = param(0.79, min=0.05, max=0.95, help="clasp: bight resting in front")
+    t_clasp_pull: float = param(0.9, min=0.05, max=1.0, help="clasp: left apex pulled back upright")
 
 
 @dataclass(frozen=True)

@@ -26,6 +26,16 @@ fractions of the episode, each jittered by ``timing_jitter``):
 4. *Tighten* (to ``t_pull``). Both hands pull (``pull_left``, ``pull_right``) and hold; the
    pull pauses while a handle is stretched past ``pull_stretch_limit``.
 
+``expert.script.plan: clasp`` ties the knot differently (the stages above tie none that holds the
+tug: a bight through an eye pulls back out). The left apex is presented leaning towards the right
+handle (``clasp_lean``), the bight is threaded as above, the left apex is lowered
+(``clasp_lower``), the right hand lifts the bight over the left handle beside the pinch
+(``clasp_over_fraction``, ``clasp_over_height``, ``clasp_offset`` behind it), carries it to the
+front and rests it there (``clasp_rest_height``), and the left hand pulls its apex back upright
+(``clasp_pull_back``, ``clasp_pull_up``): the right handle, through the left eye, now wraps the left inner leg, and
+the left leg lies in the right eye. Both hands keep holding; the tug releases them. Its phases are
+``t_clasp_*`` (not jittered) and the moves over the leg pause on a taut handle.
+
 Every target is computed when its phase starts, from the current true handle vertices
 and keypoints (so it follows the bag as it moves), plus a uniform jitter of
 ``randomisation`` metres; a hand reaching for a vertex to pinch follows that vertex every
@@ -162,8 +172,77 @@ class ScriptedExpert:
         height = self.params.present_height * np.sqrt(max(half_length ** 2 - half_gap ** 2, 0.0))
         return mid + np.array([0.0, 0.0, height])
 
+    def _toward_right(self) -> np.ndarray:
+        """Horizontal unit vector (3,) from the left inner pin to the right inner pin (world)."""
+        r = self.world.vertices("right")[-1] - self.world.vertices("left")[-1]
+        r[2] = 0.0
+        return r / np.linalg.norm(r)
+
+    def _clasp_point(self, behind: float, toward_right: float, up: float, over: bool) -> np.ndarray:
+        """A clasp waypoint (3,): the left pinch, or (``over``) the left handle at ``clasp_over_fraction``,
+        offset ``behind`` along the threading normal, ``toward_right`` and ``up`` (world, m)."""
+        base = (point_at_fraction(self.world.vertices("left"), self.params.clasp_over_fraction) if over
+                else self.world.site("left", "pinch"))
+        return base + behind * self._eye_normal + toward_right * self._toward_right() + np.array([0.0, 0.0, up])
+
     # ----- the plan -----
     def _plan(self) -> dict[str, list[Segment]]:
+        if self.params.plan == "clasp":
+            return self._clasp_plan()
+        return self._thread_hook_plan()
+
+    def _clasp_plan(self) -> dict[str, list[Segment]]:
+        """Thread the bight through the leaned left eye, carry it back over the left inner leg, pull the apex upright."""
+        p = self.params
+        n = self.steps
+
+        def at(fraction: float) -> int:
+            return int(np.clip(round(fraction * n), 1, n - 1))
+
+        close = max(1, int(round(p.close_fraction * n)))
+        t_grasp, t_present, t_thread = at(p.t_grasp), at(p.t_present), at(p.t_thread)
+        t_present = max(t_present, t_grasp + close + 1)
+        t_thread = max(t_thread, t_present + 2)
+        # Phases in order whatever the params say (each at least one step).
+        t_lower = max(at(p.t_clasp_lower), t_thread + 1)
+        t_up = max(at(p.t_clasp_up), t_lower + 1)
+        t_over = max(at(p.t_clasp_over), t_up + 1)
+        t_down = max(at(p.t_clasp_down), t_over + 1)
+        t_pull = min(max(at(p.t_clasp_pull), t_down + 1), n - 1)
+        approach = np.asarray(p.approach, float)
+        jit = {k: self._jitter() for k in ("apex", "bight", "eye", "present")}
+        grasp_apex: Target = lambda: self._keypoints()[2] + jit["apex"]
+        grasp_bight: Target = lambda: self._vertex("right", p.clasp_grasp_fraction) + jit["bight"]
+        a, h, rest = p.clasp_offset, p.clasp_over_height, p.clasp_rest_height
+        back, lift = p.clasp_pull_back, p.clasp_pull_up
+        left = [
+            Segment(t_grasp - close - 2, lambda: grasp_apex() + self._bag(approach), 0.0, track=True, grasp="left"),
+            Segment(t_grasp - close, grasp_apex, 0.0, track=True),
+            Segment(t_grasp, None, 1.0),
+            Segment(t_present, lambda: self._present_point() + p.clasp_lean * self._toward_right() + jit["present"],
+                    1.0),
+            Segment(t_thread, None, 1.0),
+            Segment(t_lower, lambda: self._clasp_point(0.0, 0.0, -p.clasp_lower, over=False), 1.0),
+            Segment(t_down, None, 1.0),
+            Segment(t_pull, lambda: self._clasp_point(0.0, -back, lift, over=False), 1.0, yield_to_stretch=True),
+            Segment(n, None, 1.0),
+        ]
+        right = [
+            Segment(t_grasp - close - 2, lambda: grasp_bight() + self._bag(approach), 0.0, track=True, grasp="right"),
+            Segment(t_grasp - close, grasp_bight, 0.0, track=True),
+            Segment(t_grasp, None, 1.0),
+            Segment(t_present, lambda: self._before_eye() + jit["eye"], 1.0, track=True),
+            Segment(t_thread, lambda: self._through_eye() + jit["eye"], 1.0),
+            Segment(t_lower, None, 1.0),
+            Segment(t_up, lambda: self._clasp_point(a, 0.0, h, over=True), 1.0, yield_to_stretch=True),
+            Segment(t_over, lambda: self._clasp_point(-a, 0.0, h, over=True), 1.0, yield_to_stretch=True),
+            Segment(t_down, lambda: self._clasp_point(-a, 0.0, rest, over=True), 1.0, track=True),
+            Segment(t_pull, lambda: self._clasp_point(-a, 0.0, rest, over=True), 1.0, yield_to_stretch=True),
+            Segment(n, None, 1.0),
+        ]
+        return {"left": left, "right": right}
+
+    def _thread_hook_plan(self) -> dict[str, list[Segment]]:
         p = self.params
         n = self.steps
 
