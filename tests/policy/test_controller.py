@@ -184,3 +184,16 @@ def test_reset_drops_a_plan_in_flight() -> None:
     assert np.array_equal(executed[4], policy.chunks[-1][4 - 3])
     with pytest.raises(RuntimeError, match="closed"):
         controller.run(4, lambda action: None)
+
+
+def test_a_long_episode_keeps_exact_counts_and_bounded_timings(monkeypatch) -> None:
+    from dexknot.policy import controller as controller_module
+
+    monkeypatch.setattr(controller_module, "TIMED_STEPS_KEPT", 5)
+    report = controller_module.ControllerReport(budget_s=0.5)
+    for step in range(23):
+        report.record_step(step, 1.0 if step % 2 else 0.1)
+        report.record_plan(step)
+    summary = report.summary()
+    assert summary["steps"] == 23 and summary["policy_calls"] == 23 and summary["over_budget"] == 11
+    assert len(report.step_times) <= 10 and report.plan_steps[-1] == 22 and report.over_budget_steps[-1] == 21

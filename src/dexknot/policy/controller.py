@@ -71,25 +71,50 @@ def policy_chunk_fn(policy: DiffusionPolicy, generator: torch.Generator | None =
     return predict
 
 
+# Steps whose timings a report keeps: a robot's episode may run for hours at 10 Hz, and the runtime
+# must not grow with it. The counts stay exact; the lists hold the latest steps.
+TIMED_STEPS_KEPT = 10_000
+
+
 @dataclass
 class ControllerReport:
-    """Timing of the steps since the last reset (seconds)."""
+    """Timing of the steps since the last reset (seconds): exact counts, the latest
+    :data:`TIMED_STEPS_KEPT` steps' times and plan / over-budget steps."""
 
     step_times: list[float] = field(default_factory=list)
     plan_steps: list[int] = field(default_factory=list)
     over_budget_steps: list[int] = field(default_factory=list)
     budget_s: float = 0.1
+    n_steps: int = 0
+    n_policy_calls: int = 0
+    n_over_budget: int = 0
 
-    @property
-    def n_policy_calls(self) -> int:
-        return len(self.plan_steps)
+    def record_step(self, step: int, elapsed: float) -> bool:
+        """Count step ``step`` that took ``elapsed`` seconds; True when it was over the budget."""
+        self.n_steps += 1
+        _append_bounded(self.step_times, elapsed)
+        over = elapsed > self.budget_s
+        if over:
+            self.n_over_budget += 1
+            _append_bounded(self.over_budget_steps, step)
+        return over
+
+    def record_plan(self, step: int) -> None:
+        self.n_policy_calls += 1
+        _append_bounded(self.plan_steps, step)
 
     def summary(self) -> dict[str, Any]:
         times = np.asarray(self.step_times) if self.step_times else np.zeros(1)
-        return {"steps": len(self.step_times), "policy_calls": self.n_policy_calls, "budget_s": self.budget_s,
-                "over_budget": len(self.over_budget_steps), "over_budget_steps": list(self.over_budget_steps),
+        return {"steps": self.n_steps, "policy_calls": self.n_policy_calls, "budget_s": self.budget_s,
+                "over_budget": self.n_over_budget, "over_budget_steps": list(self.over_budget_steps),
                 "step_s_median": float(np.median(times)), "step_s_p95": float(np.percentile(times, 95)),
                 "step_s_max": float(times.max())}
+
+
+def _append_bounded(values: list, value: Any) -> None:
+    values.append(value)
+    if len(values) > 2 * TIMED_STEPS_KEPT:  # trimmed in halves: amortised O(1) per step
+        del values[:-TIMED_STEPS_KEPT]
 
 
 class RecedingHorizonController:
@@ -180,7 +205,7 @@ class RecedingHorizonController:
 
     def _plan(self) -> None:
         self._chunks.append((self.t, self._checked(self.policy(self._stacked_history()))))
-        self.report.plan_steps.append(self.t)
+        self.report.record_plan(self.t)
 
     def _plan_ahead(self) -> None:
         """At step ``b - k``: launch, on the planner thread, the plan of the chunk that takes over at ``b``."""
@@ -195,7 +220,7 @@ class RecedingHorizonController:
         planned_at, future = self._pending
         self._pending = None
         self._chunks.append((planned_at, self._checked(future.result())))
-        self.report.plan_steps.append(self.t)
+        self.report.record_plan(self.t)
 
     def _action(self) -> np.ndarray:
         while self._chunks and self._chunks[0][0] + self.horizon <= self.t:
@@ -232,9 +257,7 @@ class RecedingHorizonController:
         action = self._action()
         self._last_action = action
         elapsed = self.clock() - start
-        self.report.step_times.append(elapsed)
-        if elapsed > self.budget_s:
-            self.report.over_budget_steps.append(self.t)
+        if self.report.record_step(self.t, elapsed):
             logger.warning("control step %d took %.1f ms (budget %.1f ms)", self.t, 1e3 * elapsed,
                            1e3 * self.budget_s)
         self.t += 1
