@@ -46,7 +46,8 @@ def untrained_models(params, folder: Path) -> tuple[str, str, str]:
 
     from dexknot.core.joints import JOINT_LIMITS
     from dexknot.correspondence.identification import ReferenceObservation
-    from dexknot.correspondence.pointnet2 import PointNet2Encoder, save_encoder
+    from dexknot.correspondence.bundle import REFERENCE_FILE, WEIGHTS_FILE, TrainingCloud, save_bundle
+    from dexknot.correspondence.pointnet2 import PointNet2Encoder
     from dexknot.policy.diffusion_policy import DiffusionPolicy, DiffusionPolicyConfig
     from dexknot.training.checkpoint import save_policy
     from dexknot.training.train_encoder import model_config
@@ -71,9 +72,11 @@ def untrained_models(params, folder: Path) -> tuple[str, str, str]:
     encoder = PointNet2Encoder(model_config(params.encoder)).eval()
     cloud = np.random.default_rng(0).uniform([0.4, -0.2, 0.76], [0.8, 0.2, 0.9],
                                              (params.encoder.model.n_points, 3)).astype(np.float32)
-    checkpoint = save_encoder(folder / "encoder.safetensors", encoder)
-    reference = ReferenceObservation.from_encoder(encoder, cloud, np.arange(10) * 7).save(folder / "reference.npz")
-    return str(folder / "policy"), str(checkpoint), str(reference)
+    reference = ReferenceObservation.from_encoder(encoder, cloud, np.arange(10) * 7)
+    # The bundle the train_encoder stage writes: weights, reference and the cloud it was trained on.
+    bundle = save_bundle(folder / "encoder", encoder, reference, {"encoder": {}, "reference": {}, "training": {}},
+                         training_cloud=TrainingCloud(params.track.cloud, params.encoder.model.n_points))
+    return str(folder / "policy"), str(bundle / WEIGHTS_FILE), str(bundle / REFERENCE_FILE)
 
 
 def measure(params, specs, policy_dir, checkpoint, reference, steps, workers) -> dict:

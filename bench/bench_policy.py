@@ -116,7 +116,7 @@ def observation_costs() -> dict[str, dict[str, float]]:
     record = TrainingCloud(demos.identify_cloud, EncoderParams().model.n_points)
     first_cloud = identification_cloud(record, depth[0], None, INTRINSICS, 0.001, CAMERA_TO_BASE,
                                        np.random.default_rng(0)).points
-    reference = ReferenceObservation.from_encoder(encoder, first_cloud, np.arange(0, record.n_points, 100))
+    reference = ReferenceObservation.from_encoder(encoder, first_cloud, np.arange(10) * (record.n_points // 10))
     bundle = EncoderBundle(encoder, reference, record, {})
 
     def provider(source: str) -> tuple[OnlineKeypoints, Iterator[int]]:
