@@ -426,7 +426,7 @@ demos:
   identify_cloud: {}                 # as `cloud`; point count, FPS, outliers must be the encoder bundle's training cloud (its box is the scene's)
   robot_self_filter_margin_m: 0.02   # arms and hands out of the identification cloud (the encoder saw bags only)
   guard:                             # tracked keypoints checked every step; lost ones re-identified
-    enabled: true
+    enabled: false                   # opt-in: a re-identification costs 350-540 ms (runtime p99 21 -> 193 ms, docs/results.md)
     max_step_m: 0.05
     neighbour_stretch: 0.5
     local_radius_m: 0.1
