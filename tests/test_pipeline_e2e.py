@@ -85,6 +85,21 @@ def test_repro_writes_every_stage_output(pipeline_repo: Path) -> None:
     assert "videos_ingested" in shown
 
 
+def test_repro_nests_every_stage_run_under_one_parent_and_views_an_episode(pipeline_repo: Path) -> None:
+    run_ids = {json.loads(path.read_text()).get("mlflow_run_id")
+               for path in (pipeline_repo / "reports" / "metrics").glob("*.json")} - {None}
+    marks = ",".join("?" * len(run_ids))
+    with sqlite3.connect(pipeline_repo / "mlflow.db") as db:
+        parents = [row[0] for row in db.execute(
+            f"select value from tags where key = 'mlflow.parentRunId' and run_uuid in ({marks})", tuple(run_ids))]
+    # One `dvc repro`, one parent run in MLflow: every stage's run (each with a metrics file) is under it.
+    assert len(run_ids) >= 10 and len(parents) == len(run_ids) and len(set(parents)) == 1, (len(run_ids), parents)
+    episode = sorted((pipeline_repo / "data" / "raw" / "demos").glob("*.hdf5"))[0]
+    recording = pipeline_repo / "reports" / "view" / "first.rrd"
+    run(pipeline_repo, "dexknot", "view", str(episode), "--out", str(recording))
+    assert recording.stat().st_size > 1_000
+
+
 def _changed_stages(root: Path) -> set[str]:
     return set(json.loads(run(root, "dvc", "status", "--json").stdout))
 
