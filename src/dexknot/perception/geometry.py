@@ -38,6 +38,17 @@ def _check_transform(camera_to_base: np.ndarray) -> np.ndarray:
     return T
 
 
+def _valid_pixels(depth: np.ndarray, mask: np.ndarray | None) -> np.ndarray:
+    """(H, W) bool: pixels with depth, inside ``mask`` (same shape as depth, nonzero = keep) when given."""
+    valid = depth > 0
+    if mask is not None:
+        mask = np.asarray(mask)
+        if mask.shape != depth.shape:
+            raise ValueError(f"mask: expected shape {depth.shape} like depth, got {mask.shape}")
+        valid &= mask != 0
+    return valid
+
+
 def _check_depth(depth: np.ndarray) -> np.ndarray:
     depth = np.asarray(depth)
     if depth.ndim != 2:
@@ -75,12 +86,7 @@ def back_project(
     depth = _check_depth(depth)
     if depth_scale <= 0:
         raise ValueError(f"depth_scale: expected > 0 metres per unit, got {depth_scale}")
-    valid = depth > 0
-    if mask is not None:
-        mask = np.asarray(mask)
-        if mask.shape != depth.shape:
-            raise ValueError(f"mask: expected shape {depth.shape} like depth, got {mask.shape}")
-        valid &= mask != 0
+    valid = _valid_pixels(depth, mask)
     flat = np.flatnonzero(valid)
     width = depth.shape[1]
     v, u = np.divmod(flat, width)
@@ -126,12 +132,7 @@ def _box_points(depth: np.ndarray, intrinsics: Intrinsics, depth_scale: float, c
     hi = np.asarray(box_max, dtype=np.float64).reshape(3)
     if np.any(hi < lo):
         raise ValueError(f"workspace box: expected box_min <= box_max, got {lo.tolist()} and {hi.tolist()}")
-    valid = depth > 0
-    if mask is not None:
-        mask = np.asarray(mask)
-        if mask.shape != depth.shape:
-            raise ValueError(f"mask: expected shape {depth.shape} like depth, got {mask.shape}")
-        valid &= mask != 0
+    valid = _valid_pixels(depth, mask)
     height_px, width_px = depth.shape
     rot, shift = T[:3, :3], T[:3, 3]
     # On the whole image grid (cheaper than gathering the valid pixels first), with the
