@@ -33,7 +33,6 @@ TINY = ["synth.bags=[bag01,bag04]", "synth.deformations=[VC,TF]", "synth.frames_
         "expert.bags=[bag04,bag06]", "expert.deformations=[HC,VC]",
         "expert.episodes_per_bag_deformation=1", "expert.max_attempts_per_bag_deformation=3",
         "expert.probe_episodes=0", "expert.steps=80", "demos.workers=2", "demos.val_fraction=0.5",
-        "demos.identify_cloud.n_points=256", "demos.identify_cloud.min_points=64",
         "demos.policy_cloud.n_points=128", "demos.policy_cloud.min_points=32", "policy.train.epochs=1",
         "policy.train.batch_size=16", "policy.network.n_layers=1", "policy.network.d_model=64",
         "policy.network.unet_down_dims=[32,64,128]", "policy.network.image_base_width=16",
