@@ -247,7 +247,13 @@ def test_queued_ablation_logs_into_main_store(pipeline_repo: Path) -> None:
     assert {"demos", "evaluate"} <= set(stages) and "train_encoder" not in stages and "deploy" not in stages
     assert [stage for stage in stages if stage.startswith("train_policy")] == ["train_policy@dexknot"]
     assert len(stages) == len(set(stages))
-    assert {name for name, _ in rows} == {"wo-tap"}
+    # Each stage run is named after its stage, nested under the experiment's parent run "wo-tap".
+    assert all(name == stage for name, stage in rows), rows
+    with sqlite3.connect(pipeline_repo / "mlflow.db") as db:
+        parents = {row[0] for row in db.execute(
+            "select p.name from runs p join tags t on t.value = p.run_uuid and t.key = 'mlflow.parentRunId' "
+            "join tags e on e.run_uuid = t.run_uuid and e.key = 'dvc.exp_name' and e.value = 'wo-tap'")}
+    assert parents == {"wo-tap"}, parents
     # The experiment reran the evaluation: the ablation table lists it next to the baseline.
     run(pipeline_repo, "python", "-m", "dexknot.cli", "report", "ablation")
     ablation = (pipeline_repo / "reports" / "tables" / "ablation.md").read_text()
