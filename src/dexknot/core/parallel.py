@@ -20,9 +20,11 @@ inherited. ``initializer`` runs once per process before its first task (thread p
 from __future__ import annotations
 
 import contextlib
+import logging
 import multiprocessing
 import os
 import socket
+import threading
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from typing import Any, TypeVar
@@ -30,6 +32,8 @@ from typing import Any, TypeVar
 from tqdm import tqdm
 
 from dexknot.core.errors import DexKnotError
+
+log = logging.getLogger(__name__)
 
 __all__ = ["ParallelError", "RAY_FORWARDED_ENV", "ReplicaDone", "is_training_replica", "iter_tasks", "n_workers",
            "run_tasks"]
@@ -65,6 +69,24 @@ def is_training_replica() -> bool:
     and writes the stage's outputs.
     """
     return any(os.environ.get(name, "0").strip() not in ("", "0") for name in _RANK_ENV)
+
+
+def lower_thread_priority(nice: int) -> bool:
+    """Add ``nice`` to the calling thread's nice value (Linux: a thread is its own task); False where refused.
+
+    The runtime orders its threads by urgency with this: a running robot's step before its chunk
+    planned ahead, before an episode start. Relative to the process's own nice value, so a server
+    started under ``nice`` keeps the order; lowering a priority needs no privilege.
+    """
+    if nice <= 0:
+        return True
+    try:
+        thread = threading.get_native_id()
+        os.setpriority(os.PRIO_PROCESS, thread, min(19, os.getpriority(os.PRIO_PROCESS, thread) + nice))
+    except (AttributeError, OSError) as exc:  # not Linux, or not allowed: the thread keeps its priority
+        log.info("cannot lower this thread's priority by %d: %s", nice, exc)
+        return False
+    return True
 
 
 def n_workers(requested: int, n_tasks: int) -> int:

@@ -18,7 +18,6 @@ running robot without a reply for 17-27 s. Here:
 from __future__ import annotations
 
 import logging
-import os
 import threading
 from collections import deque
 from collections.abc import Callable
@@ -26,6 +25,7 @@ from concurrent.futures import Future
 from typing import Any
 
 from dexknot.core.errors import DexKnotError
+from dexknot.core.parallel import lower_thread_priority
 
 log = logging.getLogger(__name__)
 START_NICE = 10  # CFS weight ~10x below a nice-0 step thread: a start yields the cores to the steps
@@ -90,10 +90,7 @@ class InferenceScheduler:
     def _work(self, start_thread: bool) -> None:
         takes_starts = start_thread or len(self._threads) == 1
         if start_thread:
-            try:
-                os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), START_NICE)
-            except (AttributeError, OSError) as exc:  # not Linux, or not allowed: starts keep the normal priority
-                log.info("cannot lower the episode-start thread's priority: %s", exc)
+            lower_thread_priority(START_NICE)  # where refused, starts keep the normal priority
         while (item := self._next(takes_starts)) is not None:
             future, work, is_start = item
             if future.set_running_or_notify_cancel():
