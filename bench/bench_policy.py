@@ -215,6 +215,38 @@ def fast_vs_reference(policy: DiffusionPolicy, obs: dict[str, torch.Tensor]) -> 
     return out
 
 
+def dit_matmul_floor(policy: DiffusionPolicy) -> dict[str, float]:
+    """DDIM-10 re-plan ms of the DiT's GEMMs alone, in the fast sampler's layout, at 1 thread.
+
+    Every projection of every block at every step (``addmm`` on the (in, out) weights the fast
+    path uses, 16 action tokens), nothing else: what the same math cannot go below. With weights
+    of all blocks in turn (``distinct_weights``) they stream from L3 or memory, as in a re-plan;
+    with one block's weights repeated (``cache_resident``) they stay in L2: the gap is memory traffic.
+    """
+    plan, fast, _ = policy.fast_sampler.prepare(policy.net, policy.inference_scheduler, FAST_STEPS,
+                                                torch.device("cpu"))
+    rows = policy.config.horizon
+    x, hidden = torch.randn(rows, fast.d_model), torch.randn(rows, 4 * fast.d_model)
+    projections = [[(block[name], hidden if name == "fc2" else x) for name in ("self_in", "self_out", "fc1", "fc2")]
+                   for block in fast.blocks]
+
+    def gemms(blocks: list) -> None:
+        for _ in range(len(plan.timesteps)):
+            for block in blocks:
+                for (bias, weight), inputs in block:
+                    torch.addmm(bias, inputs, weight)
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        with torch.no_grad():
+            return {"distinct_weights": median_ms(lambda: gemms(projections))["cpu_median_ms"],
+                    "cache_resident": median_ms(lambda: gemms([projections[0]] * len(projections)))["cpu_median_ms"],
+                    "weights_MB": round(sum(w.numel() * 4 for block in projections for (_, w), _ in block) / 1e6, 1)}
+    finally:
+        torch.set_num_threads(threads)
+
+
 def main() -> None:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", stream=sys.stderr)
     load_before = os.getloadavg()[0]
@@ -255,6 +287,8 @@ def main() -> None:
                                        "fast_over_reference": v["fast_over_reference"]}
                                  for key, v in result["fast_vs_reference"].items()}
                           for name, result in results.items()},
+            "dexknot_matmul_floor_1_thread_ms": dit_matmul_floor(DiffusionPolicy(DiffusionPolicyConfig(
+                **METHODS["dexknot"]), JOINT_LIMITS).eval()),
             "goal_dexknot_1_thread_ms_max": FAST_GOAL_MS,
             "met": dexknot["fast_vs_reference"]["threads_1"]["fast"]["median_ms"] <= FAST_GOAL_MS},
         "goal": {"dexknot_replan_step_ms_max": GOAL_MS,
