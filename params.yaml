@@ -219,6 +219,7 @@ knot:
   hold_steps: 3
   link_threshold: 0.5
   rim_closure_depth: 0.05
+  passage_tolerance: 0.002
   inner_fraction: 0.5
   hook_tolerance: 0.03
   separation: 0.15

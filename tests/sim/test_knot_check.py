@@ -9,7 +9,7 @@ import pytest
 
 from dexknot.config import KnotParams, RobotParams
 from dexknot.sim.knot_check import (KnotObservation, StagedKnotCheck, check_episode, close_through_rim,
-                                    eye_crossings, linking_number, solid_angle)
+                                    eye_crossings, linking_number, rope_crossings, solid_angle)
 
 RIM = 1.0
 N = 25
@@ -281,3 +281,56 @@ def test_a_change_of_the_linking_number_is_a_rope_passing_through() -> None:
     assert check.result.passage is None and check.result.initial_linking == pytest.approx(0.0, abs=1e-9)
     check.update(_obs(LEFT, threaded_right()))
     assert check.result.passage is not None and "step 2" in check.result.passage
+
+
+def right_bight(x: float) -> np.ndarray:
+    """The right handle with a horizontal bight at the left inner leg's mid-height, its legs 2 cm apart in x,
+    the handle shifted to ``x``: moving it through x = 0 drags both legs through the left inner leg."""
+    height = RIM + 0.06
+    points = np.array([[x, -0.125, RIM], [x - 0.01, -0.1, height], [x - 0.01, 0.06, height], [x + 0.01, 0.06, height],
+                       [x + 0.01, -0.06, height], [x, -0.035, RIM]])
+    return resample(points)
+
+
+def test_a_doubled_bight_through_a_rope_is_a_passage_the_linking_number_misses() -> None:
+    params = KnotParams()
+    start, end = right_bight(-0.05), right_bight(0.05)
+    assert linking_number(close_through_rim(LEFT, params.rim_closure_depth),
+                          close_through_rim(start, params.rim_closure_depth)) == pytest.approx(0.0, abs=1e-6)
+    assert linking_number(close_through_rim(LEFT, params.rim_closure_depth),
+                          close_through_rim(end, params.rim_closure_depth)) == pytest.approx(0.0, abs=1e-6)
+    without_motion = StagedKnotCheck(params)
+    without_motion.update(_obs(LEFT, start))
+    without_motion.update(_obs(LEFT, end))
+    assert without_motion.result.passage is None  # +1 then -1 within one control step: Lk is blind to it
+    motion = np.stack([np.stack([LEFT, right_bight(x)]) for x in np.linspace(-0.05, 0.05, 51)])
+    crossings = rope_crossings(motion, params.passage_tolerance)
+    assert {(c.segment_a[0], c.segment_b[0]) for c in crossings} == {(0, 1)}
+    assert len({c.sample for c in crossings}) == 2  # each leg of the bight once
+    check = StagedKnotCheck(params)
+    check.update(_obs(LEFT, start))
+    check.update(dataclasses.replace(_obs(LEFT, end), motion=motion))
+    assert check.result.passage is not None and "step 1" in check.result.passage
+    assert "right handle" in check.result.passage and "left handle" in check.result.passage
+
+
+def test_ropes_that_touch_slide_or_stop_short_do_not_cross() -> None:
+    x = np.linspace(-0.1, 0.1, N)
+    rope = np.stack([x, np.zeros(N), np.zeros(N)], axis=1)
+
+    def across(z: float, shift: float = 0.0) -> np.ndarray:
+        return np.stack([np.full(N, 0.013 + shift), x, np.full(N, z)], axis=1)
+
+    def along(offset: float, z: float) -> np.ndarray:
+        return np.stack([x + offset, np.zeros(N), np.full(N, z)], axis=1)
+
+    samples = np.linspace(0.0, 1.0, 51)
+    approach = np.stack([np.stack([rope, across(0.03 - 0.021 * s)]) for s in samples])  # stops a diameter above
+    sliding = np.stack([np.stack([rope, along(0.05 * s, 0.009)]) for s in samples])  # in contact, parallel
+    dragged = np.stack([np.stack([rope, across(0.009, 0.05 * s)]) for s in samples])  # across it, on top
+    through = np.stack([np.stack([rope, across(0.03 - 0.06 * s)]) for s in samples])
+    for motion in (approach, sliding, dragged):
+        assert rope_crossings(motion, 0.002) == []
+    assert len(rope_crossings(through, 0.002)) >= 1
+    exact = np.stack([np.stack([rope, across(0.02 - 0.04 * s)]) for s in samples])  # z = 0 exactly at sample 25
+    assert [c.sample for c in rope_crossings(exact, 0.002)][:1] == [24]

@@ -348,6 +348,11 @@ class KnotParams:
                                   help="|Lk| of the rim-closed handle loops above this is a linked (not untied) "
                                        "state; a change by more than this in an episode is a rope passing through")
     rim_closure_depth: float = param(0.05, min=0.0, max=1.0, help="handle loops close this far below the pins (m)")
+    passage_tolerance: float = param(0.002, min=0.0, max=0.01,
+                                     help="two handle centrelines whose segments become coplanar within this "
+                                          "distance (m) between physics substeps crossed: a rope passed through a "
+                                          "rope (ropes in contact stay a diameter, 9-10 mm, apart; a 2 ms substep "
+                                          "moves a vertex well under 1 mm)")
     inner_fraction: float = param(0.5, min=0.0, max=1.0,
                                   help="vertices at this rest fraction from the outer pin or more are the inner part")
     hook_tolerance: float = param(0.03, min=0.0, max=0.2,

@@ -53,13 +53,24 @@ class ExpertEpisode:
     start_rejections: int = 0  # start states drawn and refused (not untied) before this one
 
 
-def knot_observation(world: RobotWorld) -> KnotObservation:
-    """The knot check's view of the current state (true handle vertices, fingertips, grasp welds)."""
+def knot_observation(world: RobotWorld, motion: np.ndarray | None = None) -> KnotObservation:
+    """The knot check's view of the current state (true handle vertices, fingertips, grasp welds) and of the
+    handles' ``motion`` over the control step that led to it (see :class:`KnotObservation`)."""
     data = world.data
     tips = {side: np.asarray([data.site(f"{side}_{name}").xpos.copy() for name in FINGERTIPS]) for side in SIDES}
     handles = {h: world.vertices(h) for h in ("left", "right")}
     held = {side: (None if grasp is None else (grasp.handle, grasp.vertex)) for side, grasp in world.grasps.held.items()}
-    return KnotObservation(handles=handles, fingertips=tips, held=held, stretch=world.stretch())
+    return KnotObservation(handles=handles, fingertips=tips, held=held, stretch=world.stretch(), motion=motion)
+
+
+def handle_vertex_index(world: RobotWorld) -> np.ndarray:
+    """(2, N) rows of ``data.flexvert_xpos`` holding the left and the right handle's vertices, outer pin first."""
+    model = world.model
+    rows = []
+    for handle in ("left", "right"):
+        flex = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_FLEX, f"handle_{handle}")
+        rows.append(np.arange(model.flex_vertadr[flex], model.flex_vertadr[flex] + model.flex_vertnum[flex]))
+    return np.stack(rows)
 
 
 def tug_world(world: RobotWorld, knot: KnotParams, out: mujoco.MjData | None = None) -> TugResult:
@@ -164,6 +175,8 @@ def simulate_episode(bag: BagSpec, deformation: str, synth: SynthParams, robot: 
     qpos, actions, rgbs, depths, keypoints = [], [], [], [], []
     unstable = None
     previous_vertices = _handle_vertices(world)
+    vertex_rows = handle_vertex_index(world)
+    motion = np.empty((substeps + 1, *vertex_rows.shape, 3))  # (S + 1, 2, N, 3), reused every step
     lap("world")
     try:
         for step in range(steps):
@@ -187,9 +200,13 @@ def simulate_episode(bag: BagSpec, deformation: str, synth: SynthParams, robot: 
             actions.append(command)
             lap("commander")
             world.robot.set_ctrl(d, command)
-            for _ in range(substeps):
+            # mj_step's positions stage runs before its integration: after substep k the vertices are those
+            # of instant k - 1, and the mj_forward after the loop gives the last instant.
+            for k in range(substeps):
                 mujoco.mj_step(m, d)
+                motion[k] = d.flexvert_xpos[vertex_rows]
             mujoco.mj_forward(m, d)
+            motion[substeps] = d.flexvert_xpos[vertex_rows]
             commander.after_step(world)
             world.grasps.update(d, command)
             unstable = _instability(world, synth, previous_vertices, substeps * synth.physics.timestep)
@@ -197,7 +214,7 @@ def simulate_episode(bag: BagSpec, deformation: str, synth: SynthParams, robot: 
             if unstable is not None:
                 break
             previous_vertices = _handle_vertices(world)
-            check.update(knot_observation(world))
+            check.update(knot_observation(world, motion))
             lap("knot_check")
             if check.result.passage is not None:
                 unstable = check.result.passage

@@ -154,6 +154,97 @@ def eye_crossings(start: np.ndarray, end: np.ndarray, loop: np.ndarray, loop_end
     return np.rint((change - continuous) / (4.0 * np.pi)).astype(int).sum(axis=0)
 
 
+@dataclass(frozen=True)
+class RopeCrossing:
+    """Two rope segments whose centrelines passed through each other between two samples of a motion."""
+
+    sample: int  # the crossing happened between samples ``sample`` and ``sample + 1``
+    segment_a: tuple[int, int]  # (rope, segment): segment i joins vertices i and i + 1
+    segment_b: tuple[int, int]
+    fraction: tuple[float, float]  # where along each segment (0..1) they met
+
+    def describe(self, ropes: tuple[str, ...]) -> str:
+        (ra, ia), (rb, ib) = self.segment_a, self.segment_b
+        return (f"the {ropes[ra]} handle (segment {ia}) passed through the {ropes[rb]} handle (segment {ib}) "
+                f"between physics substeps {self.sample} and {self.sample + 1}")
+
+
+def rope_crossings(path: np.ndarray, tolerance: float, min_separation: int = 3) -> list[RopeCrossing]:
+    """Centreline crossings of open ropes along a finely sampled motion: passages the linking number misses.
+
+    Two centrelines cross when the signed volume ``((b0 - a0) . (a1 - a0) x (b1 - b0))`` of a pair
+    of segments changes sign and, at that (linearly interpolated) instant, the segments touch:
+    they became coplanar through an intersection, not beside or past an end of each other. Ropes of nonzero thickness in contact keep their centrelines
+    a diameter apart, so any such event is a rope passing through a rope. The linking number of the
+    rim-closed loops (the per-control-step passage test) misses a doubled bight that crosses a rope
+    with both legs within one control step (+1 then -1); this test does not, given samples close
+    enough in time that each segment moves about linearly between two of them (physics substeps).
+
+    Args:
+        path: (S + 1, R, N, 3) the vertices of R ropes (N each, in order) at S + 1 instants, metres.
+        tolerance: largest distance (m) of the two segments at the interpolated coplanar instant
+            for it to count (the interpolation's error; far below a rope's diameter).
+        min_separation: pairs of one rope closer than this many segments along it are not tested
+            (neighbours share or nearly share a vertex).
+    Returns:
+        Every crossing found, in sample order.
+    """
+    path = np.asarray(path, float)
+    samples, ropes, n, _ = path.shape
+    if samples < 2 or n < 2:
+        return []
+    starts = path[:, :, :-1].reshape(samples, ropes * (n - 1), 3)  # (S+1, G, 3)
+    ends = path[:, :, 1:].reshape(samples, ropes * (n - 1), 3)
+    rope_of = np.repeat(np.arange(ropes), n - 1)
+    index_of = np.tile(np.arange(n - 1), ropes)
+    first, second = np.triu_indices(ropes * (n - 1), k=1)
+    keep = (rope_of[first] != rope_of[second]) | (index_of[second] - index_of[first] >= min_separation)
+    first, second = first[keep], second[keep]
+    # Only pairs that can touch in this motion: a segment stays within its vertices' largest excursion
+    # from sample 0, so two that meet were at most the sum of theirs (plus the tolerance) apart there.
+    excursion = np.linalg.norm(path - path[:1], axis=-1).max(axis=0)  # (R, N)
+    segment_excursion = np.maximum(excursion[:, :-1], excursion[:, 1:]).reshape(-1)
+    _, _, distance = _segment_closest(starts[0, first], ends[0, first] - starts[0, first], starts[0, second],
+                                      ends[0, second] - starts[0, second])
+    near = distance <= segment_excursion[first] + segment_excursion[second] + tolerance
+    first, second = first[near], second[near]
+    a0, b0 = starts[:, first], starts[:, second]  # (S+1, pairs, 3)
+    da, db = ends[:, first] - a0, ends[:, second] - b0
+    volume = np.einsum("spk,spk->sp", b0 - a0, np.cross(da, db))
+    positive = volume > 0  # a zero at a sample counts as the sign change reached there
+    sample, pair = np.nonzero(positive[:-1] != positive[1:])
+    v0, v1 = volume[sample, pair], volume[sample + 1, pair]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        tau = np.where(v0 != v1, v0 / (v0 - v1), 0.0)[:, None]
+
+    def at(x: np.ndarray) -> np.ndarray:
+        return x[sample, pair] * (1 - tau) + x[sample + 1, pair] * tau
+
+    s, t, distance = _segment_closest(at(a0), at(da), at(b0), at(db))
+    found = []
+    for c in np.flatnonzero(distance <= tolerance).tolist():  # coplanar through each other, not beside or past
+        i, j = int(first[pair[c]]), int(second[pair[c]])
+        found.append(RopeCrossing(int(sample[c]), (int(rope_of[i]), int(index_of[i])),
+                                  (int(rope_of[j]), int(index_of[j])), (round(float(s[c]), 3), round(float(t[c]), 3))))
+    return sorted(found, key=lambda c: c.sample)
+
+
+def _segment_closest(a0: np.ndarray, da: np.ndarray, b0: np.ndarray,
+                     db: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Closest points ``a0 + s da``, ``b0 + t db`` of segment pairs (each (P, 3); s, t in [0, 1]) and distances (P,)."""
+    r = a0 - b0
+    aa, bb = np.einsum("pk,pk->p", da, da), np.einsum("pk,pk->p", db, db)
+    ab, ar, br = np.einsum("pk,pk->p", da, db), np.einsum("pk,pk->p", da, r), np.einsum("pk,pk->p", db, r)
+    denominator = aa * bb - ab * ab
+    tiny = 1e-18
+    with np.errstate(invalid="ignore", divide="ignore"):
+        s = np.where(denominator > tiny, np.clip((ab * br - bb * ar) / denominator, 0.0, 1.0), 0.0)
+        t = np.where(bb > tiny, np.clip((ab * s + br) / bb, 0.0, 1.0), 0.0)
+        s = np.where(aa > tiny, np.clip((ab * t - ar) / aa, 0.0, 1.0), 0.0)
+    distance = np.linalg.norm(a0 + s[:, None] * da - b0 - t[:, None] * db, axis=1)
+    return s, t, distance
+
+
 def _polyline_distance(point: np.ndarray, polyline: np.ndarray) -> np.ndarray:
     """(S,) distance from ``point`` (3,) to each segment of a polyline (S + 1, 3)."""
     a, b = polyline[:-1], polyline[1:]
@@ -172,12 +263,16 @@ class KnotObservation:
         held: per side, the ``(handle, vertex)`` its grasp weld holds (vertex in simulation order,
             outer pin = 0), or None.
         stretch: (2,) relative length change of the left and right handle.
+        motion: (S + 1, 2, N, 3) the left and right handle's vertices at every physics substep of
+            the control step that led here (the last sample = ``handles``), for the rope-through-rope
+            passage test (:func:`rope_crossings`); None: no motion known (the first step, a test).
     """
 
     handles: dict[str, np.ndarray]
     fingertips: dict[str, np.ndarray]
     held: dict[str, tuple[str, int] | None]
     stretch: np.ndarray
+    motion: np.ndarray | None = None
 
 
 @dataclass
@@ -185,7 +280,8 @@ class KnotResult:
     """Outcome of an episode: first step each stage was reached (held), or None; diagnostics.
 
     ``tug`` is the last tug's measurements (:class:`dexknot.sim.knot_tug.TugResult` as a dict),
-    ``tugs`` how many were tried; ``passage`` names a rope passing through (Lk changed), if any.
+    ``tugs`` how many were tried; ``passage`` names a rope passing through (Lk changed, or two
+    centrelines crossed between physics substeps), if any.
     """
 
     reached: dict[str, int | None] = field(default_factory=lambda: {s: None for s in STAGES})
@@ -277,6 +373,10 @@ class StagedKnotCheck:
         elif self.result.passage is None and abs(lk - self.result.initial_linking) > p.link_threshold:
             self.result.passage = (f"a rope passed through a rope, pin or the bag at step {self.result.steps} "
                                    f"(linking number {self.result.initial_linking:+.2f} -> {lk:+.2f})")
+        if self.result.passage is None and obs.motion is not None:
+            crossings = rope_crossings(obs.motion, p.passage_tolerance)
+            if crossings:
+                self.result.passage = f"at step {self.result.steps}, {crossings[0].describe(SIDES)}"
         self.result.max_abs_linking = max(self.result.max_abs_linking, abs(lk))
         self.result.final_linking = lk
         stretch = float(np.max(np.abs(obs.stretch)))
