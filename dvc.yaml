@@ -380,6 +380,7 @@ stages:
         - demos.keypoint_source
         - policy.network
         - policy.train
+        - policy.obs
         - policy.${item}
       outs:
         - ${policy.out_dir}/${item}

@@ -491,6 +491,8 @@ policy:
     checkpoint_dir: models/policy_checkpoints
   control:
     plan_ahead_steps: 0
+  obs:
+    keypoint_validity: true   # keypoints (n_obs, 10, 3) + a 0/1 validity channel: the DexKnot policy sees stale keypoints
   dexknot: {obs_type: keypoints, head: dit}
   dp3: {obs_type: pointcloud, head: dit}
   dp: {obs_type: image, head: dit}

@@ -27,6 +27,7 @@ from tests.policy.demo_data import (CAMERA_TO_BASE, INTRINSICS, SMALL_IDENTIFY_C
 
 REPO = Path(__file__).resolve().parents[2]
 TINY_POLICY = DiffusionPolicyConfig(d_model=32, n_layers=2, n_heads=2, keypoint_hidden=(32,), state_hidden=(32,),
+                                    keypoint_validity=True,
                                     horizon=8, n_action_steps=4, num_inference_steps=4)
 
 

@@ -10,7 +10,8 @@ import pytest
 import torch
 
 from dexknot.core.errors import CheckpointError
-from dexknot.policy.diffusion_policy import DiffusionPolicy, DiffusionPolicyConfig, PolicyConfigError
+from dexknot.policy.diffusion_policy import (DiffusionPolicy, DiffusionPolicyConfig, PolicyConfigError,
+                                             PolicyObservationError)
 from dexknot.training.checkpoint import load_policy, save_policy
 from dexknot.training.ema import EMA, EmaConfig, ema_decay
 
@@ -32,6 +33,8 @@ def make_obs(config: DiffusionPolicyConfig, batch: int, seed: int = 0) -> dict[s
         obs["image"] = torch.randint(0, 256, (batch, t, *config.image_shape), generator=generator, dtype=torch.uint8)
     else:
         obs[config.obs_type] = torch.randn(batch, t, *config.obs_shape, generator=generator)
+    if config.keypoint_validity:
+        obs["keypoints_valid"] = torch.randint(0, 2, (batch, t, config.n_keypoints), generator=generator).float()
     return obs
 
 
@@ -195,6 +198,70 @@ def test_checkpoint_errors_name_file_and_field(tmp_path: Path) -> None:
     (folder / "model.safetensors").write_bytes(b"not a tensor file")
     with pytest.raises(CheckpointError, match="model.safetensors.*not a readable"):
         load_policy(folder)
+
+
+# keypoint validity -------------------------------------------------------------------
+def test_validity_is_passed_as_0_1_not_normalised_and_conditions_the_head() -> None:
+    config = tiny_config(keypoint_validity=True, n_obs_steps=2)
+    policy = fitted_policy(config).eval()
+    obs = make_obs(config, 3, seed=4)
+    normalised = policy.normalize_obs(obs)
+    # The keypoint statistics span about [-3, 3]: normalising the flags like positions would move them off 0/1.
+    assert not torch.equal(normalised["keypoints"], obs["keypoints"])
+    assert torch.equal(normalised["keypoints_valid"], obs["keypoints_valid"])
+    assert policy.encoder.keypoint_mlp[0].in_features == 10 * 4
+    flipped = {**obs, "keypoints_valid": 1.0 - obs["keypoints_valid"]}
+    # (The untrained head's chunks saturate at the joint limits: compare the conditioning tokens it reads.)
+    tokens, flipped_tokens = (policy.encoder(policy.normalize_obs(o)) for o in (obs, flipped))
+    assert not torch.allclose(tokens[:, 0::2], flipped_tokens[:, 0::2])
+    assert torch.equal(tokens[:, 1::2], flipped_tokens[:, 1::2])
+
+
+def test_a_validity_policy_refuses_an_observation_without_it() -> None:
+    config = tiny_config(keypoint_validity=True)
+    policy = fitted_policy(config).eval()
+    obs = make_obs(config, 1)
+    positions_only = {name: value for name, value in obs.items() if name != "keypoints_valid"}
+    with pytest.raises(PolicyObservationError, match="missing field 'keypoints_valid'.*keypoint_validity = true"):
+        policy.predict_action_chunk(positions_only)
+    with pytest.raises(PolicyObservationError, match="0 or 1 per keypoint"):
+        policy.predict_action_chunk({**obs, "keypoints_valid": torch.full_like(obs["keypoints_valid"], 0.5)})
+    with pytest.raises(PolicyObservationError, match=r"shape \(1, 1, 9\)"):
+        policy.predict_action_chunk({**obs, "keypoints_valid": obs["keypoints_valid"][..., :9]})
+    # A policy trained without the channel reads positions only: the extra field changes nothing.
+    plain = fitted_policy(tiny_config()).eval()
+    assert torch.equal(plain.predict_action_chunk(positions_only, generator=torch.Generator().manual_seed(2)),
+                       plain.predict_action_chunk(obs, generator=torch.Generator().manual_seed(2)))
+
+
+def test_validity_is_only_for_keypoint_policies() -> None:
+    with pytest.raises(PolicyConfigError, match="'keypoint_validity'.*unless obs_type is 'keypoints'"):
+        tiny_config(obs_type="pointcloud", keypoint_validity=True)
+
+
+def test_a_config_json_without_the_validity_field_loads_as_validity_off(tmp_path: Path) -> None:
+    """Checkpoints and bundles written before the field existed: positions-only policies, loaded as such."""
+    policy = fitted_policy(tiny_config()).eval()
+    folder = save_policy(policy, tmp_path / "old")
+    config_path = folder / "config.json"
+    data = json.loads(config_path.read_text())
+    assert data["policy"].pop("keypoint_validity") is False
+    config_path.write_text(json.dumps(data))
+    loaded = load_policy(folder)
+    assert loaded.config.keypoint_validity is False
+    obs = make_obs(loaded.config, 1, seed=3)
+    assert torch.equal(loaded.predict_action_chunk(obs, generator=torch.Generator().manual_seed(0)),
+                       policy.predict_action_chunk(obs, generator=torch.Generator().manual_seed(0)))
+
+
+def test_validity_checkpoint_round_trip(tmp_path: Path) -> None:
+    policy = fitted_policy(tiny_config(keypoint_validity=True)).eval()
+    loaded = load_policy(save_policy(policy, tmp_path / "ckpt"))
+    assert loaded.config.keypoint_validity is True
+    assert json.loads((tmp_path / "ckpt" / "config.json").read_text())["policy"]["keypoint_validity"] is True
+    obs = make_obs(loaded.config, 2, seed=6)
+    assert torch.equal(loaded.predict_action_chunk(obs, generator=torch.Generator().manual_seed(0)),
+                       policy.predict_action_chunk(obs, generator=torch.Generator().manual_seed(0)))
 
 
 # Lightning ---------------------------------------------------------------------------

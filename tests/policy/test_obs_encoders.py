@@ -33,6 +33,24 @@ def test_keypoint_identity_matters() -> None:
                               encoder({"keypoints": swapped, "state": state})[:, 0])
 
 
+def test_keypoint_validity_is_a_fourth_channel_per_keypoint() -> None:
+    encoder = KeypointEncoder(d_model=D, hidden=(32,), state_hidden=(32,), validity=True)
+    keypoints, state = torch.randn(2, 3, 10, 3), torch.randn(2, 3, 26)
+    valid = torch.ones(2, 3, 10)
+    assert encoder.check_scene({"keypoints": keypoints, "keypoints_valid": valid}).shape == (2, 3, 10, 4)
+    tokens = encoder({"keypoints": keypoints, "keypoints_valid": valid, "state": state})
+    assert tokens.shape == (2, 6, D)
+    stale = valid.clone()
+    stale[:, :, 4] = 0.0  # keypoint 4 held at its last value: same positions, another token
+    other = encoder({"keypoints": keypoints, "keypoints_valid": stale, "state": state})
+    assert not torch.allclose(tokens[:, 0::2], other[:, 0::2])
+    assert torch.allclose(tokens[:, 1::2], other[:, 1::2])
+    with pytest.raises(KeyError, match="keypoints_valid"):
+        encoder({"keypoints": keypoints, "state": state})
+    with pytest.raises(ValueError, match=r"'keypoints_valid'.*expected \(B, T_obs, 10\)"):
+        encoder({"keypoints": keypoints, "keypoints_valid": valid[..., None], "state": state})
+
+
 def test_dp3_encoder_shapes_and_point_order_invariance() -> None:
     encoder = DP3PointEncoder(d_model=D, state_hidden=(32,)).eval()
     points = torch.randn(2, 1, 512, 3)

@@ -12,7 +12,8 @@ import torch
 
 from dexknot.config.encoder import EncoderParams
 from dexknot.config.perception import KeypointParams, TrackerParams
-from dexknot.config.policy import PolicyMethodParams, PolicyNetworkParams, PolicyParams, PolicyTrainParams
+from dexknot.config.policy import (PolicyMethodParams, PolicyNetworkParams, PolicyObsParams, PolicyParams,
+                                   PolicyTrainParams)
 from dexknot.io.demo_store import DemoStore
 from dexknot.policy.demo_preprocess import preprocess_demos
 from dexknot.policy.windows import WindowDataset, window_indices
@@ -67,6 +68,39 @@ def test_window_items_have_policy_shapes(store_dir: Path, obs_type: str, shape: 
     assert len(data) == len(store.split_indices("train")) * (12 - 8 + 4)
     last = store.episode_slice(store.split_indices("train")[-1])
     np.testing.assert_allclose(item["action"][-1].numpy(), store.data["action"][last.stop - 1], rtol=1e-6)
+
+
+def test_keypoint_windows_carry_the_stores_validity_flags(store_dir: Path, tmp_path: Path) -> None:
+    import shutil
+
+    import zarr
+
+    # The ground-truth store is all valid: mark a pattern of keypoints stale so the flags must be read, not assumed.
+    copy = tmp_path / "store"
+    shutil.copytree(store_dir, copy)
+    flags = zarr.open_group(copy / "replay.zarr", mode="r+")["data"]["keypoints_valid"]
+    pattern = (np.arange(flags.shape[0])[:, None] + np.arange(10)[None]) % 3 != 0
+    flags[:] = pattern
+    store = DemoStore.open(copy)
+    data = WindowDataset(store, store.split_indices("train"), "keypoints", n_obs_steps=2, horizon=8,
+                         n_action_steps=4)
+    assert not pattern.all() and pattern.any()
+    for index in (0, 3, len(data) - 1):
+        valid = data[index]["obs"]["keypoints_valid"]
+        assert valid.dtype == torch.float32 and tuple(valid.shape) == (2, 10)
+        np.testing.assert_array_equal(valid.numpy(), pattern[data.obs_index[index]].astype(np.float32))
+    assert "keypoints_valid" not in WindowDataset(store, [0], "pointcloud", 1, 8, 4)[0]["obs"]
+
+
+def test_the_validity_knob_reaches_the_exported_policy(store_dir: Path, tmp_path: Path) -> None:
+    for on in (True, False):
+        params = replace(tiny_policy_params(tmp_path / str(on), epochs=1), obs=PolicyObsParams(keypoint_validity=on))
+        train_policy(params, "dexknot", store_dir, seed=0, progress=False)
+        exported = load_policy(tmp_path / str(on) / "policy" / "dexknot")
+        assert exported.config.keypoint_validity is on
+        assert exported.encoder.keypoint_mlp[0].in_features == 10 * (4 if on else 3)
+    train_policy(tiny_policy_params(tmp_path / "dp3", epochs=1), "dp3", store_dir, seed=0, progress=False)
+    assert load_policy(tmp_path / "dp3" / "policy" / "dp3").config.keypoint_validity is False
 
 
 @pytest.mark.parametrize("method", ["dexknot", "dp3", "dp"])

@@ -146,6 +146,16 @@ class PolicyControlParams:
 
 
 @dataclass(frozen=True)
+class PolicyObsParams:
+    """What the DexKnot policy observes besides the keypoint positions (``policy.obs``)."""
+
+    keypoint_validity: bool = param(True,
+                                    help="give the keypoint policy a per-keypoint validity channel (1 tracked, "
+                                         "0 stale: the last value held), so its keypoint input is (n_obs, 10, 4); "
+                                         "recorded in the policy's config.json and the bundle; docs/architecture.md")
+
+
+@dataclass(frozen=True)
 class PolicyMethodParams:
     """One method of the comparison: its observation encoder and action head."""
 
@@ -160,6 +170,7 @@ class PolicyParams:
     network: PolicyNetworkParams = field(default_factory=PolicyNetworkParams)
     train: PolicyTrainParams = field(default_factory=PolicyTrainParams)
     control: PolicyControlParams = field(default_factory=PolicyControlParams)
+    obs: PolicyObsParams = field(default_factory=PolicyObsParams)
     dexknot: PolicyMethodParams = field(default_factory=lambda: PolicyMethodParams("keypoints", "dit"))
     dp3: PolicyMethodParams = field(default_factory=lambda: PolicyMethodParams("pointcloud", "dit"))
     dp: PolicyMethodParams = field(default_factory=lambda: PolicyMethodParams("image", "dit"))

@@ -262,6 +262,7 @@ def warm_up(bundle: LoadedBundle) -> float:
     obs: dict[str, torch.Tensor] = {"state": state}
     if config.obs_type == "keypoints":
         obs["keypoints"] = torch.zeros(1, config.n_obs_steps, config.n_keypoints, 3)
+        obs["keypoints_valid"] = torch.ones(1, config.n_obs_steps, config.n_keypoints)
     elif config.obs_type == "pointcloud":
         obs["pointcloud"] = torch.zeros(1, config.n_obs_steps, config.n_points, 3)
     else:

@@ -46,6 +46,7 @@ from dexknot.core.parallel import n_workers, run_tasks
 from dexknot.core.seeds import stage_seed
 from dexknot.perception.online_keypoints import Camera, KeypointPerceptionError, OnlineKeypoints
 from dexknot.policy.closed_loop_inputs import diffusion_generator, limit_actions, policy_field
+from dexknot.policy.diffusion_policy import VALIDITY_FIELD
 from dexknot.policy.demo_preprocess import EpisodeInputs, episode_inputs, load_identifier
 from dexknot.sim.catalog import CatalogError, load_catalog
 from dexknot.sim.episode import (CommanderFactory, ExpertCommander, HeadCameraInfo, SimulatedEpisode,
@@ -155,7 +156,8 @@ class PolicyCommander:
 
     Builds the policy's observation of each step the way the demos stage stored it, with the
     runtime's own code (:func:`dexknot.policy.closed_loop_inputs.policy_field`): ``state`` (26,)
-    float32 and one of ``keypoints`` (10, 3) float32 from the online provider, ``pointcloud``
+    float32 and one of ``keypoints`` (10, 3) float32 from the online provider (with
+    ``keypoints_valid`` (10,) float32 0/1), ``pointcloud``
     (n, 3) float32, ``image`` (3, h, w) uint8; the random cloud fills come from ``episode_seed``.
     ``max_joint_step`` > 0 applies the runtime's safety filter to each command (joint limits, at
     most that change from the measured state, rad), as a deployed bundle does.
@@ -189,8 +191,10 @@ class PolicyCommander:
             raise EvaluationError(f"{self.trial_id}: the policy needs rendered observations")
         perception = self.perception
         if self.true_keypoints:
+            # All valid, as the demos stage stores ground-truth keypoints.
             obs = {"state": np.asarray(observation.qpos).astype(np.float32),
-                   "keypoints": np.asarray(observation.keypoints_gt).astype(np.float32)}
+                   "keypoints": np.asarray(observation.keypoints_gt).astype(np.float32),
+                   VALIDITY_FIELD: np.ones(len(observation.keypoints_gt), np.float32)}
         else:
             try:
                 obs = policy_field(self.obs_type, observation.qpos, observation.rgb, observation.depth, self.camera,

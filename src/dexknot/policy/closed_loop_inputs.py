@@ -19,6 +19,7 @@ import torch
 from dexknot.config.perception import CloudParams
 from dexknot.perception.geometry import build_cloud
 from dexknot.perception.online_keypoints import Camera, OnlineKeypoints
+from dexknot.policy.diffusion_policy import VALIDITY_FIELD
 
 KEYPOINT_PURPOSE, CLOUD_PURPOSE = 0, 1  # SeedSequence keys: the two clouds draw independent fills
 
@@ -39,7 +40,9 @@ def policy_field(obs_type: str | None, state: np.ndarray, rgb: np.ndarray | None
     """The controller's observation of one step: ``state`` (26,) float32 rad and the policy's field.
 
     ``keypoints`` (10, 3) float32 metres base frame from the online provider (``obs_type``
-    keypoints), ``pointcloud`` (n, 3) float32 metres base frame (pointcloud, ``policy_cloud``
+    keypoints) with ``keypoints_valid`` (10,) float32, 1 where the keypoint was found this step
+    and 0 where it holds its last value (as the demos store's ``keypoints_valid``; a policy with
+    ``keypoint_validity`` reads it, others ignore it), ``pointcloud`` (n, 3) float32 metres base frame (pointcloud, ``policy_cloud``
     settings) or ``image`` (3, h, w) uint8, area-resized to ``image_size`` (h, w) (image);
     nothing else for ``obs_type`` None. Raises ``KeypointPerceptionError`` (first keypoint step
     without an identification cloud).
@@ -48,6 +51,7 @@ def policy_field(obs_type: str | None, state: np.ndarray, rgb: np.ndarray | None
     if obs_type == "keypoints":
         found = keypoints.step(rgb, depth, perception_rng(episode_seed, step, KEYPOINT_PURPOSE), state)
         field["keypoints"] = found.positions.astype(np.float32)
+        field[VALIDITY_FIELD] = found.valid.astype(np.float32)
     elif obs_type == "pointcloud":
         cloud = build_cloud(depth, None, camera.intrinsics, camera.depth_scale, camera.camera_to_base, policy_cloud,
                             perception_rng(episode_seed, step, CLOUD_PURPOSE))

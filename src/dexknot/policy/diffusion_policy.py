@@ -14,6 +14,8 @@ carries them (see :mod:`dexknot.training.checkpoint`).
 
 Shapes (B batch, T = n_obs_steps, H = horizon, A = action_dim, S = state_dim):
 - ``obs["state"]``: (B, T, S) radians; ``obs["keypoints"]``: (B, T, n_keypoints, 3) metres;
+  ``obs["keypoints_valid"]``: (B, T, n_keypoints) float 1 (tracked this step) or 0 (stale: the last
+  value held), read only with ``config.keypoint_validity`` and never normalised;
   ``obs["pointcloud"]``: (B, T, n_points, 3) metres; ``obs["image"]``: (B, T, 3, H_img, W_img)
   uint8 or float in 0..255.
 - ``action``: (B, H, A) radians.
@@ -44,12 +46,17 @@ from dexknot.policy.unet1d import ConditionalUnet1D
 logger = logging.getLogger(__name__)
 
 OBS_TYPES = ("keypoints", "pointcloud", "image")
+VALIDITY_FIELD = "keypoints_valid"  # observation field of the per-keypoint validity (config.keypoint_validity)
 HEADS = ("dit", "unet")
 IMAGE_RANGE = (0.0, 255.0)
 
 
 class PolicyConfigError(DexKnotError, ValueError):
     """A policy configuration field with a wrong name, type or value."""
+
+
+class PolicyObservationError(DexKnotError, ValueError):
+    """An observation that does not fit what the policy was trained on (a missing or malformed field)."""
 
 
 @dataclass(frozen=True)
@@ -64,6 +71,9 @@ class DiffusionPolicyConfig:
     action_dim: int = 26
     state_dim: int = 26
     n_keypoints: int = 10
+    # The keypoint encoder also reads obs["keypoints_valid"] (the 4th channel per keypoint). False by
+    # default so a config.json written before the field existed loads as what it was trained as.
+    keypoint_validity: bool = False
     n_points: int = 1024
     image_shape: tuple[int, int, int] = (3, 96, 128)
     n_obs_steps: int = 1
@@ -128,6 +138,8 @@ class DiffusionPolicyConfig:
 
         need(self.obs_type in OBS_TYPES, "obs_type", f"one of {OBS_TYPES}")
         need(self.head in HEADS, "head", f"one of {HEADS}")
+        need(not self.keypoint_validity or self.obs_type == "keypoints", "keypoint_validity",
+             "false unless obs_type is 'keypoints'")
         for name in ("action_dim", "state_dim", "n_keypoints", "n_points", "n_obs_steps", "horizon",
                      "d_model", "n_layers", "n_heads", "point_out_dim", "image_base_width", "image_group_size",
                      "spatial_keypoints", "image_feature_dim", "unet_kernel_size", "unet_n_groups",
@@ -184,7 +196,8 @@ def build_encoder(config: DiffusionPolicyConfig) -> ObsEncoder:
     """The observation encoder named by ``config.obs_type``."""
     common = {"state_dim": config.state_dim, "d_model": config.d_model, "state_hidden": config.state_hidden}
     if config.obs_type == "keypoints":
-        return KeypointEncoder(n_keypoints=config.n_keypoints, hidden=config.keypoint_hidden, **common)
+        return KeypointEncoder(n_keypoints=config.n_keypoints, hidden=config.keypoint_hidden,
+                               validity=config.keypoint_validity, **common)
     if config.obs_type == "pointcloud":
         return DP3PointEncoder(point_dims=config.point_dims, out_dim=config.point_out_dim, **common)
     return ResNetImageEncoder(image_shape=config.image_shape, base_width=config.image_base_width,
@@ -253,12 +266,36 @@ class DiffusionPolicy(nn.Module):
         self.normalizer.fit(data)
 
     def normalize_obs(self, obs: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        """Normalised float copies of the fields the encoder reads (``state`` and ``obs_type``)."""
+        """Normalised float copies of the fields the encoder reads (``state`` and ``obs_type``).
+
+        With ``config.keypoint_validity`` also ``keypoints_valid`` (B, T, n_keypoints), passed on as
+        float 0/1 without normalising (a flag, not a measurement); raises
+        :class:`PolicyObservationError` when it is missing or holds other values.
+        """
         key = self.config.obs_type
         for name in ("state", key):
             if name not in obs:
                 raise KeyError(f"observation is missing field {name!r}; got {sorted(obs)}")
-        return {name: self.normalizer[name].normalize(obs[name].float()) for name in ("state", key)}
+        out = {name: self.normalizer[name].normalize(obs[name].float()) for name in ("state", key)}
+        if self.config.keypoint_validity:
+            out[VALIDITY_FIELD] = self._validity(obs)
+        return out
+
+    def _validity(self, obs: Mapping[str, torch.Tensor]) -> torch.Tensor:
+        if VALIDITY_FIELD not in obs:
+            raise PolicyObservationError(
+                f"observation is missing field {VALIDITY_FIELD!r} (B, T_obs, {self.config.n_keypoints}) 0/1: this "
+                f"policy was trained with keypoint validity (config.json policy.keypoint_validity = true); build the "
+                f"observation with dexknot.policy.closed_loop_inputs.policy_field; got fields {sorted(obs)}")
+        valid = obs[VALIDITY_FIELD].float()
+        expected = tuple(obs[self.config.obs_type].shape[:-1])
+        if tuple(valid.shape) != expected:
+            raise PolicyObservationError(f"observation field {VALIDITY_FIELD!r}: shape {tuple(valid.shape)}, "
+                                         f"expected {expected} (one flag per keypoint)")
+        if not ((valid == 0) | (valid == 1)).all():
+            raise PolicyObservationError(f"observation field {VALIDITY_FIELD!r}: expected 0 or 1 per keypoint "
+                                         "(a validity flag, not a confidence)")
+        return valid
 
     # training ----------------------------------------------------------------------
     def predict_noise(self, sample: torch.Tensor, timesteps: torch.Tensor, cond: torch.Tensor) -> torch.Tensor:

@@ -11,6 +11,9 @@ Inputs (already normalised by :class:`dexknot.policy.normalizer.PolicyNormalizer
 - ``keypoints``: ``(B, T_obs, n_keypoints, 3)``; flattened to ``n_keypoints * 3``
   per step before its MLP, so each keypoint keeps its identity by position and all
   10 keypoints form one token, as in the paper's "two tokens".
+- ``keypoints_valid``: ``(B, T_obs, n_keypoints)`` 0/1, not normalised; with ``validity`` the
+  keypoint encoder appends it to each keypoint, ``(B, T_obs, n_keypoints, 4)``, so a stale
+  keypoint (its last value held) is told apart from a tracked one.
 - ``pointcloud``: ``(B, T_obs, N, 3)``, any N (512 or 1024 in DP3).
 - ``image``: ``(B, T_obs, 3, H, W)`` in [-1, 1].
 """
@@ -82,18 +85,28 @@ class ObsEncoder(nn.Module):
 
 
 class KeypointEncoder(ObsEncoder):
-    """DexKnot: MLP over the flattened 10 x 3 keypoints, MLP over the joint state."""
+    """DexKnot: MLP over the flattened 10 x 3 keypoints (10 x 4 with ``validity``), MLP over the joint state."""
 
     obs_key = "keypoints"
 
     def __init__(self, n_keypoints: int = 10, state_dim: int = 26, d_model: int = 256,
-                 hidden: Sequence[int] = (256, 256), state_hidden: Sequence[int] = (256,)) -> None:
+                 hidden: Sequence[int] = (256, 256), state_hidden: Sequence[int] = (256,),
+                 validity: bool = False) -> None:
         super().__init__(state_dim, d_model, state_hidden)
         self.n_keypoints = n_keypoints
-        self.keypoint_mlp = mlp(n_keypoints * 3, hidden, d_model)
+        self.validity = validity
+        self.keypoint_mlp = mlp(n_keypoints * (4 if validity else 3), hidden, d_model)
 
     def check_scene(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
-        return _check(obs, "keypoints", 4, (self.n_keypoints, 3))
+        """``(B, T_obs, n_keypoints, 3)`` positions, or ``(..., 4)`` with the validity flag appended."""
+        positions = _check(obs, "keypoints", 4, (self.n_keypoints, 3))
+        if not self.validity:
+            return positions
+        valid = _check(obs, "keypoints_valid", 3, (self.n_keypoints,))
+        if valid.shape[:2] != positions.shape[:2]:
+            raise ValueError(f"observation fields 'keypoints_valid' and 'keypoints' disagree on (B, T_obs): "
+                             f"{tuple(valid.shape[:2])} vs {tuple(positions.shape[:2])}")
+        return torch.cat([positions, valid.to(positions.dtype)[..., None]], dim=-1)
 
     def encode_scene(self, x: torch.Tensor) -> torch.Tensor:
         return self.keypoint_mlp(x.flatten(1))

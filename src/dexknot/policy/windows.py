@@ -19,6 +19,7 @@ import torch
 from torch.utils.data import Dataset
 
 from dexknot.io.demo_store import DemoStore
+from dexknot.policy.diffusion_policy import VALIDITY_FIELD
 
 # policy observation field -> store field
 STORE_FIELD = {"keypoints": "keypoints", "pointcloud": "pointcloud", "image": "image"}
@@ -49,7 +50,9 @@ class WindowDataset(Dataset):
 
     Item: ``{"obs": {"state": (T_obs, 26) float32, <obs_type>: (T_obs, ...)}, "action": (H, 26) float32}``;
     images are (T_obs, 3, h, w) uint8 (the policy normalises 0..255), clouds and keypoints
-    float32 metres.
+    float32 metres. Keypoint windows also hold ``keypoints_valid`` (T_obs, 10) float32 0/1, the
+    store's ``keypoints_valid`` flags, as :func:`dexknot.policy.closed_loop_inputs.policy_field`
+    gives them in closed loop (a policy without ``keypoint_validity`` ignores the field).
     """
 
     def __init__(self, store: DemoStore, episodes: Sequence[int], obs_type: str, n_obs_steps: int, horizon: int,
@@ -69,6 +72,10 @@ class WindowDataset(Dataset):
         if obs_type == "image":
             scene = np.ascontiguousarray(scene.transpose(0, 3, 1, 2))
         self.scene = torch.from_numpy(scene)
+        self.valid = None
+        if obs_type == "keypoints":
+            flags = np.asarray(store.data[VALIDITY_FIELD].get_orthogonal_selection((needed,)))
+            self.valid = torch.from_numpy(flags.astype(np.float32))
 
     def __len__(self) -> int:
         return len(self.obs_rows)
@@ -76,5 +83,7 @@ class WindowDataset(Dataset):
     def __getitem__(self, index: int) -> dict[str, Any]:
         obs_rows = torch.from_numpy(self.obs_rows[index])
         action_rows = torch.from_numpy(self.action_rows[index])
-        return {"obs": {"state": self.state[obs_rows], self.obs_type: self.scene[obs_rows]},
-                "action": self.action[action_rows]}
+        obs = {"state": self.state[obs_rows], self.obs_type: self.scene[obs_rows]}
+        if self.valid is not None:
+            obs[VALIDITY_FIELD] = self.valid[obs_rows]
+        return {"obs": obs, "action": self.action[action_rows]}

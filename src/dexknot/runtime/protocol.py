@@ -21,6 +21,11 @@ Observation (one binary frame, a map):
                        episode's DDIM noise and cloud fills (:mod:`dexknot.policy.closed_loop_inputs`),
                        so an episode repeats an in-process evaluation trial; absent = the
                        runtime's own seed per session and episode
+The robot sends camera frames, never keypoints: the runtime builds the policy's observation from
+them with the evaluation's code (:func:`dexknot.policy.closed_loop_inputs.policy_field`), for a
+keypoint policy the positions (10, 3) and, when the bundle's ``policy/config.json`` has
+``keypoint_validity`` (also in the server metadata), the 0/1 validity per keypoint (1 found this
+step, 0 stale: its last value held).
 Reply (binary frame): ``actions`` (n, 26) float32 (row 0 is this step's action; joint limits and
 the per-step change applied), ``bundle_version``, ``hold`` (bool), ``step`` and ``timing`` (ms).
 """

@@ -171,7 +171,8 @@ class Runtime:
         bundle = self.get_active().bundle
         config = bundle.policy.config
         return {"server": "dexknot", "protocol": "openpi-websocket", "bundle_version": bundle.version,
-                "method": bundle.runtime["method"], "obs_type": config.obs_type, "action_dim": config.action_dim,
+                "method": bundle.runtime["method"], "obs_type": config.obs_type,
+                "keypoint_validity": config.keypoint_validity, "action_dim": config.action_dim,
                 "horizon": config.horizon, "n_action_steps": config.n_action_steps,
                 "joint_names": bundle.runtime["joint_names"], "safety": bundle.runtime["safety"],
                 "observation_keys": ["state", "episode_start", "rgb", "depth", "intrinsics", "depth_scale",

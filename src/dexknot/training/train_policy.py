@@ -62,7 +62,8 @@ def policy_config(params: PolicyParams, method: str, store: DemoStore) -> Diffus
     net = params.network
     height, width = store.attrs["image_size"]
     return DiffusionPolicyConfig(
-        obs_type=choice.obs_type, head=choice.head, n_points=int(store.attrs["n_points"]),
+        obs_type=choice.obs_type, head=choice.head,
+        keypoint_validity=choice.obs_type == "keypoints" and params.obs.keypoint_validity, n_points=int(store.attrs["n_points"]),
         image_shape=(3, int(height), int(width)), n_obs_steps=net.n_obs_steps, horizon=net.horizon,
         n_action_steps=net.n_action_steps, d_model=net.d_model, n_layers=net.n_layers, n_heads=net.n_heads,
         mlp_ratio=net.mlp_ratio, dropout=net.dropout, attn_dropout=net.attn_dropout,
