@@ -48,6 +48,28 @@ def test_export_is_complete_and_loads(bundle: Path) -> None:
     assert loaded.version == manifest["bundle_version"]
 
 
+def test_the_bundle_records_keypoint_validity_and_refuses_observations_without_it(bundle: Path, tmp_path: Path) -> None:
+    import dataclasses
+
+    import torch
+
+    from dexknot.deploy.bundle import warm_up
+    from dexknot.policy.diffusion_policy import PolicyObservationError
+    from tests.deploy.bundle_data import TINY_POLICY
+
+    assert json.loads((bundle / "policy" / "config.json").read_text())["policy"]["keypoint_validity"] is True
+    loaded = load_bundle(bundle)
+    assert loaded.policy.config.keypoint_validity is True
+    assert warm_up(loaded) > 0  # the warm-up builds the observation the deployed policy reads
+    positions_only = {"state": torch.zeros(1, 1, 26), "keypoints": torch.zeros(1, 1, 10, 3)}
+    with pytest.raises(PolicyObservationError, match="missing field 'keypoints_valid'"):
+        loaded.policy.predict_action_chunk(positions_only)
+    # A bundle exported without the channel serves positions-only observations.
+    plain = load_bundle(make_bundle(tmp_path, policy_config=dataclasses.replace(TINY_POLICY, keypoint_validity=False)))
+    assert plain.policy.config.keypoint_validity is False and warm_up(plain) > 0
+    assert plain.policy.predict_action_chunk(positions_only).shape == (1, 8, 26)
+
+
 def test_same_content_same_version_other_weights_other_version(bundle: Path, tmp_path: Path) -> None:
     again = make_bundle(tmp_path / "again")
     other = make_bundle(tmp_path / "other", seed=1)

@@ -65,7 +65,7 @@ def test_ground_truth_keypoints_reach_the_policy_without_the_encoder(context) ->
     seen = []
 
     def chunk_policy(history):
-        seen.append(history["keypoints"].copy())
+        seen.append({name: value.copy() for name, value in history.items()})
         return np.zeros((4, 26), np.float32)
 
     # No encoder checkpoint is read: the diagnosis runs even before train_encoder.
@@ -75,7 +75,9 @@ def test_ground_truth_keypoints_reach_the_policy_without_the_encoder(context) ->
     truth = np.random.default_rng(0).normal(size=(10, 3))
     image = np.zeros((8, 8, 3), np.uint8)
     commander.command(StepObservation(0, np.zeros(26), truth, image, np.zeros((8, 8), np.uint16)))
-    np.testing.assert_array_equal(seen[0].reshape(-1, 10, 3)[-1], truth.astype(np.float32))
+    np.testing.assert_array_equal(seen[0]["keypoints"].reshape(-1, 10, 3)[-1], truth.astype(np.float32))
+    # Every true keypoint is valid, as the demos stage stores ground-truth keypoints.
+    np.testing.assert_array_equal(seen[0]["keypoints_valid"], np.ones((1, 10), np.float32))
     assert commander.keypoint_errors == [pytest.approx(0.0, abs=1e-6)]
 
 

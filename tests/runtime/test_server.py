@@ -78,6 +78,7 @@ def test_openpi_client_metadata_and_inference(served, bundles) -> None:
     metadata = client.get_server_metadata()
     assert metadata["bundle_version"] == _version(bundles[0])
     assert metadata["action_dim"] == 26 and metadata["protocol"] == "openpi-websocket"
+    assert metadata["keypoint_validity"] is True  # the bundle's policy reads a validity per keypoint
     for t, obs in enumerate(observations(5)):
         reply = client.infer(obs)
         _assert_safe(reply["actions"], obs["state"])

@@ -129,3 +129,41 @@ def test_the_watchdog_counts_to_the_frame_arrival_not_to_its_processing(active: 
     assert session.step(_obs(episode[1]), received)["hold"] is False
     clock.now = 2.0
     assert session.step(_obs(episode[2]), clock.now)["hold"] is True
+
+
+def test_the_policy_gets_the_evaluations_observation_with_the_validity_of_each_keypoint(active: ActiveBundle) -> None:
+    """The session's observation is ``policy_field``'s, bit for bit, as the in-process evaluation's
+    ``PolicyCommander`` builds it: positions and the online provider's own valid flags as 0/1."""
+    from dexknot.deploy.settings import keypoint_settings
+    from dexknot.perception.online_keypoints import OnlineKeypoints
+    from dexknot.policy.closed_loop_inputs import policy_field
+
+    bundle = active.bundle
+    assert bundle.policy.config.keypoint_validity
+    seen: list[dict] = []
+    session = PolicySession(lambda: active, seed=5)
+    raws = observations(6)
+    for raw in raws[3:]:  # no depth returns on the left half from step 3: the keypoints there cannot be lifted
+        raw["depth"] = raw["depth"].copy()
+        raw["depth"][:, : raw["depth"].shape[1] // 2] = 0
+    episode = [_obs(raw) for raw in raws]
+    for obs in episode:
+        session.step(obs)
+        seen.append({name: value.copy() for name, value in session._latest["field"].items()})
+    camera = PolicySession._camera(episode[0])
+    online = OnlineKeypoints(bundle.encoder, camera, keypoint_settings(bundle.runtime))
+    flags = []
+    for step, obs in enumerate(episode):
+        expected = policy_field("keypoints", obs.state, obs.rgb, obs.depth, camera, online, None,
+                                tuple(bundle.runtime["image_size"]), session.episode_seed, step)
+        assert sorted(seen[step]) == ["keypoints", "keypoints_valid", "state"]
+        for name, value in expected.items():
+            assert value.dtype == seen[step][name].dtype and np.array_equal(value, seen[step][name]), name
+        # since_valid is 0 exactly where the provider found the keypoint this step
+        np.testing.assert_array_equal(seen[step]["keypoints_valid"], (online.since_valid == 0).astype(np.float32))
+        flags.append(seen[step]["keypoints_valid"])
+    assert set(np.unique(np.concatenate(flags)).tolist()) == {0.0, 1.0}
+    stale = flags[3] == 0
+    assert flags[2].all() and stale.any()
+    # A stale keypoint holds its last value: only the flag tells the policy it was not seen.
+    np.testing.assert_array_equal(seen[3]["keypoints"][stale], seen[2]["keypoints"][stale])
