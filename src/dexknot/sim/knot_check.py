@@ -169,7 +169,7 @@ class RopeCrossing:
                 f"between physics substeps {self.sample} and {self.sample + 1}")
 
 
-def rope_crossings(path: np.ndarray, tolerance: float, min_separation: int = 3) -> list[RopeCrossing]:
+def rope_crossings(path: np.ndarray, tolerance: float) -> list[RopeCrossing]:
     """Centreline crossings of open ropes along a finely sampled motion: passages the linking number misses.
 
     Two centrelines cross when the signed volume ``((b0 - a0) . (a1 - a0) x (b1 - b0))`` of a pair
@@ -180,12 +180,14 @@ def rope_crossings(path: np.ndarray, tolerance: float, min_separation: int = 3) 
     with both legs within one control step (+1 then -1); this test does not, given samples close
     enough in time that each segment moves about linearly between two of them (physics substeps).
 
+    Only pairs of different ropes are tested: the world's handles do not collide with themselves
+    (``selfcollide="none"``, a cost choice), so a handle's two legs may pass through each other,
+    which changes neither handle's linking with the other nor what the tug can hold.
+
     Args:
         path: (S + 1, R, N, 3) the vertices of R ropes (N each, in order) at S + 1 instants, metres.
         tolerance: largest distance (m) of the two segments at the interpolated coplanar instant
             for it to count (the interpolation's error; far below a rope's diameter).
-        min_separation: pairs of one rope closer than this many segments along it are not tested
-            (neighbours share or nearly share a vertex).
     Returns:
         Every crossing found, in sample order.
     """
@@ -198,7 +200,7 @@ def rope_crossings(path: np.ndarray, tolerance: float, min_separation: int = 3) 
     rope_of = np.repeat(np.arange(ropes), n - 1)
     index_of = np.tile(np.arange(n - 1), ropes)
     first, second = np.triu_indices(ropes * (n - 1), k=1)
-    keep = (rope_of[first] != rope_of[second]) | (index_of[second] - index_of[first] >= min_separation)
+    keep = rope_of[first] != rope_of[second]
     first, second = first[keep], second[keep]
     # Only pairs that can touch in this motion: a segment stays within its vertices' largest excursion
     # from sample 0, so two that meet were at most the sum of theirs (plus the tolerance) apart there.
