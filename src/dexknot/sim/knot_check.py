@@ -33,6 +33,7 @@ fraction >= ``knot.inner_fraction`` is on the inner part.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -197,11 +198,7 @@ def rope_crossings(path: np.ndarray, tolerance: float) -> list[RopeCrossing]:
         return []
     starts = path[:, :, :-1].reshape(samples, ropes * (n - 1), 3)  # (S+1, G, 3)
     ends = path[:, :, 1:].reshape(samples, ropes * (n - 1), 3)
-    rope_of = np.repeat(np.arange(ropes), n - 1)
-    index_of = np.tile(np.arange(n - 1), ropes)
-    first, second = np.triu_indices(ropes * (n - 1), k=1)
-    keep = rope_of[first] != rope_of[second]
-    first, second = first[keep], second[keep]
+    rope_of, index_of, first, second = _rope_pairs(ropes, n - 1)
     # Only pairs that can touch in this motion: a segment stays within its vertices' largest excursion
     # from sample 0, so two that meet were at most the sum of theirs (plus the tolerance) apart there.
     excursion = np.linalg.norm(path - path[:1], axis=-1).max(axis=0)  # (R, N)
@@ -229,6 +226,17 @@ def rope_crossings(path: np.ndarray, tolerance: float) -> list[RopeCrossing]:
         found.append(RopeCrossing(int(sample[c]), (int(rope_of[i]), int(index_of[i])),
                                   (int(rope_of[j]), int(index_of[j])), (round(float(s[c]), 3), round(float(t[c]), 3))))
     return sorted(found, key=lambda c: c.sample)
+
+
+@functools.lru_cache(maxsize=8)
+def _rope_pairs(ropes: int, segments: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Rope and index of each of ``ropes * segments`` segments, and the (first, second) segment pairs of
+    different ropes; cached: the episode loop asks for the same shape every control step."""
+    rope_of = np.repeat(np.arange(ropes), segments)
+    index_of = np.tile(np.arange(segments), ropes)
+    first, second = np.triu_indices(ropes * segments, k=1)
+    keep = rope_of[first] != rope_of[second]
+    return rope_of, index_of, first[keep], second[keep]
 
 
 def _segment_closest(a0: np.ndarray, da: np.ndarray, b0: np.ndarray,
