@@ -465,6 +465,7 @@ policy:
     attn_dropout: 0.1
     unet_down_dims: [256, 512, 1024]
     image_base_width: 64
+    image_crop_fraction: 0.9   # DP's random crop in training, centre crop at inference
     num_train_timesteps: 100
     num_inference_steps: 10
   train:

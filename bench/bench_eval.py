@@ -62,6 +62,7 @@ def untrained_models(params, folder: Path) -> tuple[str, str, str]:
             image_shape=(3, int(height), int(width)), n_obs_steps=net.n_obs_steps, horizon=net.horizon,
             n_action_steps=net.n_action_steps, d_model=net.d_model, n_layers=net.n_layers, n_heads=net.n_heads,
             unet_down_dims=tuple(net.unet_down_dims), image_base_width=net.image_base_width,
+            image_crop_fraction=net.image_crop_fraction,
             num_train_timesteps=net.num_train_timesteps, num_inference_steps=net.num_inference_steps)
         policy = DiffusionPolicy(config, JOINT_LIMITS)
         shapes = {"state": (26,), "action": (26,), "keypoints": (10, 3), "pointcloud": (3,)}

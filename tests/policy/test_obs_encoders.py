@@ -95,3 +95,26 @@ def test_encoders_name_bad_fields() -> None:
         encoder({"keypoints": torch.randn(1, 1, 10, 3)})
     with pytest.raises(ValueError, match="disagree"):
         encoder({"keypoints": torch.randn(2, 1, 10, 3), "state": torch.randn(1, 1, 26)})
+
+
+def test_image_crop_is_random_per_image_in_training_and_centred_at_inference() -> None:
+    encoder = ResNetImageEncoder(image_shape=(3, 20, 30), base_width=8, group_size=4, n_spatial_keypoints=4,
+                                 feature_dim=8, state_hidden=(8,), crop_fraction=0.9)
+    assert encoder.crop_shape == (18, 27)
+    # Each pixel holds its own coordinates, so a crop tells where it was cut.
+    rows, cols = torch.meshgrid(torch.arange(20.0), torch.arange(30.0), indexing="ij")
+    images = torch.stack([rows, cols, rows + cols]).expand(64, 3, 20, 30)
+    torch.manual_seed(0)
+    crops = encoder.train().crop(images)
+    assert crops.shape == (64, 3, 18, 27)
+    top, left = crops[:, 0, 0, 0], crops[:, 1, 0, 0]
+    assert torch.equal(crops, torch.stack([images[0, :, int(t):int(t) + 18, int(x):int(x) + 27]
+                                           for t, x in zip(top, left)]))
+    assert len(set(zip(top.tolist(), left.tolist()))) > 10 and 0 <= top.min() and top.max() <= 2 and left.max() <= 3
+    centred = encoder.eval().crop(images)
+    assert torch.equal(centred, images[:, :, 1:19, 1:28])
+    uncropped = ResNetImageEncoder(image_shape=(3, 20, 30), base_width=8, group_size=4, n_spatial_keypoints=4,
+                                   feature_dim=8, state_hidden=(8,))
+    assert uncropped.train().crop(images) is images
+    with pytest.raises(ValueError, match="crop_fraction"):
+        ResNetImageEncoder(image_shape=(3, 20, 30), crop_fraction=0.0)

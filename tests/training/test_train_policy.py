@@ -115,6 +115,7 @@ def test_each_method_trains_validates_and_exports(store_dir: Path, tmp_path: Pat
     config = json.loads((tmp_path / "policy" / method / "config.json").read_text())
     assert config["metadata"]["method"] == method and config["metadata"]["params"] == {"note": "test"}
     assert exported.config.obs_type == {"dexknot": "keypoints", "dp3": "pointcloud", "dp": "image"}[method]
+    assert exported.config.image_crop_fraction == TINY_NETWORK.image_crop_fraction == 0.9  # DP's crop (params)
     store = DemoStore.open(store_dir)
     stats = store.normalizer["fields"]["action"]
     np.testing.assert_allclose(exported.normalizer["action"].min.numpy(), stats["min"], rtol=1e-6)

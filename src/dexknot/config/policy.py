@@ -91,6 +91,10 @@ class PolicyNetworkParams:
     attn_dropout: float = param(0.1, min=0.0, max=0.9, help="DiT attention dropout")
     unet_down_dims: list[int] = param([256, 512, 1024], min=8, max=4096, help="U-Net head channels per level")
     image_base_width: int = param(64, min=8, max=512, help="DP ResNet-18 stem width (64 = ResNet-18)")
+    image_crop_fraction: float = param(0.9, min=0.05, max=1.0,
+                                       help="DP's crop augmentation: each side cut to this fraction, at a random "
+                                            "offset in training and centred at inference (Diffusion Policy's "
+                                            "real-robot configs: 216x288 of 240x320 = 0.9; 1: no crop)")
     num_train_timesteps: int = param(100, min=1, max=10000, help="DDPM training steps (squared-cosine schedule)")
     num_inference_steps: int = param(10, min=1, max=10000,
                                      help="DDIM denoising steps per action chunk at inference: stored with the "

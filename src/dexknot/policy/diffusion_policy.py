@@ -92,6 +92,9 @@ class DiffusionPolicyConfig:
     point_dims: tuple[int, ...] = (64, 128, 256)
     point_out_dim: int = 64
     image_base_width: int = 64
+    # Diffusion Policy's crop augmentation (random in training, centre at inference); 1 = none, so a
+    # config.json written before the field existed loads as what it was trained as.
+    image_crop_fraction: float = 1.0
     image_group_size: int = 16
     spatial_keypoints: int = 32
     image_feature_dim: int = 64
@@ -151,6 +154,7 @@ class DiffusionPolicyConfig:
         need(0.0 <= self.dropout < 1.0, "dropout", "0 <= dropout < 1")
         need(0.0 <= self.attn_dropout < 1.0, "attn_dropout", "0 <= attn_dropout < 1")
         need(self.image_shape[0] == 3 and min(self.image_shape) >= 1, "image_shape", "(3, H, W)")
+        need(0.0 < self.image_crop_fraction <= 1.0, "image_crop_fraction", "0 < fraction <= 1 (1: no crop)")
         need(self.num_inference_steps <= self.num_train_timesteps, "num_inference_steps",
              f"<= num_train_timesteps ({self.num_train_timesteps})")
         need(self.beta_schedule in ("linear", "scaled_linear", "squaredcos_cap_v2"), "beta_schedule",
@@ -202,7 +206,8 @@ def build_encoder(config: DiffusionPolicyConfig) -> ObsEncoder:
         return DP3PointEncoder(point_dims=config.point_dims, out_dim=config.point_out_dim, **common)
     return ResNetImageEncoder(image_shape=config.image_shape, base_width=config.image_base_width,
                               group_size=config.image_group_size, n_spatial_keypoints=config.spatial_keypoints,
-                              feature_dim=config.image_feature_dim, **common)
+                              feature_dim=config.image_feature_dim, crop_fraction=config.image_crop_fraction,
+                              **common)
 
 
 def build_head(config: DiffusionPolicyConfig) -> nn.Module:

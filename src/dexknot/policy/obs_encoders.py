@@ -192,6 +192,11 @@ class ResNetImageEncoder(ObsEncoder):
 
     Trained from scratch (no pretrained weights offline). ``base_width = 64`` is
     ResNet-18's; smaller widths give a cheaper network of the same shape.
+
+    ``crop_fraction < 1`` is Diffusion Policy's crop augmentation (robomimic's ``CropRandomizer``,
+    ``crop_shape`` 90 % of each side in its real-robot configs): in training every image is cut to
+    ``round(fraction * H) x round(fraction * W)`` at a random position of its own, at inference at
+    the centre, so the network always sees the crop size.
     """
 
     obs_key = "image"
@@ -199,11 +204,14 @@ class ResNetImageEncoder(ObsEncoder):
     def __init__(self, image_shape: Sequence[int] = (3, 96, 128), state_dim: int = 26, d_model: int = 256,
                  base_width: int = 64, blocks_per_stage: Sequence[int] = (2, 2, 2, 2), group_size: int = 16,
                  n_spatial_keypoints: int = 32, feature_dim: int = 64,
-                 state_hidden: Sequence[int] = (256,)) -> None:
+                 state_hidden: Sequence[int] = (256,), crop_fraction: float = 1.0) -> None:
         super().__init__(state_dim, d_model, state_hidden)
         self.image_shape = tuple(int(s) for s in image_shape)
         if len(self.image_shape) != 3 or self.image_shape[0] != 3:
             raise ValueError(f"image_shape: expected (3, H, W), got {self.image_shape}")
+        if not 0.0 < crop_fraction <= 1.0:
+            raise ValueError(f"crop_fraction: expected in (0, 1], got {crop_fraction}")
+        self.crop_shape = tuple(max(1, round(crop_fraction * s)) for s in self.image_shape[1:])
         self.stem = nn.Sequential(nn.Conv2d(3, base_width, 7, stride=2, padding=3, bias=False),
                                   _group_norm(base_width, group_size), nn.ReLU(),
                                   nn.MaxPool2d(3, stride=2, padding=1))
@@ -223,5 +231,20 @@ class ResNetImageEncoder(ObsEncoder):
     def check_scene(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
         return _check(obs, "image", 5, self.image_shape)
 
+    def crop(self, x: torch.Tensor) -> torch.Tensor:
+        """``(N, 3, H, W)`` -> ``(N, 3, h, w)``: each image at its own random offset in training, centred otherwise."""
+        (height, width), (h, w) = x.shape[-2:], self.crop_shape
+        if (h, w) == (height, width):
+            return x
+        if not self.training:
+            top, left = (height - h) // 2, (width - w) // 2
+            return x[..., top:top + h, left:left + w]
+        n = x.shape[0]
+        top = torch.randint(0, height - h + 1, (n, 1, 1), device=x.device)
+        left = torch.randint(0, width - w + 1, (n, 1, 1), device=x.device)
+        rows = top + torch.arange(h, device=x.device).view(1, h, 1)  # (N, h, 1)
+        cols = left + torch.arange(w, device=x.device).view(1, 1, w)  # (N, 1, w)
+        return x[torch.arange(n, device=x.device).view(n, 1, 1), :, rows, cols].permute(0, 3, 1, 2)
+
     def encode_scene(self, x: torch.Tensor) -> torch.Tensor:
-        return self.to_token(self.feature(self.pool(self.stages(self.stem(x)))))
+        return self.to_token(self.feature(self.pool(self.stages(self.stem(self.crop(x))))))

@@ -68,7 +68,7 @@ def policy_config(params: PolicyParams, method: str, store: DemoStore) -> Diffus
         n_action_steps=net.n_action_steps, d_model=net.d_model, n_layers=net.n_layers, n_heads=net.n_heads,
         mlp_ratio=net.mlp_ratio, dropout=net.dropout, attn_dropout=net.attn_dropout,
         unet_down_dims=tuple(net.unet_down_dims), image_base_width=net.image_base_width,
-        num_train_timesteps=net.num_train_timesteps, num_inference_steps=net.num_inference_steps,
+        image_crop_fraction=net.image_crop_fraction, num_train_timesteps=net.num_train_timesteps, num_inference_steps=net.num_inference_steps,
         normalizer_eps=float(store.normalizer["eps"]))
 
 
