@@ -78,3 +78,21 @@ def test_clasp_plan_ties_a_knot_that_holds_the_tug(catalog) -> None:
     assert clasp.knot.tug["holds"] and clasp.knot.tug["confirm"]["holds"]
     assert clasp.knot.tug["min_distance"] < KnotParams().tug_contact_distance
     assert not results["thread_hook"].knot.success
+
+
+def test_both_plans_open_the_right_hand_with_the_same_grasp_and_threading(catalog) -> None:
+    # One _grasp_and_thread serves both plans: with the same grasp fraction and untimed phases the right hand's
+    # first five segments (approach, pinch, close, before the eye, through it) give the same waypoints.
+    world = build_robot_world(catalog.bags["bag04"], "VC", SynthParams(catalog=str(CATALOG)), RobotParams(), KnotParams(),
+                              np.random.default_rng(2))
+    openings = {}
+    for plan in ("clasp", "thread_hook"):
+        params = ExpertScriptParams(plan=plan, timing_jitter=0.0, clasp_grasp_fraction=0.4, right_grasp_fraction=0.4)
+        expert = ScriptedExpert(world, params, 160, np.random.default_rng(7))
+        segments = expert.plan["right"][:5]
+        openings[plan] = [(s.end, s.closure, s.track, s.grasp, None if s.target is None else s.target())
+                          for s in segments]
+    assert [o[:4] for o in openings["clasp"]] == [o[:4] for o in openings["thread_hook"]]
+    for (*_, a), (*_, b) in zip(openings["clasp"], openings["thread_hook"]):
+        assert (a is None and b is None) or np.array_equal(a, b)
+    assert openings["clasp"][4][4] is not None and openings["clasp"][3][2]

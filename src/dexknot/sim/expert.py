@@ -186,6 +186,33 @@ class ScriptedExpert:
         return base + behind * self._eye_normal + toward_right * self._toward_right() + np.array([0.0, 0.0, up])
 
     # ----- the plan -----
+    def _pinch(self, grasp: Target, handle: str, t_grasp: int, close: int) -> list[Segment]:
+        """Reach for ``grasp()`` (followed every step), from ``approach`` off it, and close on it by ``t_grasp``.
+
+        Three segments: to ``approach`` (bag frame, m) off the moving grasp point by ``t_grasp - close - 2``,
+        onto it by ``t_grasp - close`` (the hand names ``handle`` to the grasp controller from the first),
+        then the closure ramps to 1 over the last ``close`` steps.
+        """
+        approach = np.asarray(self.params.approach, float)
+        return [
+            Segment(t_grasp - close - 2, lambda: grasp() + self._bag(approach), 0.0, track=True, grasp=handle),
+            Segment(t_grasp - close, grasp, 0.0, track=True),
+            Segment(t_grasp, None, 1.0),
+        ]
+
+    def _grasp_and_thread(self, grasp_bight: Target, eye_jitter: np.ndarray, t_grasp: int, close: int,
+                          t_present: int, t_thread: int) -> list[Segment]:
+        """The right hand's opening of both plans: pinch the bight, hold it before the left eye, push it through.
+
+        ``eye_jitter`` (3,) (m) offsets both eye waypoints; the hand follows the eye while the left hand lifts it
+        (to ``t_present``), then pushes along the eye's normal by ``t_thread`` (fixing ``_eye_normal``).
+        """
+        return [
+            *self._pinch(grasp_bight, "right", t_grasp, close),
+            Segment(t_present, lambda: self._before_eye() + eye_jitter, 1.0, track=True),
+            Segment(t_thread, lambda: self._through_eye() + eye_jitter, 1.0),
+        ]
+
     def _plan(self) -> dict[str, list[Segment]]:
         if self.params.plan == "clasp":
             return self._clasp_plan()
@@ -209,16 +236,13 @@ class ScriptedExpert:
         t_over = max(at(p.t_clasp_over), t_up + 1)
         t_down = max(at(p.t_clasp_down), t_over + 1)
         t_pull = min(max(at(p.t_clasp_pull), t_down + 1), n - 1)
-        approach = np.asarray(p.approach, float)
         jit = {k: self._jitter() for k in ("apex", "bight", "eye", "present")}
         grasp_apex: Target = lambda: self._keypoints()[2] + jit["apex"]
         grasp_bight: Target = lambda: self._vertex("right", p.clasp_grasp_fraction) + jit["bight"]
         a, h, rest = p.clasp_offset, p.clasp_over_height, p.clasp_rest_height
         back, lift = p.clasp_pull_back, p.clasp_pull_up
         left = [
-            Segment(t_grasp - close - 2, lambda: grasp_apex() + self._bag(approach), 0.0, track=True, grasp="left"),
-            Segment(t_grasp - close, grasp_apex, 0.0, track=True),
-            Segment(t_grasp, None, 1.0),
+            *self._pinch(grasp_apex, "left", t_grasp, close),
             Segment(t_present, lambda: self._present_point() + p.clasp_lean * self._toward_right() + jit["present"],
                     1.0),
             Segment(t_thread, None, 1.0),
@@ -228,11 +252,7 @@ class ScriptedExpert:
             Segment(n, None, 1.0),
         ]
         right = [
-            Segment(t_grasp - close - 2, lambda: grasp_bight() + self._bag(approach), 0.0, track=True, grasp="right"),
-            Segment(t_grasp - close, grasp_bight, 0.0, track=True),
-            Segment(t_grasp, None, 1.0),
-            Segment(t_present, lambda: self._before_eye() + jit["eye"], 1.0, track=True),
-            Segment(t_thread, lambda: self._through_eye() + jit["eye"], 1.0),
+            *self._grasp_and_thread(grasp_bight, jit["eye"], t_grasp, close, t_present, t_thread),
             Segment(t_lower, None, 1.0),
             Segment(t_up, lambda: self._clasp_point(a, 0.0, h, over=True), 1.0, yield_to_stretch=True),
             Segment(t_over, lambda: self._clasp_point(-a, 0.0, h, over=True), 1.0, yield_to_stretch=True),
@@ -258,7 +278,6 @@ class ScriptedExpert:
         t_hook = max(t_hook, t_thread + 2)
         t_regrasp = max(t_regrasp, t_hook + close + 2)
         t_pull = min(max(t_pull, t_regrasp + close + 1), n)
-        approach = np.asarray(p.approach, float)
         jit = {k: self._jitter() for k in ("apex", "bight", "eye", "hook", "outer", "pull_l", "pull_r", "present")}
         grasp_apex: Target = lambda: self._keypoints()[2] + jit["apex"]
         grasp_bight: Target = lambda: self._vertex("right", p.right_grasp_fraction) + jit["bight"]
@@ -266,26 +285,17 @@ class ScriptedExpert:
         hold: dict[str, Target] = {s: (lambda s=s: self.world.site(s, "pinch")) for s in SIDES}
         hook: Target = lambda: self._hook_point() + jit["hook"]
         left = [
-            Segment(t_grasp - close - 2, lambda: grasp_apex() + self._bag(approach), 0.0, track=True, grasp="left"),
-            Segment(t_grasp - close, grasp_apex, 0.0, track=True),
-            Segment(t_grasp, None, 1.0),
+            *self._pinch(grasp_apex, "left", t_grasp, close),
             Segment(t_present, lambda: self._present_point() + jit["present"], 1.0),
             Segment(t_hook - close, None, 1.0),
             Segment(t_hook, None, 0.0),
-            Segment(t_regrasp - close - 2, lambda: grasp_outer() + self._bag(approach), 0.0, track=True,
-                    grasp="right"),
-            Segment(t_regrasp - close, grasp_outer, 0.0, track=True),
-            Segment(t_regrasp, None, 1.0),
+            *self._pinch(grasp_outer, "right", t_regrasp, close),
             Segment(t_pull, lambda: hold["left"]() + self._bag(p.pull_left) + jit["pull_l"], 1.0,
                     yield_to_stretch=True),
             Segment(n, None, 1.0, yield_to_stretch=True),
         ]
         right = [
-            Segment(t_grasp - close - 2, lambda: grasp_bight() + self._bag(approach), 0.0, track=True, grasp="right"),
-            Segment(t_grasp - close, grasp_bight, 0.0, track=True),
-            Segment(t_grasp, None, 1.0),
-            Segment(t_present, lambda: self._before_eye() + jit["eye"], 1.0, track=True),
-            Segment(t_thread, lambda: self._through_eye() + jit["eye"], 1.0),
+            *self._grasp_and_thread(grasp_bight, jit["eye"], t_grasp, close, t_present, t_thread),
             Segment(t_hook, hook, 1.0),
             Segment(t_regrasp, hook, 1.0, track=True),
             Segment(t_pull, lambda: hook() + self._bag(p.pull_right) + jit["pull_r"], 1.0, track=True,
