@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 import shutil
 import subprocess
+from dataclasses import dataclass
 from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -66,3 +67,41 @@ def catalog():
     from dexknot.sim.catalog import load_catalog
 
     return load_catalog(CATALOG)
+
+
+@dataclass
+class RobotOverBag:
+    """A settled robot world (bag01, VC) with the right hand swung over the bag, and its head camera.
+
+    The hand occludes part of the bag: depth images of it have occlusion edges between robot, bag and table.
+    """
+
+    synth: object  # SynthParams of the shipped catalog
+    world: object  # dexknot.sim.robot_world.RobotWorld, forwarded at the posture
+    camera: object  # dexknot.sim.camera.HeadCamera "head" (closed after the test)
+
+
+@pytest.fixture
+def robot_over_bag(catalog):
+    """The robot-over-bag scene shared by the camera and self-filter tests (imports sim lazily: mujoco)."""
+    import mujoco
+
+    import dexknot.sim  # noqa: F401  (selects MUJOCO_GL=egl before mujoco renders)
+    from dexknot.config import KnotParams, RobotParams, SynthParams
+    from dexknot.core.joints import joint_slice
+    from dexknot.robot.model import home_posture
+    from dexknot.sim.camera import HeadCamera
+    from dexknot.sim.robot_world import build_robot_world
+
+    synth = SynthParams(catalog=str(CATALOG))
+    world = build_robot_world(catalog.bags["bag01"], "VC", synth, RobotParams(), KnotParams(), np.random.default_rng(5))
+    state = home_posture(RobotParams())
+    # The shoulder pitch brings the right hand over the bag.
+    state[joint_slice("right", "arm").start + 1] += 0.5
+    world.robot.set_qpos(world.data, state)
+    mujoco.mj_forward(world.model, world.data)
+    camera = HeadCamera(world.model, "head", synth.world.zfar)
+    try:
+        yield RobotOverBag(synth, world, camera)
+    finally:
+        camera.close()

@@ -2,19 +2,15 @@
 
 from __future__ import annotations
 
-import mujoco
 import numpy as np
 import pytest
 
 import dexknot.sim  # noqa: F401  (selects MUJOCO_GL=egl before mujoco is imported)
-from dexknot.config import KnotParams, RobotParams, SynthParams
+from dexknot.config import RobotParams
 from dexknot.core.joints import SIDES, joint_slice
 from dexknot.perception.self_filter import RobotSelfFilter, _box_sdf, _capsule_sdf, _cylinder_sdf
 from dexknot.robot.model import home_posture
-from dexknot.sim.camera import LABEL_BAG, LABEL_LEFT_HANDLE, LABEL_RIGHT_HANDLE, HeadCamera, camera_to_base
-from dexknot.sim.catalog import load_catalog
-from dexknot.sim.robot_world import build_robot_world
-from tests.conftest import CATALOG
+from dexknot.sim.camera import LABEL_BAG, LABEL_LEFT_HANDLE, LABEL_RIGHT_HANDLE, camera_to_base
 
 
 def test_primitive_signed_distances_against_closed_forms() -> None:
@@ -64,19 +60,9 @@ def test_a_bad_state_is_named(self_filter) -> None:
         RobotSelfFilter(RobotParams(), margin_m=-0.01)
 
 
-def test_the_rendered_robot_is_masked_and_the_bag_kept(self_filter) -> None:
-    synth = SynthParams(catalog=str(CATALOG))
-    world = build_robot_world(load_catalog(CATALOG).bags["bag01"], "VC", synth, RobotParams(), KnotParams(), np.random.default_rng(5))
-    state = home_posture(RobotParams())
-    # Bring the right hand over the bag so that it occludes part of it.
-    state[joint_slice("right", "arm").start + 1] += 0.5
-    world.robot.set_qpos(world.data, state)
-    mujoco.mj_forward(world.model, world.data)
-    camera = HeadCamera(world.model, "head", synth.world.zfar)
-    try:
-        frame = camera.render(world.data)
-    finally:
-        camera.close()
+def test_the_rendered_robot_is_masked_and_the_bag_kept(self_filter, robot_over_bag) -> None:
+    synth, world, camera = robot_over_bag.synth, robot_over_bag.world, robot_over_bag.camera
+    frame = camera.render(world.data)
     depth = np.round(frame.depth * 1000.0).astype(np.uint16)
     to_base = camera_to_base(world.data, "head")
     box_min, box_max = np.array([0.15, -0.6, synth.world.table_height + 0.005]), np.array([1.05, 0.6, 1.5])
