@@ -395,6 +395,23 @@ def test_lightning_logger_writes_into_the_stage_run(repo):
     assert len(client.search_runs([run.experiment_id], filter_string="tags.`dexknot.stage` = 'train'")) == 1
 
 
+def test_lightning_logger_leaves_mlflows_process_wide_tracking_uri_alone(repo, monkeypatch):
+    # Lightning's MLFlowLogger sets mlflow's global tracking URI (and MLFLOW_TRACKING_URI) when it first
+    # touches its client; left set, a later registry lookup in the same process (models:/... in the deploy
+    # stage) went to this run's store instead of the one its environment names.
+    import mlflow
+
+    monkeypatch.delenv("MLFLOW_TRACKING_URI", raising=False)
+    before = mlflow.get_tracking_uri()
+    with tracking.stage_run("train", {"lr": 0.1}, experiment="lightning-global", repo_root=repo) as run:
+        pl_logger = tracking.lightning_logger(run)
+        pl_logger.log_metrics({"direct": 1.0}, step=0)
+        assert pl_logger.experiment.get_run(run.run_id).info.run_id == run.run_id
+    assert "MLFLOW_TRACKING_URI" not in os.environ
+    assert mlflow.get_tracking_uri() == before != run.tracking_uri
+    assert [m.value for m in _client(run.tracking_uri).get_metric_history(run.run_id, "direct")] == [1.0]
+
+
 def _free_port() -> int:
     with socket.socket() as sock:
         sock.bind(("127.0.0.1", 0))

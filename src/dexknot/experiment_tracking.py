@@ -732,4 +732,32 @@ def lightning_logger(run: StageRun | ReplicaRun, prefix: str = "") -> MLFlowLogg
 
     if isinstance(run, ReplicaRun):
         return False
-    return MLFlowLogger(tracking_uri=run.tracking_uri, run_id=run.run_id, prefix=prefix, log_model=False)
+    pl_logger = MLFlowLogger(tracking_uri=run.tracking_uri, run_id=run.run_id, prefix=prefix, log_model=False)
+    # The logger sets mlflow's process-wide tracking URI the first time it touches its client (and only then):
+    # touched here, with that URI put back, no later lookup in this process (a models:/ download) is sent to
+    # this run's store instead of the one the environment names.
+    with _process_tracking_uri_kept():
+        _ = pl_logger.experiment
+    return pl_logger
+
+
+@contextlib.contextmanager
+def _process_tracking_uri_kept() -> Iterator[None]:
+    """Put mlflow's process-wide tracking URI back as it was on exit: its module global and ``MLFLOW_TRACKING_URI``.
+
+    ``mlflow.set_tracking_uri`` writes both (the variable for subprocesses) and unsets the variable when given
+    None, so each is saved and restored on its own. The module global is private (mlflow pinned in pyproject).
+    """
+    import mlflow
+    from mlflow.tracking._tracking_service import utils as tracking_utils
+
+    saved_uri = tracking_utils._tracking_uri
+    saved_env = os.environ.get("MLFLOW_TRACKING_URI")
+    try:
+        yield
+    finally:
+        mlflow.set_tracking_uri(saved_uri)
+        if saved_env is None:
+            os.environ.pop("MLFLOW_TRACKING_URI", None)
+        else:
+            os.environ["MLFLOW_TRACKING_URI"] = saved_env
