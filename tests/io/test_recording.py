@@ -58,6 +58,29 @@ def _truncated_jpeg(recording: Path, index: int) -> None:
     (recording / "rgb" / f"{index:06d}.jpg").write_bytes(data.tobytes()[: int(data.size * 0.6)])
 
 
+
+def _corrupt_jpeg_scan(recording: Path, index: int, fill: str) -> None:
+    """Replace a PNG colour frame by a JPEG whose entropy-coded data is damaged, every marker intact.
+
+    ``fill``: "zeros" overwrites the middle third of the scan with zero bytes, "noise" 40 bytes with random ones.
+    Either decodes in OpenCV to an image of the right size, with a libjpeg warning only (here: extraneous
+    bytes before the end marker; a damaged scan can as well end early, "premature end of data segment").
+    """
+    png = recording / "rgb" / f"{index:06d}.png"
+    ok, encoded = cv2.imencode(".jpg", cv2.imread(str(png)))
+    data = bytearray(encoded.tobytes())
+    sos = data.index(b"\xff\xda")
+    start, end = sos + 2 + int.from_bytes(data[sos + 2:sos + 4], "big"), len(data) - 2
+    third = (end - start) // 3
+    if fill == "zeros":
+        data[start + third:start + 2 * third] = bytes(third)
+    else:
+        data[start + third:start + third + 40] = np.random.default_rng(0).integers(0, 255, 40, np.uint8).tobytes()
+    assert ok and data.endswith(b"\xff\xd9") and data.count(b"\xff\xda") == 1
+    assert cv2.imdecode(np.frombuffer(bytes(data), np.uint8), cv2.IMREAD_UNCHANGED).shape == (48, 64, 3)
+    png.unlink()
+    (recording / "rgb" / f"{index:06d}.jpg").write_bytes(bytes(data))
+
 @pytest.mark.parametrize(("edit", "field", "words"), [
     (lambda r: (r / "depth" / "000002.png").unlink(), "depth/", "frame-count mismatch"),
     (lambda r: shutil.rmtree(r / "depth"), "depth/", "no depth frames"),
@@ -77,6 +100,9 @@ def _truncated_jpeg(recording: Path, index: int) -> None:
     (lambda r: (r / "meta.json").write_text("{not json"), "meta.json", "not valid JSON"),
     # Issue 21.2: a truncated JPEG decoded with grey rows and exit 0.
     (lambda r: _truncated_jpeg(r, 1), "rgb/000001.jpg", "truncated JPEG"),
+    # A damaged scan with its markers intact decoded with wrong pixels and exit 0.
+    (lambda r: _corrupt_jpeg_scan(r, 2, "zeros"), "rgb/000002.jpg", "corrupt JPEG data"),
+    (lambda r: _corrupt_jpeg_scan(r, 0, "noise"), "rgb/000000.jpg", "corrupt JPEG data"),
     (lambda r: (r / "depth" / "000002.png").write_bytes((r / "depth" / "000002.png").read_bytes()[:-20]),
      "depth/000002.png", "unreadable or truncated"),
     # Issue 21.5 and 21.6: meaning checked, by name.

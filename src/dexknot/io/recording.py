@@ -15,10 +15,15 @@ streamed (:meth:`FolderRecording.frames`) so long videos need not fit in memory.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import math
+import os
 import re
+import sys
+import tempfile
+import threading
 import zipfile
 from collections.abc import Iterator, Mapping
 from dataclasses import asdict, dataclass
@@ -41,6 +46,10 @@ DEFORMATIONS = DEFORMATION_LABELS
 RGB_SUFFIXES = (".png", ".jpg", ".jpeg")
 JPEG_SUFFIXES = (".jpg", ".jpeg")
 _JPEG_SOI, _JPEG_EOI = b"\xff\xd8", b"\xff\xd9"
+# libjpeg's warnings (jerror.h JWRN_*) that the image data itself is damaged: it decodes on, with wrong pixels.
+_LIBJPEG_CORRUPTION = re.compile(r"^(?:Corrupt JPEG data|Premature end of JPEG file|Invalid SOS parameters"
+                                 r"|Inconsistent progression sequence).*$", re.MULTILINE)
+_FD2_LOCK = threading.Lock()
 GROUND_TRUTH_FILE = "gt/ground_truth.npz"
 _FRAME_NAME = re.compile(r"^(\d+)$")
 META_KEYS = ("format_version", "bag_id", "deformation", "fps", "intrinsics", "depth_scale", "camera_to_base",
@@ -333,6 +342,53 @@ def check_jpeg_complete(data: bytes, recording: Path, field: str) -> None:
         raise RecordingError(recording, field, f"truncated JPEG: no end-of-image marker ({len(data)} bytes)")
 
 
+@contextlib.contextmanager
+def _fd2_captured() -> Iterator[list[str]]:
+    """Collect what is written to file descriptor 2 meanwhile (C libraries' stderr); one string in the list on exit.
+
+    The descriptor is process-wide: the lock keeps two captures apart, and what else was written to it in the
+    window (another thread's log line) is for the caller to pass on.
+    """
+    captured: list[str] = []
+    with _FD2_LOCK, tempfile.TemporaryFile() as sink:
+        if sys.stderr is not None:
+            sys.stderr.flush()
+        saved = os.dup(2)
+        os.dup2(sink.fileno(), 2)
+        try:
+            yield captured
+        finally:
+            if sys.stderr is not None:
+                sys.stderr.flush()
+            os.dup2(saved, 2)
+            os.close(saved)
+            sink.seek(0)
+            captured.append(sink.read().decode(errors="replace"))
+
+
+def decode_jpeg(data: bytes, recording: Path, field: str) -> np.ndarray | None:
+    """The BGR image of JPEG bytes as ``cv2.imdecode`` gives it (None: undecodable); refuses a damaged file.
+
+    Refused (RecordingError naming ``field``): no start/end marker (:func:`check_jpeg_complete`), and damaged
+    entropy-coded data with every marker intact. libjpeg decodes the latter to an image of the right size
+    with wrong pixels and says so only as a warning on stderr ("Corrupt JPEG data: premature end of data
+    segment", "... extraneous bytes before marker 0xd9", "... bad Huffman code"); OpenCV and Pillow both
+    return that image as whole, and neither exposes the warning, so it is read from file descriptor 2.
+    """
+    check_jpeg_complete(data, recording, field)
+    with _fd2_captured() as captured:
+        bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    text = captured[0]
+    corruption = _LIBJPEG_CORRUPTION.search(text)
+    rest = _LIBJPEG_CORRUPTION.sub("", text).strip()
+    if rest:
+        os.write(2, (rest + "\n").encode())
+    if corruption is not None:
+        raise RecordingError(recording, field, f"corrupt JPEG data: libjpeg decodes it with wrong pixels "
+                                               f"({corruption.group(0).strip()})")
+    return bgr
+
+
 def check_rgb_frame(image: np.ndarray | None, recording: Path, field: str, intrinsics: Intrinsics) -> np.ndarray:
     """An (H, W, 3) uint8 RGB frame of the declared size."""
     expected = (intrinsics.height, intrinsics.width, 3)
@@ -458,9 +514,7 @@ class FolderRecording:
         for file in self._rgb_files:
             field = f"rgb/{file.name}"
             if file.suffix.lower() in JPEG_SUFFIXES:
-                data = file.read_bytes()
-                check_jpeg_complete(data, self.path, field)
-                bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+                bgr = decode_jpeg(file.read_bytes(), self.path, field)
             else:
                 bgr = cv2.imread(str(file), cv2.IMREAD_UNCHANGED)
             if bgr is not None and bgr.ndim != 3:
