@@ -168,9 +168,9 @@ def test_four_robots_at_10hz_plus_50_episode_starts(tmp_path: Path, record_prope
     # The starts cost a running robot no replies: its rate stays within 80 % of its rate alone.
     alone_rate = min(len(x) for x in reference) / REFERENCE_S
     assert all(len(x) >= 0.8 * DURATION_S * alone_rate for x in latencies), ([len(x) for x in latencies], alone_rate)
-    # One session object (state dropped by close()) stays referenced after the last close, with or
-    # without episode starts and after gc.collect(): a strong reference not yet found. More is a leak.
-    assert after["sessions"] == 0 and after["session_objects"] <= 1, after
+    # No session object outlives its connection (the first one used to: test_server.py
+    # test_no_session_object_outlives_its_connection says why).
+    assert after["sessions"] == 0 and after["session_objects"] == 0, after
     assert after["resident_mb"] <= baseline + MEMORY_SLACK_MB, (baseline, after["resident_mb"])
     extra = 1e3 * MAX_EXTRA_WAIT_S
     assert p99 <= alone_p99 + extra and worst <= alone_worst + extra, \

@@ -377,3 +377,27 @@ def test_concurrent_uploads_both_deploy_and_old_releases_are_pruned(served, bund
     assert len(list((root / "releases").iterdir())) == 3
     assert not any((root / "staging").iterdir())
     assert "deployed" in server.log_path.read_text()
+
+
+def test_no_session_object_outlives_its_connection(bundles, tmp_path: Path) -> None:
+    # A fresh server process: its first episode start imported the robot self-filter (mujoco, and with
+    # MUJOCO_GL=egl, set by tests/conftest.py, PyOpenGL). PyOpenGL keeps the ImportError of its optional
+    # accelerator in a module global; the frames of its traceback reached, through f_back, that episode
+    # start's frames and so the first session, which outlived its connection for the life of the process.
+    push(LocalTarget(tmp_path / "deployed"), bundles[0])
+    server = ServerProcess(tmp_path / "deployed", tmp_path / "server.log")
+    try:
+        server.wait_ready()
+        for seed in range(2):
+            client = WebsocketClientPolicy(host="127.0.0.1", port=server.port)
+            for obs in observations(3, seed=seed):
+                client.infer(obs)
+            client._ws.close()
+        deadline = time.monotonic() + 20.0
+        health = server.health()
+        while (health["sessions"] or health["session_objects"]) and time.monotonic() < deadline:
+            time.sleep(0.2)
+            health = server.health()
+        assert health["sessions"] == 0 and health["session_objects"] == 0, health
+    finally:
+        server.kill()

@@ -32,6 +32,10 @@ from dexknot.correspondence.bundle import EncoderBundle
 from dexknot.perception.backends import make_point_tracker
 from dexknot.perception.geometry import box_pixels, drop_small_components, lift_keypoints, pixel_mask
 from dexknot.perception.identification_cloud import check_cloud_settings, identification_cloud
+# Imported with this module, not at the first episode start: mujoco imports PyOpenGL (MUJOCO_GL=egl), which keeps
+# the traceback of an optional import that failed; its frames reach, through f_back, whatever ran the import:
+# in the runtime, the first session's episode start, so that session outlived its connection.
+from dexknot.perception.self_filter import RobotSelfFilter
 
 ONLINE_SOURCES = ("track", "reidentify")
 
@@ -111,8 +115,6 @@ class OnlineKeypoints:
         self.tracker = make_point_tracker(settings.tracker, camera.depth_scale) if settings.source == "track" else None
         self.self_filter = None
         if settings.robot is not None and settings.self_filter_margin_m > 0:
-            from dexknot.perception.self_filter import RobotSelfFilter
-
             self.self_filter = RobotSelfFilter(settings.robot, settings.self_filter_margin_m)
         self.last = np.full((N_KEYPOINTS, 3), np.nan)
         self.started = False
