@@ -178,6 +178,10 @@ def test_repro_preprocesses_demonstrations_and_trains_every_method(pipeline_repo
         assert metrics["val_action_mse"] > 0 and metrics["global_step"] > 0
         assert (pipeline_repo / "models" / "policy" / method / "model.safetensors").is_file()
         runs[metrics["mlflow_run_id"]] = method
+        config = json.loads((pipeline_repo / "models" / "policy" / method / "config.json").read_text())["policy"]
+        # DexKnot reads each keypoint's validity flag (policy.obs.keypoint_validity); DP crops its images.
+        assert config["keypoint_validity"] is (method == "dexknot")
+        assert config["image_crop_fraction"] == 0.9
     with sqlite3.connect(pipeline_repo / "mlflow.db") as db:
         names = {row[0] for row in db.execute("select name from runs where run_uuid in (?, ?, ?)", tuple(runs))}
     assert names == {"train_policy@dexknot", "train_policy@dp3", "train_policy@dp"}
