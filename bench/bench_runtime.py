@@ -56,33 +56,44 @@ def _percentiles(values_ms: list[float]) -> dict[str, float]:
             "p99_ms": round(float(np.percentile(values, 99)), 2), "max_ms": round(float(values.max()), 2)}
 
 
-def _robot(client_factory, frames_per_episode: list[list[dict]], n_action_steps: int, plan_ahead: int,
+def _robot(uri: str, packed_episodes: list[list[bytes]], n_action_steps: int, plan_ahead: int,
            start_delay_s: float, record: dict[str, list[float]]) -> None:
-    """One robot: its episodes at ``RATE_HZ``, each step's round trip recorded by kind into ``record``."""
+    """One robot: its pre-packed episodes at ``RATE_HZ`` over one websocket, each step's round trip by kind.
+
+    The frames are packed (openpi's msgpack_numpy) before the clock starts: on a real robot that
+    work runs on the robot's computer, here it would take the server's cores.
+    """
+    import websockets.sync.client
+    from openpi_client import msgpack_numpy
+
     time.sleep(start_delay_s)
-    client = client_factory()
-    for frames in frames_per_episode:
-        begin = time.monotonic()
-        for t, obs in enumerate(frames):
-            sent = time.perf_counter()
-            reply = client.infer(obs)
-            round_trip = 1e3 * (time.perf_counter() - sent)
-            timing = reply["timing"]
-            boundary = t % n_action_steps == 0
-            kind = ("starts" if t == 0 else "boundary" if boundary
-                    else "launch" if plan_ahead and (t + plan_ahead) % n_action_steps == 0 else "tracking")
-            record[kind].append(round_trip)
-            record["server_ms"].append(timing["server_ms"])
-            record["perception_ms"].append(timing["perception_ms"])
-            if boundary:
-                record["policy_ms"].append(timing["policy_ms"])
-            time.sleep(max(0.0, begin + (t + 1) / RATE_HZ - time.monotonic()))
+    with websockets.sync.client.connect(uri, compression=None, max_size=None) as connection:
+        msgpack_numpy.unpackb(connection.recv())  # the server's metadata
+        for frames in packed_episodes:
+            begin = time.monotonic()
+            for t, message in enumerate(frames):
+                sent = time.perf_counter()
+                connection.send(message)
+                answer = connection.recv()
+                round_trip = 1e3 * (time.perf_counter() - sent)
+                if isinstance(answer, str):
+                    raise RuntimeError(f"runtime bench: the server refused a step: {answer}")
+                timing = msgpack_numpy.unpackb(answer)["timing"]
+                boundary = t % n_action_steps == 0
+                kind = ("starts" if t == 0 else "boundary" if boundary
+                        else "launch" if plan_ahead and (t + plan_ahead) % n_action_steps == 0 else "tracking")
+                record[kind].append(round_trip)
+                record["server_ms"].append(timing["server_ms"])
+                record["perception_ms"].append(timing["perception_ms"])
+                if boundary:
+                    record["policy_ms"].append(timing["policy_ms"])
+                time.sleep(max(0.0, begin + (t + 1) / RATE_HZ - time.monotonic()))
 
 
 def serve_robots(bundle: Path, work: Path, robots: int, episodes: int, steps: int, n_action_steps: int,
                  plan_ahead: int, cpus: str) -> dict:
     """``robots`` clients at ``RATE_HZ`` on one ``dexknot serve``; round trips per step kind, in ms."""
-    from openpi_client.websocket_client_policy import WebsocketClientPolicy
+    from openpi_client import msgpack_numpy
 
     from tests.deploy.bundle_data import observations
     from tests.runtime.server_process import ServerProcess
@@ -95,12 +106,14 @@ def serve_robots(bundle: Path, work: Path, robots: int, episodes: int, steps: in
     records = [{kind: [] for kind in kinds} for _ in range(robots)]
     try:
         server.wait_ready()
-        # Each robot its own scene seeds; starts staggered over one control period, as robots are not in phase.
+        # Each robot its own scene seeds. Robots are not in phase: their starts are spread over one
+        # chunk (n_action_steps control periods), so their re-plans do not all fall on the same step.
+        packer = msgpack_numpy.Packer()
+        packed = [[[packer.pack(obs) for obs in observations(steps, seed=100 * robot + episode, scale=SCALE)]
+                   for episode in range(episodes)] for robot in range(robots)]
         threads = [threading.Thread(target=_robot, args=(
-            lambda: WebsocketClientPolicy(host="127.0.0.1", port=server.port),
-            [observations(steps, seed=100 * robot + episode, scale=SCALE) for episode in range(episodes)],
-            n_action_steps, plan_ahead, robot / (RATE_HZ * robots), records[robot]), daemon=True)
-            for robot in range(robots)]
+            server.ws_url, packed[robot], n_action_steps, plan_ahead, robot * n_action_steps / (RATE_HZ * robots),
+            records[robot]), daemon=True) for robot in range(robots)]
         for thread in threads:
             thread.start()
         for thread in threads:
