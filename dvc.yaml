@@ -270,6 +270,7 @@ stages:
       - src/dexknot/training/__init__.py
       - src/dexknot/training/encoder_module.py
       - src/dexknot/training/encoder_stage.py
+      - src/dexknot/training/optim.py
       - src/dexknot/training/train_encoder.py
       - ${track.out_dir}
       - ${pairs.out_dir}
@@ -372,6 +373,7 @@ stages:
         - src/dexknot/training/__init__.py
         - src/dexknot/training/checkpoint.py
         - src/dexknot/training/ema.py
+        - src/dexknot/training/optim.py
         - src/dexknot/training/policy_module.py
         - src/dexknot/training/train_policy.py
         - ${demos.out_dir}

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import copy
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 from torch import nn
@@ -72,24 +73,54 @@ class EMA(nn.Module):
         self.averaged.requires_grad_(False)
         self.register_buffer("optimization_step", torch.zeros((), dtype=torch.long))
         self.register_buffer("decay", torch.zeros((), dtype=torch.float64))
+        self._step: int | None = None  # Python mirror of ``optimization_step``; None: read it at the next update
 
     @torch.no_grad()
     def update(self, model: nn.Module) -> float:
-        """Blend ``model``'s weights into the average; returns the decay used."""
-        decay = ema_decay(int(self.optimization_step), self.config)
+        """Blend ``model``'s weights into the average; returns the decay used.
+
+        ``average = decay * average + (1 - decay) * weight`` for every floating-point
+        parameter, the same two roundings per element as ``mul_`` then ``add_``, done as
+        one ``torch._foreach_*`` call over all parameters of a dtype: the per-tensor loop
+        cost about 10 ms of each step of the 108-tensor DiT on one CPU core, most of it
+        dispatch. Buffers are copied.
+        """
+        if self._step is None:
+            # Read once (after construction or a load): ``int()`` of a GPU buffer would sync every step.
+            self._step = int(self.optimization_step)
+        decay = ema_decay(self._step, self.config)
         averaged = dict(self.averaged.named_parameters())
+        blended: dict[tuple[torch.dtype, torch.dtype], tuple[list[torch.Tensor], list[torch.Tensor]]] = {}
+        copied: tuple[list[torch.Tensor], list[torch.Tensor]] = ([], [])
         for name, param in model.named_parameters():
             target = averaged[name]
-            if param.dtype.is_floating_point:
-                target.mul_(decay).add_(param.detach().to(target.dtype), alpha=1.0 - decay)
+            if param.dtype.is_floating_point and target.dtype.is_floating_point:
+                targets, sources = blended.setdefault((target.dtype, param.dtype), ([], []))
+                targets.append(target)
+                sources.append(param.detach())
             else:
-                target.copy_(param)
+                copied[0].append(target)
+                copied[1].append(param.detach())
+        for (target_dtype, source_dtype), (targets, sources) in blended.items():
+            if source_dtype != target_dtype:
+                sources = [source.to(target_dtype) for source in sources]
+            torch._foreach_mul_(targets, decay)
+            torch._foreach_add_(targets, sources, alpha=1.0 - decay)
         averaged_buffers = dict(self.averaged.named_buffers())
         for name, buffer in model.named_buffers():
-            averaged_buffers[name].copy_(buffer)
+            copied[0].append(averaged_buffers[name])
+            copied[1].append(buffer)
+        if copied[0]:
+            torch._foreach_copy_(copied[0], copied[1])
         self.decay.fill_(decay)
         self.optimization_step += 1
+        self._step += 1
         return decay
+
+    def _load_from_state_dict(self, *args: Any, **kwargs: Any) -> None:
+        # A loaded (resumed) ``optimization_step`` replaces the cached Python count.
+        super()._load_from_state_dict(*args, **kwargs)
+        self._step = None
 
     def train(self, mode: bool = True) -> EMA:
         # The average is always in eval mode (no dropout), whatever the parent does.

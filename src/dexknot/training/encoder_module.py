@@ -25,6 +25,7 @@ from torch.utils.data import DataLoader, Dataset
 
 from dexknot.correspondence.infonce import InfoNCEConfig, pair_info_nce
 from dexknot.correspondence.pointnet2 import PointNet2Config, PointNet2Encoder, save_encoder
+from dexknot.training.optim import adamw
 
 log = logging.getLogger(__name__)
 
@@ -146,7 +147,7 @@ class EncoderModule(pl.LightningModule):
 
     def configure_optimizers(self) -> dict[str, Any]:
         cfg = self.train_config
-        optimizer = torch.optim.AdamW(self.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
+        optimizer = adamw(self.parameters(), lr=cfg.lr, weight_decay=cfg.weight_decay)
         total = max(1, int(self.trainer.estimated_stepping_batches))
         scheduler = torch.optim.lr_scheduler.LambdaLR(
             optimizer, lambda step: warmup_cosine(step, cfg.warmup_steps, total, cfg.min_lr_ratio))

@@ -1,6 +1,6 @@
 """Lightning training of any :class:`DiffusionPolicy` (DexKnot, DP3 or DP: same loop, same knobs).
 
-- loss: the policy's DDPM loss; AdamW with a linear warm-up then cosine decay
+- loss: the policy's DDPM loss; AdamW (fused, :mod:`dexknot.training.optim`) with a linear warm-up then cosine decay
   (``diffusers.optimization.get_cosine_schedule_with_warmup``) stepped per optimiser step;
 - EMA of the weights (:mod:`dexknot.training.ema`) updated after each optimiser step;
   validation and export use the EMA copy;
@@ -27,6 +27,7 @@ from torch.utils.data import Dataset
 from dexknot.policy.diffusion_policy import DiffusionPolicy
 from dexknot.training.checkpoint import save_policy
 from dexknot.training.ema import EMA, EmaConfig
+from dexknot.training.optim import adamw
 
 logger = logging.getLogger(__name__)
 
@@ -133,8 +134,8 @@ class PolicyModule(pl.LightningModule):
         return {"loss": loss, "action_mse": mse}
 
     def configure_optimizers(self) -> dict[str, Any]:
-        optimizer = torch.optim.AdamW(self.policy.parameters(), lr=self.config.lr, betas=self.config.betas,
-                                      eps=self.config.adam_eps, weight_decay=self.config.weight_decay)
+        optimizer = adamw(self.policy.parameters(), lr=self.config.lr, betas=self.config.betas,
+                          eps=self.config.adam_eps, weight_decay=self.config.weight_decay)
         total = int(self.trainer.estimated_stepping_batches)
         scheduler = get_cosine_schedule_with_warmup(optimizer, num_warmup_steps=min(self.config.warmup_steps, total),
                                                     num_training_steps=total)
