@@ -10,6 +10,12 @@ Per method, at paper sizes (D = 256, H = 16, 640x480 RGB-D head camera):
   gives: ``replan_step_ms`` = observation + inference (the step that re-plans, the one that
   must fit the budget) and ``amortised_step_ms`` = observation + inference / n_action_steps;
 - training throughput (samples/s, batch 16; not for the U-Net variant of DP3);
+- training (issue 18, block ``training``): Lightning steps/s and samples/s of the stage's own
+  ``PolicyModule`` (fused AdamW, warm-up + cosine, EMA, params' knobs) per trained method at
+  ``policy.train.batch_size``, 1 and 2 intra-op threads, on in-memory windows (the demo store's
+  loader is not the bottleneck); and each ``train_policy@<method>`` stage's fit time from its
+  metrics file (``reports/metrics/train_policy_<method>.json``: the last default-scale run) with
+  the stage run's wall time when its MLflow store is on this machine;
 - fast against reference inference (issue 20): one DDIM-10 re-plan through ``predict_action_chunk``
   (the fast sampler, ``dexknot.policy.fast_inference``) and with ``reference=True`` (the head's
   ``forward`` and diffusers' ``step`` at every step), at 1 and 2 intra-op threads, and their ratio.
@@ -26,6 +32,8 @@ measured with ``BENCH_THREADS=1``; the numbers are upper bounds on a dedicated m
 
 from __future__ import annotations
 
+import argparse
+import json
 import logging
 import os
 import sys
@@ -37,12 +45,15 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import cv2  # noqa: E402
 import numpy as np  # noqa: E402
+import pytorch_lightning as pl  # noqa: E402
 import torch  # noqa: E402
 from common import write_result  # noqa: E402
+from torch.utils.data import DataLoader  # noqa: E402
 
 from dexknot.config.encoder import EncoderParams  # noqa: E402
 from dexknot.config.perception import KeypointParams, TrackerParams  # noqa: E402
-from dexknot.config.policy import DemosParams  # noqa: E402
+from dexknot.config.policy import METHODS as POLICY_METHODS  # noqa: E402
+from dexknot.config.policy import DemosParams, PolicyParams  # noqa: E402
 from dexknot.core.camera import Intrinsics  # noqa: E402
 from dexknot.core.joints import JOINT_LIMITS  # noqa: E402
 from dexknot.correspondence.bundle import EncoderBundle, TrainingCloud  # noqa: E402
@@ -52,6 +63,8 @@ from dexknot.perception.geometry import build_cloud  # noqa: E402
 from dexknot.perception.identification_cloud import identification_cloud  # noqa: E402
 from dexknot.perception.online_keypoints import Camera, KeypointSettings, OnlineKeypoints  # noqa: E402
 from dexknot.policy.diffusion_policy import DiffusionPolicy, DiffusionPolicyConfig  # noqa: E402
+from dexknot.training.policy_module import ChunkDataset, PolicyModule  # noqa: E402
+from dexknot.training.train_policy import train_config  # noqa: E402
 
 THREADS = int(os.environ.get("BENCH_THREADS", "2"))  # intra-op threads (torch and OpenCV)
 DEPTH_SWEEP = (2, 4)  # DiT depths also timed for DexKnot (inference only), to show what fits the goal
@@ -65,6 +78,9 @@ GOAL_MS = 25.0
 FAST_GOAL_MS = 35.0  # issue 20: DDIM-10 re-plan of the DexKnot DiT on one core
 FAST_THREADS = (1, 2)
 FAST_STEPS = 10
+TRAINING_THREADS = (1, 2)
+TRAINING_STEPS = 4  # timed optimiser steps per method and thread count (after 1 warm-up step)
+REPO = Path(__file__).resolve().parents[1]
 METHODS = {"dexknot": {"obs_type": "keypoints"},
            "dp3": {"obs_type": "pointcloud", "n_points": 1024},
            "dp3_unet": {"obs_type": "pointcloud", "n_points": 1024, "head": "unet"},
@@ -215,7 +231,114 @@ def fast_vs_reference(policy: DiffusionPolicy, obs: dict[str, torch.Tensor]) -> 
     return out
 
 
+class _StepTimer(pl.Callback):
+    """Wall and process CPU time at each training batch's start: consecutive starts bound one whole step."""
+
+    def __init__(self) -> None:
+        self.wall: list[float] = []
+        self.cpu: list[float] = []
+
+    def on_train_batch_start(self, trainer: pl.Trainer, module: pl.LightningModule, batch: object,
+                             batch_idx: int) -> None:
+        self.wall.append(time.perf_counter())
+        self.cpu.append(time.process_time())
+
+
+def method_config(method: str, params: PolicyParams) -> DiffusionPolicyConfig:
+    """The stage's network of ``method`` (``train_policy.policy_config`` without a demo store)."""
+    demos, net, choice = DemosParams(), params.network, getattr(params, method)
+    return DiffusionPolicyConfig(
+        obs_type=choice.obs_type, head=choice.head, n_points=demos.policy_cloud.n_points,
+        image_shape=(3, *demos.image_size), n_obs_steps=net.n_obs_steps, horizon=net.horizon,
+        n_action_steps=net.n_action_steps, d_model=net.d_model, n_layers=net.n_layers, n_heads=net.n_heads,
+        mlp_ratio=net.mlp_ratio, dropout=net.dropout, attn_dropout=net.attn_dropout,
+        unet_down_dims=tuple(net.unet_down_dims), image_base_width=net.image_base_width,
+        num_train_timesteps=net.num_train_timesteps, num_inference_steps=net.num_inference_steps)
+
+
+def training_rate(config: DiffusionPolicyConfig, params: PolicyParams, batch: int, steps: int) -> dict[str, float]:
+    """Optimiser steps/s and samples/s of a Lightning fit of the stage's module (median of ``steps`` steps).
+
+    A step is batch start to next batch start: loading, forward, backward, AdamW, scheduler, EMA.
+    """
+    torch.manual_seed(0)
+    module = PolicyModule(DiffusionPolicy(config, JOINT_LIMITS), train_config(params))
+    n = batch * (steps + 2)  # step 0 warms up; the last batch's start closes the last timed step
+    windows = ChunkDataset(make_obs(config, n), torch.randn(n, config.horizon, config.action_dim))
+    timer = _StepTimer()
+    trainer = pl.Trainer(max_steps=steps + 2, accelerator="cpu", devices=1, logger=False, enable_checkpointing=False,
+                         enable_progress_bar=False, enable_model_summary=False, num_sanity_val_steps=0,
+                         limit_val_batches=0, callbacks=[timer])
+    trainer.fit(module, DataLoader(windows, batch_size=batch, shuffle=True,
+                                   generator=torch.Generator().manual_seed(0)))
+    wall = float(np.median(np.diff(timer.wall)[1:]))
+    cpu = float(np.median(np.diff(timer.cpu)[1:]))
+    return {"step_median_ms": round(1e3 * wall, 1), "step_cpu_median_ms": round(1e3 * cpu, 1),
+            "steps_per_s": round(1.0 / wall, 3), "samples_per_s": round(batch / wall, 1)}
+
+
+def stage_times(params: PolicyParams) -> dict[str, dict]:
+    """Fit time of each method's last default-scale ``train_policy`` run, from its metrics file; None if absent.
+
+    ``stage_wall_s`` (setup, fit, plot and export) comes from the stage's MLflow run when the
+    default sqlite store exists here; it is never created by this benchmark.
+    """
+    from dexknot.experiment_tracking import resolve_tracking_uri
+
+    uri = resolve_tracking_uri(REPO)
+    store = Path(uri.removeprefix("sqlite:///")) if uri.startswith("sqlite:///") else None
+    client = None
+    if store is not None and store.is_file():
+        import mlflow
+
+        client = mlflow.MlflowClient(tracking_uri=uri)
+    out: dict[str, dict] = {}
+    for method in POLICY_METHODS:
+        path = REPO / params.metrics_dir / f"train_policy_{method}.json"
+        if not path.is_file():
+            out[method] = None
+            continue
+        metrics = json.loads(path.read_text())
+        row = {"metrics_file": str(path.relative_to(REPO)), "fit_seconds": metrics.get("train_seconds"),
+               "global_step": metrics.get("global_step"), "samples_per_s": metrics.get("train_samples_per_s"),
+               "stage_wall_s": None}
+        run_id = metrics.get("mlflow_run_id")
+        if client is not None and run_id:
+            try:
+                info = client.get_run(run_id).info
+                if info.end_time:
+                    row["stage_wall_s"] = round((info.end_time - info.start_time) / 1e3, 1)
+            except Exception as exc:  # a store that lacks the run: the fit time still stands
+                log.info("no MLflow run %s for %s: %s", run_id, method, exc)
+        out[method] = row
+    return out
+
+
+def training_block(batch: int, steps: int) -> dict:
+    """Issue 18's training bench: steps/s and samples/s per method and thread count, and the stages' times."""
+    params = PolicyParams()
+    rates: dict[str, dict] = {}
+    try:
+        for method in POLICY_METHODS:
+            config = method_config(method, params)
+            rates[method] = {}
+            for threads in TRAINING_THREADS:
+                torch.set_num_threads(threads)
+                rates[method][f"threads_{threads}"] = training_rate(config, params, batch, steps)
+            log.info("training %s: %s", method, rates[method])
+    finally:
+        torch.set_num_threads(THREADS)
+    return {"batch_size": batch, "params_batch_size": params.train.batch_size, "timed_steps": steps,
+            "bf16": params.train.bf16, "optimizer": "AdamW fused", "data": "in-memory random windows",
+            "rates": rates, "stages": stage_times(params)}
+
+
 def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    parser.add_argument("--train-batch", type=int, default=PolicyParams().train.batch_size,
+                        help="batch of the training block (default: policy.train.batch_size)")
+    parser.add_argument("--train-steps", type=int, default=TRAINING_STEPS, help="timed steps per training rate")
+    args = parser.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(message)s", stream=sys.stderr)
     load_before = os.getloadavg()[0]
     torch.set_num_threads(THREADS)
@@ -232,6 +355,7 @@ def main() -> None:
                                                      compare=False)
                    for depth in DEPTH_SWEEP}
     reidentify_ms = observation["dexknot_reidentify"]["median_ms"]
+    training = training_block(args.train_batch, args.train_steps)
     default = DiffusionPolicyConfig()
     path = write_result("policy", {
         "threads": THREADS,
@@ -259,7 +383,8 @@ def main() -> None:
             "met": dexknot["fast_vs_reference"]["threads_1"]["fast"]["median_ms"] <= FAST_GOAL_MS},
         "goal": {"dexknot_replan_step_ms_max": GOAL_MS,
                  "met_ddim10": dexknot["ddim10"]["replan_step_ms"] <= GOAL_MS,
-                 "met_ddim16": dexknot["ddim16"]["replan_step_ms"] <= GOAL_MS}})
+                 "met_ddim16": dexknot["ddim16"]["replan_step_ms"] <= GOAL_MS},
+        "training": training})
     log.info("wrote %s", path)
 
 

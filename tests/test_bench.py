@@ -21,6 +21,7 @@ TINY_ARGS = {
     "bench_demos": ["--episodes", "1"],
     "bench_encoder": ["--repeats", "2", "--steps", "1"],
     "bench_eval": ["--steps", "5", "--trial-steps", "5", "--throughput-trials", "2", "--frame-repeats", "2"],
+    "bench_policy": ["--train-batch", "2", "--train-steps", "1"],
     "bench_synth": ["--videos", "1"],
 }
 SCRIPTS = sorted(p.stem for p in BENCH.glob("bench_*.py"))
