@@ -329,7 +329,9 @@ def training_block(batch: int, steps: int) -> dict:
     finally:
         torch.set_num_threads(THREADS)
     return {"batch_size": batch, "params_batch_size": params.train.batch_size, "timed_steps": steps,
-            "bf16": params.train.bf16, "optimizer": "AdamW fused", "data": "in-memory random windows",
+            "bf16": params.train.bf16, "optimizer": "AdamW fused",
+            # bf16 autocast needs AVX512-BF16 or AMX to pay on a CPU: 19x slower than fp32 at batch 256 on AVX2.
+            "cpu_capability": torch.backends.cpu.get_cpu_capability(), "data": "in-memory random windows",
             "rates": rates, "stages": stage_times(params)}
 
 

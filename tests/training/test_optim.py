@@ -1,4 +1,4 @@
-"""The training speedups that keep the math: fused AdamW against torch's loop, foreach EMA against its formula."""
+"""The training speedups that keep the math: fused AdamW against torch's loop, the foreach EMA against its formula."""
 
 from __future__ import annotations
 
@@ -76,7 +76,7 @@ def reference_ema(average: dict[str, torch.Tensor], model: torch.nn.Module, deca
         average[name].mul_(decay).add_(param.detach(), alpha=1.0 - decay)
 
 
-def test_foreach_ema_equals_the_formula_bitwise() -> None:
+def test_foreach_ema_follows_the_formula() -> None:
     policy = tiny_policy()
     ema = EMA(policy, EmaConfig(power=0.75))
     expected = {name: p.detach().clone() for name, p in policy.named_parameters()}
@@ -89,7 +89,8 @@ def test_foreach_ema_equals_the_formula_bitwise() -> None:
     assert decay > 0.4
     averaged = dict(ema.averaged.named_parameters())
     for name, value in expected.items():
-        assert torch.equal(averaged[name], value), name
+        # lerp rounds once where mul_ then add_ round twice: float32 rounding apart, not more.
+        torch.testing.assert_close(averaged[name], value, rtol=1e-6, atol=1e-7, msg=name)
     assert any(not torch.equal(averaged[n], p) for n, p in policy.named_parameters()), "the average lags"
     assert torch.equal(ema.averaged.normalizer["action"].max, policy.normalizer["action"].max)
 

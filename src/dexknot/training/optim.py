@@ -2,10 +2,10 @@
 
 The fused kernel does the whole update of every parameter in one pass; the default on CPU
 is a per-tensor Python loop. Same update rule (decoupled weight decay, bias correction),
-equal to the loop within float32 rounding (``tests/training/test_optim.py``); measured on
-the 108-tensor, 10.4 M-parameter DexKnot DiT, one CPU core: 66 ms per step for the loop,
-11 ms fused (the forward and backward at batch 32: about 390 ms). No knob: nothing is
-traded for the speed.
+equal to the loop within float32 rounding (``tests/training/test_optim.py``). Measured on
+the 108-tensor, 10.4 M-parameter DexKnot DiT, one core of the shared 2-core machine: the
+step took 34 ms as the loop inside the Lightning fit at batch 32 (66 ms timed alone), 11 ms
+fused, of a 430 ms training step. No knob: nothing is traded for the speed.
 """
 
 from __future__ import annotations
