@@ -283,14 +283,15 @@ def stage_times(params: PolicyParams) -> dict[str, dict]:
     ``stage_wall_s`` (setup, fit, plot and export) comes from the stage's MLflow run when the
     default sqlite store exists here; it is never created by this benchmark.
     """
+    import mlflow
+    from mlflow.exceptions import MlflowException
+
     from dexknot.experiment_tracking import resolve_tracking_uri
 
     uri = resolve_tracking_uri(REPO)
     store = Path(uri.removeprefix("sqlite:///")) if uri.startswith("sqlite:///") else None
     client = None
     if store is not None and store.is_file():
-        import mlflow
-
         client = mlflow.MlflowClient(tracking_uri=uri)
     out: dict[str, dict] = {}
     for method in POLICY_METHODS:
@@ -308,7 +309,7 @@ def stage_times(params: PolicyParams) -> dict[str, dict]:
                 info = client.get_run(run_id).info
                 if info.end_time:
                     row["stage_wall_s"] = round((info.end_time - info.start_time) / 1e3, 1)
-            except Exception as exc:  # a store that lacks the run: the fit time still stands
+            except MlflowException as exc:  # a store that lacks the run: the fit time still stands
                 log.info("no MLflow run %s for %s: %s", run_id, method, exc)
         out[method] = row
     return out
