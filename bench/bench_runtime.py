@@ -5,14 +5,17 @@ The runtime runs as its own process on loopback with the paper-size DexKnot poli
 H = 16, 6 DiT blocks, DDIM-10, re-plan every 8 steps) and the default encoder architecture;
 observations are 640 x 480 RGB-D frames of a small test scene (keypoints identified at the
 episode start on the default 4096-point cloud, then tracked with Lucas-Kanade and lifted).
-Two rows on the same machine, each its own server process:
+Three rows on the same machine, each its own server process:
 
 - reference: one robot, the bundle re-plans synchronously (``plan_ahead_steps`` 0): a boundary
   step waits for its DDIM-10 plan;
-- target: ``--robots`` robots (4) at 10 Hz, their starts staggered over one control period, and
-  a bundle that plans ``--plan-ahead`` steps ahead (the chunk for boundary b is planned on a
-  thread from step b - k's observation, see ``dexknot.policy.controller``), so no step waits for
-  a plan. Every robot's episode starts (a whole-cloud identification) run in the same server.
+- one robot with a bundle that plans ``--plan-ahead`` steps ahead (the chunk for boundary b is
+  planned on a thread from step b - k's observation, see ``dexknot.policy.controller``), so no
+  step waits for a plan: what planning ahead alone changes;
+- target: ``--robots`` robots (4) at 10 Hz with that bundle, their starts spread over one chunk
+  (robots are not in phase). Every robot's episode starts (a whole-cloud identification) run in
+  the same server. The robots send frames packed before the clock starts (on a robot, that
+  work is the robot computer's); the server decodes them.
 
 Steps are counted by kind: the episode start, the boundary (collects or computes a chunk), the
 launch (plan ahead starts, k steps before a boundary) and tracking-only. ``--cpus 0,1`` pins the
@@ -163,11 +166,15 @@ def main() -> None:
         start = time.perf_counter()
         push(LocalTarget(work / "deployed"), reference_bundle)
         local_push_s = time.perf_counter() - start
+        ahead_bundle = bundle(0, args.plan_ahead)
         rows = {"reference_1_robot_synchronous": serve_robots(
                     reference_bundle, work, 1, args.episodes, args.steps, policy.n_action_steps, 0, args.cpus),
+                f"1_robot_plan_ahead_{args.plan_ahead}": serve_robots(
+                    ahead_bundle, work, 1, args.episodes, args.steps, policy.n_action_steps, args.plan_ahead,
+                    args.cpus),
                 f"target_{args.robots}_robots_plan_ahead_{args.plan_ahead}": serve_robots(
-                    bundle(0, args.plan_ahead), work, args.robots, args.episodes, args.steps,
-                    policy.n_action_steps, args.plan_ahead, args.cpus)}
+                    ahead_bundle, work, args.robots, args.episodes, args.steps, policy.n_action_steps,
+                    args.plan_ahead, args.cpus)}
         http_push_s = _http_push(work, bundle(1, 0), args.cpus)
     finally:
         shutil.rmtree(work, ignore_errors=True)
