@@ -560,7 +560,6 @@ deploy:
     inference_threads: 2
     torch_threads: 1
     max_sessions: 16
-    planner_nice: 5
     max_pending_starts: 4
     max_message_bytes: 16777216
     max_upload_bytes: 2147483648

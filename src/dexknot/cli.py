@@ -248,7 +248,6 @@ def _serve(args: argparse.Namespace) -> int:
                           inference_threads=args.inference_threads or server.inference_threads,
                           torch_threads=args.torch_threads or server.torch_threads,
                           max_sessions=server.max_sessions, max_pending_starts=server.max_pending_starts,
-                          planner_nice=server.planner_nice,
                           max_message_bytes=server.max_message_bytes, max_upload_bytes=server.max_upload_bytes,
                           keep_releases=deploy.keep_releases,
                           token=token)

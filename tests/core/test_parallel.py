@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 import os
+import threading
 
 import pytest
 
-from dexknot.core.parallel import ParallelError, n_workers, run_tasks
+from dexknot.core.parallel import ParallelError, lower_thread_priority, n_workers, run_tasks
 
 THREADS_ENV = "DEXKNOT_TEST_INITIALIZED"
 
@@ -67,3 +68,18 @@ def test_an_unreachable_ray_cluster_is_a_named_error() -> None:
     pytest.importorskip("ray")
     with pytest.raises(ParallelError, match="ray_address='127.0.0.1:1'"):
         run_tasks(square_with_pid, [(1,)], ray_address="127.0.0.1:1", progress=False)
+
+
+@pytest.mark.skipif(not hasattr(os, "setpriority"), reason="per-thread nice values are a Linux feature")
+def test_lower_thread_priority_adds_to_the_calling_threads_nice_only() -> None:
+    base = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+    seen: list[tuple[bool, int]] = []
+
+    def worker() -> None:
+        seen.append((lower_thread_priority(3), os.getpriority(os.PRIO_PROCESS, threading.get_native_id())))
+
+    thread = threading.Thread(target=worker)
+    thread.start()
+    thread.join()
+    assert seen == [(True, min(19, base + 3))]
+    assert os.getpriority(os.PRIO_PROCESS, threading.get_native_id()) == base  # this thread untouched

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import os
-import threading
 import time
 
 import numpy as np
@@ -170,24 +168,6 @@ def test_plan_ahead_step_does_not_wait_for_the_plan() -> None:
     assert max(report.step_times[1:]) < 0.1, report.step_times
     synchronous = RecedingHorizonController(SlowPolicy(0.15), observe, horizon=16, n_action_steps=8)
     assert min(synchronous.run(9, lambda action: None).step_times[i] for i in (0, 8)) >= 0.15
-
-
-@pytest.mark.skipif(not hasattr(os, "setpriority"), reason="per-thread nice values are a Linux feature")
-def test_the_planner_thread_runs_below_the_control_thread() -> None:
-    # The runtime's robots step on nice-0 threads; a plan ahead must yield the cores to them.
-    niceness: list[int] = []
-    policy = RecordingPolicy()
-
-    def planning(history: dict[str, np.ndarray]) -> np.ndarray:
-        niceness.append(os.getpriority(os.PRIO_PROCESS, threading.get_native_id()))
-        return policy(history)
-
-    controller = RecedingHorizonController(planning, observe, horizon=16, n_action_steps=4, plan_ahead_steps=1,
-                                           planner_nice=3, budget_s=10.0)
-    controller.run(5, lambda action: None)
-    controller.close()
-    base = os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
-    assert niceness == [base, min(19, base + 3)]  # the first plan is synchronous, on this thread
 
 
 def test_reset_drops_a_plan_in_flight() -> None:

@@ -43,9 +43,6 @@ class DeployServerParams:
     torch_threads: int = param(1, min=1, max=256, help="intra-op threads of each inference")
     max_sessions: int = param(16, min=1, max=4096,
                               help="open websocket sessions at most; one more gets HTTP 503 with the reason")
-    planner_nice: int = param(5, min=0, max=19,
-                              help="nice added to each robot's chunk-planner thread (bundles with "
-                                   "plan_ahead_steps > 0): steps (+0) before plans before episode starts (+10)")
     max_pending_starts: int = param(4, min=0, max=4096,
                                     help="episode starts waiting for an inference thread at most; one more gets a "
                                          "text reason and close 1013 (running robots' steps always go first)")

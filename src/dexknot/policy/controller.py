@@ -42,7 +42,6 @@ from typing import Any
 import numpy as np
 import torch
 
-from dexknot.core.parallel import lower_thread_priority
 from dexknot.policy.diffusion_policy import DiffusionPolicy
 
 logger = logging.getLogger(__name__)
@@ -135,8 +134,6 @@ class RecedingHorizonController:
         plan_ahead_steps: k, steps before each boundary at which its chunk is planned on the
             planner thread (0: at the boundary, synchronously); ``0 <= k < n_action_steps`` and
             ``k + n_action_steps <= horizon`` (the chunk must cover the steps it executes).
-        planner_nice: nice value of the planner thread (the runtime's ``deploy.server.planner_nice``:
-            with several robots on one server, their tracking steps run before the plans ahead).
         clock: time source (seconds), replaceable for tests.
 
     With ``plan_ahead_steps > 0`` call :meth:`close` (or :meth:`reset`) when done, to wait for a plan in flight.
@@ -145,7 +142,7 @@ class RecedingHorizonController:
     def __init__(self, policy: ChunkPolicy, observe: Callable[[int], Observation], horizon: int = 16,
                  n_action_steps: int = 8, n_obs_steps: int = 1, temporal_ensemble: bool = False,
                  ensemble_k: float = 0.01, budget_s: float = 0.1, plan_ahead_steps: int = 0,
-                 planner_nice: int = 0, clock: Callable[[], float] = time.perf_counter) -> None:
+                 clock: Callable[[], float] = time.perf_counter) -> None:
         if not 1 <= n_action_steps <= horizon:
             raise ValueError(f"controller: n_action_steps must be in 1..horizon ({horizon}), got {n_action_steps}")
         if not 0 <= plan_ahead_steps < n_action_steps or plan_ahead_steps + n_action_steps > horizon:
@@ -165,8 +162,7 @@ class RecedingHorizonController:
         self.budget_s = budget_s
         self.plan_ahead_steps = plan_ahead_steps
         self.clock = clock
-        self._planner = (ThreadPoolExecutor(max_workers=1, thread_name_prefix="chunk-planner",
-                                            initializer=lower_thread_priority, initargs=(planner_nice,))
+        self._planner = (ThreadPoolExecutor(max_workers=1, thread_name_prefix="chunk-planner")
                          if plan_ahead_steps else None)
         self._pending: tuple[int, Future] | None = None
         self.reset()

@@ -82,7 +82,6 @@ class ServerConfig:
     inference_threads: int = 2
     torch_threads: int = 1
     max_sessions: int = 16
-    planner_nice: int = 5
     max_pending_starts: int = 4
     max_message_bytes: int = 16 * 1024 * 1024
     max_upload_bytes: int = 2 * 1024 * 1024 * 1024
@@ -273,8 +272,7 @@ class Runtime:
             await self._fail(connection, self._full_text(), BUSY_CLOSE_CODE)
             return
         self.connections += 1
-        session = PolicySession(self.get_active, seed=self.config.seed + self.connections,
-                                planner_nice=self.config.planner_nice)
+        session = PolicySession(self.get_active, seed=self.config.seed + self.connections)
         self.sessions.add(session)
         self.session_objects.add(session)
         loop = asyncio.get_running_loop()

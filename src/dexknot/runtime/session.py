@@ -80,10 +80,9 @@ class PolicySession:
     deployed bundle takes over between episodes, never inside one.
     """
 
-    def __init__(self, active: Any, seed: int, clock: Any = time.monotonic, planner_nice: int = 0) -> None:
+    def __init__(self, active: Any, seed: int, clock: Any = time.monotonic) -> None:
         self._active_source = active
         self.seed = seed
-        self.planner_nice = planner_nice
         self.clock = clock
         self.active: ActiveBundle | None = None
         self.controller: RecedingHorizonController | None = None
@@ -131,8 +130,7 @@ class PolicySession:
         # Bundles written before planning ahead existed plan at the boundary (0), as they were evaluated.
         self.controller = RecedingHorizonController(predict, lambda _t: latest["field"], config.horizon,
                                                     config.n_action_steps, config.n_obs_steps,
-                                                    plan_ahead_steps=int(safety.get("plan_ahead_steps", 0)),
-                                                    planner_nice=self.planner_nice)
+                                                    plan_ahead_steps=int(safety.get("plan_ahead_steps", 0)))
         self.keypoints = None
         if config.obs_type == "keypoints":
             settings = keypoint_settings(bundle.runtime)
