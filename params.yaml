@@ -492,7 +492,7 @@ policy:
     resume: true
     checkpoint_dir: models/policy_checkpoints
   control:
-    plan_ahead_steps: 0
+    plan_ahead_steps: 2   # a step never waits for a plan: 1 robot p99 21 ms, 112 ms at 0 (bench/bench_runtime.py)
   obs:
     keypoint_validity: true   # keypoints (n_obs, 10, 3) + a 0/1 validity channel: the DexKnot policy sees stale keypoints
   dexknot: {obs_type: keypoints, head: dit}

@@ -42,7 +42,7 @@ def test_export_is_complete_and_loads(bundle: Path) -> None:
     runtime = json.loads((bundle / "runtime.json").read_text())
     assert len(runtime["joint_names"]) == 26 and len(runtime["joint_limits"]) == 26
     assert {"tracker", "keypoints", "identify_cloud", "segmentation", "safety"} <= set(runtime)
-    assert runtime["safety"]["plan_ahead_steps"] == 0  # policy.control.plan_ahead_steps, as the evaluation
+    assert runtime["safety"]["plan_ahead_steps"] == 2  # policy.control.plan_ahead_steps, as the evaluation
     loaded = load_bundle(bundle)
     assert loaded.policy.config.obs_type == "keypoints" and loaded.encoder is not None
     assert loaded.version == manifest["bundle_version"]

@@ -79,11 +79,16 @@ def test_openpi_client_metadata_and_inference(served, bundles) -> None:
     assert metadata["bundle_version"] == _version(bundles[0])
     assert metadata["action_dim"] == 26 and metadata["protocol"] == "openpi-websocket"
     assert metadata["keypoint_validity"] is True  # the bundle's policy reads a validity per keypoint
-    for t, obs in enumerate(observations(5)):
+    ahead = json.loads((bundles[0] / "runtime.json").read_text())["safety"]["plan_ahead_steps"]
+    assert ahead == 2  # policy.control.plan_ahead_steps
+    for t, obs in enumerate(observations(6)):
         reply = client.infer(obs)
         _assert_safe(reply["actions"], obs["state"])
         assert reply["bundle_version"] == _version(bundles[0]) and reply["step"] == t + 1
-        assert len(reply["actions"]) == 8 - t % 4  # the rest of the chunk planned every n_action_steps = 4
+        # The rest of the chunk in use (H = 8, a boundary every n_action_steps = 4): the first is planned at
+        # step 0, the next one for boundary 4 at step 4 - ahead.
+        planned_at = 0 if t < 4 else 4 - ahead
+        assert len(reply["actions"]) == 8 - (t - planned_at)
         assert reply["hold"] is False and reply["timing"]["server_ms"] > 0
     assert len(client.infer(observations(1)[0])["actions"]) == 8  # a new episode plans a full chunk (H = 8)
     assert server.health()["status"] == "ok"

@@ -142,11 +142,12 @@ class PolicyTrainParams(DataParallelParams):
 class PolicyControlParams:
     """How the trained policy is run in closed loop, the same in the evaluation and the runtime (``policy.control``)."""
 
-    plan_ahead_steps: int = param(0, min=0, max=255,
+    plan_ahead_steps: int = param(2, min=0, max=255,
                                   help="plan each chunk on a thread from the observation this many steps before "
                                        "its boundary, so no control step waits for a plan (0: plan at the boundary, "
                                        "synchronously); < network.n_action_steps, + n_action_steps <= horizon; "
-                                       "docs/architecture.md")
+                                       "2: one robot's steps p99 21 ms against 112 ms at 0 (reports/bench/"
+                                       "runtime.json); docs/architecture.md")
 
 
 @dataclass(frozen=True)
