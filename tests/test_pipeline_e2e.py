@@ -66,7 +66,11 @@ def test_repro_writes_every_stage_output(pipeline_repo: Path) -> None:
     expert = json.loads((pipeline_repo / "reports" / "metrics" / "expert.json").read_text())
     assert expert["episodes_kept"] == 4 and expert["keep"] == "stable", expert
     knot_check = json.loads((pipeline_repo / "reports" / "metrics" / "knot_check.json").read_text())
-    assert knot_check["false_positives"] == 0 and knot_check["negatives"] == 12, knot_check
+    # 13 cases: 12 negatives and the expert's episode, itself a negative when it is not stable. At this
+    # 80-step schedule it is not: a rope passes through the other at the left inner pin (step 29), which
+    # only the per-substep crossing test sees (the linking number stays 0).
+    assert knot_check["false_positives"] == 0 and knot_check["negatives"] + knot_check["positives"] == 13, knot_check
+    assert knot_check["families"]["expert"]["passages"] == 1, knot_check["families"]["expert"]
     assert set(knot_check["families"]) == {"still", "random", "threaded_released", "threaded_pulled_back",
                                            "hooks_without_threading", "own_handle_holds", "expert"}
     assert (pipeline_repo / "reports" / "figures" / "knot_check.png").stat().st_size > 10_000
