@@ -74,9 +74,9 @@ def is_training_replica() -> bool:
 def lower_thread_priority(nice: int) -> bool:
     """Add ``nice`` to the calling thread's nice value (Linux: a thread is its own task); False where refused.
 
-    The runtime orders its threads by urgency with this: a running robot's step before its chunk
-    planned ahead, before an episode start. Relative to the process's own nice value, so a server
-    started under ``nice`` keeps the order; lowering a priority needs no privilege.
+    The runtime runs its episode starts below the running robots' steps with this. Relative to
+    the process's own nice value, so a server started under ``nice`` keeps the order; lowering a
+    priority needs no privilege.
     """
     if nice <= 0:
         return True

@@ -30,7 +30,7 @@ from dexknot.sim.depth_noise import apply_depth_noise, to_depth_units
 from dexknot.sim.expert import ScriptedExpert
 from dexknot.sim.keypoints import keypoints_from_handles
 from dexknot.sim.knot_check import KnotObservation, KnotResult, StagedKnotCheck
-from dexknot.sim.knot_tug import TugResult, tug_test
+from dexknot.sim.knot_tug import TugResult, flex_vertex_rows, tug_test
 from dexknot.sim.manual_video import DEPTH_SCALE
 from dexknot.sim.robot_world import RobotWorld, build_robot_world
 
@@ -65,12 +65,8 @@ def knot_observation(world: RobotWorld, motion: np.ndarray | None = None) -> Kno
 
 def handle_vertex_index(world: RobotWorld) -> np.ndarray:
     """(2, N) rows of ``data.flexvert_xpos`` holding the left and the right handle's vertices, outer pin first."""
-    model = world.model
-    rows = []
-    for handle in ("left", "right"):
-        flex = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_FLEX, f"handle_{handle}")
-        rows.append(np.arange(model.flex_vertadr[flex], model.flex_vertadr[flex] + model.flex_vertnum[flex]))
-    return np.stack(rows)
+    rows = [flex_vertex_rows(world.model, handle) for handle in ("left", "right")]
+    return np.stack([np.arange(r.start, r.stop) for r in rows])
 
 
 def tug_world(world: RobotWorld, knot: KnotParams, out: mujoco.MjData | None = None) -> TugResult:

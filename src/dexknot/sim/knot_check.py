@@ -175,8 +175,9 @@ def rope_crossings(path: np.ndarray, tolerance: float) -> list[RopeCrossing]:
 
     Two centrelines cross when the signed volume ``((b0 - a0) . (a1 - a0) x (b1 - b0))`` of a pair
     of segments changes sign and, at that (linearly interpolated) instant, the segments touch:
-    they became coplanar through an intersection, not beside or past an end of each other. Ropes of nonzero thickness in contact keep their centrelines
-    a diameter apart, so any such event is a rope passing through a rope. The linking number of the
+    they became coplanar through an intersection, not beside or past an end of each other. Ropes
+    of nonzero thickness in contact keep their centrelines a diameter apart, so any such event is
+    a rope passing through a rope. The linking number of the
     rim-closed loops (the per-control-step passage test) misses a doubled bight that crosses a rope
     with both legs within one control step (+1 then -1); this test does not, given samples close
     enough in time that each segment moves about linearly between two of them (physics substeps).

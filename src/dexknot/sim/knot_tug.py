@@ -55,11 +55,16 @@ class TugResult:
         return out
 
 
-def flex_vertices(model: mujoco.MjModel, data: mujoco.MjData, handle: str) -> np.ndarray:
-    """(N, 3) world positions of a handle's vertices, outer pin first (m)."""
+def flex_vertex_rows(model: mujoco.MjModel, handle: str) -> slice:
+    """The rows of ``data.flexvert_xpos`` holding a handle's vertices, outer pin first."""
     flex = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_FLEX, f"handle_{handle}")
     adr, num = int(model.flex_vertadr[flex]), int(model.flex_vertnum[flex])
-    return data.flexvert_xpos[adr:adr + num].copy()
+    return slice(adr, adr + num)
+
+
+def flex_vertices(model: mujoco.MjModel, data: mujoco.MjData, handle: str) -> np.ndarray:
+    """(N, 3) world positions of a handle's vertices, outer pin first (m)."""
+    return data.flexvert_xpos[flex_vertex_rows(model, handle)].copy()
 
 
 def handle_separation(left: np.ndarray, right: np.ndarray, pin_exclusion: float) -> float:
