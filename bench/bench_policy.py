@@ -39,6 +39,7 @@ import os
 import sys
 import time
 from collections.abc import Iterator
+from dataclasses import replace
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -47,7 +48,7 @@ import cv2  # noqa: E402
 import numpy as np  # noqa: E402
 import pytorch_lightning as pl  # noqa: E402
 import torch  # noqa: E402
-from common import write_result  # noqa: E402
+from common import cpu_model, write_result  # noqa: E402
 from torch.utils.data import DataLoader  # noqa: E402
 
 from dexknot.config.encoder import EncoderParams  # noqa: E402
@@ -350,6 +351,8 @@ def stage_times(params: PolicyParams) -> dict[str, dict]:
 def training_block(batch: int, steps: int) -> dict:
     """Issue 18's training bench: steps/s and samples/s per method and thread count, and the stages' times."""
     params = PolicyParams()
+    bf16_native = bool({"avx512_bf16", "amx_bf16"} & set(cpu_model().get("vector_flags", [])))
+    bf16_params = replace(params, train=replace(params.train, bf16=True))
     rates: dict[str, dict] = {}
     try:
         for method in POLICY_METHODS:
@@ -358,14 +361,18 @@ def training_block(batch: int, steps: int) -> dict:
             for threads in TRAINING_THREADS:
                 torch.set_num_threads(threads)
                 rates[method][f"threads_{threads}"] = training_rate(config, params, batch, steps)
+            if bf16_native:
+                torch.set_num_threads(1)
+                rates[method]["threads_1_bf16"] = training_rate(config, bf16_params, batch, steps)
             log.info("training %s: %s", method, rates[method])
     finally:
         torch.set_num_threads(THREADS)
     return {"batch_size": batch, "params_batch_size": params.train.batch_size, "timed_steps": steps,
             "bf16": params.train.bf16, "optimizer": "AdamW fused",
-            # bf16 autocast needs AVX512-BF16 or AMX to pay on a CPU: 19x slower than fp32 at batch 256 on AVX2.
-            "cpu_capability": torch.backends.cpu.get_cpu_capability(), "data": "in-memory random windows",
-            "rates": rates, "stages": stage_times(params)}
+            # bf16 autocast pays on a CPU only with AVX512-BF16 or AMX (19x slower than fp32 at batch 256 on
+            # AVX2), so its rate (`threads_1_bf16`) is measured only there.
+            "bf16_native": bf16_native, "cpu_capability": torch.backends.cpu.get_cpu_capability(),
+            "data": "in-memory random windows", "rates": rates, "stages": stage_times(params)}
 
 
 def main() -> None:
