@@ -236,7 +236,8 @@ knot:
   tug_every: 5
 
 check_knots:             # the knot check's labelled validation suite (dexknot.evaluation.knot_validation)
-  families: [still, random, threaded_released, threaded_pulled_back, hooks_without_threading, own_handle_holds, expert]
+  families: [still, random, threaded_released, threaded_pulled_back, hooks_without_threading, own_handle_holds,
+             constructed_unwrapped, expert, constructed]
   bag_set: demonstration
   deformations: [VC, HC, DC, TF, IF]
   negatives_per_deformation: 14
@@ -245,6 +246,29 @@ check_knots:             # the knot check's labelled validation suite (dexknot.e
   steps: 100
   positive_deformations: [VC, HC]
   positives_per_deformation: 15
+  constructed_deformations: [VC, HC, DC, TF, IF]
+  constructed_per_deformation: 3      # one per demonstration bag; an episode takes 2-3 s
+  constructed:                        # ideal hands tie the handles (dexknot.evaluation.constructed_knot); see docs/knot_check.md
+    construction: twist
+    finger_fractions: [0.4, 0.6]
+    bar_length: 0.06
+    kp: 20.0                          # stable at the 2 ms physics step; 1 N cap: at 2 N the twist drags a leg under the inner pin
+    kd: 0.2
+    max_force: 1.0
+    lift_height: 0.6                  # 0.85 stretches the handles 4-7 % before any twist
+    twist_radius: 0.04
+    twist_deg: 360.0
+    twist_waypoints: 8
+    pull_apart: 0.5
+    pull_height: 0.5
+    t_lift: 0.15
+    t_twist: 0.6
+    t_pull: 0.9
+    release_steps: 20
+    clasp_depth: 0.05
+    clasp_inset: 0.02
+    clasp_low: 0.7
+    clasp_dive: 0.3
   sheet_cases: 12
   workers: 0
   ray_address: ""       # "" = local processes; local = a Ray cluster for this run; auto / HOST:PORT = a running cluster

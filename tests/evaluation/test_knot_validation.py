@@ -22,7 +22,8 @@ CHECK = CheckKnotsParams()
 def _run(family: str, steps: int = 60, seed: int = 0):
     case = Case(family, "bag04", "VC", 0, steps)
     episode = simulate_episode(load_catalog(CATALOG).bags["bag04"], "VC", SYNTH, RobotParams(), KnotParams(),
-                               case.seed(seed), _factory(case, ExpertScriptParams(), CHECK), steps, render=False)
+                               case.seed(seed), _factory(case, ExpertScriptParams(), CHECK, RobotParams().control_rate), steps,
+                               render=False)
     return episode, episode.commander.world
 
 

@@ -7,7 +7,7 @@ runtime. Composed into the params.yaml schema by :mod:`dexknot.config`.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 from dexknot.config.policy import KEYPOINT_SOURCES, METHODS
 from dexknot.config.schema import param
@@ -15,9 +15,60 @@ from dexknot.core.labels import DEFORMATION_LABELS
 
 # The knot check's labelled case families (dexknot.evaluation.knot_validation): negatives, then the positives.
 KNOT_NEGATIVE_FAMILIES = ("still", "random", "threaded_released", "threaded_pulled_back", "hooks_without_threading",
-                          "own_handle_holds")
-KNOT_POSITIVE_FAMILIES = ("expert",)
+                          "own_handle_holds", "constructed_unwrapped")
+KNOT_POSITIVE_FAMILIES = ("expert", "constructed")
+# Families tied by the ideal hands of dexknot.evaluation.constructed_knot (the knot and its control).
+KNOT_CONSTRUCTED_FAMILIES = ("constructed", "constructed_unwrapped")
 KNOT_CASE_FAMILIES = KNOT_NEGATIVE_FAMILIES + KNOT_POSITIVE_FAMILIES
+
+
+@dataclass(frozen=True)
+class ConstructedKnotParams:
+    """Knots tied by ideal hands for the suite's ``constructed`` family (:mod:`dexknot.evaluation.constructed_knot`).
+
+    One finger per handle drives a vertex near its apex by a spring-damper force along a path of
+    waypoints in the bag frame (origin: the midpoint of the inner pins); lengths marked "of the
+    half handle" are fractions of half the handles' mean rest length, so one path fits every bag.
+    """
+
+    finger_fractions: list[float] = param([0.4, 0.6], min=0.0, max=1.0,
+                                          help="arc fractions of the vertices a handle's fingers drive (either "
+                                               "side of the apex, where the tug pulls)")
+    bar_length: float = param(0.06, min=0.0, help="distance (m) the first and last finger hold apart: the top of "
+                                                  "the eye held open as a bar, which the other rope cannot slip over")
+    construction: str = param("twist", choices=("twist", "clasp"), help="the knot: twist (the apexes circle each "
+                                                                        "other) or clasp (each bight through the "
+                                                                        "other's eye)")
+    clasp_depth: float = param(0.05, min=0.0, help="clasp: how far (m) behind and before the left eye the right "
+                                                   "apex passes through it")
+    clasp_inset: float = param(0.02, min=0.0, help="clasp: how far (m) inside the left eye from its centre, "
+                                                   "towards the inner leg, the right apex passes")
+    clasp_low: float = param(0.7, min=0.0, help="clasp: height of the right apex through the left eye, of the lift")
+    clasp_dive: float = param(0.3, min=0.0, help="clasp: height the left apex dives to through the right crook, "
+                                                 "of the lift")
+    kp: float = param(20.0, min=0.0, help="finger stiffness (N/m)")
+    kd: float = param(0.2, min=0.0, help="finger damping (N s/m)")
+    max_force: float = param(1.0, min=0.0, help="largest finger force (N)")
+    lift_height: float = param(0.6, min=0.0, max=1.0, help="height of the apexes above the inner pins during the "
+                                                           "twist, of the half handle")
+    twist_radius: float = param(0.04, min=0.0, help="radius (m) of the circle the two apexes travel about the "
+                                                    "bag's vertical axis")
+    twist_deg: float = param(360.0, min=-720.0, max=720.0, help="how far the apexes circle each other (deg, positive = anticlockwise seen from above; 360 = each handle "
+                                                  "wraps the other once)")
+    twist_waypoints: int = param(8, min=1, help="waypoints along the twist (chords of the circle)")
+    pull_apart: float = param(0.5, min=0.0, help="final distance of each apex from the bag's mid-plane, of the "
+                                                 "half handle (the pull that tightens the twist)")
+    pull_height: float = param(0.5, min=0.0, help="final height of the apexes above the inner pins, of the half "
+                                                  "handle")
+    t_lift: float = param(0.15, min=0.0, max=1.0, help="end of the lift, fraction of the steps before the release")
+    t_twist: float = param(0.6, min=0.0, max=1.0, help="end of the twist, fraction of the steps before the release")
+    t_pull: float = param(0.9, min=0.0, max=1.0, help="end of the pull, fraction of the steps before the release")
+    release_steps: int = param(20, min=0, help="last control steps with every finger force zero (the knot settles "
+                                               "on its own before the end-of-episode tug)")
+
+    def __post_init__(self):
+        if not self.t_lift <= self.t_twist <= self.t_pull:
+            raise ValueError("check_knots.constructed: t_lift <= t_twist <= t_pull is required")
 
 
 @dataclass(frozen=True)
@@ -25,7 +76,8 @@ class CheckKnotsParams:
     """The knot check's labelled validation suite (``check_knots`` stage, ``dexknot.evaluation.knot_validation``)."""
 
     families: list[str] = param(list(KNOT_CASE_FAMILIES), choices=KNOT_CASE_FAMILIES,
-                                help="case families: the negatives, and expert (the positives)")
+                                help="case families: the negatives (constructed_unwrapped: the constructed "
+                                     "twist undone before the pull), and the positives expert and constructed")
     bag_set: str = param("demonstration", help="catalog set whose bags the cases take in turn")
     deformations: list[str] = param(list(DEFORMATION_LABELS), choices=DEFORMATION_LABELS,
                                     help="states of the negative cases")
@@ -36,6 +88,10 @@ class CheckKnotsParams:
     positive_deformations: list[str] = param(["VC", "HC"], choices=DEFORMATION_LABELS,
                                              help="states of the expert cases (the demonstrated ones)")
     positives_per_deformation: int = param(15, min=0, help="expert cases per state")
+    constructed_deformations: list[str] = param(list(DEFORMATION_LABELS), choices=DEFORMATION_LABELS,
+                                                help="states of the constructed and constructed_unwrapped cases")
+    constructed_per_deformation: int = param(3, min=0, help="constructed (and constructed_unwrapped) cases per state")
+    constructed: ConstructedKnotParams = field(default_factory=ConstructedKnotParams)
     sheet_cases: int = param(12, min=0, help="cases pictured on the contact sheet besides one per family")
     workers: int = param(0, min=0, help="parallel processes; 0 = one per core")
     ray_address: str = param("", help="where the independent episodes run: \"\" = workers local processes; "

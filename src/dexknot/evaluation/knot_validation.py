@@ -15,13 +15,17 @@ Negatives (must never count as a knot):
   outer part (both hooks of the task), with no threading, then both pull apart.
 - ``own_handle_holds``: each hand pinches its *own* handle next to the other handle's hook point and
   pulls, as in the case that fooled the proximity hooks.
+- ``constructed_unwrapped``: the control of ``constructed`` (below): the ideal hands twist the handles
+  and untwist them again before the same pull and release.
 
 Episodes that blow up or let a rope pass through are negatives of every family by construction
 (success needs stable physics); they are counted per family as ``unstable``.
 
 Positives: ``expert``, the scripted expert's full episode in the demonstrated states, labelled a
 knot when its plan ran to the end of the pull with stable physics and the staged S1-S3 reached
-(the expert believes it tied one). The report gives the confusion matrix per family and a contact
+(the expert believes it tied one); ``constructed``, the robot holds still while ideal hands twist the
+two handles around each other and pull them apart (:mod:`dexknot.evaluation.constructed_knot`),
+labelled a knot when it ran to the end with stable physics. The report gives the confusion matrix per family and a contact
 sheet of final frames, each beside the state after its tug, with the verdict written on it.
 """
 
@@ -40,9 +44,10 @@ import mujoco
 import numpy as np
 
 from dexknot.config import CheckKnotsParams, ExpertParams, ExpertScriptParams, KnotParams, RobotParams, SynthParams
-from dexknot.config.evaluation import KNOT_POSITIVE_FAMILIES
+from dexknot.config.evaluation import KNOT_CONSTRUCTED_FAMILIES, KNOT_POSITIVE_FAMILIES
 from dexknot.core.joints import JOINT_LIMITS, SIDES, joint_slice
 from dexknot.core.parallel import run_tasks
+from dexknot.evaluation.constructed_knot import ConstructedKnot
 from dexknot.sim.camera import HeadCamera
 from dexknot.sim.catalog import load_catalog
 from dexknot.sim.episode import ExpertCommander, StepObservation, simulate_episode, tug_world
@@ -166,10 +171,13 @@ class CaseCommander(ExpertCommander):
         self.world = world
 
 
-def _factory(case: Case, script: ExpertScriptParams, check: CheckKnotsParams):
+def _factory(case: Case, script: ExpertScriptParams, check: CheckKnotsParams, control_rate: float):
     def make(world: RobotWorld, rng: np.random.Generator, camera) -> Any:
         if case.family == "still":
             return HoldStill(world)
+        if case.family in KNOT_CONSTRUCTED_FAMILIES:
+            variant = "knot" if case.family == "constructed" else "unwrapped"
+            return ConstructedKnot(world, check.constructed, case.steps, control_rate, variant)
         if case.family == "random":
             commander = RandomTargets(world, rng, check.random_hold_steps)
         else:
@@ -183,17 +191,20 @@ def _factory(case: Case, script: ExpertScriptParams, check: CheckKnotsParams):
 def plan_cases(check: CheckKnotsParams, catalog_path: str, expert_steps: int) -> list[Case]:
     """Every case of the suite, bags taken in turn from ``check.bag_set`` within each state.
 
-    Expert cases run ``expert_steps`` control steps (``expert.steps``: the demonstrations' length).
+    Expert and constructed cases run ``expert_steps`` control steps (``expert.steps``: the demonstrations'
+    length).
     """
     catalog = load_catalog(catalog_path)
     bags = list(catalog.bag_ids(check.bag_set))
     cases = []
     for family in check.families:
+        constructed = family in KNOT_CONSTRUCTED_FAMILIES
         positive = family in KNOT_POSITIVE_FAMILIES
-        states = check.positive_deformations if positive else check.deformations
-        count = (check.positives_per_deformation if positive else
-                 check.random_per_deformation if family == "random" else check.negatives_per_deformation)
-        steps = expert_steps if positive else check.steps
+        states = (check.constructed_deformations if constructed else
+                  check.positive_deformations if positive else check.deformations)
+        count = (check.constructed_per_deformation if constructed else check.positives_per_deformation if positive
+                 else check.random_per_deformation if family == "random" else check.negatives_per_deformation)
+        steps = expert_steps if positive or constructed else check.steps
         for state in states:
             allowed = [b for b in bags if state in catalog.bags[b].deformations]
             for index in range(count):
@@ -215,12 +226,16 @@ def run_case(case: Case, synth: SynthParams, script: ExpertScriptParams, robot: 
     catalog = load_catalog(synth.catalog)
     start = time.perf_counter()
     episode = simulate_episode(catalog.bags[case.bag_id], case.deformation, synth, robot, knot, case.seed(seed),
-                               _factory(case, script, check), case.steps, render=False, record_images=False)
+                               _factory(case, script, check, robot.control_rate), case.steps, render=False,
+                               record_images=False)
     knot_result = episode.knot
     counted = bool(episode.unstable is None and knot_result.success)
     staged = all(knot_result.reached[s] is not None for s in ("S1", "S2", "S3"))
-    if case.family in KNOT_POSITIVE_FAMILIES:
-        label = bool(episode.unstable is None and staged and len(episode.action) == case.steps)
+    ran_to_end = episode.unstable is None and len(episode.action) == case.steps
+    if case.family == "constructed":
+        label = bool(ran_to_end)  # tied by construction; S1-S3 are the robot's stages, not the ideal hands'
+    elif case.family in KNOT_POSITIVE_FAMILIES:
+        label = bool(ran_to_end and staged)
     else:
         label = False
     result = {"case": case.name, "family": case.family, "bag_id": case.bag_id, "deformation": case.deformation,
@@ -275,12 +290,13 @@ def confusion(results: list[dict[str, Any]]) -> dict[str, Any]:
     overall = matrix(results)
     negatives = overall["fp"] + overall["tn"]
     positives = overall["tp"] + overall["fn"]
-    expert = [r for r in results if r["family"] in KNOT_POSITIVE_FAMILIES]
+    expert = [r for r in results if r["family"] == "expert"]
     rate = {"true_positive_rate": round(overall["tp"] / positives, 4)} if positives else {}
     return {"overall": overall, "negatives": negatives, "false_positives": overall["fp"], "positives": positives, **rate,
             "expert_episodes": len(expert),
             "expert_knots": sum(r["counted"] for r in expert),
             "expert_full_plan": sum(r["label"] for r in expert),
+            "constructed_knots": sum(r["counted"] for r in results if r["family"] == "constructed"),
             "families": families}
 
 

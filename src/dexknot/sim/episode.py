@@ -110,6 +110,11 @@ class Commander(Protocol):
     def after_step(self, world: RobotWorld) -> None: ...
 
 
+# A commander may also define ``before_substep(world, substep)``: called before each physics substep of the
+# control step (substep 0..S-1), for forces that act at the physics rate (the ideal hands of
+# dexknot.evaluation.constructed_knot: a spring-damper held for a whole 100 ms control period is unstable).
+
+
 # (settled world, the episode's commander generator, head camera) -> commander
 CommanderFactory = Callable[[RobotWorld, np.random.Generator, HeadCameraInfo], Commander]
 
@@ -173,6 +178,7 @@ def simulate_episode(bag: BagSpec, deformation: str, synth: SynthParams, robot: 
     previous_vertices = _handle_vertices(world)
     vertex_rows = handle_vertex_index(world)
     motion = np.empty((substeps + 1, *vertex_rows.shape, 3))  # (S + 1, 2, N, 3), reused every step
+    before_substep = getattr(commander, "before_substep", None)
     lap("world")
     try:
         for step in range(steps):
@@ -199,6 +205,8 @@ def simulate_episode(bag: BagSpec, deformation: str, synth: SynthParams, robot: 
             # mj_step's positions stage runs before its integration: after substep k the vertices are those
             # of instant k - 1, and the mj_forward after the loop gives the last instant.
             for k in range(substeps):
+                if before_substep is not None:
+                    before_substep(world, k)
                 mujoco.mj_step(m, d)
                 motion[k] = d.flexvert_xpos[vertex_rows]
             mujoco.mj_forward(m, d)

@@ -1,0 +1,200 @@
+"""Constructed knots: "ideal hands" tie the two handles together while the robot holds still.
+
+The positive family ``constructed`` of the knot check's suite (:mod:`dexknot.evaluation.knot_validation`)
+needs knots whose truth is known by construction. :class:`ConstructedKnot` is a
+:class:`dexknot.sim.episode.Commander` that keeps the robot at its start posture with open hands
+(the arms start beside the bag, out of the path) and drives one vertex of each handle's apex (its
+"finger", at ``finger_fraction`` of the arc) along a scripted path by a spring-damper force written
+to ``data.xfrc_applied`` of that vertex body once per control step (MuJoCo keeps it over the
+control period's substeps)::
+
+    F = kp (target - x) - kd v,   |F| <= max_force
+
+The path is a list of named waypoints in the bag frame, relative to the handles' pins (origin: the
+midpoint of the two inner pins), so it fits every bag and start state:
+
+1. ``lift``: both apexes up above the bag's centre, one either side of its mid-plane.
+2. ``twist_*``: the two apexes circle each other about the bag's vertical axis by ``twist_deg``:
+   the handles, taken as two strands from the bag, twist around each other (360 deg: each handle's
+   legs wrap once around the other's, the two-strand half knot of a person tying a bag).
+3. ``pull``: the apexes pulled apart and up: the twist tightens into a clasp, each handle hooked
+   around the other's legs.
+4. release: every force is zero for the last ``release_steps`` steps, so the end-of-episode tug
+   judges a knot that stands on its own.
+
+``variant`` ``unwrapped`` (a control that must not count) circles back by ``twist_deg`` before the pull.
+Targets are interpolated linearly between waypoints at the control rate.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from dexknot.config.evaluation import ConstructedKnotParams
+from dexknot.sim.bag_model import HANDLES
+from dexknot.sim.episode import StepObservation
+from dexknot.sim.knot_tug import flex_vertex_rows
+from dexknot.sim.robot_world import RobotWorld
+
+CONSTRUCTED_VARIANTS = ("knot", "unwrapped")
+# Which side of the bag's mid-plane (bag y) each handle's apex starts the twist on.
+_SIDE_SIGN = {"left": 1.0, "right": -1.0}
+
+
+@dataclass(frozen=True)
+class Waypoint:
+    """Finger targets (bag frame, m, relative to the inner pins' midpoint) reached at control step ``step``."""
+
+    name: str
+    step: int
+    targets: dict[str, np.ndarray]  # per handle, (F, 3): one row per finger
+
+
+def ideal_hand_force(target: np.ndarray, position: np.ndarray, velocity: np.ndarray, kp: float, kd: float,
+                     max_force: float) -> np.ndarray:
+    """Spring-damper force (N, (3,)) of an ideal finger on a vertex: ``kp (target - x) - kd v``, capped at ``max_force``.
+
+    Args:
+        target, position: (3,) world positions (m). velocity: (3,) the vertex's world velocity (m/s).
+        kp: stiffness (N/m). kd: damping (N s/m). max_force: largest force magnitude (N).
+    """
+    force = kp * (np.asarray(target, float) - position) - kd * np.asarray(velocity, float)
+    norm = float(np.linalg.norm(force))
+    return force * (max_force / norm) if norm > max_force else force
+
+
+class ConstructedKnot:
+    """A commander for :func:`dexknot.sim.episode.simulate_episode`: the robot holds still while ideal fingers
+    tie the handles (module docstring). ``waypoints`` is the path; ``forces`` the last forces applied (N)."""
+
+    def __init__(self, world: RobotWorld, params: ConstructedKnotParams, steps: int, control_rate: float,
+                 variant: str = "knot"):
+        if variant not in CONSTRUCTED_VARIANTS:
+            raise ValueError(f"unknown constructed-knot variant {variant!r}; expected one of {CONSTRUCTED_VARIANTS}")
+        self.world, self.params, self.steps, self.variant = world, params, steps, variant
+        self.control_rate = control_rate
+        self._step = 0
+        self.q = world.robot.qpos(world.data).copy()
+        model = world.model
+        self.finger_bodies = {}  # per handle, the vertex bodies of its fingers, in the order of finger_fractions
+        for handle in HANDLES:
+            rows = flex_vertex_rows(model, handle)
+            vertices = [int(np.rint(f * (rows.stop - rows.start - 1))) for f in params.finger_fractions]
+            self.finger_bodies[handle] = [int(model.flex_vertbodyid[rows.start + v]) for v in vertices]
+        self.rotation = world.pose.rotation()
+        inner_pins = [world.vertices("left")[-1], world.vertices("right")[-1]]
+        self.origin = np.mean(inner_pins, axis=0)
+        self.release_step = max(0, steps - params.release_steps)
+        self.waypoints = self._path()
+        self.forces = {h: np.zeros((len(params.finger_fractions), 3)) for h in HANDLES}
+        self._velocity = np.zeros(6)
+
+    def _to_world(self, points: np.ndarray) -> np.ndarray:
+        return self.origin + points @ self.rotation.T
+
+    def _to_bag(self, point: np.ndarray) -> np.ndarray:
+        return self.rotation.T @ (np.asarray(point, float) - self.origin)
+
+    def _path(self) -> list[Waypoint]:
+        p = self.params
+        half_length = 0.5 * float(np.mean([self.world.rest_length[h] for h in HANDLES]))
+        height = p.lift_height * half_length
+        radius = p.twist_radius
+
+        offsets = (np.asarray(p.finger_fractions, float) - np.mean(p.finger_fractions)) / np.ptp(p.finger_fractions or [0, 1])
+        offsets = 0.5 * p.bar_length * (offsets if np.ptp(p.finger_fractions) > 0 else np.zeros(len(offsets)))
+
+        def bar(centre: np.ndarray, along: np.ndarray) -> np.ndarray:
+            """(F, 3) fingers on a bar through ``centre`` along ``along`` (the eye held open across its top)."""
+            return centre + offsets[:, None] * along
+
+        def on_circle(angle_deg: float, z: float) -> dict[str, np.ndarray]:
+            out = {}
+            for handle in HANDLES:
+                phi = np.radians(90.0 * _SIDE_SIGN[handle] + angle_deg)
+                centre = np.array([radius * np.cos(phi), radius * np.sin(phi), z])
+                out[handle] = bar(centre, _SIDE_SIGN[handle] * np.array([-np.sin(phi), np.cos(phi), 0.0]))
+            return out
+
+        start = {h: np.array([self._to_bag(self.world.data.xpos[b]) for b in self.finger_bodies[h]]) for h in HANDLES}
+        if p.construction == "clasp":
+            return self._clasp_path(start, bar, height, half_length)
+        t_lift = int(round(p.t_lift * self.release_step))
+        t_twist = int(round(p.t_twist * self.release_step))
+        path = [Waypoint("start", 0, start), Waypoint("lift", t_lift, on_circle(0.0, height))]
+        turns = list(np.linspace(0.0, p.twist_deg, p.twist_waypoints + 1)[1:])
+        if self.variant == "unwrapped":
+            turns += list(np.linspace(p.twist_deg, 0.0, p.twist_waypoints + 1)[1:])
+        for k, angle in enumerate(turns, start=1):
+            step = t_lift + int(round(k * (t_twist - t_lift) / len(turns)))
+            path.append(Waypoint(f"twist_{k}", step, on_circle(float(angle), height)))
+        pull = {h: bar(np.array([0.0, _SIDE_SIGN[h] * p.pull_apart * half_length, p.pull_height * half_length]),
+                       np.array([-1.0, 0.0, 0.0])) for h in HANDLES}
+        path.append(Waypoint("pull", int(round(p.t_pull * self.release_step)), pull))
+        return path
+
+    def _clasp_path(self, start, bar, height, half_length) -> list[Waypoint]:
+        p = self.params
+        eye_y = {h: float(np.mean([self._to_bag(self.world.vertices(h)[i])[1] for i in (0, -1)])) for h in HANDLES}
+        along = np.array([-1.0, 0.0, 0.0])
+        depth = p.clasp_depth
+        # Inside the left eye, nearer its inner leg: where the right bight goes through it.
+        y_in = eye_y["left"] - p.clasp_inset
+        up = {h: bar(np.array([0.0, eye_y[h], height]), along) for h in HANDLES}
+        r_behind = bar(np.array([depth, y_in, p.clasp_low * height]), along)
+        r_through = bar(np.array([-depth, y_in, p.clasp_low * height]), along)
+        l_above = bar(np.array([-0.5 * depth, y_in, height]), along)
+        l_down = bar(np.array([-0.5 * depth, y_in, p.clasp_dive * height]), along)
+        pull = {h: bar(np.array([0.0, _SIDE_SIGN[h] * p.pull_apart * half_length, p.pull_height * half_length]), along)
+                for h in HANDLES}
+        n = self.release_step
+        times = np.linspace(p.t_lift, p.t_twist, 5)
+        stages = [("lift", p.t_lift, up["left"], up["right"]),
+                  ("right_behind_left_eye", times[1], up["left"], r_behind),
+                  ("right_through_left_eye", times[2], up["left"], r_through),
+                  ("left_above_right_crook", times[3], l_above, r_through),
+                  ("left_through_right_crook", times[4], l_down, r_through)]
+        if self.variant == "unwrapped":
+            stages += [("left_back_up", times[4] + 0.5 * (p.t_pull - times[4]) * 0.5, l_above, r_through),
+                       ("right_back_out", times[4] + 0.5 * (p.t_pull - times[4]), l_above, r_behind)]
+        stages.append(("pull", p.t_pull, pull["left"], pull["right"]))
+        path = [Waypoint("start", 0, start)]
+        path += [Waypoint(name, int(round(t * n)), {"left": left, "right": right}) for name, t, left, right in stages]
+        return path
+
+    def target(self, handle: str, step: int) -> np.ndarray:
+        """The handle's finger targets (world, m, (F, 3)) at control step ``step``, interpolated between waypoints."""
+        points = self.waypoints
+        for before, after in zip(points[:-1], points[1:]):
+            if step <= after.step:
+                span = max(1, after.step - before.step)
+                w = float(np.clip((step - before.step) / span, 0.0, 1.0))
+                return self._to_world((1.0 - w) * before.targets[handle] + w * after.targets[handle])
+        return self._to_world(points[-1].targets[handle])
+
+    def command(self, observation: StepObservation) -> np.ndarray:
+        self._step = observation.step
+        return self.q
+
+    def before_substep(self, world: RobotWorld, substep: int) -> None:
+        """Write each finger's force for the next physics substep (zero from ``release_step`` on)."""
+        d, m = world.data, world.model
+        substeps = max(1, int(round(1.0 / (m.opt.timestep * self.control_rate))))
+        fraction = (substep + 1) / substeps
+        for handle in HANDLES:
+            targets = (1.0 - fraction) * self.target(handle, self._step) + fraction * self.target(handle, self._step + 1)
+            for i, body in enumerate(self.finger_bodies[handle]):
+                if self._step >= self.release_step:
+                    force = np.zeros(3)
+                else:
+                    mujoco.mj_objectVelocity(m, d, mujoco.mjtObj.mjOBJ_BODY, body, self._velocity, 0)
+                    force = ideal_hand_force(targets[i], d.xpos[body], self._velocity[3:], self.params.kp,
+                                             self.params.kd, self.params.max_force)
+                d.xfrc_applied[body, :3] = force
+                self.forces[handle][i] = force
+
+    def after_step(self, world: RobotWorld) -> None:
+        pass
