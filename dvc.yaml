@@ -101,6 +101,7 @@ stages:
       - src/dexknot/config
       - src/dexknot/core
       - src/dexknot/evaluation/__init__.py
+      - src/dexknot/evaluation/constructed_knot.py
       - src/dexknot/evaluation/knot_validation.py
       - src/dexknot/experiment_tracking.py
       - src/dexknot/io/__init__.py

@@ -236,8 +236,7 @@ knot:
   tug_every: 5
 
 check_knots:             # the knot check's labelled validation suite (dexknot.evaluation.knot_validation)
-  families: [still, random, threaded_released, threaded_pulled_back, hooks_without_threading, own_handle_holds,
-             constructed_unwrapped, expert, constructed]
+  families: [still, random, threaded_released, threaded_pulled_back, hooks_without_threading, own_handle_holds, constructed_unwrapped, expert, constructed]
   bag_set: demonstration
   deformations: [VC, HC, DC, TF, IF]
   negatives_per_deformation: 14

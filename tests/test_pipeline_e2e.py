@@ -40,7 +40,8 @@ TINY = ["synth.bags=[bag01,bag04]", "synth.deformations=[VC,TF]", "synth.frames_
         "evaluate.trials=1", "evaluate.steps=20", "evaluate.workers=2",
         "check_knots.deformations=[VC,TF]", "check_knots.negatives_per_deformation=1",
         "check_knots.random_per_deformation=1", "check_knots.steps=40", "check_knots.positive_deformations=[VC]",
-        "check_knots.positives_per_deformation=1", "check_knots.sheet_cases=2",
+        "check_knots.positives_per_deformation=1", "check_knots.constructed_per_deformation=0",
+        "check_knots.sheet_cases=2",
         "check_knots.workers=2", "expert.workers=2"]
 
 
