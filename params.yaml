@@ -248,7 +248,7 @@ check_knots:             # the knot check's labelled validation suite (dexknot.e
   constructed_deformations: [VC, HC, DC, TF, IF]
   constructed_per_deformation: 3      # one per demonstration bag; an episode takes 2-3 s
   constructed:                        # ideal hands tie the handles (dexknot.evaluation.constructed_knot); see docs/knot_check.md
-    construction: twist
+    construction: clasp
     finger_fractions: [0.4, 0.6]
     bar_length: 0.06
     kp: 20.0                          # stable at the 2 ms physics step; 1 N cap: at 2 N the twist drags a leg under the inner pin
@@ -264,10 +264,11 @@ check_knots:             # the knot check's labelled validation suite (dexknot.e
     t_twist: 0.6
     t_pull: 0.9
     release_steps: 20
-    clasp_depth: 0.05
-    clasp_inset: 0.02
-    clasp_low: 0.7
-    clasp_dive: 0.3
+    wrap_lean: 0.05
+    wrap_at: 0.5
+    wrap_radius: 0.03
+    clasp_left_finger: 0.46
+    clasp_right_finger: 0.58
   sheet_cases: 12
   workers: 0
   ray_address: ""       # "" = local processes; local = a Ray cluster for this run; auto / HOST:PORT = a running cluster

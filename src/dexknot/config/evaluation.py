@@ -36,16 +36,18 @@ class ConstructedKnotParams:
                                                "side of the apex, where the tug pulls)")
     bar_length: float = param(0.06, min=0.0, help="distance (m) the first and last finger hold apart: the top of "
                                                   "the eye held open as a bar, which the other rope cannot slip over")
-    construction: str = param("twist", choices=("twist", "clasp"), help="the knot: twist (the apexes circle each "
+    construction: str = param("clasp", choices=("twist", "clasp", "wrap"), help="the knot: twist (the apexes circle each "
                                                                         "other) or clasp (each bight through the "
                                                                         "other's eye)")
-    clasp_depth: float = param(0.05, min=0.0, help="clasp: how far (m) behind and before the left eye the right "
-                                                   "apex passes through it")
-    clasp_inset: float = param(0.02, min=0.0, help="clasp: how far (m) inside the left eye from its centre, "
-                                                   "towards the inner leg, the right apex passes")
-    clasp_low: float = param(0.7, min=0.0, help="clasp: height of the right apex through the left eye, of the lift")
-    clasp_dive: float = param(0.3, min=0.0, help="clasp: height the left apex dives to through the right crook, "
-                                                 "of the lift")
+    wrap_lean: float = param(0.05, help="wrap: how far (m) the left apex leans past its inner pin towards the "
+                                         "right handle")
+    wrap_at: float = param(0.5, min=0.0, max=1.0, help="wrap: where on the left inner leg (fraction from its pin to "
+                                                       "the apex) the right bight turns about it")
+    wrap_radius: float = param(0.03, min=0.0, help="wrap: radius (m) of the right apex's turn about the left inner leg")
+    clasp_left_finger: float = param(0.46, min=0.0, max=1.0, help="clasp: arc fraction of the left handle's finger "
+                                                                 "(the vertex the expert's left pinch welds)")
+    clasp_right_finger: float = param(0.58, min=0.0, max=1.0, help="clasp: arc fraction of the right handle's finger "
+                                                                  "(the expert's right pinch)")
     kp: float = param(20.0, min=0.0, help="finger stiffness (N/m)")
     kd: float = param(0.2, min=0.0, help="finger damping (N s/m)")
     max_force: float = param(1.0, min=0.0, help="largest finger force (N)")

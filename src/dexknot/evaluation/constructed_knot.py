@@ -39,9 +39,30 @@ from dexknot.sim.episode import StepObservation
 from dexknot.sim.knot_tug import flex_vertex_rows
 from dexknot.sim.robot_world import RobotWorld
 
-CONSTRUCTED_VARIANTS = ("knot", "unwrapped")
+CONSTRUCTED_VARIANTS = ("knot", "unwrapped", "loose")
 # Which side of the bag's mid-plane (bag y) each handle's apex starts the twist on.
 _SIDE_SIGN = {"left": 1.0, "right": -1.0}
+
+
+# The ``clasp`` construction: the path of the scripted expert's clasp plan (expert.script.plan: clasp, the one
+# plan whose knots held the tug, docs/knot_check.md) as its pinches moved in bag04 VC seed 0, measured in the bag
+# frame (origin: the inner pins' midpoint). Per waypoint: name, time (fraction of the steps before the release),
+# and per handle moved: x (m, bag x: + behind the eyes), the pin its y is taken from, y offset from it (m),
+# height (of the half handle). A handle not named holds its last target. The expert pinches the apexes after
+# lifting its hands over them; the ideal fingers first lift each apex above its own pins, so that neither bight
+# crosses the other eye on its way up.
+CLASP_PATH = (
+    ("lift", 0.12, {"left": (0.0, "left_middle", 0.0, 0.5), "right": (0.0, "right_middle", 0.0, 0.5)}),
+    ("left_lean_right_before_eye", 0.30, {"left": (0.005, "right_inner", -0.004, 0.56),
+                                          "right": (-0.057, "left_inner", -0.002, 0.17)}),
+    ("right_through_left_eye", 0.50, {"right": (0.063, "left_inner", -0.019, 0.155)}),
+    ("left_lowered", 0.55, {"left": (0.004, "right_inner", -0.004, 0.33)}),
+    ("right_behind_out", 0.60, {"right": (0.082, "right_inner", -0.011, 0.35)}),
+    ("right_over_left_apex", 0.65, {"right": (0.081, "right_middle", 0.008, 0.48)}),
+    ("right_to_front", 0.70, {"right": (0.001, "right_middle", -0.005, 0.56)}),
+    ("right_down_beside", 0.80, {"right": (-0.003, "right_middle", -0.004, 0.33)}),
+    ("left_pulled_back", 0.90, {"left": (0.004, "left_inner", -0.004, 0.46)}),
+)
 
 
 @dataclass(frozen=True)
@@ -79,24 +100,26 @@ class ConstructedKnot:
         self._step = 0
         self.q = world.robot.qpos(world.data).copy()
         model = world.model
-        self.finger_bodies = {}  # per handle, the vertex bodies of its fingers, in the order of finger_fractions
+        self.finger_bodies = {}  # per handle, the vertex bodies of its fingers, in the order of its fractions
+        fractions = ({"left": [params.clasp_left_finger], "right": [params.clasp_right_finger]}
+                     if params.construction == "clasp" else {h: params.finger_fractions for h in HANDLES})
         for handle in HANDLES:
             rows = flex_vertex_rows(model, handle)
-            vertices = [int(np.rint(f * (rows.stop - rows.start - 1))) for f in params.finger_fractions]
+            vertices = [int(np.rint(f * (rows.stop - rows.start - 1))) for f in fractions[handle]]
             self.finger_bodies[handle] = [int(model.flex_vertbodyid[rows.start + v]) for v in vertices]
         self.rotation = world.pose.rotation()
         inner_pins = [world.vertices("left")[-1], world.vertices("right")[-1]]
         self.origin = np.mean(inner_pins, axis=0)
         self.release_step = max(0, steps - params.release_steps)
-        self.waypoints = self._path()
-        self.forces = {h: np.zeros((len(params.finger_fractions), 3)) for h in HANDLES}
+        self.waypoints = self._finish(self._path())
+        self.forces = {h: np.zeros((len(fractions[h]), 3)) for h in HANDLES}
         self._velocity = np.zeros(6)
 
     def _to_world(self, points: np.ndarray) -> np.ndarray:
         return self.origin + points @ self.rotation.T
 
     def _to_bag(self, point: np.ndarray) -> np.ndarray:
-        return self.rotation.T @ (np.asarray(point, float) - self.origin)
+        return (np.asarray(point, float) - self.origin) @ self.rotation
 
     def _path(self) -> list[Waypoint]:
         p = self.params
@@ -122,6 +145,8 @@ class ConstructedKnot:
         start = {h: np.array([self._to_bag(self.world.data.xpos[b]) for b in self.finger_bodies[h]]) for h in HANDLES}
         if p.construction == "clasp":
             return self._clasp_path(start, bar, height, half_length)
+        if p.construction == "wrap":
+            return self._wrap_path(start, bar, height, half_length)
         t_lift = int(round(p.t_lift * self.release_step))
         t_twist = int(round(p.t_twist * self.release_step))
         path = [Waypoint("start", 0, start), Waypoint("lift", t_lift, on_circle(0.0, height))]
@@ -136,33 +161,59 @@ class ConstructedKnot:
         path.append(Waypoint("pull", int(round(p.t_pull * self.release_step)), pull))
         return path
 
-    def _clasp_path(self, start, bar, height, half_length) -> list[Waypoint]:
+    def _wrap_path(self, start, bar, height, half_length) -> list[Waypoint]:
+        """The right bight makes a round turn about the left inner leg, the left eye leaning over to the right."""
         p = self.params
-        eye_y = {h: float(np.mean([self._to_bag(self.world.vertices(h)[i])[1] for i in (0, -1)])) for h in HANDLES}
-        along = np.array([-1.0, 0.0, 0.0])
-        depth = p.clasp_depth
-        # Inside the left eye, nearer its inner leg: where the right bight goes through it.
-        y_in = eye_y["left"] - p.clasp_inset
-        up = {h: bar(np.array([0.0, eye_y[h], height]), along) for h in HANDLES}
-        r_behind = bar(np.array([depth, y_in, p.clasp_low * height]), along)
-        r_through = bar(np.array([-depth, y_in, p.clasp_low * height]), along)
-        l_above = bar(np.array([-0.5 * depth, y_in, height]), along)
-        l_down = bar(np.array([-0.5 * depth, y_in, p.clasp_dive * height]), along)
-        pull = {h: bar(np.array([0.0, _SIDE_SIGN[h] * p.pull_apart * half_length, p.pull_height * half_length]), along)
-                for h in HANDLES}
+        left_pin = self._to_bag(self.world.vertices("left")[-1])
+        left_apex = np.array([0.0, left_pin[1] - p.wrap_lean, height])
+        centre = left_pin + p.wrap_at * (left_apex - left_pin)
+        eye = np.array([0.0, 1.0, 0.0])  # the left eye stays in its plane (bag y-z), held open across its top
+        closed = np.zeros(3)  # the right fingers hold its bight tip closed: a narrow bight through the eye
+
+        def right_at(angle_deg: float) -> np.ndarray:
+            phi = np.radians(-90.0 + angle_deg)
+            return bar(centre + p.wrap_radius * np.array([np.cos(phi), np.sin(phi), 0.0]), closed)
+
         n = self.release_step
-        times = np.linspace(p.t_lift, p.t_twist, 5)
-        stages = [("lift", p.t_lift, up["left"], up["right"]),
-                  ("right_behind_left_eye", times[1], up["left"], r_behind),
-                  ("right_through_left_eye", times[2], up["left"], r_through),
-                  ("left_above_right_crook", times[3], l_above, r_through),
-                  ("left_through_right_crook", times[4], l_down, r_through)]
+        t_lift, t_wrap = int(round(p.t_lift * n)), int(round(p.t_twist * n))
+        path = [Waypoint("start", 0, start),
+                Waypoint("lift", t_lift, {"left": bar(left_apex, eye), "right": right_at(0.0)})]
+        turns = list(np.linspace(0.0, p.twist_deg, p.twist_waypoints + 1)[1:])
         if self.variant == "unwrapped":
-            stages += [("left_back_up", times[4] + 0.5 * (p.t_pull - times[4]) * 0.5, l_above, r_through),
-                       ("right_back_out", times[4] + 0.5 * (p.t_pull - times[4]), l_above, r_behind)]
-        stages.append(("pull", p.t_pull, pull["left"], pull["right"]))
+            turns += list(np.linspace(p.twist_deg, 0.0, p.twist_waypoints + 1)[1:])
+        for k, angle in enumerate(turns, start=1):
+            step = t_lift + int(round(k * (t_wrap - t_lift) / len(turns)))
+            path.append(Waypoint(f"twist_{k}", step, {"left": bar(left_apex, eye), "right": right_at(float(angle))}))
+        pull = {h: bar(np.array([0.0, _SIDE_SIGN[h] * p.pull_apart * half_length, p.pull_height * half_length]), eye)
+                for h in HANDLES}
+        path.append(Waypoint("pull", int(round(p.t_pull * n)), pull))
+        return path
+
+    def _clasp_path(self, start, bar, height, half_length) -> list[Waypoint]:
+        """The scripted expert's ``clasp`` plan as ideal fingers do it (:data:`CLASP_PATH`), then a hold."""
+        del bar, height  # one finger per handle: no bar; heights are the table's own
+        pins = {h: self._to_bag(self.world.vertices(h)[[0, -1]]) for h in HANDLES}
+        anchors = {f"{h}_inner": pins[h][1][1] for h in HANDLES}
+        anchors.update({f"{h}_middle": float(np.mean(pins[h][:, 1])) for h in HANDLES})
+        n = self.release_step
         path = [Waypoint("start", 0, start)]
-        path += [Waypoint(name, int(round(t * n)), {"left": left, "right": right}) for name, t, left, right in stages]
+        current = dict(start)
+        table = CLASP_PATH
+        if self.variant == "unwrapped":  # the control: the bight goes back out of the eye instead of over the apex
+            names = [row[0] for row in CLASP_PATH]
+            through, over = names.index("right_through_left_eye"), names.index("right_over_left_apex")
+            back_out = ("right_back_out_of_left_eye", CLASP_PATH[over][1], {"right": CLASP_PATH[through - 1][2]["right"]})
+            table = CLASP_PATH[:over] + (back_out,) + CLASP_PATH[names.index("left_pulled_back"):]
+        for name, time, moves in table:
+            for handle, (x, anchor, dy, z) in moves.items():
+                current[handle] = np.array([[x, anchors[anchor] + dy, z * half_length]])
+            path.append(Waypoint(name, int(round(time * n)), dict(current)))
+        return path
+
+    def _finish(self, path: list[Waypoint]) -> list[Waypoint]:
+        """The path as planned, or for ``loose`` without its final pull (the fingers hold the last twist)."""
+        if self.variant == "loose":
+            return path[:-1]
         return path
 
     def target(self, handle: str, step: int) -> np.ndarray:
