@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
+import pytest
 
 from dexknot.config import KnotParams, RobotParams, SynthParams
 from dexknot.config.evaluation import ConstructedKnotParams
@@ -62,8 +63,8 @@ def test_constructed_knot_lifts_the_apexes_then_releases_every_force_before_the_
     assert not np.any(commander.world.data.xfrc_applied)
 
 
-def test_the_unwrapped_control_circles_back_to_where_the_twist_began_before_the_same_pull() -> None:
-    robot, params = RobotParams(), ConstructedKnotParams()
+def test_the_unwrapped_twist_circles_back_to_where_the_twist_began_before_the_same_pull() -> None:
+    robot, params = RobotParams(), ConstructedKnotParams(construction="twist")
     world = build_robot_world(load_catalog(CATALOG).bags["bag04"], "VC", SynthParams(catalog=str(CATALOG)), robot,
                               KnotParams(), np.random.default_rng(0))
     knot = ConstructedKnot(world, params, 160, robot.control_rate)
@@ -76,3 +77,39 @@ def test_the_unwrapped_control_circles_back_to_where_the_twist_began_before_the_
     for handle in ("left", "right"):
         np.testing.assert_allclose(twists[-1].targets[handle], lift.targets[handle], atol=1e-9)
         np.testing.assert_allclose(control.waypoints[-1].targets[handle], knot.waypoints[-1].targets[handle])
+
+
+def test_the_unwrapped_clasp_takes_the_bight_back_out_of_the_eye_instead_of_over_the_apex() -> None:
+    robot, params = RobotParams(), ConstructedKnotParams(construction="clasp")
+    world = build_robot_world(load_catalog(CATALOG).bags["bag04"], "VC", SynthParams(catalog=str(CATALOG)), robot,
+                              KnotParams(), np.random.default_rng(0))
+    knot = {w.name: w for w in ConstructedKnot(world, params, 160, robot.control_rate).waypoints}
+    control = {w.name: w for w in ConstructedKnot(world, params, 160, robot.control_rate, "unwrapped").waypoints}
+    assert "right_over_left_apex" in knot and "right_over_left_apex" not in control
+    back_out = control["right_back_out_of_left_eye"].targets["right"]
+    np.testing.assert_allclose(back_out, knot["left_lean_right_before_eye"].targets["right"])
+    assert back_out[0, 0] < 0 < knot["right_through_left_eye"].targets["right"][0, 0]  # in front of the eye again
+    np.testing.assert_allclose(control["left_pulled_back"].targets["left"], knot["left_pulled_back"].targets["left"])
+
+
+@pytest.mark.slow
+def test_the_constructed_clasp_holds_the_tug_on_its_own_where_its_unwrapped_control_does_not() -> None:
+    # Measured start (docs/knot_check.md, "Constructed knots"): bag04 VC, SeedSequence([0]); the ideal hands let go
+    # 20 steps before the end, so the tug judges a knot that stands on its own. About 3 s per episode.
+    robot, knot, params = RobotParams(), KnotParams(), ConstructedKnotParams()
+    bag = load_catalog(CATALOG).bags["bag04"]
+    runs = {variant: simulate_episode(bag, "VC", SynthParams(catalog=str(CATALOG)), robot, knot,
+                                      np.random.SeedSequence([0]),
+                                      lambda world, rng, camera, v=variant: ConstructedKnot(world, params, 160,
+                                                                                            robot.control_rate, v),
+                                      160, render=False)
+            for variant in ("knot", "unwrapped")}
+    clasp = runs["knot"]
+    assert clasp.unstable is None and clasp.knot.passage is None and len(clasp.action) == 160
+    assert abs(clasp.knot.final_linking) < knot.link_threshold
+    assert clasp.knot.reached["S4"] == 159  # the end-of-episode tug, after the release
+    assert clasp.knot.tug["holds"] and clasp.knot.tug["confirm"]["holds"]
+    assert clasp.knot.tug["min_distance"] < knot.tug_contact_distance
+    control = runs["unwrapped"]
+    assert control.unstable is None and not control.knot.success
+    assert control.knot.tug["min_distance"] > 2 * knot.tug_contact_distance
