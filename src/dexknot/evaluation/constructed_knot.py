@@ -50,17 +50,20 @@ _SIDE_SIGN = {"left": 1.0, "right": -1.0}
 # and per handle moved: x (m, bag x: + behind the eyes), the pin its y is taken from, y offset from it (m),
 # height (of the half handle). A handle not named holds its last target. The expert pinches the apexes after
 # lifting its hands over them; the ideal fingers first lift each apex above its own pins, so that neither bight
-# crosses the other eye on its way up.
+# crosses the other eye on its way up. The left apex is lowered and the bight laid beside it at 0.45 of the half
+# handle, not the expert's 0.33: the bight then hooks the left handle beside its apex, where the tug cannot pull it
+# down the inner leg and out of the eye (held the tug in 3 of 12 starts, bags 04/06/07 x VC/HC x seeds 0-1,
+# against 1 of 12 at 0.33; 0.5/0.55 and a higher carry to the front: the same 3).
 CLASP_PATH = (
     ("lift", 0.12, {"left": (0.0, "left_middle", 0.0, 0.5), "right": (0.0, "right_middle", 0.0, 0.5)}),
     ("left_lean_right_before_eye", 0.30, {"left": (0.005, "right_inner", -0.004, 0.56),
                                           "right": (-0.057, "left_inner", -0.002, 0.17)}),
     ("right_through_left_eye", 0.50, {"right": (0.063, "left_inner", -0.019, 0.155)}),
-    ("left_lowered", 0.55, {"left": (0.004, "right_inner", -0.004, 0.33)}),
+    ("left_lowered", 0.55, {"left": (0.004, "right_inner", -0.004, 0.45)}),
     ("right_behind_out", 0.60, {"right": (0.082, "right_inner", -0.011, 0.35)}),
     ("right_over_left_apex", 0.65, {"right": (0.081, "right_middle", 0.008, 0.48)}),
     ("right_to_front", 0.70, {"right": (0.001, "right_middle", -0.005, 0.56)}),
-    ("right_down_beside", 0.80, {"right": (-0.003, "right_middle", -0.004, 0.33)}),
+    ("right_down_beside", 0.80, {"right": (-0.003, "right_middle", -0.004, 0.45)}),
     ("left_pulled_back", 0.90, {"left": (0.004, "left_inner", -0.004, 0.46)}),
 )
 
