@@ -246,10 +246,10 @@ check_knots:             # the knot check's labelled validation suite (dexknot.e
   positive_deformations: [VC, HC]
   positives_per_deformation: 15
   constructed_deformations: [VC, HC, DC, TF, IF]
-  constructed_per_deformation: 3      # one per demonstration bag; an episode takes 2-3 s
+  constructed_per_deformation: 6      # two per demonstration bag; an episode takes 2-3 s (60 cases with the control: about 3 min)
   constructed:                        # ideal hands tie the handles (dexknot.evaluation.constructed_knot); see docs/knot_check.md
-    construction: clasp
-    finger_fractions: [0.4, 0.6]
+    construction: clasp               # measured (docs/knot_check.md): clasp 3 of 30 suite cases held, twist 0 of 15, wrap 0 of 6
+    finger_fractions: [0.4, 0.6]      # twist / wrap: two fingers either side of the apex; clasp: clasp_*_finger
     bar_length: 0.06
     kp: 20.0                          # stable at the 2 ms physics step; 1 N cap: at 2 N the twist drags a leg under the inner pin
     kd: 0.2
@@ -263,11 +263,11 @@ check_knots:             # the knot check's labelled validation suite (dexknot.e
     t_lift: 0.15
     t_twist: 0.6
     t_pull: 0.9
-    release_steps: 20
+    release_steps: 20                 # 2 s without a force before the last tug: the clasp that held stays within 2 cm
     wrap_lean: 0.05
     wrap_at: 0.5
     wrap_radius: 0.03
-    clasp_left_finger: 0.46
+    clasp_left_finger: 0.46           # the vertices the expert's clasp pinches weld (bag04 VC seed 0: 11 and 14 of 24)
     clasp_right_finger: 0.58
   sheet_cases: 12
   workers: 0

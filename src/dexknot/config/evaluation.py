@@ -92,7 +92,7 @@ class CheckKnotsParams:
     positives_per_deformation: int = param(15, min=0, help="expert cases per state")
     constructed_deformations: list[str] = param(list(DEFORMATION_LABELS), choices=DEFORMATION_LABELS,
                                                 help="states of the constructed and constructed_unwrapped cases")
-    constructed_per_deformation: int = param(3, min=0, help="constructed (and constructed_unwrapped) cases per state")
+    constructed_per_deformation: int = param(6, min=0, help="constructed (and constructed_unwrapped) cases per state")
     constructed: ConstructedKnotParams = field(default_factory=ConstructedKnotParams)
     sheet_cases: int = param(12, min=0, help="cases pictured on the contact sheet besides one per family")
     workers: int = param(0, min=0, help="parallel processes; 0 = one per core")
