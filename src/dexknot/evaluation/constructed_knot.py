@@ -3,27 +3,30 @@
 The positive family ``constructed`` of the knot check's suite (:mod:`dexknot.evaluation.knot_validation`)
 needs knots whose truth is known by construction. :class:`ConstructedKnot` is a
 :class:`dexknot.sim.episode.Commander` that keeps the robot at its start posture with open hands
-(the arms start beside the bag, out of the path) and drives one vertex of each handle's apex (its
-"finger", at ``finger_fraction`` of the arc) along a scripted path by a spring-damper force written
-to ``data.xfrc_applied`` of that vertex body once per control step (MuJoCo keeps it over the
-control period's substeps)::
+(the arms start beside the bag, out of the path) and drives a few handle vertices (its "fingers")
+along a scripted path by a spring-damper force on each vertex body, written to
+``data.xfrc_applied`` before every physics substep (the episode loop's ``before_substep`` hook: held
+for a whole control period, the same law is unstable)::
 
     F = kp (target - x) - kd v,   |F| <= max_force
 
-The path is a list of named waypoints in the bag frame, relative to the handles' pins (origin: the
-midpoint of the two inner pins), so it fits every bag and start state:
+Every force is zero for the last ``release_steps`` steps, so the end-of-episode tug judges a knot that
+stands on its own. A path is a list of named :class:`Waypoint` s in the bag frame relative to the
+pins (origin: the midpoint of the two inner pins; heights in half handle lengths), so it fits every
+bag and start state; targets are interpolated linearly between them. ``construction`` chooses it:
 
-1. ``lift``: both apexes up above the bag's centre, one either side of its mid-plane.
-2. ``twist_*``: the two apexes circle each other about the bag's vertical axis by ``twist_deg``:
-   the handles, taken as two strands from the bag, twist around each other (360 deg: each handle's
-   legs wrap once around the other's, the two-strand half knot of a person tying a bag).
-3. ``pull``: the apexes pulled apart and up: the twist tightens into a clasp, each handle hooked
-   around the other's legs.
-4. release: every force is zero for the last ``release_steps`` steps, so the end-of-episode tug
-   judges a knot that stands on its own.
+- ``clasp`` (default): :data:`CLASP_PATH`, the scripted expert's clasp plan done by one finger per
+  handle: the right bight through the left eye, over the left apex and laid beside it, the left apex
+  pulled back: each handle ends through the other's eye.
+- ``twist``: two fingers hold each apex open as a bar; both apexes circle each other about the bag's
+  vertical axis by ``twist_deg`` (the two handles, taken as strands, twist around each other), then
+  are pulled apart.
+- ``wrap``: the left eye leant over to the right handle, the right apex circles the left inner leg
+  by ``twist_deg``, then both are pulled apart.
 
-``variant`` ``unwrapped`` (a control that must not count) circles back by ``twist_deg`` before the pull.
-Targets are interpolated linearly between waypoints at the control rate.
+``variant``: ``knot``; ``unwrapped``, the control that must not count (clasp: the bight taken back
+out of the eye instead of over the apex; twist and wrap: circled back by ``twist_deg``), with the
+same pull and release; ``loose``, the path without its last waypoint (the final pull).
 """
 
 from __future__ import annotations
@@ -125,48 +128,58 @@ class ConstructedKnot:
         return (np.asarray(point, float) - self.origin) @ self.rotation
 
     def _path(self) -> list[Waypoint]:
-        p = self.params
         half_length = 0.5 * float(np.mean([self.world.rest_length[h] for h in HANDLES]))
-        height = p.lift_height * half_length
-        radius = p.twist_radius
+        start = {h: self._to_bag(self.world.data.xpos[self.finger_bodies[h]]) for h in HANDLES}
+        paths = {"clasp": self._clasp_path, "twist": self._twist_path, "wrap": self._wrap_path}
+        return paths[self.params.construction](start, half_length)
 
-        offsets = (np.asarray(p.finger_fractions, float) - np.mean(p.finger_fractions)) / np.ptp(p.finger_fractions or [0, 1])
-        offsets = 0.5 * p.bar_length * (offsets if np.ptp(p.finger_fractions) > 0 else np.zeros(len(offsets)))
+    def _bar(self, centre: np.ndarray, along: np.ndarray) -> np.ndarray:
+        """(F, 3) targets of two or more fingers on a bar ``bar_length`` long through ``centre`` along ``along``:
+        the eye held open across its top."""
+        fractions = np.asarray(self.params.finger_fractions, float)
+        spread = np.ptp(fractions)
+        offsets = (fractions - fractions.mean()) / spread if spread > 0 else np.zeros(len(fractions))
+        return centre + 0.5 * self.params.bar_length * offsets[:, None] * along
 
-        def bar(centre: np.ndarray, along: np.ndarray) -> np.ndarray:
-            """(F, 3) fingers on a bar through ``centre`` along ``along`` (the eye held open across its top)."""
-            return centre + offsets[:, None] * along
-
-        def on_circle(angle_deg: float, z: float) -> dict[str, np.ndarray]:
-            out = {}
-            for handle in HANDLES:
-                phi = np.radians(90.0 * _SIDE_SIGN[handle] + angle_deg)
-                centre = np.array([radius * np.cos(phi), radius * np.sin(phi), z])
-                out[handle] = bar(centre, _SIDE_SIGN[handle] * np.array([-np.sin(phi), np.cos(phi), 0.0]))
-            return out
-
-        start = {h: np.array([self._to_bag(self.world.data.xpos[b]) for b in self.finger_bodies[h]]) for h in HANDLES}
-        if p.construction == "clasp":
-            return self._clasp_path(start, bar, height, half_length)
-        if p.construction == "wrap":
-            return self._wrap_path(start, bar, height, half_length)
-        t_lift = int(round(p.t_lift * self.release_step))
-        t_twist = int(round(p.t_twist * self.release_step))
-        path = [Waypoint("start", 0, start), Waypoint("lift", t_lift, on_circle(0.0, height))]
+    def _turns(self) -> list[float]:
+        """Angles (deg) of the twist's waypoints: out to ``twist_deg``, and for ``unwrapped`` back to 0."""
+        p = self.params
         turns = list(np.linspace(0.0, p.twist_deg, p.twist_waypoints + 1)[1:])
         if self.variant == "unwrapped":
             turns += list(np.linspace(p.twist_deg, 0.0, p.twist_waypoints + 1)[1:])
+        return [float(t) for t in turns]
+
+    def _pulled_apart(self, half_length: float, along: np.ndarray) -> dict[str, np.ndarray]:
+        p = self.params
+        return {h: self._bar(np.array([0.0, _SIDE_SIGN[h] * p.pull_apart * half_length, p.pull_height * half_length]),
+                             along) for h in HANDLES}
+
+    def _twist_path(self, start: dict[str, np.ndarray], half_length: float) -> list[Waypoint]:
+        """Both apexes circle each other about the bag's vertical axis, then are pulled apart."""
+        p = self.params
+        height, n = p.lift_height * half_length, self.release_step
+
+        def on_circle(angle_deg: float) -> dict[str, np.ndarray]:
+            out = {}
+            for handle in HANDLES:
+                phi = np.radians(90.0 * _SIDE_SIGN[handle] + angle_deg)
+                centre = np.array([p.twist_radius * np.cos(phi), p.twist_radius * np.sin(phi), height])
+                out[handle] = self._bar(centre, _SIDE_SIGN[handle] * np.array([-np.sin(phi), np.cos(phi), 0.0]))
+            return out
+
+        t_lift, t_twist = int(round(p.t_lift * n)), int(round(p.t_twist * n))
+        turns = self._turns()
+        path = [Waypoint("start", 0, start), Waypoint("lift", t_lift, on_circle(0.0))]
         for k, angle in enumerate(turns, start=1):
-            step = t_lift + int(round(k * (t_twist - t_lift) / len(turns)))
-            path.append(Waypoint(f"twist_{k}", step, on_circle(float(angle), height)))
-        pull = {h: bar(np.array([0.0, _SIDE_SIGN[h] * p.pull_apart * half_length, p.pull_height * half_length]),
-                       np.array([-1.0, 0.0, 0.0])) for h in HANDLES}
-        path.append(Waypoint("pull", int(round(p.t_pull * self.release_step)), pull))
+            path.append(Waypoint(f"twist_{k}", t_lift + int(round(k * (t_twist - t_lift) / len(turns))),
+                                 on_circle(angle)))
+        path.append(Waypoint("pull", int(round(p.t_pull * n)), self._pulled_apart(half_length, np.array([-1.0, 0, 0]))))
         return path
 
-    def _wrap_path(self, start, bar, height, half_length) -> list[Waypoint]:
+    def _wrap_path(self, start: dict[str, np.ndarray], half_length: float) -> list[Waypoint]:
         """The right bight makes a round turn about the left inner leg, the left eye leaning over to the right."""
         p = self.params
+        height, bar = p.lift_height * half_length, self._bar
         left_pin = self._to_bag(self.world.vertices("left")[-1])
         left_apex = np.array([0.0, left_pin[1] - p.wrap_lean, height])
         centre = left_pin + p.wrap_at * (left_apex - left_pin)
@@ -181,20 +194,15 @@ class ConstructedKnot:
         t_lift, t_wrap = int(round(p.t_lift * n)), int(round(p.t_twist * n))
         path = [Waypoint("start", 0, start),
                 Waypoint("lift", t_lift, {"left": bar(left_apex, eye), "right": right_at(0.0)})]
-        turns = list(np.linspace(0.0, p.twist_deg, p.twist_waypoints + 1)[1:])
-        if self.variant == "unwrapped":
-            turns += list(np.linspace(p.twist_deg, 0.0, p.twist_waypoints + 1)[1:])
+        turns = self._turns()
         for k, angle in enumerate(turns, start=1):
             step = t_lift + int(round(k * (t_wrap - t_lift) / len(turns)))
-            path.append(Waypoint(f"twist_{k}", step, {"left": bar(left_apex, eye), "right": right_at(float(angle))}))
-        pull = {h: bar(np.array([0.0, _SIDE_SIGN[h] * p.pull_apart * half_length, p.pull_height * half_length]), eye)
-                for h in HANDLES}
-        path.append(Waypoint("pull", int(round(p.t_pull * n)), pull))
+            path.append(Waypoint(f"twist_{k}", step, {"left": bar(left_apex, eye), "right": right_at(angle)}))
+        path.append(Waypoint("pull", int(round(p.t_pull * n)), self._pulled_apart(half_length, eye)))
         return path
 
-    def _clasp_path(self, start, bar, height, half_length) -> list[Waypoint]:
+    def _clasp_path(self, start: dict[str, np.ndarray], half_length: float) -> list[Waypoint]:
         """The scripted expert's ``clasp`` plan as ideal fingers do it (:data:`CLASP_PATH`), then a hold."""
-        del bar, height  # one finger per handle: no bar; heights are the table's own
         pins = {h: self._to_bag(self.world.vertices(h)[[0, -1]]) for h in HANDLES}
         anchors = {f"{h}_inner": pins[h][1][1] for h in HANDLES}
         anchors.update({f"{h}_middle": float(np.mean(pins[h][:, 1])) for h in HANDLES})
@@ -205,7 +213,8 @@ class ConstructedKnot:
         if self.variant == "unwrapped":  # the control: the bight goes back out of the eye instead of over the apex
             names = [row[0] for row in CLASP_PATH]
             through, over = names.index("right_through_left_eye"), names.index("right_over_left_apex")
-            back_out = ("right_back_out_of_left_eye", CLASP_PATH[over][1], {"right": CLASP_PATH[through - 1][2]["right"]})
+            before_eye = CLASP_PATH[through - 1][2]["right"]
+            back_out = ("right_back_out_of_left_eye", CLASP_PATH[over][1], {"right": before_eye})
             table = CLASP_PATH[:over] + (back_out,) + CLASP_PATH[names.index("left_pulled_back"):]
         for name, time, moves in table:
             for handle, (x, anchor, dy, z) in moves.items():
