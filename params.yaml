@@ -248,12 +248,12 @@ check_knots:             # the knot check's labelled validation suite (dexknot.e
   constructed_deformations: [VC, HC, DC, TF, IF]
   constructed_per_deformation: 6      # two per demonstration bag; an episode takes 2-3 s (60 cases with the control: about 3 min)
   constructed:                        # ideal hands tie the handles (dexknot.evaluation.constructed_knot); see docs/knot_check.md
-    construction: clasp               # measured (docs/knot_check.md): clasp 3 of 30 suite cases held, twist 0 of 15, wrap 0 of 6
+    construction: clasp               # measured (docs/knot_check.md): clasp 10 of 30 suite cases held, twist 0 of 15, wrap 0 of 12
     finger_fractions: [0.4, 0.6]      # twist / wrap: two fingers either side of the apex; clasp: clasp_*_finger
     bar_length: 0.06
-    kp: 20.0                          # stable at the 2 ms physics step; 1 N cap: at 2 N the twist drags a leg under the inner pin
+    kp: 40.0                          # clasp held 7 of 12 exploration starts at 40 N/m, 1.5 N (3 of 12 at 20 N/m, 1 N: the bight lagged 2-5 cm)
     kd: 0.2
-    max_force: 1.0
+    max_force: 1.5                    # 2-3 N caps made the twist drag a leg under the inner pin
     lift_height: 0.6                  # 0.85 stretches the handles 4-7 % before any twist
     twist_radius: 0.04
     twist_deg: 360.0

@@ -48,9 +48,9 @@ class ConstructedKnotParams:
                                                                  "(the vertex the expert's left pinch welds)")
     clasp_right_finger: float = param(0.58, min=0.0, max=1.0, help="clasp: arc fraction of the right handle's finger "
                                                                   "(the expert's right pinch)")
-    kp: float = param(20.0, min=0.0, help="finger stiffness (N/m)")
+    kp: float = param(40.0, min=0.0, help="finger stiffness (N/m)")
     kd: float = param(0.2, min=0.0, help="finger damping (N s/m)")
-    max_force: float = param(1.0, min=0.0, help="largest finger force (N)")
+    max_force: float = param(1.5, min=0.0, help="largest finger force (N)")
     lift_height: float = param(0.6, min=0.0, max=1.0, help="height of the apexes above the inner pins during the "
                                                            "twist, of the half handle")
     twist_radius: float = param(0.04, min=0.0, help="radius (m) of the circle the two apexes travel about the "
