@@ -36,9 +36,10 @@ class ConstructedKnotParams:
                                                "side of the apex, where the tug pulls)")
     bar_length: float = param(0.06, min=0.0, help="distance (m) the first and last finger hold apart: the top of "
                                                   "the eye held open as a bar, which the other rope cannot slip over")
-    construction: str = param("clasp", choices=("twist", "clasp", "wrap"), help="the knot: twist (the apexes circle each "
-                                                                        "other) or clasp (each bight through the "
-                                                                        "other's eye)")
+    construction: str = param("clasp", choices=("twist", "clasp", "wrap"),
+                              help="the knot: clasp (the expert's clasp path: each bight ends through the other's "
+                                   "eye), twist (the apexes circle each other) or wrap (the right apex circles the "
+                                   "left inner leg)")
     wrap_lean: float = param(0.05, help="wrap: how far (m) the left apex leans past its inner pin towards the "
                                          "right handle")
     wrap_at: float = param(0.5, min=0.0, max=1.0, help="wrap: where on the left inner leg (fraction from its pin to "
@@ -55,8 +56,9 @@ class ConstructedKnotParams:
                                                            "twist, of the half handle")
     twist_radius: float = param(0.04, min=0.0, help="radius (m) of the circle the two apexes travel about the "
                                                     "bag's vertical axis")
-    twist_deg: float = param(360.0, min=-720.0, max=720.0, help="how far the apexes circle each other (deg, positive = anticlockwise seen from above; 360 = each handle "
-                                                  "wraps the other once)")
+    twist_deg: float = param(360.0, min=-720.0, max=720.0,
+                             help="twist / wrap: how far the apexes circle (deg, positive = anticlockwise seen from "
+                                  "above; 360 = each handle wraps the other once)")
     twist_waypoints: int = param(8, min=1, help="waypoints along the twist (chords of the circle)")
     pull_apart: float = param(0.5, min=0.0, help="final distance of each apex from the bag's mid-plane, of the "
                                                  "half handle (the pull that tightens the twist)")
@@ -79,7 +81,8 @@ class CheckKnotsParams:
 
     families: list[str] = param(list(KNOT_CASE_FAMILIES), choices=KNOT_CASE_FAMILIES,
                                 help="case families: the negatives (constructed_unwrapped: the constructed "
-                                     "twist undone before the pull), and the positives expert and constructed")
+                                     "clasp's bight taken back out of the eye), and the positives expert and "
+                                     "constructed")
     bag_set: str = param("demonstration", help="catalog set whose bags the cases take in turn")
     deformations: list[str] = param(list(DEFORMATION_LABELS), choices=DEFORMATION_LABELS,
                                     help="states of the negative cases")

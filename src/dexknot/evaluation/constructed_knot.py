@@ -55,8 +55,8 @@ _SIDE_SIGN = {"left": 1.0, "right": -1.0}
 # lifting its hands over them; the ideal fingers first lift each apex above its own pins, so that neither bight
 # crosses the other eye on its way up. The left apex is lowered and the bight laid beside it at 0.45 of the half
 # handle, not the expert's 0.33: the bight then hooks the left handle beside its apex, where the tug cannot pull it
-# down the inner leg and out of the eye (held the tug in 3 of 12 starts, bags 04/06/07 x VC/HC x seeds 0-1,
-# against 1 of 12 at 0.33; 0.5/0.55 and a higher carry to the front: the same 3).
+# down the inner leg and out of the eye (at 20 N/m, 1 N: held the tug in 3 of 12 starts, bags 04/06/07 x VC/HC x
+# seeds 0-1, against 1 of 12 at 0.33; 0.5/0.55 and a higher carry to the front: the same 3).
 CLASP_PATH = (
     ("lift", 0.12, {"left": (0.0, "left_middle", 0.0, 0.5), "right": (0.0, "right_middle", 0.0, 0.5)}),
     ("left_lean_right_before_eye", 0.30, {"left": (0.005, "right_inner", -0.004, 0.56),
@@ -82,7 +82,7 @@ class Waypoint:
 
 def ideal_hand_force(target: np.ndarray, position: np.ndarray, velocity: np.ndarray, kp: float, kd: float,
                      max_force: float) -> np.ndarray:
-    """Spring-damper force (N, (3,)) of an ideal finger on a vertex: ``kp (target - x) - kd v``, capped at ``max_force``.
+    """Spring-damper force (N, (3,)) of an ideal finger on a vertex: ``kp (target - x) - kd v``, at most ``max_force``.
 
     Args:
         target, position: (3,) world positions (m). velocity: (3,) the vertex's world velocity (m/s).
@@ -248,7 +248,8 @@ class ConstructedKnot:
         substeps = max(1, int(round(1.0 / (m.opt.timestep * self.control_rate))))
         fraction = (substep + 1) / substeps
         for handle in HANDLES:
-            targets = (1.0 - fraction) * self.target(handle, self._step) + fraction * self.target(handle, self._step + 1)
+            targets = ((1.0 - fraction) * self.target(handle, self._step)
+                       + fraction * self.target(handle, self._step + 1))
             for i, body in enumerate(self.finger_bodies[handle]):
                 if self._step >= self.release_step:
                     force = np.zeros(3)

@@ -15,17 +15,17 @@ Negatives (must never count as a knot):
   outer part (both hooks of the task), with no threading, then both pull apart.
 - ``own_handle_holds``: each hand pinches its *own* handle next to the other handle's hook point and
   pulls, as in the case that fooled the proximity hooks.
-- ``constructed_unwrapped``: the control of ``constructed`` (below): the ideal hands twist the handles
-  and untwist them again before the same pull and release.
+- ``constructed_unwrapped``: the control of ``constructed`` (below): the ideal hands thread the bight
+  and take it back out of the eye instead of over the apex, then the same pull-back and release.
 
 Episodes that blow up or let a rope pass through are negatives of every family by construction
 (success needs stable physics); they are counted per family as ``unstable``.
 
 Positives: ``expert``, the scripted expert's full episode in the demonstrated states, labelled a
 knot when its plan ran to the end of the pull with stable physics and the staged S1-S3 reached
-(the expert believes it tied one); ``constructed``, the robot holds still while ideal hands twist the
-two handles around each other and pull them apart (:mod:`dexknot.evaluation.constructed_knot`),
-labelled a knot when it ran to the end with stable physics. The report gives the confusion matrix per family and a contact
+(the expert believes it tied one); ``constructed``, the robot holds still while ideal hands tie the
+two handles in a clasp and let go (:mod:`dexknot.evaluation.constructed_knot`), labelled a knot when
+it ran to the end with stable physics. The report gives the confusion matrix per family and a contact
 sheet of final frames, each beside the state after its tug, with the verdict written on it.
 """
 
