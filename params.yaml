@@ -236,7 +236,7 @@ knot:
   tug_every: 5
 
 check_knots:             # the knot check's labelled validation suite (dexknot.evaluation.knot_validation)
-  families: [still, random, threaded_released, threaded_pulled_back, hooks_without_threading, own_handle_holds, expert]
+  families: [still, random, threaded_released, threaded_pulled_back, hooks_without_threading, own_handle_holds, constructed_unwrapped, expert, constructed]
   bag_set: demonstration
   deformations: [VC, HC, DC, TF, IF]
   negatives_per_deformation: 14
@@ -245,6 +245,30 @@ check_knots:             # the knot check's labelled validation suite (dexknot.e
   steps: 100
   positive_deformations: [VC, HC]
   positives_per_deformation: 15
+  constructed_deformations: [VC, HC, DC, TF, IF]
+  constructed_per_deformation: 6      # two per demonstration bag; an episode takes 2-3 s (60 cases with the control: about 3 min)
+  constructed:                        # ideal hands tie the handles (dexknot.evaluation.constructed_knot); see docs/knot_check.md
+    construction: clasp               # measured (docs/knot_check.md): clasp 10 of 30 suite cases held, twist 0 of 15, wrap 0 of 12
+    finger_fractions: [0.4, 0.6]      # twist / wrap: two fingers either side of the apex; clasp: clasp_*_finger
+    bar_length: 0.06
+    kp: 40.0                          # clasp held 7 of 12 exploration starts at 40 N/m, 1.5 N (3 of 12 at 20 N/m, 1 N: the bight lagged 2-5 cm)
+    kd: 0.2
+    max_force: 1.5                    # 2-3 N caps made the twist drag a leg under the inner pin
+    lift_height: 0.6                  # 0.85 stretches the handles 4-7 % before any twist
+    twist_radius: 0.04
+    twist_deg: 360.0
+    twist_waypoints: 8
+    pull_apart: 0.5
+    pull_height: 0.5
+    t_lift: 0.15
+    t_twist: 0.6
+    t_pull: 0.9
+    release_steps: 20                 # 2 s without a force before the last tug: the clasp that held stays within 2 cm
+    wrap_lean: 0.05
+    wrap_at: 0.5
+    wrap_radius: 0.03
+    clasp_left_finger: 0.46           # the vertices the expert's clasp pinches weld (bag04 VC seed 0: 11 and 14 of 24)
+    clasp_right_finger: 0.58
   sheet_cases: 12
   workers: 0
   ray_address: ""       # "" = local processes; local = a Ray cluster for this run; auto / HOST:PORT = a running cluster
