@@ -40,7 +40,8 @@ TINY = ["synth.bags=[bag01,bag04]", "synth.deformations=[VC,TF]", "synth.frames_
         "evaluate.trials=1", "evaluate.steps=20", "evaluate.workers=2",
         "check_knots.deformations=[VC,TF]", "check_knots.negatives_per_deformation=1",
         "check_knots.random_per_deformation=1", "check_knots.steps=40", "check_knots.positive_deformations=[VC]",
-        "check_knots.positives_per_deformation=1", "check_knots.constructed_per_deformation=0",
+        "check_knots.positives_per_deformation=1", "check_knots.constructed_per_deformation=1",
+        "check_knots.constructed_deformations=[VC]",
         "check_knots.sheet_cases=2",
         "check_knots.workers=2", "expert.workers=2"]
 
@@ -67,13 +68,15 @@ def test_repro_writes_every_stage_output(pipeline_repo: Path) -> None:
     expert = json.loads((pipeline_repo / "reports" / "metrics" / "expert.json").read_text())
     assert expert["episodes_kept"] == 4 and expert["keep"] == "stable", expert
     knot_check = json.loads((pipeline_repo / "reports" / "metrics" / "knot_check.json").read_text())
-    # 13 cases: 12 negatives and the expert's episode, itself a negative when it is not stable. At this
-    # 80-step schedule it is not: a rope passes through the other at the left inner pin (step 29), which
-    # only the per-substep crossing test sees (the linking number stays 0).
-    assert knot_check["false_positives"] == 0 and knot_check["negatives"] + knot_check["positives"] == 13, knot_check
+    # 15 cases: 12 negatives, the constructed clasp's control, the expert's episode (itself a negative when
+    # it is not stable) and one constructed clasp. At this 80-step schedule the expert's is not: a rope
+    # passes through the other at the left inner pin (step 29), which only the per-substep crossing test
+    # sees (the linking number stays 0).
+    assert knot_check["false_positives"] == 0 and knot_check["negatives"] + knot_check["positives"] == 15, knot_check
     assert knot_check["families"]["expert"]["passages"] == 1, knot_check["families"]["expert"]
     assert set(knot_check["families"]) == {"still", "random", "threaded_released", "threaded_pulled_back",
-                                           "hooks_without_threading", "own_handle_holds", "expert"}
+                                           "hooks_without_threading", "own_handle_holds", "expert",
+                                           "constructed", "constructed_unwrapped"}
     assert (pipeline_repo / "reports" / "figures" / "knot_check.png").stat().st_size > 10_000
     assert len(list((pipeline_repo / "data" / "raw" / "demos").glob("*.hdf5"))) == expert["episodes_kept"]
     assert (pipeline_repo / "reports" / "figures" / "expert_episode.gif").stat().st_size > 10_000
