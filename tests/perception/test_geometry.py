@@ -143,6 +143,29 @@ def test_depth_lookup_is_a_robust_median_and_flags_holes():
     assert np.isnan(z[1])
 
 
+@pytest.mark.parametrize("dtype", [np.uint16, np.float32])
+def test_depth_lookup_equals_numpy_nanmedian_bitwise(dtype):
+    """The lookup's own row median replaced np.nanmedian: equal to it bit for bit, odd and even valid counts,
+    integer depth units and fractional ones, windows cut by the image border."""
+    rng = np.random.default_rng(3)
+    depth = rng.uniform(200, 3000, (60, 80)).astype(dtype)
+    depth[rng.random(depth.shape) < 0.4] = 0
+    points = np.concatenate([rng.uniform([-3, -3], [83, 63], (400, 2)), [[0, 0], [79.4, 59.6]]])
+    z, ok = lookup_depth(depth, points, SCALE, 2, 1)
+    uv = np.rint(points).astype(int)
+    expected = np.full(len(points), np.nan)
+    for i, (u, v) in enumerate(uv):
+        if 0 <= u < 80 and 0 <= v < 60:
+            window = depth[max(v - 2, 0):v + 3, max(u - 2, 0):u + 3].astype(np.float64).ravel()
+            window[window <= 0] = np.nan
+            if np.isfinite(window).any():
+                expected[i] = np.nanmedian(window) * SCALE
+    counts = [int((depth[max(v - 2, 0):v + 3, max(u - 2, 0):u + 3] > 0).sum()) for u, v in uv]
+    assert ok.sum() > 300 and len({c % 2 for c in counts}) == 2
+    np.testing.assert_array_equal(ok, np.isfinite(expected))
+    np.testing.assert_array_equal(z.view(np.int64)[ok], expected.view(np.int64)[ok])
+
+
 def test_lift_keypoints_and_attach_to_cloud():
     T = looking_down_camera(0.6, 15.0)
     depth = render_plane_depth(T, 0.0, SCALE)

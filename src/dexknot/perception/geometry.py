@@ -434,8 +434,20 @@ def lookup_depth(
     n_valid = np.sum(np.isfinite(patch), axis=1)
     ok = inside & (n_valid >= min_valid)
     if np.any(ok):
-        z[ok] = np.nanmedian(patch[ok], axis=1) * depth_scale
+        z[ok] = _row_nanmedian(patch[ok], n_valid[ok]) * depth_scale
     return z, ok
+
+
+def _row_nanmedian(values: np.ndarray, counts: np.ndarray) -> np.ndarray:
+    """``np.nanmedian(values, axis=1)`` of (N, K) float64 rows holding ``counts`` (N,) >= 1 finite values each, bit
+    for bit: numpy's small-array path also sorts and halves the sum of the low and high middle values (the same
+    value twice for an odd count), through masked arrays at about 10x the cost (the tracker looks up 10 points twice
+    per control step)."""
+    ordered = np.sort(values, axis=1)  # NaN sorts last
+    high = counts // 2
+    low = np.where(counts % 2 == 1, high, high - 1)
+    rows = np.arange(len(values))
+    return (ordered[rows, low] + ordered[rows, high]) / 2.0
 
 
 def lift_keypoints(
