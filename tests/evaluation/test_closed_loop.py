@@ -91,9 +91,10 @@ def _thread_settings(_: int) -> dict[str, str | None]:
 
 
 def test_workers_pin_their_render_and_library_threads() -> None:
-    assert worker_environment(2, 2)[RENDER_THREADS] == "1"
+    # One core per worker (or less): llvmpipe rasterises in the worker's own thread (0), no helper thread.
+    assert worker_environment(2, 2)[RENDER_THREADS] == "0"
     assert worker_environment(1, 2)[RENDER_THREADS] == "2"
-    assert worker_environment(3, 2)[RENDER_THREADS] == "1"
+    assert worker_environment(3, 2)[RENDER_THREADS] == "0"
     assert worker_environment(4, 16)[RENDER_THREADS] == "4"
     before = os.environ.get(RENDER_THREADS)
     expected = worker_environment(2, os.cpu_count() or 1)

@@ -19,7 +19,7 @@ ends at success or instability.
 :func:`run_trials` runs the trials on local processes or Ray (:mod:`dexknot.core.parallel`,
 progress bar); results are sorted by trial, so they depend on neither the worker count nor the backend.
 Each worker's thread pools are pinned (:func:`worker_environment`): workers x render threads <=
-cores, one BLAS/torch thread.
+cores (a worker with one core renders in its own thread), one BLAS/torch thread.
 """
 
 from __future__ import annotations
@@ -330,9 +330,15 @@ LIBRARY_THREADS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")
 
 def worker_environment(n_workers: int, cores: int) -> dict[str, str]:
     """The thread counts of each of ``n_workers`` evaluation workers on ``cores`` cores: llvmpipe's
-    render threads ``cores // n_workers`` (at least 1), so that workers x threads <= cores, and one
-    thread for OpenMP and BLAS (torch and OpenCV are set to one thread by :func:`init_worker`)."""
-    return {RENDER_THREADS: str(max(1, cores // max(1, n_workers))), **{name: "1" for name in LIBRARY_THREADS}}
+    render threads ``cores // n_workers``, so that workers x threads <= cores, and one thread for
+    OpenMP and BLAS (torch and OpenCV are set to one thread by :func:`init_worker`).
+
+    A worker with one core or less renders in its own thread (``LP_NUM_THREADS=0``): one render thread
+    would only take each frame over from the worker and hand it back, which cost 0.8-2.5 ms of wall per
+    640x480 frame and no less CPU (docs/decisions.md); the frames are the same bit for bit at any count."""
+    render_threads = cores // max(1, n_workers)
+    return {RENDER_THREADS: str(render_threads if render_threads > 1 else 0),
+            **{name: "1" for name in LIBRARY_THREADS}}
 
 
 def init_worker(environment: dict[str, str] | None = None) -> None:
