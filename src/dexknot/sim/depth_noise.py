@@ -38,20 +38,20 @@ def apply_depth_noise(depth_m: np.ndarray, focal_px: float, params: SynthDepthNo
     depth = np.asarray(depth_m, dtype=np.float32)
     valid = depth > 0
     fb = np.float32(focal_px * params.baseline)
-    # In place where a temporary is not needed: this runs on every rendered frame of an episode.
-    disparity = np.where(valid, depth, np.float32(1.0))
-    np.divide(fb, disparity, out=disparity)
-    noise = rng.standard_normal(depth.shape, dtype=np.float32)
-    noise *= np.float32(params.disparity_noise_px)
-    disparity += noise
-    if params.subpixel_step_px > 0:
-        step = np.float32(params.subpixel_step_px)
-        disparity /= step
-        np.round(disparity, out=disparity)
-        disparity *= step
-    ok = valid & (disparity > 0)
-    out = np.zeros_like(depth)
-    np.divide(fb, disparity, out=out, where=ok)
+    # In place where a temporary is not needed: this runs on every rendered frame of an episode. Pixels without a
+    # return get a meaningless disparity (inf, or NaN for bad input) at no cost: `ok` leaves them out.
+    with np.errstate(divide="ignore", invalid="ignore"):
+        disparity = np.divide(fb, depth)
+        noise = rng.standard_normal(depth.shape, dtype=np.float32)
+        noise *= np.float32(params.disparity_noise_px)
+        disparity += noise
+        if params.subpixel_step_px > 0:
+            step = np.float32(params.subpixel_step_px)
+            disparity /= step
+            np.round(disparity, out=disparity)
+            disparity *= step
+        ok = valid & (disparity > 0)
+        out = np.divide(fb, disparity)
     # Edges: a large jump to any 4-neighbour marks a discontinuity; a band around it drops out.
     jump = np.zeros(depth.shape, dtype=bool)
     dz_x = cv2.absdiff(depth[:, 1:], depth[:, :-1]) > params.edge_threshold
@@ -64,8 +64,12 @@ def apply_depth_noise(depth_m: np.ndarray, focal_px: float, params: SynthDepthNo
         size = 2 * (params.edge_width_px - 1) + 1
         jump = cv2.dilate(jump.view(np.uint8), np.ones((size, size), np.uint8)).view(bool)
     uniform = rng.random(depth.shape, dtype=np.float32)
-    # One uniform draw serves both: edge pixels drop below edge_dropout, others below missing_rate.
-    drop = np.where(jump, uniform < params.edge_dropout, uniform < params.missing_rate)
-    drop |= (out < params.min_range) | (out > params.max_range)
+    # One uniform draw serves both: edge pixels drop below edge_dropout, others below missing_rate (both compared
+    # in float32, as numpy compares a float32 array with a Python float).
+    threshold = np.where(jump, np.float32(params.edge_dropout), np.float32(params.missing_rate))
+    drop = uniform < threshold
+    drop |= ~ok
+    with np.errstate(invalid="ignore"):
+        drop |= (out < params.min_range) | (out > params.max_range)
     np.copyto(out, np.float32(0.0), where=drop)
     return out
