@@ -11,7 +11,8 @@ files point at trained ones.
 Measured: each method's per-step milliseconds by phase on one core (one ``--steps`` trial,
 :data:`dexknot.sim.episode.PHASES`; world building and the tugs per trial); DexKnot's
 throughput with one worker per core (``--throughput-trials`` trials of ``--trial-steps``
-steps, default ``evaluate.steps``, process start-up included); a robot frame rendered with
+steps, default ``evaluate.steps``, process start-up included; by the wall clock, and from the
+pool's CPU time, which other processes on the cores do not inflate much); a robot frame rendered with
 and without labels, and its DP3 cloud (``demos.policy_cloud``). The default and the
 paper-scale evaluation (3 methods x 2 splits x 5 states x 50 trials) are estimated from the
 CPU time per trial.
@@ -88,14 +89,21 @@ def measure(params, specs, policy_dir, checkpoint, reference, steps, workers) ->
     cfg = replace(params.evaluate, policy_dir=policy_dir, steps=steps)
     ctx = eval_context(cfg, params.synth, params.expert.script, params.robot, params.knot, inputs, stage_seed(params.seed, "evaluate"),
                        record_rollouts=False, max_joint_step=params.deploy.safety.max_joint_step)
-    start = time.perf_counter()
+    start, load_before, children_before = time.perf_counter(), os.getloadavg()[0], os.times()
     results = run_trials(specs, ctx, workers, progress=False)
     wall = time.perf_counter() - start
+    children = os.times()
     n_steps = sum(r["steps"] for r in results)
     plan = [r["controller"]["step_s_max"] for r in results if "controller" in r]
     # World building and the tugs (mostly the one after the last step) are per trial, the rest per step.
     out = {"trials": len(results), "workers": workers, "steps": n_steps, "wall_seconds": round(wall, 2),
-           "control_steps_per_second": round(n_steps / wall, 3)}
+           "control_steps_per_second": round(n_steps / wall, 3),
+           # 1-minute load average before and after (other processes sharing the cores slow the wall clock).
+           "load_average": [round(load_before, 2), round(os.getloadavg()[0], 2)]}
+    if workers > 1:
+        # The pool's processes, start-up (imports, models, GL) included: the CPU a quiet machine would need.
+        out["pool_cpu_seconds"] = round(children.children_user + children.children_system
+                                        - children_before.children_user - children_before.children_system, 2)
     for key, field in (("cpu", "phase_cpu_seconds"), ("wall", "phase_seconds")):
         phases = {phase: sum(r[field][phase] for r in results) for phase in PHASES}
         step_ms = {phase: round(1e3 * phases[phase] / max(n_steps, 1), 2) for phase in PHASES
@@ -181,6 +189,10 @@ def main() -> None:
     # CPU time, unlike wall time, does not count waiting for a shared core: the estimate of a quiet machine.
     per_method_cpu = {method: round(trial_cpu_seconds(method, params.evaluate.steps), 2) for method in per_method}
     throughput["trials_per_hour_from_cpu"] = round(3600 * cores / per_method_cpu["dexknot"], 1)
+    if "pool_cpu_seconds" in throughput:
+        # The same from the throughput pool's own CPU time (worker start-up included, the trials' real lengths).
+        throughput["trials_per_hour_from_pool_cpu"] = round(
+            3600 * throughput["trials"] * cores / max(throughput["pool_cpu_seconds"], 1e-9), 1)
 
     def estimate(specs: list[TrialSpec]) -> dict:
         core_seconds = sum(per_method_cpu[s.method] for s in specs if s.method in per_method)
