@@ -21,6 +21,7 @@ from dataclasses import dataclass
 import cv2
 import fpsample
 import numpy as np
+import open3d as o3d
 
 from dexknot.config.perception import OUTLIER_METHODS, CloudParams
 from dexknot.core.camera import Intrinsics
@@ -185,10 +186,6 @@ def remove_statistical_outliers(points: np.ndarray, nb_neighbors: int, std_ratio
     n = len(points)
     if n <= nb_neighbors:
         return np.arange(n)
-    # open3d costs about 0.5 s of every process that imports this module (each evaluation worker):
-    # only this method, which the default outlier method ("image") never reaches, pays for it.
-    import open3d as o3d
-
     cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(points, dtype=np.float64)))
     _, kept = cloud.remove_statistical_outlier(nb_neighbors=nb_neighbors, std_ratio=std_ratio)
     return np.asarray(kept, dtype=np.int64)
