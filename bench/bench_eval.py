@@ -4,7 +4,9 @@ Run as ``python bench/bench_eval.py [--params params.yaml] [--steps 40] [--trial
 writes ``reports/bench/eval.json``. A step includes physics (50 substeps), head RGB-D rendering
 (one lit pass) with depth noise, the method's perception (online keypoints / DP3 cloud / DP
 image), the controller and DDIM sampling of a chunk every ``n_action_steps`` steps, and the
-knot check. Policies and the encoder have the default params' architecture; their weights are
+knot check, as the ``evaluate`` stage runs them (the robot's self-filter in the perception, the
+safety filter, ``policy.control.plan_ahead_steps``). Policies and the encoder have the default
+params' architecture; their weights are
 untrained (the speed does not depend on them) unless ``--policy-dir`` and the demos encoder
 files point at trained ones.
 
@@ -84,11 +86,14 @@ def untrained_models(params, folder: Path) -> tuple[str, str, str]:
 def measure(params, specs, policy_dir, checkpoint, reference, steps, workers) -> dict:
     """Run ``specs`` (``steps`` control steps each) on ``workers`` processes; rates and per-step phase costs."""
     demos = replace(params.demos, encoder_checkpoint=checkpoint, reference=reference)
-    inputs = episode_inputs(demos, params.track.tracker, params.track.keypoints, 0, None,
+    # The evaluate stage's setup: the robot's self-filter in the perception, its planning ahead.
+    inputs = episode_inputs(demos, params.track.tracker, params.track.keypoints, 0, params.robot,
                             similarity_threshold=params.encoder.similarity_threshold)
     cfg = replace(params.evaluate, policy_dir=policy_dir, steps=steps)
-    ctx = eval_context(cfg, params.synth, params.expert.script, params.robot, params.knot, inputs, stage_seed(params.seed, "evaluate"),
-                       record_rollouts=False, max_joint_step=params.deploy.safety.max_joint_step)
+    ctx = eval_context(cfg, params.synth, params.expert.script, params.robot, params.knot, inputs,
+                       stage_seed(params.seed, "evaluate"), record_rollouts=False,
+                       max_joint_step=params.deploy.safety.max_joint_step,
+                       plan_ahead_steps=params.policy.control.plan_ahead_steps)
     start, load_before, children_before = time.perf_counter(), os.getloadavg()[0], os.times()
     results = run_trials(specs, ctx, workers, progress=False)
     wall = time.perf_counter() - start
