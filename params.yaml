@@ -168,16 +168,16 @@ expert:
     t_regrasp: 0.76
     t_pull: 0.95
     close_fraction: 0.03
-    plan: thread_hook           # clasp ties knots that hold the tug in 2/18 VC/HC probes, 3/18 with rim_clearance 0.002 (docs/knot_check.md)
+    plan: thread_hook           # clasp ties knots that hold the tug in 9/18 VC/HC probes (2026-12-24; 2/18 before, docs/knot_check.md); not the default: it would change every demonstration
     clasp_grasp_fraction: 0.6
     clasp_lean: 0.12
     clasp_lower: 0.05
     clasp_over_fraction: 0.6
     clasp_over_height: 0.03
     clasp_offset: 0.03
-    clasp_rest_height: 0.01
-    clasp_pull_back: 0.06
-    clasp_pull_up: 0.03
+    clasp_rest_level: 0.45      # half handles above the pins; the old 1 cm above the over point left the bight at ~0.23: 8/18 held, 9/18 at 0.45 (no pull-back)
+    clasp_pull_back: 0.0        # 0.06 (and 3 cm up) pulled the bight back out of the left eye: 2/18 held vs 8/18 with none (docs/knot_check.md)
+    clasp_pull_up: 0.0          # 0.03 alone (probed with a first lift): 3/18 held vs 8/18 with neither
     t_clasp_lower: 0.55
     t_clasp_up: 0.63
     t_clasp_over: 0.71

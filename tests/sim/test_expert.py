@@ -56,6 +56,24 @@ def test_the_hook_stays_above_the_left_inner_pin(catalog) -> None:
     assert expert._hook_point()[2] >= world.vertices("left")[-1, 2] + params.hook_min_height - 1e-9
 
 
+def test_clasp_bight_rests_at_its_level_above_the_inner_pins(catalog) -> None:
+    # The rest height is in half handle lengths above the inner pins (as the constructed clasp lays the bight),
+    # not an offset from the left handle, which the lowered apex moves.
+    world = build_robot_world(catalog.bags["bag06"], "HC", SynthParams(catalog=str(CATALOG)), RobotParams(), KnotParams(),
+                              np.random.default_rng(1))
+    levels = {}
+    for level in (0.3, 0.6):
+        expert = ScriptedExpert(world, ExpertScriptParams(plan="clasp", clasp_rest_level=level), 160,
+                                np.random.default_rng(0))
+        rest = expert._rest_point(-0.03)
+        over = expert._clasp_point(-0.03, 0.0, 0.0, over=True)
+        half_length = 0.25 * (world.rest_length["left"] + world.rest_length["right"])
+        pins = 0.5 * (world.vertices("left")[-1, 2] + world.vertices("right")[-1, 2])
+        assert np.allclose(rest[:2], over[:2])
+        levels[level] = (rest[2] - pins) / half_length
+    assert np.allclose([levels[0.3], levels[0.6]], [0.3, 0.6])
+
+
 @pytest.mark.slow
 def test_clasp_plan_ties_a_knot_that_holds_the_tug(catalog) -> None:
     # Measured start (docs/knot_check.md, "Toward an expert that knots"): the clasp holds the tug and its

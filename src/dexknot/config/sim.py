@@ -182,8 +182,8 @@ class ExpertScriptParams:
     plan: str = param("thread_hook", choices=("thread_hook", "clasp"),
                       help="thread_hook = thread the right bight through the left eye and hold it behind the left "
                            "inner leg (ties no knot that holds the tug); clasp = thread it through the left eye "
-                           "leaned towards the right handle, carry it back over the left inner leg and pull the left "
-                           "apex upright (docs/knot_check.md, 'Toward an expert that knots')")
+                           "leaned towards the right handle, carry it back over the left inner leg and rest it "
+                           "beside the held left apex (docs/knot_check.md, 'Toward an expert that knots')")
     clasp_grasp_fraction: float = param(0.6, min=0.05, max=0.95,
                                         help="clasp: right-handle vertex (arc fraction from its outer pin) the right "
                                              "hand threads (0.7 left too little rope to reach back over the left leg)")
@@ -198,18 +198,24 @@ class ExpertScriptParams:
     clasp_over_height: float = param(0.03, min=0.0, max=0.1, help="clasp: the bight passes this far above that point (m)")
     clasp_offset: float = param(0.03, min=0.0, max=0.1,
                                 help="clasp: behind / in front of the left handle along the threading normal (m)")
-    clasp_rest_height: float = param(0.01, min=-0.1, max=0.1,
-                                     help="clasp: the bight rests this far above the over point once back in front (m; "
-                                          "lower, the tightening dragged the wrap under the left inner pin)")
-    clasp_pull_back: float = param(0.06, min=0.0, max=0.3,
+    clasp_rest_level: float = param(0.45, min=0.0, max=1.0,
+                                    help="clasp: once back in front the bight rests at this height above the inner "
+                                         "pins' midpoint, in half handle lengths (0.45, as the constructed clasp lays "
+                                         "it: 9 of 18 VC/HC probes held with no pull-back, against 8 at 1 cm above "
+                                         "the over point, which left it at about 0.23; docs/knot_check.md)")
+    clasp_pull_back: float = param(0.0, min=0.0, max=0.3,
                                    help="clasp: the left apex is then moved this far away from the right handle (m) "
-                                        "before the release; 0.12-0.15 dragged the wrap under the left inner pin")
-    clasp_pull_up: float = param(0.03, min=0.0, max=0.2, help="clasp: ... and this far up (m)")
+                                        "before the release; 0.06 (with 3 cm up) pulled the bight back out of the "
+                                        "left eye: 2 of 18 VC/HC probes held, 8 with none; 0.12-0.15 dragged the wrap "
+                                        "under the left inner pin")
+    clasp_pull_up: float = param(0.0, min=0.0, max=0.2,
+                                 help="clasp: ... and this far up (m); 0.03 alone (no pull-back, probed with a first "
+                                      "lift of both apexes) held 3 of 18 against 8 with neither")
     t_clasp_lower: float = param(0.55, min=0.05, max=0.95, help="clasp: left apex lowered")
     t_clasp_up: float = param(0.63, min=0.05, max=0.95, help="clasp: bight above the left leg, behind it")
     t_clasp_over: float = param(0.71, min=0.05, max=0.95, help="clasp: bight carried over to the front")
     t_clasp_down: float = param(0.79, min=0.05, max=0.95, help="clasp: bight resting in front")
-    t_clasp_pull: float = param(0.9, min=0.05, max=1.0, help="clasp: left apex pulled back upright")
+    t_clasp_pull: float = param(0.9, min=0.05, max=1.0, help="clasp: left apex pulled back (clasp_pull_back, clasp_pull_up)")
 
 
 @dataclass(frozen=True)

@@ -31,9 +31,10 @@ tug: a bight through an eye pulls back out). The left apex is presented leaning 
 handle (``clasp_lean``), the bight is threaded as above, the left apex is lowered
 (``clasp_lower``), the right hand lifts the bight over the left handle beside the pinch
 (``clasp_over_fraction``, ``clasp_over_height``, ``clasp_offset`` behind it), carries it to the
-front and rests it there (``clasp_rest_height``), and the left hand pulls its apex back upright
-(``clasp_pull_back``, ``clasp_pull_up``): the right handle, through the left eye, now wraps the left inner leg, and
-the left leg lies in the right eye. Both hands keep holding; the tug releases them. Its phases are
+front and rests it there beside the left apex (``clasp_rest_level`` half handle lengths above the inner pins), and
+the left hand holds its apex where it is (``clasp_pull_back``, ``clasp_pull_up`` = 0: pulling it back upright pulled
+the bight back out of the left eye): the right handle, through the left eye, now wraps the left inner leg, and the
+left leg lies in the right eye. Both hands keep holding; the tug releases them. Its phases are
 ``t_clasp_*`` (not jittered) and the moves over the leg pause on a taut handle.
 
 Every target is computed when its phase starts, from the current true handle vertices
@@ -185,6 +186,16 @@ class ScriptedExpert:
                 else self.world.site("left", "pinch"))
         return base + behind * self._eye_normal + toward_right * self._toward_right() + np.array([0.0, 0.0, up])
 
+    def _rest_point(self, behind: float) -> np.ndarray:
+        """Where the clasp's bight rests (3,): the over point offset ``behind`` along the threading normal, at
+        ``clasp_rest_level`` half handle lengths (mean of both handles' rest lengths) above the inner pins' midpoint
+        (world, m)."""
+        point = self._clasp_point(behind, 0.0, 0.0, over=True)
+        half_length = 0.25 * (self.world.rest_length["left"] + self.world.rest_length["right"])
+        pin_height = 0.5 * (self.world.vertices("left")[-1, 2] + self.world.vertices("right")[-1, 2])
+        point[2] = pin_height + self.params.clasp_rest_level * half_length
+        return point
+
     # ----- the plan -----
     def _pinch(self, grasp: Target, handle: str, t_grasp: int, close: int) -> list[Segment]:
         """Reach for ``grasp()`` (followed every step), from ``approach`` off it, and close on it by ``t_grasp``.
@@ -219,7 +230,7 @@ class ScriptedExpert:
         return self._thread_hook_plan()
 
     def _clasp_plan(self) -> dict[str, list[Segment]]:
-        """Thread the bight through the leaned left eye, carry it back over the left inner leg, pull the apex upright."""
+        """Thread the bight through the leaned left eye, carry it back over the left inner leg, rest it beside the apex."""
         p = self.params
         n = self.steps
 
@@ -239,7 +250,7 @@ class ScriptedExpert:
         jit = {k: self._jitter() for k in ("apex", "bight", "eye", "present")}
         grasp_apex: Target = lambda: self._keypoints()[2] + jit["apex"]
         grasp_bight: Target = lambda: self._vertex("right", p.clasp_grasp_fraction) + jit["bight"]
-        a, h, rest = p.clasp_offset, p.clasp_over_height, p.clasp_rest_height
+        a, h = p.clasp_offset, p.clasp_over_height
         back, lift = p.clasp_pull_back, p.clasp_pull_up
         left = [
             *self._pinch(grasp_apex, "left", t_grasp, close),
@@ -256,8 +267,8 @@ class ScriptedExpert:
             Segment(t_lower, None, 1.0),
             Segment(t_up, lambda: self._clasp_point(a, 0.0, h, over=True), 1.0, yield_to_stretch=True),
             Segment(t_over, lambda: self._clasp_point(-a, 0.0, h, over=True), 1.0, yield_to_stretch=True),
-            Segment(t_down, lambda: self._clasp_point(-a, 0.0, rest, over=True), 1.0, track=True),
-            Segment(t_pull, lambda: self._clasp_point(-a, 0.0, rest, over=True), 1.0, yield_to_stretch=True),
+            Segment(t_down, lambda: self._rest_point(-a), 1.0, track=True),
+            Segment(t_pull, lambda: self._rest_point(-a), 1.0, yield_to_stretch=True),
             Segment(n, None, 1.0),
         ]
         return {"left": left, "right": right}
