@@ -10,7 +10,7 @@ import pytest
 from dexknot.config import CheckKnotsParams, ExpertScriptParams, KnotParams, RobotParams, SynthParams, load_params
 from dexknot.config.evaluation import KNOT_CASE_FAMILIES
 from dexknot.core.seeds import stage_seed
-from dexknot.evaluation.knot_validation import Case, _factory, confusion, plan_cases, run_case
+from dexknot.evaluation.knot_validation import Case, _factory, confusion, expert_stages, plan_cases, run_case
 from dexknot.sim.catalog import load_catalog
 from dexknot.sim.episode import simulate_episode
 from tests.conftest import CATALOG
@@ -90,3 +90,20 @@ def test_a_snag_that_jams_the_first_tug_is_freed_by_the_confirming_tug() -> None
     assert tug["min_distance"] <= params.knot.tug_contact_distance  # the first tug alone would count it
     assert tug["confirm"]["min_distance"] > 2 * params.knot.tug_contact_distance
     assert not result["counted"]
+
+
+def test_each_expert_plan_is_labelled_by_its_own_stages() -> None:
+    assert expert_stages("thread_hook") == ("S1", "S2", "S3")
+    assert expert_stages("clasp") == ("S1",)
+
+
+@pytest.mark.slow
+def test_a_clasp_the_expert_ties_that_holds_is_a_true_positive_not_a_false_one() -> None:
+    # Measured 2026-12-24: this clasp episode threads (S1), never makes thread_hook's hooks (S2, S3)
+    # and holds the tug; labelled by thread_hook's stages it was counted a false positive.
+    params = load_params("params.yaml")
+    script = dataclasses.replace(params.expert.script, plan="clasp")
+    case = Case("expert", "bag06", "VC", 0, params.expert.steps)
+    result = run_case(case, params.synth, script, params.robot, params.knot, params.check_knots, params.seed, False)
+    assert result["unstable"] is None and result["knot"]["reached_step"]["S3"] is None
+    assert result["counted"] and result["label"], result["knot"]

@@ -22,8 +22,9 @@ Episodes that blow up or let a rope pass through are negatives of every family b
 (success needs stable physics); they are counted per family as ``unstable``.
 
 Positives: ``expert``, the scripted expert's full episode in the demonstrated states, labelled a
-knot when its plan ran to the end of the pull with stable physics and the staged S1-S3 reached
-(the expert believes it tied one); ``constructed``, the robot holds still while ideal hands tie the
+knot when its plan ran to the end of the pull with stable physics and the staged predicates of its
+plan reached (:func:`expert_stages`: S1-S3 for ``thread_hook``, S1 for ``clasp``; the expert believes
+it tied one); ``constructed``, the robot holds still while ideal hands tie the
 two handles in a clasp and let go (:mod:`dexknot.evaluation.constructed_knot`), labelled a knot when
 it ran to the end with stable physics. The report gives the confusion matrix per family and a contact
 sheet of final frames, each beside the state after its tug, with the verdict written on it.
@@ -220,6 +221,17 @@ def _render(model: mujoco.MjModel, data: mujoco.MjData, zfar: float) -> np.ndarr
         camera.close()
 
 
+def expert_stages(plan: str) -> tuple[str, ...]:
+    """The staged predicates an expert episode of ``plan`` (``expert.script.plan``) passes when it tied its knot.
+
+    ``thread_hook`` makes the task's hooks: S1 threaded, S2 the right pinch on the left inner part,
+    S3 the left pinch on the right outer part. ``clasp`` threads (S1) but never makes those hooks:
+    its hands keep their own handles (measured: S3 in none of 12 clasp episodes, 5 of which held the
+    tug), so requiring them would report every clasp that holds as a false positive.
+    """
+    return ("S1",) if plan == "clasp" else ("S1", "S2", "S3")
+
+
 def run_case(case: Case, synth: SynthParams, script: ExpertScriptParams, robot: RobotParams, knot: KnotParams,
              check: CheckKnotsParams, seed: int, picture: bool) -> dict[str, Any]:
     """Simulate one case; its verdict, label, diagnostics (and, if ``picture``, the final and tugged frames)."""
@@ -230,7 +242,7 @@ def run_case(case: Case, synth: SynthParams, script: ExpertScriptParams, robot: 
                                record_images=False)
     knot_result = episode.knot
     counted = bool(episode.unstable is None and knot_result.success)
-    staged = all(knot_result.reached[s] is not None for s in ("S1", "S2", "S3"))
+    staged = all(knot_result.reached[s] is not None for s in expert_stages(script.plan))
     ran_to_end = episode.unstable is None and len(episode.action) == case.steps
     if case.family == "constructed":
         label = bool(ran_to_end)  # tied by construction; S1-S3 are the robot's stages, not the ideal hands'
