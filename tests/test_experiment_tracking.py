@@ -260,6 +260,16 @@ def test_system_metrics_are_logged_while_the_stage_runs(repo):
     assert not [k for k in client.get_run(quiet.run_id).data.metrics if k.startswith("system/")]
 
 
+def test_a_stage_shorter_than_one_sampling_interval_still_logs_its_system_metrics(repo):
+    # MLflow's monitor publishes only after a whole interval: a fast stage logged none (a flaky
+    # train_policy stage test on a fast CPU).
+    with tracking.stage_run("train_policy@dp", {}, experiment="system", repo_root=repo,
+                            system_metrics_interval_s=60.0) as run:
+        pass
+    metrics = _client(run.tracking_uri).get_run(run.run_id).data.metrics
+    assert "system/cpu_utilization_percentage" in metrics and "system/system_memory_usage_megabytes" in metrics
+
+
 def test_telemetry_defaults_only_when_unset(monkeypatch):
     monkeypatch.delenv("MLFLOW_DISABLE_TELEMETRY", raising=False)
     monkeypatch.setenv("DVC_NO_ANALYTICS", "0")

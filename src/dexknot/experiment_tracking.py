@@ -700,7 +700,7 @@ def stage_run(
         status = RunStatus.KILLED if isinstance(exc, KeyboardInterrupt) else RunStatus.FAILED
         # Recording the failure must never hide the stage's own exception.
         try:
-            _stop_monitor(monitor)
+            _stop_monitor(monitor, client, handle.run_id)
             handle.set_tags({TAG_ERROR: f"{type(exc).__name__}: {exc}"[:MAX_TAG_VAL_LENGTH]})
             client.set_terminated(handle.run_id, RunStatus.to_string(status))
             client.set_terminated(parent_id, RunStatus.to_string(status))
@@ -708,15 +708,25 @@ def stage_run(
             logger.exception("could not mark MLflow run %s as %s", handle.run_id, RunStatus.to_string(status))
         raise
     else:
-        _stop_monitor(monitor)
+        _stop_monitor(monitor, client, handle.run_id)
         client.set_terminated(handle.run_id, RunStatus.to_string(RunStatus.FINISHED))
         client.set_terminated(parent_id, RunStatus.to_string(RunStatus.FINISHED))
 
 
-def _stop_monitor(monitor: Any) -> None:
-    """Stop a ``SystemMetricsMonitor`` (it logs its last sample) before the run ends."""
-    if monitor is not None:
-        monitor.finish()
+def _stop_monitor(monitor: Any, client: MlflowClient, run_id: str) -> None:
+    """Stop a ``SystemMetricsMonitor`` before the run ends, with at least one sample logged.
+
+    MLflow's monitor publishes a sample only after a whole sampling interval has passed, and
+    drops what it collected when it is stopped sooner: a stage shorter than one interval (or whose
+    monitor thread was not scheduled in time on busy cores) logged no system metrics at all.
+    """
+    if monitor is None:
+        return
+    monitor.finish()
+    if not any(key.startswith("system/") for key in client.get_run(run_id).data.metrics):
+        monitor.collect_metrics()
+        monitor.publish_metrics(monitor.aggregate_metrics())
+        monitor.mlflow_logger.flush()
 
 
 def lightning_logger(run: StageRun | ReplicaRun, prefix: str = "") -> MLFlowLogger | bool:
