@@ -102,7 +102,8 @@ class ConstructedKnot:
         if variant not in CONSTRUCTED_VARIANTS:
             raise ValueError(f"unknown constructed-knot variant {variant!r}; expected one of {CONSTRUCTED_VARIANTS}")
         self.world, self.params, self.steps, self.variant = world, params, steps, variant
-        self.control_rate = control_rate
+        # Physics substeps per control step, as the episode loop steps them.
+        self.substeps = max(1, int(round(1.0 / (world.model.opt.timestep * control_rate))))
         self._step = 0
         self.q = world.robot.qpos(world.data).copy()
         model = world.model
@@ -120,6 +121,7 @@ class ConstructedKnot:
         self.waypoints = self._finish(self._path())
         self.forces = {h: np.zeros((len(fractions[h]), 3)) for h in HANDLES}
         self._velocity = np.zeros(6)
+        self._segment = self._targets_of_step(0)
 
     def _to_world(self, points: np.ndarray) -> np.ndarray:
         return self.origin + points @ self.rotation.T
@@ -238,18 +240,22 @@ class ConstructedKnot:
                 return self._to_world((1.0 - w) * before.targets[handle] + w * after.targets[handle])
         return self._to_world(points[-1].targets[handle])
 
+    def _targets_of_step(self, step: int) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+        """Per handle, the finger targets at control steps ``step`` and ``step + 1`` (world, m, (F, 3))."""
+        return {h: (self.target(h, step), self.target(h, step + 1)) for h in HANDLES}
+
     def command(self, observation: StepObservation) -> np.ndarray:
         self._step = observation.step
+        self._segment = self._targets_of_step(self._step)  # once per control step, not per substep
         return self.q
 
     def before_substep(self, world: RobotWorld, substep: int) -> None:
         """Write each finger's force for the next physics substep (zero from ``release_step`` on)."""
         d, m = world.data, world.model
-        substeps = max(1, int(round(1.0 / (m.opt.timestep * self.control_rate))))
-        fraction = (substep + 1) / substeps
+        fraction = (substep + 1) / self.substeps
         for handle in HANDLES:
-            targets = ((1.0 - fraction) * self.target(handle, self._step)
-                       + fraction * self.target(handle, self._step + 1))
+            now, after = self._segment[handle]
+            targets = (1.0 - fraction) * now + fraction * after
             for i, body in enumerate(self.finger_bodies[handle]):
                 if self._step >= self.release_step:
                     force = np.zeros(3)
