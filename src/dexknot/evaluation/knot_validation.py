@@ -52,7 +52,7 @@ from dexknot.evaluation.constructed_knot import ConstructedKnot
 from dexknot.sim.camera import HeadCamera
 from dexknot.sim.catalog import load_catalog
 from dexknot.sim.episode import ExpertCommander, StepObservation, simulate_episode, tug_world
-from dexknot.sim.expert import ScriptedExpert, Segment
+from dexknot.sim.expert import PLAN_STAGES, ScriptedExpert, Segment
 from dexknot.sim.grasp import hand_command
 from dexknot.sim.keypoints import point_at_fraction
 from dexknot.sim.robot_world import RobotWorld
@@ -222,14 +222,10 @@ def _render(model: mujoco.MjModel, data: mujoco.MjData, zfar: float) -> np.ndarr
 
 
 def expert_stages(plan: str) -> tuple[str, ...]:
-    """The staged predicates an expert episode of ``plan`` (``expert.script.plan``) passes when it tied its knot.
-
-    ``thread_hook`` makes the task's hooks: S1 threaded, S2 the right pinch on the left inner part,
-    S3 the left pinch on the right outer part. ``clasp`` threads (S1) but never makes those hooks:
-    its hands keep their own handles (measured: S3 in none of 12 clasp episodes, 5 of which held the
-    tug), so requiring them would report every clasp that holds as a false positive.
-    """
-    return ("S1",) if plan == "clasp" else ("S1", "S2", "S3")
+    """The staged predicates an expert episode of ``plan`` (``expert.script.plan``) passes when it tied its knot
+    (:data:`dexknot.sim.expert.PLAN_STAGES`): requiring thread_hook's hooks of a clasp would report every clasp
+    that holds as a false positive."""
+    return PLAN_STAGES[plan]
 
 
 def run_case(case: Case, synth: SynthParams, script: ExpertScriptParams, robot: RobotParams, knot: KnotParams,

@@ -62,6 +62,12 @@ from dexknot.sim.robot_world import RobotWorld
 
 Target = Callable[[], np.ndarray]
 
+# The staged predicates of the knot check (dexknot.sim.knot_check) each plan passes when it tied its knot:
+# thread_hook makes the task's hooks (S1 threaded, S2 the right pinch on the left inner part, S3 the left
+# pinch on the right outer part); clasp threads (S1) but its hands keep their own handles, so it never
+# makes those hooks (measured: S3 in none of 12 clasp episodes, 5 of which held the tug).
+PLAN_STAGES = {"thread_hook": ("S1", "S2", "S3"), "clasp": ("S1",)}
+
 
 @dataclass
 class Segment:
