@@ -134,11 +134,12 @@ expert:
   bags: []
   deformations: [VC, HC]
   episodes_per_bag_deformation: 9
-  keep: stable         # knot = only episodes whose knot held the tug; none does yet, see docs/knot_check.md
+  keep: knot           # only episodes whose knot held the tug (the clasp: 17 of 36 VC/HC probes); stable = every stable one
   max_attempts_per_bag_deformation: 27
   probe_deformations: [DC, TF, IF]
   probe_episodes: 2
-  steps: 160
+  steps: 160           # the clasp's knots first hold by step 120 (95th percentile of 17): 120 x 1.3 = 156
+  length_margin: 0.3
   render: true
   workers: 0
   ray_address: ""       # "" = local processes; local = a Ray cluster for this run; auto / HOST:PORT = a running cluster
@@ -168,7 +169,7 @@ expert:
     t_regrasp: 0.76
     t_pull: 0.95
     close_fraction: 0.03
-    plan: thread_hook           # clasp ties knots that hold the tug in 9/18 VC/HC probes (2026-12-24; 2/18 before, docs/knot_check.md); not the default: it would change every demonstration
+    plan: clasp                 # ties knots that hold the tug in 17/36 VC/HC probes; thread_hook ties none (docs/knot_check.md)
     clasp_grasp_fraction: 0.6
     clasp_lean: 0.12
     clasp_lower: 0.05
@@ -234,6 +235,7 @@ knot:
   tug_confirm_force: 0.2
   tug_confirm_seconds: 3.0
   tug_every: 5
+  tug_from: S1           # S1 = tug from the threading on (the clasp holds its own handles: S2/S3 never come); S3 = thread_hook's hooks
 
 check_knots:             # the knot check's labelled validation suite (dexknot.evaluation.knot_validation)
   families: [still, random, threaded_released, threaded_pulled_back, hooks_without_threading, own_handle_holds, constructed_unwrapped, expert, constructed]

@@ -21,10 +21,10 @@ pytestmark = pytest.mark.slow
 # The tiny scale: 2 bags x 2 deformation states x 4 frames, every stage on 2 processes.
 # With about 16 valid frames there are about 120 possible pairs, so p_m is raised from
 # the paper's 0.001 to keep the pair set non-empty; a small encoder trains for 1 epoch.
-# Demonstrations: 80-step expert attempts, at most 3 per cell, on 2 bags x 2 states, kept when
-# stable (expert.keep's default; no attempt ties a knot that holds the tug): with the root
-# seed 0 every cell's first attempt is stable (measured), so the demos store has two training and
-# two validation episodes; tiny policies train 1 epoch.
+# Demonstrations: 80-step expert attempts (the default plan, the clasp), at most 3 per cell, on 2 bags
+# x 2 states, kept when stable (expert.keep=stable: at half the schedule no attempt need tie a knot
+# that holds the tug): with the root seed 0 every cell's first attempt is stable (measured), so the
+# demos store has two training and two validation episodes; tiny policies train 1 epoch.
 # The knot check's validation suite: one case per family and state (VC, TF), 40-step negatives.
 # Evaluation: every method on the first seen (bag04) and unseen (bag08) bag, HC, 1 trial of 20 steps.
 TINY = ["synth.bags=[bag01,bag04]", "synth.deformations=[VC,TF]", "synth.frames_per_video=4", "synth.workers=2",
@@ -32,7 +32,7 @@ TINY = ["synth.bags=[bag01,bag04]", "synth.deformations=[VC,TF]", "synth.frames_
         "encoder.model.sa_npoints=[64,16,8,4]", "encoder.model.feature_dim=64", "encoder.report_frames_per_video=2",
         "expert.bags=[bag04,bag06]", "expert.deformations=[HC,VC]",
         "expert.episodes_per_bag_deformation=1", "expert.max_attempts_per_bag_deformation=3",
-        "expert.probe_episodes=0", "expert.steps=80", "demos.workers=2", "demos.val_fraction=0.5",
+        "expert.probe_episodes=0", "expert.steps=80", "expert.keep=stable", "demos.workers=2", "demos.val_fraction=0.5",
         "demos.policy_cloud.n_points=128", "demos.policy_cloud.min_points=32", "policy.train.epochs=1",
         "policy.train.batch_size=16", "policy.network.n_layers=1", "policy.network.d_model=64",
         "policy.network.unet_down_dims=[32,64,128]", "policy.network.image_base_width=16",

@@ -17,7 +17,8 @@ from dexknot.policy.demo_preprocess import episode_inputs
 from dexknot.sim.episode import StepObservation
 
 # The e2e test's expert cell: bag04 VC, 80 steps, demo seed of root seed 0, attempt 2.
-ORACLE_OVERRIDES = ["expert.steps=80", "evaluate.steps=80"]
+# thread_hook, tugged from its hooks: the recorded regression below predates the clasp as the default plan.
+ORACLE_OVERRIDES = ["expert.steps=80", "evaluate.steps=80", "expert.script.plan=thread_hook", "knot.tug_from=S3"]
 
 
 @pytest.fixture(scope="module")

@@ -211,7 +211,7 @@ class _Tug:
 
 
 def test_staged_diagnostics_reach_each_stage_in_order_and_claim_the_pull_for_a_tug() -> None:
-    params = KnotParams(hold_steps=3, separation=0.2, tug_every=4)
+    params = KnotParams(hold_steps=3, separation=0.2, tug_every=4, tug_from="S3")
     result = check_episode(_staged_episode(), params)
     reached = result.reached
     assert 10 <= reached["S1"] <= 14
@@ -221,8 +221,18 @@ def test_staged_diagnostics_reach_each_stage_in_order_and_claim_the_pull_for_a_t
     assert _claims(_staged_episode(), params) == [25, 29, 33]
 
 
+def test_tugs_from_the_threading_on_when_tug_from_is_s1() -> None:
+    # The clasp holds its own handles (no hook ever comes): the tug is tried from the held threading on,
+    # whatever the hands' separation, and never before it.
+    params = KnotParams(hold_steps=3, separation=0.2, tug_every=4, tug_from="S1")
+    s1 = check_episode(_staged_episode(), params).reached["S1"]
+    claims = _claims(_staged_episode(), params)
+    assert claims[0] == s1 and all(b - a == 4 for a, b in zip(claims, claims[1:])), (s1, claims)
+    assert _claims(_staged_episode()[:5] + _staged_episode()[15:], params) == []
+
+
 def test_success_is_the_first_step_whose_tug_holds() -> None:
-    check = StagedKnotCheck(KnotParams(hold_steps=3, separation=0.2, tug_every=4))
+    check = StagedKnotCheck(KnotParams(hold_steps=3, separation=0.2, tug_every=4, tug_from="S3"))
     for step, obs in enumerate(_staged_episode()):
         check.update(obs)
         if check.tug_due():

@@ -179,7 +179,7 @@ class ExpertScriptParams:
     t_regrasp: float = param(0.76, min=0.05, max=0.95, help="left hand holds the right outer part")
     t_pull: float = param(0.95, min=0.05, max=1.0, help="tightening pull done")
     close_fraction: float = param(0.03, min=0.0, max=0.2, help="duration of a hand closing or opening (episode fraction)")
-    plan: str = param("thread_hook", choices=("thread_hook", "clasp"),
+    plan: str = param("clasp", choices=("thread_hook", "clasp"),
                       help="thread_hook = thread the right bight through the left eye and hold it behind the left "
                            "inner leg (ties no knot that holds the tug); clasp = thread it through the left eye "
                            "leaned towards the right handle, carry it back over the left inner leg and rest it "
@@ -229,16 +229,18 @@ class ExpertParams:
     bags: list[str] = param([], help="bag ids; empty = every bag of bag_set")
     deformations: list[str] = param(["VC", "HC"], choices=DEFORMATION_LABELS, help="start states of kept episodes")
     episodes_per_bag_deformation: int = param(9, min=1, help="episodes kept per (bag, deformation)")
-    keep: str = param("stable", choices=("knot", "completed", "stable"),
+    keep: str = param("knot", choices=("knot", "completed", "stable"),
                       help="which expert episodes are kept: knot = the knot held under the tug (the paper's "
-                           "protocol); completed = the plan ran to the end with stable physics and S1-S3 "
-                           "reached; stable = ran to the end with stable physics (the scripted expert does "
-                           "not yet tie a knot that holds: docs/knot_check.md)")
+                           "protocol); completed = the plan ran to the end with stable physics and its plan's "
+                           "stages reached; stable = ran to the end with stable physics")
     max_attempts_per_bag_deformation: int = param(27, min=1, help="expert attempts per (bag, deformation) at most")
     probe_deformations: list[str] = param(["DC", "TF", "IF"], choices=DEFORMATION_LABELS,
                                           help="extra states where the expert's success is only measured")
     probe_episodes: int = param(2, min=0, help="measured attempts per (bag, probe deformation)")
-    steps: int = param(160, min=10, help="control steps per episode")
+    steps: int = param(160, min=10, help="control steps per episode; the plan's phases are fractions of it")
+    length_margin: float = param(0.3, min=0.0, max=5.0,
+                                 help="expert.json's suggested_steps = the 95th percentile of the step the expert's "
+                                      "knots first held x (1 + this); the stage warns when steps is shorter")
     render: bool = param(True, help="render head RGB-D every step (off only for success measurements)")
     workers: int = param(0, min=0, help="parallel processes; 0 = all cores")
     ray_address: str = param("", help="where the independent episodes run: \"\" = workers local processes; "
@@ -394,4 +396,9 @@ class KnotParams:
                                             "came 12-17 cm apart at 0.2 N x 3 s)")
     tug_every: int = param(5, min=1, max=1000,
                        help="while the staged check claims a tightened knot, try the tug every this many steps")
+    tug_from: str = param("S1", choices=("S1", "S3"),
+                          help="the stage from which the episode claims a knot to tug: S1 = threaded (and no "
+                               "handle over-stretched), for a plan that holds its own handles (the expert's "
+                               "clasp never hooks, so S2/S3 never come); S3 = the hooks of thread_hook, with the "
+                               "hands separation apart")
 

@@ -1,8 +1,8 @@
 """Scripted demonstrations: expert episodes per (bag, deformation), only the kept ones written.
 
 An attempt is kept by ``expert.keep`` (:func:`keep_attempt`): ``knot``, its knot held under
-the tug (success); ``completed``, its plan ran to the end with stable physics and S1-S3 reached
-(:func:`expert_completed`); ``stable``, it ran to the end with stable physics. Entry point :func:`run_demos`. Each (bag, deformation) *cell* runs
+the tug (success); ``completed``, its plan ran to the end with stable physics and its plan's stages
+reached (:func:`expert_completed`); ``stable``, it ran to the end with stable physics. Entry point :func:`run_demos`. Each (bag, deformation) *cell* runs
 expert attempts until ``expert.episodes_per_bag_deformation`` are kept or ``max_attempts_per_bag_deformation``
 were made; attempt ``a`` of a cell draws everything from
 ``SeedSequence([seed, crc32(cell), a])``, so the kept episodes are byte-identical whatever
@@ -33,6 +33,7 @@ from dexknot.io.atomic import atomic_write_bytes, atomic_write_json
 from dexknot.io.demo_episode import write_demo_episode
 from dexknot.sim.catalog import Catalog, CatalogError, load_catalog
 from dexknot.sim.episode import ExpertEpisode, run_expert_episode
+from dexknot.sim.expert import PLAN_STAGES
 from dexknot.sim.knot_check import STAGES
 
 log = logging.getLogger(__name__)
@@ -61,18 +62,19 @@ def attempt_seed(seed: int, cell: str, attempt: int) -> np.random.SeedSequence:
     return np.random.SeedSequence([int(seed), zlib.crc32(cell.encode("utf-8")), int(attempt)])
 
 
-def expert_completed(result: ExpertEpisode) -> bool:
-    """The expert's plan ran to its last step with stable physics and the staged S1-S3 reached."""
+def expert_completed(result: ExpertEpisode, plan: str) -> bool:
+    """The expert's plan ran to its last step with stable physics and the staged predicates that ``plan`` passes
+    reached (:data:`dexknot.sim.expert.PLAN_STAGES`: the clasp never hooks, so S1 only)."""
     reached = result.knot.reached
-    return bool(result.unstable is None and all(reached[s] is not None for s in STAGES[:-1]))
+    return bool(result.unstable is None and all(reached[s] is not None for s in PLAN_STAGES[plan]))
 
 
-def keep_attempt(result: ExpertEpisode, keep: str) -> bool:
+def keep_attempt(result: ExpertEpisode, keep: str, plan: str) -> bool:
     """Whether an attempt is kept under ``expert.keep`` (knot, completed or stable)."""
     if keep == "knot":
         return bool(result.episode.meta.success)
     if keep == "completed":
-        return expert_completed(result)
+        return expert_completed(result, plan)
     return result.unstable is None
 
 
@@ -115,7 +117,7 @@ def run_cell(cell: DemoCell, synth: SynthParams, expert: ExpertParams, robot: Ro
         # attempt; the replay is bitwise identical, which is checked).
         result = run_expert_episode(bag, cell.deformation, synth, expert, robot, knot,
                                     attempt_seed(seed, cell.name, attempt), render=False)
-        if keep_attempt(result, expert.keep) and cell.keep and cell.render:
+        if keep_attempt(result, expert.keep, expert.script.plan) and cell.keep and cell.render:
             rendered = run_expert_episode(bag, cell.deformation, synth, expert, robot, knot,
                                           attempt_seed(seed, cell.name, attempt), render=True)
             if not np.array_equal(rendered.episode.qpos, result.episode.qpos):
@@ -127,8 +129,8 @@ def run_cell(cell: DemoCell, synth: SynthParams, expert: ExpertParams, robot: Ro
         for stage in STAGES:
             stage_counts[stage] += result.knot.reached[stage] is not None
         success = bool(result.episode.meta.success)
-        completed = expert_completed(result)
-        keep = keep_attempt(result, expert.keep)
+        completed = expert_completed(result, expert.script.plan)
+        keep = keep_attempt(result, expert.keep, expert.script.plan)
         completions += completed
         attempts.append({"attempt": attempt, "success": success, "completed": completed, "stage_reached": result.knot.stage_reached,
                          "knot_step": result.knot.reached["S4"], "unstable": result.unstable,
@@ -190,7 +192,8 @@ def run_demos(synth: SynthParams, expert: ExpertParams, robot: RobotParams, knot
     entries.sort(key=lambda e: (e["probe"], e["cell"]))
     seconds = {e["cell"]: e.pop("seconds") for e in entries}
     kept = [name for e in entries for name in e["kept"]]
-    summary = {"seed": int(seed), "knot_check": KNOT_CHECK, "keep": expert.keep, "episodes": kept, "n_episodes": len(kept),
+    summary = {"seed": int(seed), "knot_check": KNOT_CHECK, "keep": expert.keep, "plan": expert.script.plan,
+               "steps": expert.steps, "length_margin": expert.length_margin, "episodes": kept, "n_episodes": len(kept),
                "n_rejected": sum(e["rejected"] for e in entries if not e["probe"]), "cells": entries}
     atomic_write_json(expert.summary, summary)
     n_attempts = sum(e["attempts"] for e in entries)
@@ -220,9 +223,18 @@ def success_table(summary: dict[str, Any]) -> dict[str, Any]:
                          "start_rejections": e["start_rejections"], "stage_reached": e["stage_reached"], "probe": e["probe"]}
              for e in summary["cells"]}
     steps = sorted(a["knot_step"] for e in summary["cells"] for a in e["attempt_log"] if a["knot_step"] is not None)
-    completion = ({"n": len(steps), "median": float(np.median(steps)), "p95": float(np.percentile(steps, 95)),
-                   "max": int(steps[-1])} if steps else {"n": 0})
-    return {"knot_check": summary["knot_check"], "keep": summary["keep"], "episodes_kept": summary["n_episodes"],
+    completion: dict[str, Any] = {"n": len(steps), "steps": summary["steps"]}
+    if steps:
+        p95 = float(np.percentile(steps, 95))
+        # Issue 17's rule for the episode length: the 95th percentile of the step the knot first held, plus a margin.
+        completion.update(median=float(np.median(steps)), p95=p95, max=int(steps[-1]),
+                          suggested_steps=int(np.ceil(p95 * (1.0 + summary["length_margin"]))))
+        if completion["suggested_steps"] > summary["steps"]:
+            log.warning("the expert's knots held first at step %.0f (95th percentile): episodes of %d steps are "
+                        "short of the %d that expert.length_margin asks for", p95, summary["steps"],
+                        completion["suggested_steps"])
+    return {"knot_check": summary["knot_check"], "keep": summary["keep"], "plan": summary["plan"],
+            "episodes_kept": summary["n_episodes"],
             "episodes_rejected": summary["n_rejected"],
             "start_rejections": sum(e["start_rejections"] for e in summary["cells"]),
             "knot_step": completion, "by_deformation": by_deformation, "by_bag": by_bag, "cells": cells}

@@ -11,10 +11,10 @@ other rope, a pin or the bag: the episode ends as unstable.
 
 Success (S4) = the knot holds: :func:`dexknot.sim.knot_tug.tug_test` on a copy of the state
 (hands released, handles pulled apart) finds the handles still interlocked. The episode loop
-tries the tug every ``knot.tug_every`` steps while the staged predicates claim a tightened
-knot (S1-S3 reached and holding, hands at least ``knot.separation`` apart, no handle
-stretched past ``knot.max_stretch``), and once more at the end of the episode; the first
-step whose tug holds is S4. The staged S1-S3 are diagnostics (per-stage reach), each held
+tries the tug every ``knot.tug_every`` steps while the staged predicates claim a knot
+(``knot.tug_from``: S1 = threaded and holding, no handle stretched past ``knot.max_stretch``;
+S3 = S1-S3 reached and holding and the hands at least ``knot.separation`` apart as well), and
+once more at the end of the episode; the first step whose tug holds is S4. The staged S1-S3 are diagnostics (per-stage reach), each held
 for ``knot.hold_steps`` steps and counted only after the previous stage:
 
 - S1 threaded: a vertex of one handle has crossed the other handle's eye (the surface its
@@ -397,7 +397,10 @@ class StagedKnotCheck:
         s3 = s1 and self._holds_part(obs, "left", "right", inner=False)
         tips = {s: obs.fingertips[s].mean(axis=0) for s in SIDES}
         separated = float(np.linalg.norm(tips["left"] - tips["right"])) >= p.separation
-        claim = s1 and s2 and s3 and separated and stretch <= p.max_stretch
+        if p.tug_from == "S1":
+            claim = s1 and stretch <= p.max_stretch
+        else:
+            claim = s1 and s2 and s3 and separated and stretch <= p.max_stretch
         return {"S1": bool(s1), "S2": bool(s2), "S3": bool(s3), "claim": bool(claim)}
 
     def update(self, obs: KnotObservation) -> dict[str, bool]:
@@ -411,7 +414,7 @@ class StagedKnotCheck:
                     and self._run[stage] >= self.params.hold_steps):
                 self.result.reached[stage] = step
             previous_reached = self.result.reached[stage] is not None
-        self._claimed = previous_reached and flags["claim"]
+        self._claimed = self.result.reached[self.params.tug_from] is not None and flags["claim"]
         self.result.steps = step + 1
         return {s: self.result.reached[s] is not None for s in STAGES}
 
