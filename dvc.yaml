@@ -385,8 +385,10 @@ stages:
         - policy.train
         - policy.obs
         - policy.${item}
+        - learning_curve.methods
       outs:
         - ${policy.out_dir}/${item}
+        - ${policy.snapshot_dir}/${item}
         - ${policy.figures_dir}/policy_${item}_samples.png
       metrics:
         - ${policy.metrics_dir}/train_policy_${item}.json:
@@ -503,6 +505,98 @@ stages:
       - ${evaluate.figures_dir}/eval_success.png:
           cache: false
       - ${evaluate.figures_dir}/eval_stage_reach.png:
+          cache: false
+  learning_curve:
+    cmd: python stages/learning_curve.py
+    deps:
+      - stages/learning_curve.py
+      - src/dexknot/__init__.py
+      - src/dexknot/config
+      - src/dexknot/core
+      - src/dexknot/correspondence/__init__.py
+      - src/dexknot/correspondence/bundle.py
+      - src/dexknot/correspondence/dataset.py
+      - src/dexknot/correspondence/identification.py
+      - src/dexknot/correspondence/pairs.py
+      - src/dexknot/correspondence/pointnet2.py
+      - src/dexknot/correspondence/track_pairs.py
+      - src/dexknot/evaluation/__init__.py
+      - src/dexknot/evaluation/closed_loop.py
+      - src/dexknot/evaluation/eval_report.py
+      - src/dexknot/evaluation/learning_curve.py
+      - src/dexknot/experiment_tracking.py
+      - src/dexknot/io/__init__.py
+      - src/dexknot/io/atomic.py
+      - src/dexknot/io/demo_episode.py
+      - src/dexknot/io/demo_store.py
+      - src/dexknot/io/recording.py
+      - src/dexknot/io/track_store.py
+      - src/dexknot/perception/__init__.py
+      - src/dexknot/perception/backends.py
+      - src/dexknot/perception/geometry.py
+      - src/dexknot/perception/identification_cloud.py
+      - src/dexknot/perception/online_keypoints.py
+      - src/dexknot/perception/point_tracking.py
+      - src/dexknot/perception/segmentation.py
+      - src/dexknot/perception/self_filter.py
+      - src/dexknot/pipeline.py
+      - src/dexknot/policy
+      - src/dexknot/robot
+      - src/dexknot/sim/__init__.py
+      - src/dexknot/sim/bag_model.py
+      - src/dexknot/sim/camera.py
+      - src/dexknot/sim/catalog.py
+      - src/dexknot/sim/deformation.py
+      - src/dexknot/sim/depth_noise.py
+      - src/dexknot/sim/episode.py
+      - src/dexknot/sim/expert.py
+      - src/dexknot/sim/expert_demos.py
+      - src/dexknot/sim/grasp.py
+      - src/dexknot/sim/ik.py
+      - src/dexknot/sim/keypoints.py
+      - src/dexknot/sim/knot_check.py
+      - src/dexknot/sim/knot_tug.py
+      - src/dexknot/sim/manual_video.py
+      - src/dexknot/sim/robot_world.py
+      - src/dexknot/training/__init__.py
+      - src/dexknot/training/checkpoint.py
+      - src/dexknot/training/ema.py
+      - src/dexknot/training/optim.py
+      - src/dexknot/training/policy_module.py
+      - src/dexknot/training/train_policy.py
+      - ${evaluate.catalog}
+      - ${policy.snapshot_dir}
+      - ${demos.encoder_checkpoint}
+      - ${demos.reference}
+    params:
+      - seed
+      - learning_curve
+      - policy.snapshot_dir
+      - evaluate
+      - synth.catalog
+      - synth.physics
+      - synth.start
+      - synth.world
+      - synth.depth_noise
+      - synth.deformation
+      - synth.hand
+      - synth.width
+      - synth.height
+      - expert.script
+      - robot
+      - knot
+      - demos
+      - cloud
+      - encoder.similarity_threshold
+      - track.tracker
+      - track.keypoints
+      - deploy.safety.max_joint_step
+      - policy.control.plan_ahead_steps
+    metrics:
+      - ${learning_curve.metrics}:
+          cache: false
+    plots:
+      - ${learning_curve.figure}:
           cache: false
   deploy:
     cmd: python stages/deploy.py

@@ -138,7 +138,7 @@ expert:
   max_attempts_per_bag_deformation: 27
   probe_deformations: [DC, TF, IF]
   probe_episodes: 2
-  steps: 160           # the clasp's knots first hold by step 120 (95th percentile of 17): 120 x 1.3 = 156
+  steps: 206           # knot step (first of the held tugs that last) p95 158 of 16 clasp knots x 1.3; the plan takes script.plan_steps
   length_margin: 0.3
   render: true
   workers: 0
@@ -148,6 +148,7 @@ expert:
   metrics: reports/metrics/expert.json
   figure: reports/figures/expert_episode.gif
   script:
+    plan_steps: 160             # the phases t_* are fractions of it; the hands hold after it
     right_grasp_fraction: 0.7
     present_height: 0.7
     eye_position: 0.8
@@ -234,7 +235,7 @@ knot:
   tug_contact_distance: 0.05
   tug_confirm_force: 0.2
   tug_confirm_seconds: 3.0
-  tug_every: 5
+  tug_every: 10          # periodic tugs locate the knot step (1 s resolution); each costs 0.15-0.35 s of CPU
   tug_from: S1           # S1 = tug from the threading on (the clasp holds its own handles: S2/S3 never come); S3 = thread_hook's hooks
 
 check_knots:             # the knot check's labelled validation suite (dexknot.evaluation.knot_validation)
@@ -465,7 +466,7 @@ demos:
   image_size: [96, 128]
   val_fraction: 0.1
   normalizer_eps: 0.0001
-  skip_failed: false     # the default demonstrations are the expert's stable episodes, none ties a knot (docs/knot_check.md)
+  skip_failed: false     # expert.keep: knot keeps only episodes whose knot held; a lab's failed demos can be dropped here
   limit_tolerance: 0.001
   error_thresholds_m: [0.02, 0.05]
   workers: 0
@@ -517,6 +518,7 @@ policy:
     torch_threads: 0
     resume: true
     checkpoint_dir: models/policy_checkpoints
+    snapshot_every_n_epochs: 1   # EMA snapshots for the closed-loop learning curve (stage learning_curve)
   control:
     plan_ahead_steps: 2   # a step never waits for a plan: 1 robot p99 21 ms, 112 ms at 0 (bench/bench_runtime.py)
   obs:
@@ -525,6 +527,7 @@ policy:
   dp3: {obs_type: pointcloud, head: dit}
   dp: {obs_type: image, head: dit}
   out_dir: models/policy
+  snapshot_dir: models/policy_snapshots
   metrics_dir: reports/metrics
   figures_dir: reports/figures
 
@@ -548,7 +551,7 @@ evaluate:
   bags_per_set: 1
   deformations: [VC, TF, IF]
   trials: 1
-  steps: 160
+  steps: 206
   keypoint_source: track
   policy_dir: models/policy
   temporal_ensemble: false
@@ -564,6 +567,17 @@ evaluate:
 
 # Deploy (stage `deploy`): bundle the chosen policy and the encoder, push to the target, register
 # in MLflow (alias `production`). Tokens are never params.
+# Closed-loop learning curve (stage `learning_curve`, issue 18): the evaluation's trials on every
+# EMA snapshot of train_policy (policy.train.snapshot_every_n_epochs), seen bags, demonstrated states.
+learning_curve:
+  methods: [dexknot]
+  bags_per_set: 1
+  deformations: [VC, HC]
+  trials: 3              # 6 trials per snapshot; issue 18 asks 20 per cell for a reading (docs/results.md)
+  workers: 0
+  metrics: reports/metrics/learning_curve.json
+  figure: reports/figures/policy_learning_curve.png
+
 deploy:
   method: dexknot
   policy_dir: models/policy
@@ -599,7 +613,7 @@ deploy:
 # evaluate trial (bag_id, deformation, trial).
 robot_client:
   host: 127.0.0.1
-  steps: 160
+  steps: 206
   bag_id: bag04
   deformation: VC
   trial: 0

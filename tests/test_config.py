@@ -52,5 +52,8 @@ def test_evaluated_and_deployed_policies_must_be_trained() -> None:
     assert ablation.trained_methods == ["dexknot"]
     with pytest.raises(ParamsError, match=r"evaluate.methods: \['dp3', 'dp'\] are not trained"):
         load_params(REPO_ROOT / "params.yaml", ["trained_methods=[dexknot]"])
-    with pytest.raises(ParamsError, match="deploy.method: 'dexknot' is not trained"):
+    with pytest.raises(ParamsError, match=r"learning_curve.methods: \['dexknot'\] are not trained"):
         load_params(REPO_ROOT / "params.yaml", ["trained_methods=[dp]", "evaluate.methods=[dp,oracle]"])
+    with pytest.raises(ParamsError, match="deploy.method: 'dexknot' is not trained"):
+        load_params(REPO_ROOT / "params.yaml", ["trained_methods=[dp]", "evaluate.methods=[dp,oracle]",
+                                                "learning_curve.methods=[dp]"])

@@ -26,7 +26,8 @@ pytestmark = pytest.mark.slow
 # that holds the tug): with the root seed 0 every cell's first attempt is stable (measured), so the
 # demos store has two training and two validation episodes; tiny policies train 1 epoch.
 # The knot check's validation suite: one case per family and state (VC, TF), 40-step negatives.
-# Evaluation: every method on the first seen (bag04) and unseen (bag08) bag, HC, 1 trial of 20 steps.
+# Evaluation: every method on the first seen (bag04) and unseen (bag08) bag, HC, 1 trial of 20 steps;
+# the learning curve: DexKnot's one snapshot and the expert on one seen-bag HC trial.
 TINY = ["synth.bags=[bag01,bag04]", "synth.deformations=[VC,TF]", "synth.frames_per_video=4", "synth.workers=2",
         "ingest.workers=2", "track.workers=2", "pairs.p_m=0.3", "encoder.max_epochs=1", "encoder.model.n_points=256",
         "encoder.model.sa_npoints=[64,16,8,4]", "encoder.model.feature_dim=64", "encoder.report_frames_per_video=2",
@@ -43,7 +44,8 @@ TINY = ["synth.bags=[bag01,bag04]", "synth.deformations=[VC,TF]", "synth.frames_
         "check_knots.positives_per_deformation=1", "check_knots.constructed_per_deformation=1",
         "check_knots.constructed_deformations=[VC]",
         "check_knots.sheet_cases=2",
-        "check_knots.workers=2", "expert.workers=2"]
+        "check_knots.workers=2", "expert.workers=2", "learning_curve.trials=1", "learning_curve.deformations=[HC]",
+        "learning_curve.workers=2"]
 
 
 @pytest.fixture(scope="module")
@@ -68,16 +70,18 @@ def test_repro_writes_every_stage_output(pipeline_repo: Path) -> None:
     expert = json.loads((pipeline_repo / "reports" / "metrics" / "expert.json").read_text())
     assert expert["episodes_kept"] == 4 and expert["keep"] == "stable", expert
     knot_check = json.loads((pipeline_repo / "reports" / "metrics" / "knot_check.json").read_text())
-    # 15 cases: 12 negatives, the constructed clasp's control, the expert's episode (itself a negative when
-    # it is not stable) and one constructed clasp. At this 80-step schedule the expert's is not: a rope
-    # passes through the other at the left inner pin (step 29), which only the per-substep crossing test
-    # sees (the linking number stays 0).
+    # 15 cases: 12 negatives, the constructed clasp's control, the expert's episode and one constructed
+    # clasp. The threaded families hold a tug midway (the clasp's leaned eye): only the final tug counts.
     assert knot_check["false_positives"] == 0 and knot_check["negatives"] + knot_check["positives"] == 15, knot_check
-    assert knot_check["families"]["expert"]["passages"] == 1, knot_check["families"]["expert"]
+    assert knot_check["families"]["expert"]["tp"] == 1, knot_check["families"]["expert"]
     assert set(knot_check["families"]) == {"still", "random", "threaded_released", "threaded_pulled_back",
                                            "hooks_without_threading", "own_handle_holds", "expert",
                                            "constructed", "constructed_unwrapped"}
     assert (pipeline_repo / "reports" / "figures" / "knot_check.png").stat().st_size > 10_000
+    # One EMA snapshot per epoch (1 epoch), one seen-bag HC trial each, and the expert on the same start.
+    curve = json.loads((pipeline_repo / "reports" / "metrics" / "learning_curve.json").read_text())
+    assert len(curve["curve"]["dexknot"]) == 1 and curve["reference"]["trials"] == curve["trials_per_snapshot"] == 1
+    assert (pipeline_repo / "reports" / "figures" / "policy_learning_curve.png").stat().st_size > 10_000
     assert len(list((pipeline_repo / "data" / "raw" / "demos").glob("*.hdf5"))) == expert["episodes_kept"]
     assert (pipeline_repo / "reports" / "figures" / "expert_episode.gif").stat().st_size > 10_000
     index = json.loads((pipeline_repo / "data" / "ingested" / "index.json").read_text())

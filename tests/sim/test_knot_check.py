@@ -231,14 +231,33 @@ def test_tugs_from_the_threading_on_when_tug_from_is_s1() -> None:
     assert _claims(_staged_episode()[:5] + _staged_episode()[15:], params) == []
 
 
-def test_success_is_the_first_step_whose_tug_holds() -> None:
+def test_success_is_the_final_tug_and_s4_the_start_of_the_held_run_that_lasts() -> None:
     check = StagedKnotCheck(KnotParams(hold_steps=3, separation=0.2, tug_every=4, tug_from="S3"))
     for step, obs in enumerate(_staged_episode()):
         check.update(obs)
         if check.tug_due():
             check.record_tug(_Tug(step >= 29))
-    assert check.result.reached["S4"] == 29 and check.result.success and check.result.stage_reached == 4
-    assert check.result.tugs == 2 and not check.tug_due()
+    # Held at 29 and 33; no success until the episode ends and its last state is tugged.
+    assert check.result.tugs == 3 and not check.result.success
+    assert check.finish(None if check.tugged_last_step else _Tug(True))
+    assert check.result.reached["S4"] == 29 and check.result.stage_reached == 4 and not check.tug_due()
+
+
+def test_a_knot_undone_before_the_end_is_no_success() -> None:
+    # A bight threaded and then pulled back out held a tug midway (measured: the clasp's threading, 1.9 cm).
+    check = StagedKnotCheck(KnotParams(hold_steps=3, separation=0.2, tug_every=4, tug_from="S3"))
+    for step, obs in enumerate(_staged_episode()):
+        check.update(obs)
+        if check.tug_due():
+            check.record_tug(_Tug(step == 25))
+    assert not check.finish(_Tug(False)) and check.result.reached["S4"] is None
+    # Held, let go, held again to the end: S4 is where the last run of holds began.
+    check = StagedKnotCheck(KnotParams(hold_steps=3, separation=0.2, tug_every=4, tug_from="S3"))
+    for step, obs in enumerate(_staged_episode()):
+        check.update(obs)
+        if check.tug_due():
+            check.record_tug(_Tug(step != 29))
+    assert check.finish(_Tug(True)) and check.result.reached["S4"] == 33
 
 
 def test_stages_must_be_held_and_in_order() -> None:

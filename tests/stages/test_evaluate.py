@@ -34,9 +34,11 @@ def trained(tmp_path_factory: pytest.TempPathFactory) -> Path:
     write_encoder(root / "encoder", make_episode(2, seed=0), TrainingCloud(source, 96))
     params = load_params(prepare_params(root, TINY_POLICY + [f"policy.out_dir={root / 'policy'}",
                                                              f"policy.train.checkpoint_dir={root / 'ckpt'}",
-                                                             f"policy.figures_dir={root / 'figures'}"]))
+                                                             f"policy.figures_dir={root / 'figures'}",
+                                                             f"policy.snapshot_dir={root / 'snapshots'}",
+                                                             "policy.train.snapshot_every_n_epochs=1"]))
     for method in ("dexknot", "dp3", "dp"):
-        train_policy(params.policy, method, store, seed=0, progress=False)
+        train_policy(params.policy, method, store, seed=0, progress=False, snapshots=method == "dexknot")
     return root
 
 
@@ -78,3 +80,36 @@ def test_evaluate_stage_runs_every_method_and_writes_the_reports(trained: Path, 
     run = client.get_run(metrics["mlflow_run_id"])
     assert run.info.run_name == "evaluate"
     assert "methods.dexknot.seen.all.success_rate" in run.data.metrics
+
+
+def test_learning_curve_scores_every_snapshot_on_the_same_starts_as_the_expert(trained: Path, tmp_path: Path,
+                                                                             monkeypatch: pytest.MonkeyPatch) -> None:
+    prepare_workspace(tmp_path, TINY_EVAL + ["learning_curve.trials=1", "learning_curve.deformations=[HC]",
+                                             "learning_curve.workers=2", f"policy.snapshot_dir={trained / 'snapshots'}",
+                                             f"evaluate.catalog={REPO_ROOT / 'configs' / 'bags.yaml'}",
+                                             f"demos.encoder_checkpoint={trained / 'encoder' / 'encoder.safetensors'}",
+                                             f"demos.reference={trained / 'encoder' / 'reference.npz'}"], monkeypatch)
+    run_stage("learning_curve", load_stage("learning_curve").learning_curve_stage,
+              sections=("evaluate", "knot", "demos"))
+    metrics = read_json(tmp_path / "reports" / "metrics" / "learning_curve.json")
+    # TINY_POLICY trains 2 epochs of 1 step: a snapshot after each; one seen-bag HC trial per snapshot.
+    rows = metrics["curve"]["dexknot"]
+    assert [(name, r["step"], r["epoch"]) for name, r in rows.items()] == [("step_0000001", 1, 1), ("step_0000002", 2, 2)]
+    assert all(r["trials"] == 1 and r["val_action_mse"] > 0 for r in rows.values())
+    assert metrics["reference"]["trials"] == 1 and metrics["trials_per_snapshot"] == 1
+    assert metrics["final_success_rate"] == {"dexknot": rows["step_0000002"]["success_rate"]}
+    assert (tmp_path / "reports" / "figures" / "policy_learning_curve.png").stat().st_size > 5000
+    client = MlflowClient(tracking_uri=f"sqlite:///{tmp_path}/mlflow.db")
+    history = client.get_metric_history(metrics["mlflow_run_id"], "dexknot/success_rate")
+    assert sorted(m.step for m in history) == [1, 2]
+
+
+def test_learning_curve_names_the_missing_snapshot_index(trained: Path, tmp_path: Path,
+                                                         monkeypatch: pytest.MonkeyPatch) -> None:
+    from dexknot.evaluation.closed_loop import EvaluationError
+    from dexknot.evaluation.learning_curve import read_snapshots
+
+    with pytest.raises(EvaluationError, match=r"dp3/snapshots.json: no snapshot was written"):
+        read_snapshots(trained / "snapshots", "dp3")
+    with pytest.raises(EvaluationError, match=r"nowhere/dexknot/snapshots.json: no snapshot index"):
+        read_snapshots(tmp_path / "nowhere", "dexknot")

@@ -18,7 +18,7 @@ from dexknot.io.demo_store import DemoStore
 from dexknot.policy.demo_preprocess import preprocess_demos
 from dexknot.policy.windows import WindowDataset, window_indices
 from dexknot.training.checkpoint import load_policy
-from dexknot.training.train_policy import PolicyTrainingError, train_policy
+from dexknot.training.train_policy import SNAPSHOT_INDEX, PolicyTrainingError, train_policy
 from tests.policy.demo_data import demos_params, write_episodes
 
 TINY_NETWORK = PolicyNetworkParams(d_model=32, horizon=8, n_action_steps=4, n_layers=1, n_heads=2,
@@ -30,7 +30,8 @@ def tiny_policy_params(root: Path, **train) -> PolicyParams:
              "val_num_inference_steps": 4, "accelerator": "cpu", "checkpoint_dir": str(root / "checkpoints"), **train}
     return PolicyParams(network=TINY_NETWORK, train=PolicyTrainParams(**knobs),
                         dp3=PolicyMethodParams("pointcloud", "unet"), out_dir=str(root / "policy"),
-                        metrics_dir=str(root / "metrics"), figures_dir=str(root / "figures"))
+                        metrics_dir=str(root / "metrics"), figures_dir=str(root / "figures"),
+                        snapshot_dir=str(root / "snapshots"))
 
 
 def write_tiny_store(root: Path, n_episodes: int = 3, n_steps: int = 12) -> Path:
@@ -135,6 +136,27 @@ def test_resume_continues_the_same_run_only(store_dir: Path, tmp_path: Path) -> 
     changed = train_policy(tiny_policy_params(tmp_path, epochs=2, lr=5e-4), "dexknot", store_dir, seed=0,
                            progress=False)
     assert not changed["resumed"] and changed["global_step"] == 2
+
+
+def test_snapshots_are_the_ema_policy_after_each_period_and_the_last_epoch(store_dir: Path, tmp_path: Path) -> None:
+    params = tiny_policy_params(tmp_path, epochs=3, snapshot_every_n_epochs=2)
+    train_policy(params, "dexknot", store_dir, seed=0, progress=False, snapshots=True)
+    index = json.loads((tmp_path / "snapshots" / "dexknot" / SNAPSHOT_INDEX).read_text())["snapshots"]
+    # Every 2 epochs and after the last (3 epochs of 1 step): steps 2 and 3, each with its epoch's val error.
+    assert [(e["step"], e["epoch"]) for e in index] == [(2, 2), (3, 3)]
+    assert all(e["val_action_mse"] is not None and e["val_action_mse"] > 0 for e in index)
+    last = tmp_path / "snapshots" / "dexknot" / index[-1]["path"]
+    assert (last / "model.safetensors").read_bytes() == (tmp_path / "policy" / "dexknot" / "model.safetensors").read_bytes()
+    assert json.loads((last / "config.json").read_text())["metadata"]["global_step"] == 3
+    # A resumed run with nothing left to train (dvc repro --force) publishes the same snapshots again.
+    (tmp_path / "snapshots").rename(tmp_path / "first")
+    assert train_policy(params, "dexknot", store_dir, seed=0, progress=False, snapshots=True)["resumed"]
+    assert (last / "model.safetensors").read_bytes() == (tmp_path / "first" / "dexknot" / index[-1]["path"] /
+                                                         "model.safetensors").read_bytes()
+    # Not asked (another method, or the knob at 0): an empty index, and earlier snapshots cleared.
+    train_policy(replace(params, train=replace(params.train, lr=5e-4)), "dexknot", store_dir, seed=0, progress=False)
+    assert json.loads((tmp_path / "snapshots" / "dexknot" / SNAPSHOT_INDEX).read_text()) == {"snapshots": []}
+    assert not last.exists()
 
 
 def test_same_seed_gives_identical_weights(store_dir: Path, tmp_path: Path) -> None:

@@ -23,7 +23,8 @@ from omegaconf.errors import OmegaConfBaseException
 
 from dexknot.config.deploy import DeployParams
 from dexknot.config.encoder import EncoderParams, PairsParams
-from dexknot.config.evaluation import EVALUATION_METHODS, CheckKnotsParams, EvaluateParams, RobotClientParams
+from dexknot.config.evaluation import (EVALUATION_METHODS, CheckKnotsParams, EvaluateParams, LearningCurveParams,
+                                      RobotClientParams)
 from dexknot.config.ingest import AnnotateParams, IngestParams
 from dexknot.config.perception import CloudParams, TrackParams
 from dexknot.config.policy import METHODS, DemosParams, PolicyParams
@@ -37,7 +38,7 @@ from dexknot.core.labels import DEFORMATION_LABELS
 # policy.py, deploy.py); the names are re-exported so that `from dexknot.config import X` works.
 __all__ = ["CLOUD_USES", "DEFORMATION_LABELS", "EVALUATION_METHODS", "AnnotateParams", "CheckKnotsParams",
            "CloudParams", "DemosParams", "DeployParams", "EncoderParams", "EvaluateParams", "ExpertParams",
-           "ExpertScriptParams", "IngestParams", "KnotParams", "MlflowParams", "PairsParams", "Params",
+           "ExpertScriptParams", "IngestParams", "KnotParams", "LearningCurveParams", "MlflowParams", "PairsParams", "Params",
            "ParamsError", "PolicyParams", "RobotClientParams", "RobotParams", "SynthDeformationParams",
            "SynthDepthNoiseParams", "SynthFamilyParams", "SynthHandParams", "SynthParams", "SynthPhysicsParams",
            "SynthStartParams", "SynthWorldParams", "TrackParams", "leaves", "load_params", "param", "to_container",
@@ -79,6 +80,7 @@ class Params:
     policy: PolicyParams = field(default_factory=PolicyParams)
     annotate: AnnotateParams = field(default_factory=AnnotateParams)
     evaluate: EvaluateParams = field(default_factory=EvaluateParams)
+    learning_curve: LearningCurveParams = field(default_factory=LearningCurveParams)
     deploy: DeployParams = field(default_factory=DeployParams)
     robot_client: RobotClientParams = field(default_factory=RobotClientParams)
 
@@ -89,6 +91,10 @@ class Params:
         if untrained:
             raise ValueError(f"evaluate.methods: {untrained} are not trained; add them to trained_methods "
                              f"({self.trained_methods}) or drop them from evaluate.methods")
+        uncurved = [m for m in self.learning_curve.methods if m not in trained]
+        if uncurved:
+            raise ValueError(f"learning_curve.methods: {uncurved} are not trained; add them to trained_methods "
+                             f"({self.trained_methods}) or drop them from learning_curve.methods")
         if self.deploy.method not in trained:
             raise ValueError(f"deploy.method: {self.deploy.method!r} is not trained; expected one of "
                              f"trained_methods {self.trained_methods}")

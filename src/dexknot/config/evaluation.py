@@ -133,7 +133,8 @@ class EvaluateParams:
     deformations: list[str] = param(["VC", "TF", "IF"], choices=DEFORMATION_LABELS,
                                     help="start states evaluated; paper: all five")
     trials: int = param(1, min=1, help="trials per (bag, state); paper: 3")
-    steps: int = param(160, min=1, help="control steps per trial (robot.control_rate)")
+    steps: int = param(206, min=1, help="control steps per trial (robot.control_rate); = expert.steps, set from the "
+                                        "expert's knot step (docs/knot_check.md)")
     keypoint_source: str = param("track", choices=KEYPOINT_SOURCES,
                                  help="DexKnot keypoints at run time: track (paper), reidentify (w/o TAP) or "
                                       "ground_truth (the simulator's true keypoints: a diagnosis of perception, "
@@ -155,6 +156,27 @@ class EvaluateParams:
 
 
 @dataclass(frozen=True)
+class LearningCurveParams:
+    """Closed-loop success of the EMA snapshots along training (``learning_curve`` stage, issue 18).
+
+    Every snapshot of ``policy.snapshot_dir/<method>/`` runs the evaluation's trials (its loop, its
+    ``evaluate.steps``, keypoint source, seeds and safety filter) on the seen bags' ``deformations``;
+    the expert runs the same starts as the reference row (its success is the ceiling).
+    """
+
+    methods: list[str] = param(["dexknot"], choices=METHODS,
+                               help="trained methods whose snapshots are scored (each must be in trained_methods); "
+                                    "[] = the stage writes an empty curve")
+    bags_per_set: int = param(1, min=0, help="first seen (demonstration) bags evaluated; 0 = all")
+    deformations: list[str] = param(["VC", "HC"], choices=DEFORMATION_LABELS,
+                                    help="start states: the demonstrated ones")
+    trials: int = param(2, min=1, help="trials per (bag, state) and snapshot; issue 18 asks 20 for a reading")
+    workers: int = param(0, min=0, help="parallel trial processes; 0 = one per core")
+    metrics: str = param("reports/metrics/learning_curve.json", help="success and val error per snapshot")
+    figure: str = param("reports/figures/policy_learning_curve.png", help="success and val error against step")
+
+
+@dataclass(frozen=True)
 class RobotClientParams:
     """The robot client example: one simulated episode driven through a running ``dexknot serve``.
 
@@ -166,7 +188,7 @@ class RobotClientParams:
 
     host: str = param("127.0.0.1", help="the runtime's address (dexknot serve); separate from "
                                         "deploy.server.host, the bind address, which may be 0.0.0.0")
-    steps: int = param(160, min=1, help="control steps of the episode (it ends earlier at success or instability); "
+    steps: int = param(206, min=1, help="control steps of the episode (it ends earlier at instability); "
                                         "separate from evaluate.steps so that a quick check can run fewer")
     bag_id: str = param("bag04", help="catalog bag of the episode (evaluate.catalog)")
     deformation: str = param("VC", choices=DEFORMATION_LABELS, help="start-state deformation of the episode")

@@ -136,6 +136,11 @@ class PolicyTrainParams(DataParallelParams):
     resume: bool = param(True, help="resume an interrupted run of the same config from its last checkpoint")
     checkpoint_dir: str = param("models/policy_checkpoints",
                                 help="Lightning checkpoints per method (persistent, for resume)")
+    snapshot_every_n_epochs: int = param(0, min=0, max=100000,
+                                         help="export the EMA policy every this many epochs (and at the end) to "
+                                              "policy.snapshot_dir/<method>/step_<optimiser step>/ for the "
+                                              "closed-loop learning curve (stage learning_curve), for the methods "
+                                              "of learning_curve.methods; 0 = none")
 
 
 @dataclass(frozen=True)
@@ -180,6 +185,8 @@ class PolicyParams:
     dp3: PolicyMethodParams = field(default_factory=lambda: PolicyMethodParams("pointcloud", "dit"))
     dp: PolicyMethodParams = field(default_factory=lambda: PolicyMethodParams("image", "dit"))
     out_dir: str = param("models/policy", help="one folder per method: EMA weights, normaliser, resolved config")
+    snapshot_dir: str = param("models/policy_snapshots",
+                              help="EMA policies along training, <method>/step_<k>/ (train.snapshot_every_n_epochs)")
     metrics_dir: str = param("reports/metrics", help="train_policy_<method>.json DVC metrics files")
     figures_dir: str = param("reports/figures", help="policy_<method>_samples.png sampled-trajectory plots")
 

@@ -142,7 +142,12 @@ class SynthHandParams:
 
 @dataclass(frozen=True)
 class ExpertScriptParams:
-    """The scripted knotting expert (``dexknot.sim.expert``); offsets in the bag frame (m), times as episode fractions."""
+    """The scripted knotting expert (``dexknot.sim.expert``); offsets in the bag frame (m), times as fractions of
+    ``plan_steps``."""
+
+    plan_steps: int = param(160, min=10, max=100000,
+                            help="control steps the plan's phases (t_*) are fractions of; a longer episode holds the "
+                                 "last pose (expert.steps is the episode length), a shorter one compresses the plan")
 
     right_grasp_fraction: float = param(0.7, min=0.05, max=0.95,
                                         help="right-handle vertex (arc fraction from its outer pin) the right hand threads")
@@ -237,7 +242,8 @@ class ExpertParams:
     probe_deformations: list[str] = param(["DC", "TF", "IF"], choices=DEFORMATION_LABELS,
                                           help="extra states where the expert's success is only measured")
     probe_episodes: int = param(2, min=0, help="measured attempts per (bag, probe deformation)")
-    steps: int = param(160, min=10, help="control steps per episode; the plan's phases are fractions of it")
+    steps: int = param(206, min=10, help="control steps per episode (the plan runs script.plan_steps of them, then "
+                                         "holds); 206: the 95th percentile of the clasp's knot step, 158, x 1.3")
     length_margin: float = param(0.3, min=0.0, max=5.0,
                                  help="expert.json's suggested_steps = the 95th percentile of the step the expert's "
                                       "knots first held x (1 + this); the stage warns when steps is shorter")

@@ -13,8 +13,8 @@ cloud, the DP image, with the robot runtime's per-step code
 the runtime repeats it; ``deploy.safety.max_joint_step`` adds the runtime's safety filter).
 :func:`simulate_trial` is that episode with any commander (the robot client passes the
 runtime's). ``oracle`` is the scripted expert (true state) and ``random`` a policy of
-uniform random joint targets, both through the same loop. Success = the knot held the tug (S4) with stable physics; the trial
-ends at success or instability.
+uniform random joint targets, both through the same loop. Success = the knot holds the tug at the end of
+the trial (S4) with stable physics; a trial runs all its steps unless the physics goes unstable.
 
 :func:`run_trials` runs the trials on local processes or Ray (:mod:`dexknot.core.parallel`,
 progress bar); results are sorted by trial, so they depend on neither the worker count nor the backend.
@@ -103,6 +103,11 @@ class EvalContext:
     max_joint_step: float = 0.0
     num_inference_steps: int = 0  # 0 = the policy's own (the robot client sets the runtime's)
     plan_ahead_steps: int = 0  # policy.control.plan_ahead_steps: chunks planned on a thread k steps early
+    policy_paths: tuple[tuple[str, str], ...] = ()  # (method, folder) read instead of policy_dir/<method>
+
+    def policy_path(self, method: str) -> str:
+        """The folder the trained ``method`` is loaded from."""
+        return dict(self.policy_paths).get(method, str(Path(self.policy_dir) / method))
 
 
 def plan_trials(params: EvaluateParams) -> list[TrialSpec]:
@@ -264,7 +269,7 @@ def commander_factory(spec: TrialSpec, ctx: EvalContext, recorder: FrameRecorder
             1, False, budget_s, recorder=recorder)
     from dexknot.policy.controller import policy_chunk_fn
 
-    policy = _load_policy(str(Path(ctx.policy_dir) / spec.method))
+    policy = _load_policy(ctx.policy_path(spec.method))
     config = policy.config
     seed = episode_seed(ctx, spec)
     chunk_policy = policy_chunk_fn(policy, diffusion_generator(seed), ctx.num_inference_steps or None)
@@ -283,7 +288,7 @@ def simulate_trial(spec: TrialSpec, ctx: EvalContext, make_commander: CommanderF
         raise EvaluationError(f"{ctx.catalog}: bag {spec.bag_id!r} not in the catalog")
     return simulate_episode(catalog.bags[spec.bag_id], spec.deformation, ctx.synth, ctx.robot, ctx.knot,
                             attempt_seed(ctx.seed, spec.cell, spec.trial), make_commander, ctx.steps, render=render,
-                            record_images=False, stop_on_success=True)
+                            record_images=False)
 
 
 def trial_result(spec: TrialSpec, episode: SimulatedEpisode, keypoint_errors: Sequence[float],

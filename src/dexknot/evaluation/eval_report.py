@@ -45,7 +45,8 @@ def wilson_interval(successes: int, trials: int, z: float = Z_95) -> tuple[float
     return max(0.0, centre - half), min(1.0, centre + half)
 
 
-def _cell(results: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+def success_cell(results: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
+    """Successes, rate, Wilson 95 % interval, per-stage reach, unstable count (and keypoint error) of trials."""
     n = len(results)
     k = sum(bool(r["success"]) for r in results)
     low, high = wilson_interval(k, n)
@@ -70,9 +71,9 @@ def summarise(results: Sequence[Mapping[str, Any]], methods: Sequence[str],
             mine = [r for r in results if r["method"] == method and r["split"] == split]
             if not mine:
                 continue
-            table = {label: _cell([r for r in mine if r["deformation"] == label]) for label in deformations
+            table = {label: success_cell([r for r in mine if r["deformation"] == label]) for label in deformations
                      if any(r["deformation"] == label for r in mine)}
-            table[ALL] = _cell(mine)
+            table[ALL] = success_cell(mine)
             by_split[split] = table
         out[method] = by_split
     return {"methods": out}

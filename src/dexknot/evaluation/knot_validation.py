@@ -189,11 +189,13 @@ def _factory(case: Case, script: ExpertScriptParams, check: CheckKnotsParams, co
     return make
 
 
-def plan_cases(check: CheckKnotsParams, catalog_path: str, expert_steps: int) -> list[Case]:
+def plan_cases(check: CheckKnotsParams, catalog_path: str, expert_steps: int,
+               constructed_steps: int | None = None) -> list[Case]:
     """Every case of the suite, bags taken in turn from ``check.bag_set`` within each state.
 
-    Expert and constructed cases run ``expert_steps`` control steps (``expert.steps``: the demonstrations'
-    length).
+    Expert cases run ``expert_steps`` control steps (``expert.steps``: the demonstrations' length);
+    constructed ones ``constructed_steps`` (default the same; the suite passes the plan's
+    ``expert.script.plan_steps``, the length their construction was measured at).
     """
     catalog = load_catalog(catalog_path)
     bags = list(catalog.bag_ids(check.bag_set))
@@ -205,7 +207,7 @@ def plan_cases(check: CheckKnotsParams, catalog_path: str, expert_steps: int) ->
                   check.positive_deformations if positive else check.deformations)
         count = (check.constructed_per_deformation if constructed else check.positives_per_deformation if positive
                  else check.random_per_deformation if family == "random" else check.negatives_per_deformation)
-        steps = expert_steps if positive or constructed else check.steps
+        steps = (constructed_steps or expert_steps) if constructed else expert_steps if positive else check.steps
         for state in states:
             allowed = [b for b in bags if state in catalog.bags[b].deformations]
             for index in range(count):
@@ -262,7 +264,7 @@ def run_case(case: Case, synth: SynthParams, script: ExpertScriptParams, robot: 
 def run_suite(check: CheckKnotsParams, synth: SynthParams, expert: ExpertParams, robot: RobotParams, knot: KnotParams,
               seed: int, progress: bool = True) -> list[dict[str, Any]]:
     """Run every case (``check.workers`` processes, 0 = one per core, or Ray: ``check.ray_address``), in plan order."""
-    cases = plan_cases(check, synth.catalog, expert.steps)
+    cases = plan_cases(check, synth.catalog, expert.steps, expert.script.plan_steps)
     rng = np.random.default_rng(seed)
     pictured = set(rng.choice(len(cases), size=min(check.sheet_cases, len(cases)), replace=False).tolist())
     # The sheet shows every family: the first case of each is always pictured.

@@ -139,19 +139,18 @@ class SimulatedEpisode:
 
 def simulate_episode(bag: BagSpec, deformation: str, synth: SynthParams, robot: RobotParams, knot: KnotParams,
                      seed: np.random.SeedSequence, make_commander: CommanderFactory, steps: int,
-                     render: bool = True, record_images: bool = True,
-                     stop_on_success: bool = False) -> SimulatedEpisode:
+                     render: bool = True, record_images: bool = True) -> SimulatedEpisode:
     """Build the world for a sampled start state of ``deformation`` and run ``steps`` control steps.
 
     At each step the commander sees the observation, its command is applied for one control
     period (``robot.control_rate``), the physics is checked for instability (NaN, handle vertex
     speed above ``synth.physics.max_velocity``, handle stretch above ``synth.physics.abort_stretch``,
     a rope passing through a rope, a pin or the bag: the episode then stops) and the knot check
-    sees the new state; while it claims a tightened knot it tugs a copy every ``knot.tug_every``
-    steps, and it tugs once more after the last step (success = a tug held: S4). The start state
-    is untied (:func:`dexknot.sim.robot_world.build_robot_world`). ``record_images`` keeps every
-    rendered frame in the result (the evaluation only passes them on); ``stop_on_success`` ends
-    the episode once the knot held. The result's ``phase_seconds`` and ``phase_cpu_seconds`` say
+    sees the new state; while it claims a knot it tugs a copy every ``knot.tug_every`` steps, and it
+    tugs the last state (success = that tug held: S4, from the first step of the held run that
+    lasts to the end). The start state is untied (:func:`dexknot.sim.robot_world.build_robot_world`).
+    ``record_images`` keeps every rendered frame in the result (the evaluation only passes them
+    on). The result's ``phase_seconds`` and ``phase_cpu_seconds`` say
     where the wall and the process's CPU time (renderer threads included) went (:data:`PHASES`).
     """
     seconds, cpu_seconds = dict.fromkeys(PHASES, 0.0), dict.fromkeys(PHASES, 0.0)
@@ -226,10 +225,8 @@ def simulate_episode(bag: BagSpec, deformation: str, synth: SynthParams, robot: 
             if check.tug_due():
                 check.record_tug(tug_world(world, knot))
                 lap("tug")
-            if stop_on_success and check.result.success:
-                break
-        if unstable is None and not check.result.success and actions:
-            check.record_tug(tug_world(world, knot))
+        if unstable is None and actions:
+            check.finish(None if check.tugged_last_step else tug_world(world, knot))
     finally:
         if camera is not None:
             camera.close()

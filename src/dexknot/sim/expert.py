@@ -99,14 +99,15 @@ class ScriptedExpert:
     Args:
         world: the settled robot world (read for the current handle state; not stepped here).
         params: ``expert.script``.
-        steps: episode length in control steps.
+        steps: episode length in control steps; the plan's phases are fractions of
+            ``min(steps, params.plan_steps)`` (past its end the hands hold).
         rng: randomisation of waypoints and phase boundaries.
     """
 
     def __init__(self, world: RobotWorld, params: ExpertScriptParams, steps: int, rng: np.random.Generator):
         self.world = world
         self.params = params
-        self.steps = steps
+        self.steps = min(steps, params.plan_steps)  # the plan's time base
         self.rng = rng
         self.rot_bag = world.pose.rotation()
         data = world.data

@@ -9,12 +9,13 @@ is no success test: it is the *passage* test. An untied start has Lk = 0, and a 
 Lk by more than ``knot.link_threshold`` during an episode means a rope passed through the
 other rope, a pin or the bag: the episode ends as unstable.
 
-Success (S4) = the knot holds: :func:`dexknot.sim.knot_tug.tug_test` on a copy of the state
-(hands released, handles pulled apart) finds the handles still interlocked. The episode loop
-tries the tug every ``knot.tug_every`` steps while the staged predicates claim a knot
-(``knot.tug_from``: S1 = threaded and holding, no handle stretched past ``knot.max_stretch``;
-S3 = S1-S3 reached and holding and the hands at least ``knot.separation`` apart as well), and
-once more at the end of the episode; the first step whose tug holds is S4. The staged S1-S3 are diagnostics (per-stage reach), each held
+Success (S4) = the knot holds at the end of the episode: :func:`dexknot.sim.knot_tug.tug_test` on
+a copy of the last state (hands released, handles pulled apart) finds the handles still
+interlocked. The episode loop also tries the tug every ``knot.tug_every`` steps while the staged
+predicates claim a knot (``knot.tug_from``: S1 = threaded and holding, no handle stretched past
+``knot.max_stretch``; S3 = S1-S3 reached and holding and the hands at least ``knot.separation``
+apart as well): S4's step is the first of the run of held tugs that lasts to the end. A state
+that holds a tug and is undone later (a bight threaded, then pulled back out) is no success. The staged S1-S3 are diagnostics (per-stage reach), each held
 for ``knot.hold_steps`` steps and counted only after the previous stage:
 
 - S1 threaded: a vertex of one handle has crossed the other handle's eye (the surface its
@@ -341,6 +342,8 @@ class StagedKnotCheck:
         self._net_crossings = {h: None for h in SIDES}
         self._claimed = False
         self._last_tug: int | None = None
+        self._held_since: int | None = None  # first step of the current run of held tugs
+        self._finished = False
 
     def _split(self, n_vertices: int) -> int:
         """First vertex index of the inner part."""
@@ -420,19 +423,36 @@ class StagedKnotCheck:
 
     def tug_due(self) -> bool:
         """Whether the episode loop should try the tug on the state just seen (a claim, at the cadence)."""
-        if self.result.success or not self._claimed:
+        if self._finished or not self._claimed:
             return False
         return self._last_tug is None or self.result.steps - 1 - self._last_tug >= self.params.tug_every
 
     def record_tug(self, tug: "TugOutcome") -> bool:
-        """Take the outcome of a tug on the state of the last update; S4 is that step if it held."""
+        """Take the outcome of a tug on the state of the last update (a held tug starts or extends a run)."""
         step = max(self.result.steps - 1, 0)
         self._last_tug = step
         self.result.tugs += 1
         self.result.tug = tug.to_dict()
-        if tug.holds and self.result.reached["S4"] is None:
-            self.result.reached["S4"] = step
+        if not tug.holds:
+            self._held_since = None
+        elif self._held_since is None:
+            self._held_since = step
         return bool(tug.holds)
+
+    @property
+    def tugged_last_step(self) -> bool:
+        """Whether the state of the last update was just tugged (the final tug would repeat it)."""
+        return self._last_tug is not None and self._last_tug == self.result.steps - 1
+
+    def finish(self, tug: "TugOutcome | None") -> bool:
+        """End the episode with the tug on its last state (None: that state was just tugged, by
+        :meth:`record_tug`). Success = that tug held; S4 is the first step of the run of held tugs that
+        lasts to the end, so a knot tied and then undone is no success. Returns success."""
+        if tug is not None:
+            self.record_tug(tug)
+        self._finished = True
+        self.result.reached["S4"] = self._held_since if self._last_tug is not None else None
+        return self.result.success
 
 
 class TugOutcome(Protocol):

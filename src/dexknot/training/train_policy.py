@@ -34,7 +34,7 @@ from dexknot.config.policy import METHODS, PolicyParams
 from dexknot.core.errors import DexKnotError
 from dexknot.core.parallel import ReplicaDone
 from dexknot.core.joints import JOINT_LIMITS, JOINT_NAMES
-from dexknot.io.atomic import atomic_write_bytes, atomic_write_json
+from dexknot.io.atomic import atomic_directory, atomic_write_bytes, atomic_write_json
 from dexknot.io.demo_store import DemoStore
 from dexknot.policy.diffusion_policy import DiffusionPolicy, DiffusionPolicyConfig
 from dexknot.policy.windows import WindowDataset
@@ -45,7 +45,8 @@ log = logging.getLogger(__name__)
 
 FINGERPRINT_FILE = "fingerprint.json"
 # Knobs that may differ between an interrupted run and its resumption (more epochs, other reporting).
-RESUMABLE_CHANGES = ("epochs", "resume", "val_every_n_epochs", "max_val_batches", "plot_windows", "num_workers")
+RESUMABLE_CHANGES = ("epochs", "resume", "val_every_n_epochs", "max_val_batches", "plot_windows", "num_workers",
+                     "snapshot_every_n_epochs")
 LAST_CHECKPOINT = "last.ckpt"
 PLOTTED_JOINTS = (0, 3, 9, 13, 16, 22)  # a shoulder, elbow and finger of each arm: enough to judge a sample
 
@@ -121,6 +122,49 @@ class _Throughput(pl.Callback):
         self.seconds = time.perf_counter() - self._start
 
 
+SNAPSHOT_INDEX = "snapshots.json"
+
+
+def snapshot_name(step: int) -> str:
+    """Folder of the EMA snapshot after optimiser step ``step`` (sorts by step)."""
+    return f"step_{step:07d}"
+
+
+class _Snapshots(pl.Callback):
+    """Exports the EMA policy every ``every`` epochs and after the last one, with the epoch's validation error.
+
+    Lightning validates before ``on_train_epoch_end``, so the epoch's ``val/action_mse`` is in
+    ``callback_metrics`` there. The index ``snapshots.json`` lists every snapshot written so far
+    (step, epoch, val action MSE): the learning curve reads it.
+    """
+
+    def __init__(self, module: PolicyModule, every: int, folder: Path, metadata: dict[str, Any]) -> None:
+        self.module, self.every, self.folder, self.metadata = module, every, folder, metadata
+        index = folder / SNAPSHOT_INDEX
+        self.entries: list[dict[str, Any]] = json.loads(index.read_text())["snapshots"] if index.is_file() else []
+
+    def on_train_epoch_end(self, trainer: pl.Trainer, module: pl.LightningModule) -> None:
+        epoch = trainer.current_epoch + 1
+        if epoch % self.every and epoch != trainer.max_epochs:
+            return
+        step = int(trainer.global_step)
+        mse = trainer.callback_metrics.get("val/action_mse")
+        self.module.export(self.folder / snapshot_name(step), metadata={**self.metadata, "epoch": epoch})
+        self.entries = [e for e in self.entries if e["step"] != step] + [
+            {"step": step, "epoch": epoch, "path": snapshot_name(step),
+             "val_action_mse": None if mse is None else round(float(mse), 6)}]
+        atomic_write_json(self.folder / SNAPSHOT_INDEX, {"snapshots": sorted(self.entries, key=lambda e: e["step"])})
+
+
+def _publish_snapshots(source: Path | None, target: Path) -> None:
+    """Replace ``target`` with the snapshots in ``source`` (None or none there: an empty index)."""
+    with atomic_directory(target) as tmp:
+        if source is not None and (source / SNAPSHOT_INDEX).is_file():
+            shutil.copytree(source, tmp, dirs_exist_ok=True)
+        else:
+            atomic_write_json(tmp / SNAPSHOT_INDEX, {"snapshots": []})
+
+
 def _loader(dataset: WindowDataset, batch_size: int, shuffle: bool, num_workers: int, seed: int) -> DataLoader:
     return DataLoader(dataset, batch_size=batch_size, shuffle=shuffle, num_workers=num_workers,
                       generator=torch.Generator().manual_seed(seed), drop_last=False,
@@ -168,12 +212,15 @@ def plot_samples(policy: DiffusionPolicy, dataset: WindowDataset, n_windows: int
 
 
 def train_policy(params: PolicyParams, method: str, store_dir: str | Path, seed: int, logger: Any | None = None,
-                 resolved: dict[str, Any] | None = None, progress: bool = True) -> dict[str, Any]:
+                 resolved: dict[str, Any] | None = None, progress: bool = True,
+                 snapshots: bool = False) -> dict[str, Any]:
     """Train ``method`` on the store at ``store_dir``; write ``params.out_dir/<method>/``.
 
     Args:
         logger: a Lightning logger (the stage's MLflow logger) or None.
         resolved: JSON-ready resolved params stored with the exported checkpoint.
+        snapshots: export EMA snapshots to ``params.snapshot_dir/<method>/`` every
+            ``train.snapshot_every_n_epochs`` (when that is > 0); the folder is always (re)made, empty otherwise.
     Returns:
         metrics: validation action MSE and loss (when there are val episodes), final train
         loss, steps, windows, throughput (samples/s) and the sample plot's MSE; the plot is
@@ -202,9 +249,17 @@ def train_policy(params: PolicyParams, method: str, store_dir: str | Path, seed:
     checkpoint = pl.callbacks.ModelCheckpoint(dirpath=checkpoint_dir, save_last=True, save_top_k=0,
                                               every_n_epochs=1)
     throughput = _Throughput()
+    callbacks: list[pl.Callback] = [checkpoint, throughput]
+    # Snapshots are written beside the resumable checkpoints (a resumed run keeps the earlier ones, a new run
+    # clears them with the folder) and copied to the stage's output after the fit.
+    snapshot_work = checkpoint_dir / "snapshots"
+    take_snapshots = snapshots and train_cfg.snapshot_every_n_epochs > 0
+    if take_snapshots:
+        callbacks.append(_Snapshots(module, train_cfg.snapshot_every_n_epochs, snapshot_work,
+                                    {"method": method, "seed": seed, "params": resolved or {}}))
     trainer = pl.Trainer(max_epochs=train_cfg.epochs, accelerator=train_cfg.accelerator, devices=train_cfg.devices,
                          num_nodes=train_cfg.num_nodes, strategy=train_cfg.strategy,
-                         logger=logger if logger is not None else False, callbacks=[checkpoint, throughput],
+                         logger=logger if logger is not None else False, callbacks=callbacks,
                          check_val_every_n_epoch=train_cfg.val_every_n_epochs,
                          limit_val_batches=train_cfg.max_val_batches if has_val else 0,
                          num_sanity_val_steps=0, log_every_n_steps=1, enable_progress_bar=progress,
@@ -215,6 +270,7 @@ def train_policy(params: PolicyParams, method: str, store_dir: str | Path, seed:
     if not trainer.is_global_zero:
         raise ReplicaDone(f"train_policy@{method}: rank {trainer.global_rank} done")
 
+    _publish_snapshots(snapshot_work if take_snapshots else None, Path(params.snapshot_dir) / method)
     out = Path(params.out_dir) / method
     module.export(out, metadata={"method": method, "seed": seed, "params": resolved or {},
                                  "train_windows": len(windows["train"]), "val_windows": len(windows["val"])})
