@@ -1,4 +1,4 @@
-"""Benchmark of the scripted expert: seconds per 160-step episode with and without head RGB-D rendering.
+"""Benchmark of the scripted expert: seconds per episode (expert.steps) with and without head RGB-D rendering.
 
 Run as ``python bench/bench_demos.py [--params params.yaml] [--episodes 2]``; writes
 ``reports/bench/demos.json``. One core: physics (50 substeps per 10 Hz control step with

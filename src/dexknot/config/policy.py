@@ -136,7 +136,7 @@ class PolicyTrainParams(DataParallelParams):
     resume: bool = param(True, help="resume an interrupted run of the same config from its last checkpoint")
     checkpoint_dir: str = param("models/policy_checkpoints",
                                 help="Lightning checkpoints per method (persistent, for resume)")
-    snapshot_every_n_epochs: int = param(0, min=0, max=100000,
+    snapshot_every_n_epochs: int = param(1, min=0, max=100000,
                                          help="export the EMA policy every this many epochs (and at the end) to "
                                               "policy.snapshot_dir/<method>/step_<optimiser step>/ for the "
                                               "closed-loop learning curve (stage learning_curve), for the methods "

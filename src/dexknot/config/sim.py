@@ -400,7 +400,7 @@ class KnotParams:
                                        help="... for this long (s): a knot holds under both, a snag does not (measured: "
                                             "2 of 429 negatives jammed at 0.5 N x 1 s, 3.2 and 4.8 cm apart, and "
                                             "came 12-17 cm apart at 0.2 N x 3 s)")
-    tug_every: int = param(5, min=1, max=1000,
+    tug_every: int = param(10, min=1, max=1000,
                        help="while the staged check claims a tightened knot, try the tug every this many steps")
     tug_from: str = param("S1", choices=("S1", "S3"),
                           help="the stage from which the episode claims a knot to tug: S1 = threaded (and no "
