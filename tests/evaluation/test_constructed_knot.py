@@ -107,7 +107,9 @@ def test_the_constructed_clasp_holds_the_tug_on_its_own_where_its_unwrapped_cont
     clasp = runs["knot"]
     assert clasp.unstable is None and clasp.knot.passage is None and len(clasp.action) == 160
     assert abs(clasp.knot.final_linking) < knot.link_threshold
-    assert clasp.knot.reached["S4"] == 159  # the end-of-episode tug, after the release
+    # Tugged every 10 steps from the threading (S1, step 59): held from step 79 on, through the release (step 140)
+    # to the last state's tug.
+    assert clasp.knot.reached["S1"] == 59 and clasp.knot.reached["S4"] == 79
     assert clasp.knot.tug["holds"] and clasp.knot.tug["confirm"]["holds"]
     assert clasp.knot.tug["min_distance"] < knot.tug_contact_distance
     control = runs["unwrapped"]

@@ -216,11 +216,20 @@ def plan_cases(check: CheckKnotsParams, catalog_path: str, expert_steps: int,
 
 
 def _render(model: mujoco.MjModel, data: mujoco.MjData, zfar: float) -> np.ndarray:
+    """The head camera's view with the robot's geoms hidden: the arms reaching over the bag would hide the handles."""
+    robot = [g for g in range(model.ngeom) if model.body(int(model.geom_bodyid[g])).name.startswith(ROBOT_BODY_PREFIXES)]
+    alpha = model.geom_rgba[robot, 3].copy()
     camera = HeadCamera(model, "head", zfar)
     try:
+        model.geom_rgba[robot, 3] = 0.0
         return camera.render(data, labels=False).rgb
     finally:
+        model.geom_rgba[robot, 3] = alpha
         camera.close()
+
+
+# The robot's bodies (arms, hands) are named by side; the handles' vertex bodies are handle_<side>_<k>.
+ROBOT_BODY_PREFIXES = ("left_", "right_")
 
 
 def expert_stages(plan: str) -> tuple[str, ...]:
