@@ -571,9 +571,9 @@ evaluate:
 # EMA snapshot of train_policy (policy.train.snapshot_every_n_epochs), seen bags, demonstrated states.
 learning_curve:
   methods: [dexknot]
-  bags_per_set: 1
+  bags_per_set: 0        # all 3 seen bags: on bag04 alone the expert knotted 0 of 6 (its weakest bag)
   deformations: [VC, HC]
-  trials: 3              # 6 trials per snapshot; issue 18 asks 20 per cell for a reading (docs/results.md)
+  trials: 2              # 12 trials per snapshot; issue 18 asks 20 per cell for a reading (docs/results.md)
   workers: 0
   metrics: reports/metrics/learning_curve.json
   figure: reports/figures/policy_learning_curve.png

@@ -45,6 +45,7 @@ TINY = ["synth.bags=[bag01,bag04]", "synth.deformations=[VC,TF]", "synth.frames_
         "check_knots.constructed_deformations=[VC]",
         "check_knots.sheet_cases=2",
         "check_knots.workers=2", "expert.workers=2", "learning_curve.trials=1", "learning_curve.deformations=[HC]",
+        "learning_curve.bags_per_set=1",
         "learning_curve.workers=2"]
 
 

@@ -85,6 +85,7 @@ def test_evaluate_stage_runs_every_method_and_writes_the_reports(trained: Path, 
 def test_learning_curve_scores_every_snapshot_on_the_same_starts_as_the_expert(trained: Path, tmp_path: Path,
                                                                              monkeypatch: pytest.MonkeyPatch) -> None:
     prepare_workspace(tmp_path, TINY_EVAL + ["learning_curve.trials=1", "learning_curve.deformations=[HC]",
+                                             "learning_curve.bags_per_set=1",
                                              "learning_curve.workers=2", f"policy.snapshot_dir={trained / 'snapshots'}",
                                              f"evaluate.catalog={REPO_ROOT / 'configs' / 'bags.yaml'}",
                                              f"demos.encoder_checkpoint={trained / 'encoder' / 'encoder.safetensors'}",

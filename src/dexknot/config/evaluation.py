@@ -167,10 +167,11 @@ class LearningCurveParams:
     methods: list[str] = param(["dexknot"], choices=METHODS,
                                help="trained methods whose snapshots are scored (each must be in trained_methods); "
                                     "[] = the stage writes an empty curve")
-    bags_per_set: int = param(1, min=0, help="first seen (demonstration) bags evaluated; 0 = all")
+    bags_per_set: int = param(0, min=0, help="first seen (demonstration) bags evaluated; 0 = all (the expert knots in "
+                                             "bag04 least: 0 of its 6 curve trials there in the first run)")
     deformations: list[str] = param(["VC", "HC"], choices=DEFORMATION_LABELS,
                                     help="start states: the demonstrated ones")
-    trials: int = param(3, min=1, help="trials per (bag, state) and snapshot; issue 18 asks 20 for a reading")
+    trials: int = param(2, min=1, help="trials per (bag, state) and snapshot; issue 18 asks 20 for a reading")
     workers: int = param(0, min=0, help="parallel trial processes; 0 = one per core")
     metrics: str = param("reports/metrics/learning_curve.json", help="success and val error per snapshot")
     figure: str = param("reports/figures/policy_learning_curve.png", help="success and val error against step")
