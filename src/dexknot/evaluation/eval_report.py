@@ -139,7 +139,8 @@ def plot_rows(metrics: Mapping[str, Any]) -> tuple[list[dict[str, Any]], list[di
     return success, funnel
 
 
-def _save(fig, path: str | Path) -> None:
+def save_figure(fig, path: str | Path) -> None:
+    """Write a matplotlib figure as PNG atomically (no software tag: the bytes depend only on the picture)."""
     import matplotlib.pyplot as plt
 
     buffer = io.BytesIO()
@@ -176,7 +177,7 @@ def plot_success(metrics: Mapping[str, Any], deformations: Sequence[str], path: 
     axes[0].legend(fontsize=8)
     fig.suptitle("Closed-loop success in the simulated world")
     fig.tight_layout()
-    _save(fig, path)
+    save_figure(fig, path)
 
 
 def plot_funnel(metrics: Mapping[str, Any], path: str | Path) -> None:
@@ -197,7 +198,7 @@ def plot_funnel(metrics: Mapping[str, Any], path: str | Path) -> None:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    _save(fig, path)
+    save_figure(fig, path)
 
 
 def rollout_gif(results: Sequence[Mapping[str, Any]], methods: Sequence[str], path: str | Path,

@@ -14,17 +14,14 @@ Entry point :func:`run_learning_curve`; :func:`plot_learning_curve` draws
 from __future__ import annotations
 
 import dataclasses
-import io
 import json
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
 from dexknot.config import Params
-from dexknot.evaluation.closed_loop import EvaluationError, TrialSpec, params_context, run_trials
-from dexknot.evaluation.eval_report import METHOD_LABELS, success_cell
-from dexknot.io.atomic import atomic_write_bytes
-from dexknot.sim.catalog import load_catalog
+from dexknot.evaluation.closed_loop import EvaluationError, TrialSpec, params_context, plan_trials, run_trials
+from dexknot.evaluation.eval_report import METHOD_LABELS, save_figure, success_cell
 from dexknot.training.train_policy import SNAPSHOT_INDEX, snapshot_name
 
 REFERENCE = "oracle"
@@ -47,14 +44,12 @@ def read_snapshots(snapshot_dir: str | Path, method: str) -> list[dict[str, Any]
 
 
 def curve_trials(params: Params, method: str) -> list[TrialSpec]:
-    """The trials of one snapshot (or of the reference): seen bags x deformations x trials."""
+    """The trials of one snapshot (or of the reference): the evaluation's plan on the seen bags with the
+    curve's bags, deformations and trials."""
     curve = params.learning_curve
-    catalog = load_catalog(params.evaluate.catalog)
-    bags = catalog.bag_ids(params.evaluate.seen_set)
-    if curve.bags_per_set:
-        bags = bags[: curve.bags_per_set]
-    return [TrialSpec(method, "seen", bag, label, trial) for bag in bags for label in curve.deformations
-            if label in catalog.bags[bag].deformations for trial in range(curve.trials)]
+    protocol = dataclasses.replace(params.evaluate, methods=[method], bags_per_set=curve.bags_per_set,
+                                   deformations=list(curve.deformations), trials=curve.trials)
+    return [spec for spec in plan_trials(protocol) if spec.split == "seen"]
 
 
 def _row(results: Sequence[Mapping[str, Any]], **keys: Any) -> dict[str, Any]:
@@ -140,7 +135,4 @@ def plot_learning_curve(curve: Mapping[str, Any], path: str | Path) -> None:
         top.text(0.5, 0.5, "no snapshots scored (learning_curve.methods is empty)", ha="center",
                  transform=top.transAxes)
     fig.tight_layout()
-    buffer = io.BytesIO()
-    fig.savefig(buffer, format="png", metadata={"Software": None})
-    plt.close(fig)
-    atomic_write_bytes(path, buffer.getvalue())
+    save_figure(fig, path)
