@@ -14,6 +14,7 @@ import pytest
 import yaml
 from omegaconf import OmegaConf
 
+from dexknot.evaluation.knot_validation import UNTHREADING_FAMILIES
 from tests.pipeline_repo import make_pipeline_repo, run
 
 pytestmark = pytest.mark.slow
@@ -73,7 +74,14 @@ def test_repro_writes_every_stage_output(pipeline_repo: Path) -> None:
     knot_check = json.loads((pipeline_repo / "reports" / "metrics" / "knot_check.json").read_text())
     # 15 cases: 12 negatives, the constructed clasp's control, the expert's episode and one constructed
     # clasp. The threaded families hold a tug midway (the clasp's leaned eye): only the final tug counts.
-    assert knot_check["false_positives"] == 0 and knot_check["negatives"] + knot_check["positives"] == 15, knot_check
+    overall = knot_check["overall"]
+    assert knot_check["false_positives"] == 0, knot_check
+    assert knot_check["negatives"] + knot_check["positives"] + overall["unlabelled"] == 15, knot_check
+    # Only an undone threading whose bight stayed through the eye may be unlabelled; every case says
+    # whether a handle lies through the other's eye at its end.
+    cases = json.loads((pipeline_repo / "reports" / "knot_check.json").read_text())["cases"]
+    assert all("through_eye" in c for c in cases)
+    assert all(c["family"] in UNTHREADING_FAMILIES and c["through_eye"] for c in cases if c["label"] is None)
     assert knot_check["families"]["expert"]["tp"] == 1, knot_check["families"]["expert"]
     assert set(knot_check["families"]) == {"still", "random", "threaded_released", "threaded_pulled_back",
                                            "hooks_without_threading", "own_handle_holds", "expert",

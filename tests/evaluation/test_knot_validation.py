@@ -10,7 +10,8 @@ import pytest
 from dexknot.config import CheckKnotsParams, ExpertScriptParams, KnotParams, RobotParams, SynthParams, load_params
 from dexknot.config.evaluation import KNOT_CASE_FAMILIES
 from dexknot.core.seeds import stage_seed
-from dexknot.evaluation.knot_validation import Case, _factory, confusion, expert_stages, plan_cases, run_case
+from dexknot.evaluation.knot_validation import (UNTHREADING_FAMILIES, Case, _factory, case_label, confusion, expert_stages,
+                                               plan_cases, run_case)
 from dexknot.sim.catalog import load_catalog
 from dexknot.sim.episode import simulate_episode
 from tests.conftest import CATALOG
@@ -63,8 +64,9 @@ def test_plan_covers_every_family_and_state_with_the_configured_counts() -> None
     assert len({c.name for c in cases}) == len(cases)
 
 
-def _row(family: str, label: bool, counted: bool, unstable: str | None = None) -> dict:
+def _row(family: str, label: bool | None, counted: bool, unstable: str | None = None) -> dict:
     return {"family": family, "deformation": "VC", "label": label, "counted": counted, "unstable": unstable,
+            "ran_to_end": unstable is None, "staged": True,
             "knot": {"passage": None}, "start_rejections": 1}
 
 
@@ -72,11 +74,34 @@ def test_confusion_counts_each_cell_of_the_matrix() -> None:
     rows = [_row("still", False, False), _row("still", False, True), _row("expert", True, True),
             _row("expert", True, False), _row("random", False, False, "NaN in the state")]
     summary = confusion(rows)
-    assert summary["overall"] == {"cases": 5, "tp": 1, "fp": 1, "tn": 2, "fn": 1, "unstable": 1, "passages": 0,
-                                  "start_rejections": 5}
+    assert summary["overall"] == {"cases": 5, "tp": 1, "fp": 1, "tn": 2, "fn": 1, "unlabelled": 0,
+                                  "unlabelled_counted": 0, "unstable": 1, "passages": 0, "start_rejections": 5}
     assert summary["false_positives"] == 1 and summary["negatives"] == 3 and summary["positives"] == 2
     assert summary["true_positive_rate"] == pytest.approx(0.5)
     assert summary["families"]["still"]["fp"] == 1 and summary["families"]["expert"]["by_deformation"]["VC"]["tp"] == 1
+
+
+def test_unlabelled_cases_stay_out_of_the_matrix_but_are_counted() -> None:
+    rows = [_row("threaded_released", None, True), _row("threaded_released", False, False), _row("expert", True, True)]
+    summary = confusion(rows)
+    family = summary["families"]["threaded_released"]
+    assert (family["fp"], family["tn"], family["unlabelled"], family["unlabelled_counted"]) == (0, 1, 1, 1)
+    assert summary["negatives"] == 1 and summary["false_positives"] == 0
+
+
+@pytest.mark.parametrize("family", UNTHREADING_FAMILIES)
+def test_an_undone_threading_is_a_negative_only_once_the_bight_has_left_the_eye(family: str) -> None:
+    assert case_label(family, ran_to_end=True, staged=True, through_eye=None) is False
+    assert case_label(family, ran_to_end=True, staged=True, through_eye="right") is None
+
+
+def test_a_positive_needs_its_plan_run_and_a_handle_through_the_eye_at_the_end() -> None:
+    assert case_label("expert", ran_to_end=True, staged=True, through_eye="right") is True
+    assert case_label("expert", ran_to_end=True, staged=True, through_eye=None) is False  # the plan tied nothing
+    assert case_label("expert", ran_to_end=True, staged=False, through_eye="right") is False
+    assert case_label("expert", ran_to_end=False, staged=True, through_eye="right") is False
+    assert case_label("constructed", ran_to_end=True, staged=False, through_eye="right") is True
+    assert case_label("still", ran_to_end=True, staged=False, through_eye="right") is False  # never unlabelled
 
 
 def test_a_snag_that_jams_the_first_tug_is_freed_by_the_confirming_tug() -> None:
@@ -107,3 +132,16 @@ def test_a_clasp_the_expert_ties_that_holds_is_a_true_positive_not_a_false_one()
     result = run_case(case, params.synth, script, params.robot, params.knot, params.check_knots, params.seed, False)
     assert result["unstable"] is None and result["knot"]["reached_step"]["S3"] is None
     assert result["counted"] and result["label"], result["knot"]
+
+
+@pytest.mark.slow
+def test_a_pull_back_that_left_the_bight_through_the_eye_is_unlabelled_not_a_false_positive() -> None:
+    # Measured 2026-12-24 (default suite): the pull-back did not take the bight out of the leaned left
+    # eye; the state holds the tug (1.9 cm) and a 10 s pull at 0.2 N like the expert's clasps, so it is
+    # the clasp, not the negative its family promises (docs/knot_check.md).
+    params = load_params("params.yaml")
+    case = Case("threaded_pulled_back", "bag04", "HC", 0, params.check_knots.steps)
+    result = run_case(case, params.synth, params.expert.script, params.robot, params.knot, params.check_knots,
+                      stage_seed(params.seed, "check_knots"), False)
+    assert result["unstable"] is None and result["through_eye"] == "right"
+    assert result["counted"] and result["label"] is None

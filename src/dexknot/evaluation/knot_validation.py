@@ -21,13 +21,23 @@ Negatives (must never count as a knot):
 Episodes that blow up or let a rope pass through are negatives of every family by construction
 (success needs stable physics); they are counted per family as ``unstable``.
 
+The families that thread and then undo it (:data:`UNTHREADING_FAMILIES`) are negatives only if the
+bight did leave the eye: one whose last state still has a handle through the other's eye
+(:func:`dexknot.sim.knot_tug.handle_through_eye`, geometry without physics) did not do what its family
+says, and is *unlabelled*: it is left out of the confusion matrix, counted as ``unlabelled`` and always
+pictured. In this world a bight left lying through the leaned eye is the clasp itself (it holds the
+tug like the expert's clasps, also under a sustained pull: docs/knot_check.md).
+
 Positives: ``expert``, the scripted expert's full episode in the demonstrated states, labelled a
-knot when its plan ran to the end of the pull with stable physics and the staged predicates of its
+knot when its plan ran to the end of the pull with stable physics, the staged predicates of its
 plan reached (:func:`expert_stages`: S1-S3 for ``thread_hook``, S1 for ``clasp``; the expert believes
-it tied one); ``constructed``, the robot holds still while ideal hands tie the
+it tied one) and a handle still through the other's eye at the end (a plan that ran but left the
+handles apart tied nothing); ``constructed``, the robot holds still while ideal hands tie the
 two handles in a clasp and let go (:mod:`dexknot.evaluation.constructed_knot`), labelled a knot when
-it ran to the end with stable physics. The report gives the confusion matrix per family and a contact
-sheet of final frames, each beside the state after its tug, with the verdict written on it.
+it ran to the end with stable physics and a handle through the other's eye. The report gives the
+confusion matrix per family and a contact sheet of final frames, each beside the state after its tug,
+with the verdict written on it; every case the check and the label disagree on, every unlabelled
+one and the first knot of each positive family are on it.
 """
 
 from __future__ import annotations
@@ -55,12 +65,15 @@ from dexknot.sim.episode import ExpertCommander, StepObservation, simulate_episo
 from dexknot.sim.expert import PLAN_STAGES, ScriptedExpert, Segment
 from dexknot.sim.grasp import hand_command
 from dexknot.sim.keypoints import point_at_fraction
+from dexknot.sim.knot_tug import handle_through_eye
 from dexknot.sim.robot_world import RobotWorld
 
 log = logging.getLogger(__name__)
 
 # A scripted case's pull: how far each hand moves outward (bag y) and up once it holds (m).
 _PULL_APART = np.array([0.0, 0.12, 0.08])
+# Negative families that thread the bight and then undo it: a negative only once the bight has left the eye.
+UNTHREADING_FAMILIES = ("threaded_released", "threaded_pulled_back", "constructed_unwrapped")
 
 
 @dataclass(frozen=True)
@@ -239,6 +252,24 @@ def expert_stages(plan: str) -> tuple[str, ...]:
     return PLAN_STAGES[plan]
 
 
+def case_label(family: str, ran_to_end: bool, staged: bool, through_eye: str | None) -> bool | None:
+    """The truth of a case (None: unlabelled, see the module docstring).
+
+    Args:
+        family: the case family.
+        ran_to_end: the episode ran all its steps with stable physics.
+        staged: the staged predicates of the expert's plan were reached (:func:`expert_stages`).
+        through_eye: the handle lying through the other's eye in the last state, or None.
+    """
+    if family == "constructed":
+        return bool(ran_to_end and through_eye)  # tied by construction; S1-S3 are the robot's stages, not the ideal hands'
+    if family in KNOT_POSITIVE_FAMILIES:
+        return bool(ran_to_end and staged and through_eye)
+    if family in UNTHREADING_FAMILIES and through_eye is not None:
+        return None
+    return False
+
+
 def run_case(case: Case, synth: SynthParams, script: ExpertScriptParams, robot: RobotParams, knot: KnotParams,
              check: CheckKnotsParams, seed: int, picture: bool) -> dict[str, Any]:
     """Simulate one case; its verdict, label, diagnostics (and, if ``picture``, the final and tugged frames)."""
@@ -248,21 +279,17 @@ def run_case(case: Case, synth: SynthParams, script: ExpertScriptParams, robot: 
                                _factory(case, script, check, robot.control_rate), case.steps, render=False,
                                record_images=False)
     knot_result = episode.knot
+    world = episode.commander.world
     counted = bool(episode.unstable is None and knot_result.success)
     staged = all(knot_result.reached[s] is not None for s in expert_stages(script.plan))
     ran_to_end = episode.unstable is None and len(episode.action) == case.steps
-    if case.family == "constructed":
-        label = bool(ran_to_end)  # tied by construction; S1-S3 are the robot's stages, not the ideal hands'
-    elif case.family in KNOT_POSITIVE_FAMILIES:
-        label = bool(ran_to_end and staged)
-    else:
-        label = False
+    through_eye = handle_through_eye(world.model, world.data, knot) if episode.unstable is None else None
+    label = case_label(case.family, ran_to_end, staged, through_eye)
     result = {"case": case.name, "family": case.family, "bag_id": case.bag_id, "deformation": case.deformation,
-              "label": label, "counted": counted, "unstable": episode.unstable, "staged": staged,
-              "knot": knot_result.to_dict(), "start_rejections": episode.start_rejections,
+              "label": label, "counted": counted, "unstable": episode.unstable, "ran_to_end": ran_to_end,
+              "staged": staged, "through_eye": through_eye, "knot": knot_result.to_dict(), "start_rejections": episode.start_rejections,
               "steps": len(episode.action), "seconds": round(time.perf_counter() - start, 3)}
     if picture:
-        world = episode.commander.world
         tugged = mujoco.MjData(world.model)
         tug_world(world, knot, out=tugged)
         result["frames"] = (_render(world.model, world.data, synth.world.zfar),
@@ -282,19 +309,36 @@ def run_suite(check: CheckKnotsParams, synth: SynthParams, expert: ExpertParams,
         first.setdefault(case.family, index)
     pictured |= set(first.values())
     jobs = [(case, synth, expert.script, robot, knot, check, seed, index in pictured) for index, case in enumerate(cases)]
-    return run_tasks(run_case, jobs, workers=check.workers, ray_address=check.ray_address, desc="check-knots",
-                     unit="case", progress=progress)
+    results = run_tasks(run_case, jobs, workers=check.workers, ray_address=check.ray_address, desc="check-knots",
+                        unit="case", progress=progress)
+    # Every disagreement, every unlabelled case and the first knot of each positive family go on the
+    # contact sheet: rerun (seeded, so the same episode) with their pictures.
+    first_knots = {}
+    for index, r in enumerate(results):
+        if r["label"] and r["counted"]:
+            first_knots.setdefault(r["family"], index)
+    again = [i for i, r in enumerate(results) if "frames" not in r and (
+        r["label"] is None or r["label"] != r["counted"] or i in first_knots.values())]
+    if again:
+        pictures = run_tasks(run_case, [jobs[i][:-1] + (True,) for i in again], workers=check.workers,
+                             ray_address=check.ray_address, desc="check-knots pictures", unit="case", progress=progress)
+        for i, result in zip(again, pictures):
+            results[i] = result
+    return results
 
 
 def confusion(results: list[dict[str, Any]]) -> dict[str, Any]:
     """Confusion matrix (tp, fp, tn, fn) per family and over all cases, with rates and the bar's verdict."""
 
     def matrix(rows: list[dict[str, Any]]) -> dict[str, Any]:
-        tp = sum(r["label"] and r["counted"] for r in rows)
-        fp = sum(not r["label"] and r["counted"] for r in rows)
-        tn = sum(not r["label"] and not r["counted"] for r in rows)
-        fn = sum(r["label"] and not r["counted"] for r in rows)
+        labelled = [r for r in rows if r["label"] is not None]
+        tp = sum(r["label"] and r["counted"] for r in labelled)
+        fp = sum(not r["label"] and r["counted"] for r in labelled)
+        tn = sum(not r["label"] and not r["counted"] for r in labelled)
+        fn = sum(r["label"] and not r["counted"] for r in labelled)
+        unlabelled = [r for r in rows if r["label"] is None]
         return {"cases": len(rows), "tp": tp, "fp": fp, "tn": tn, "fn": fn,
+                "unlabelled": len(unlabelled), "unlabelled_counted": sum(r["counted"] for r in unlabelled),
                 "unstable": sum(r["unstable"] is not None for r in rows),
                 "passages": sum(r["knot"]["passage"] is not None for r in rows),
                 "start_rejections": sum(r["start_rejections"] for r in rows)}
@@ -314,7 +358,8 @@ def confusion(results: list[dict[str, Any]]) -> dict[str, Any]:
     return {"overall": overall, "negatives": negatives, "false_positives": overall["fp"], "positives": positives, **rate,
             "expert_episodes": len(expert),
             "expert_knots": sum(r["counted"] for r in expert),
-            "expert_full_plan": sum(r["label"] for r in expert),
+            "expert_full_plan": sum(r["ran_to_end"] and r["staged"] for r in expert),
+            "expert_labelled_knots": sum(bool(r["label"]) for r in expert),
             "constructed_knots": sum(r["counted"] for r in results if r["family"] == "constructed"),
             "families": families}
 
@@ -330,12 +375,13 @@ def contact_sheet(results: list[dict[str, Any]], path: str | Path, columns: int 
         tile = np.concatenate([final, tugged], axis=1)
         banner = np.full((44, tile.shape[1], 3), 255, np.uint8)
         verdict = "KNOT" if r["counted"] else "no knot"
-        wrong = r["counted"] != r["label"]
-        colour = (200, 0, 0) if wrong else (0, 120, 0)
+        wrong = r["label"] is not None and r["counted"] != r["label"]
+        colour = (200, 120, 0) if r["label"] is None else (200, 0, 0) if wrong else (0, 120, 0)
         cv2.putText(banner, f"{r['family']} {r['bag_id']} {r['deformation']}", (4, 16), cv2.FONT_HERSHEY_SIMPLEX,
                     0.42, (0, 0, 0), 1, cv2.LINE_AA)
-        truth = "knot" if r["label"] else "not a knot"
+        truth = "unlabelled" if r["label"] is None else "knot" if r["label"] else "not a knot"
         tug = r["knot"]["tug"] or {}
+        tug = tug.get("confirm") or tug  # the confirming tug decides when the first one held
         extra = f" gap {tug['min_distance'] * 100:.1f} cm" if tug.get("min_distance") is not None else ""
         if r["unstable"]:
             extra = " unstable"

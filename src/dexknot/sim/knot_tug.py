@@ -172,6 +172,20 @@ def threads_eye(handle: np.ndarray, other_loop: np.ndarray) -> bool:
     return bool(np.any(crossings != 0))
 
 
+def handle_through_eye(model: mujoco.MjModel, data: mujoco.MjData, knot: KnotParams) -> str | None:
+    """The handle that lies through the other's rim-closed eye in this state ("left" or "right"), or None.
+
+    Pure geometry, no physics: the knot check's validation suite reads it as a second opinion
+    beside the tug (a bight that has left the eye cannot be interlocked).
+    """
+    handles = {h: flex_vertices(model, data, h) for h in HANDLES}
+    loops = {h: close_through_rim(handles[h], knot.rim_closure_depth) for h in HANDLES}
+    for handle, other in (("left", "right"), ("right", "left")):
+        if threads_eye(handles[handle], loops[other]):
+            return handle
+    return None
+
+
 def untied_violation(model: mujoco.MjModel, data: mujoco.MjData, knot: KnotParams,
                      start: SynthStartParams) -> str | None:
     """Why the settled state is not an untied, physical start (None if it is); see the module docstring."""
@@ -180,9 +194,10 @@ def untied_violation(model: mujoco.MjModel, data: mujoco.MjData, knot: KnotParam
     lk = linking_number(loops["left"], loops["right"])
     if abs(lk) > knot.link_threshold:
         return f"handles linked (Lk {lk:+.2f}): one passes through the other"
-    for handle, other in (("left", "right"), ("right", "left")):
-        if threads_eye(handles[handle], loops[other]):
-            return f"the {handle} handle lies through the {other} handle's eye"
+    threaded = handle_through_eye(model, data, knot)
+    if threaded is not None:
+        other = "right" if threaded == "left" else "left"
+        return f"the {threaded} handle lies through the {other} handle's eye"
     penetration = handle_penetration(model, data)
     if penetration > start.max_penetration:
         return f"handles interpenetrate by {penetration * 1000:.1f} mm > {start.max_penetration * 1000:.1f} mm"
