@@ -262,7 +262,8 @@ def case_label(family: str, ran_to_end: bool, staged: bool, through_eye: str | N
         through_eye: the handle lying through the other's eye in the last state, or None.
     """
     if family == "constructed":
-        return bool(ran_to_end and through_eye)  # tied by construction; S1-S3 are the robot's stages, not the ideal hands'
+        # Tied by construction; S1-S3 are the robot's stages, not the ideal hands'.
+        return bool(ran_to_end and through_eye)
     if family in KNOT_POSITIVE_FAMILIES:
         return bool(ran_to_end and staged and through_eye)
     if family in UNTHREADING_FAMILIES and through_eye is not None:
@@ -287,7 +288,8 @@ def run_case(case: Case, synth: SynthParams, script: ExpertScriptParams, robot: 
     label = case_label(case.family, ran_to_end, staged, through_eye)
     result = {"case": case.name, "family": case.family, "bag_id": case.bag_id, "deformation": case.deformation,
               "label": label, "counted": counted, "unstable": episode.unstable, "ran_to_end": ran_to_end,
-              "staged": staged, "through_eye": through_eye, "knot": knot_result.to_dict(), "start_rejections": episode.start_rejections,
+              "staged": staged, "through_eye": through_eye, "knot": knot_result.to_dict(),
+              "start_rejections": episode.start_rejections,
               "steps": len(episode.action), "seconds": round(time.perf_counter() - start, 3)}
     if picture:
         tugged = mujoco.MjData(world.model)

@@ -180,9 +180,15 @@ def handle_through_eye(model: mujoco.MjModel, data: mujoco.MjData, knot: KnotPar
     """
     handles = {h: flex_vertices(model, data, h) for h in HANDLES}
     loops = {h: close_through_rim(handles[h], knot.rim_closure_depth) for h in HANDLES}
+    threaded = _threaded_pair(handles, loops)
+    return threaded[0] if threaded else None
+
+
+def _threaded_pair(handles: dict[str, np.ndarray], loops: dict[str, np.ndarray]) -> tuple[str, str] | None:
+    """(handle, other) for the first handle lying through the other's rim-closed loop, or None."""
     for handle, other in (("left", "right"), ("right", "left")):
         if threads_eye(handles[handle], loops[other]):
-            return handle
+            return handle, other
     return None
 
 
@@ -194,10 +200,9 @@ def untied_violation(model: mujoco.MjModel, data: mujoco.MjData, knot: KnotParam
     lk = linking_number(loops["left"], loops["right"])
     if abs(lk) > knot.link_threshold:
         return f"handles linked (Lk {lk:+.2f}): one passes through the other"
-    threaded = handle_through_eye(model, data, knot)
+    threaded = _threaded_pair(handles, loops)
     if threaded is not None:
-        other = "right" if threaded == "left" else "left"
-        return f"the {threaded} handle lies through the {other} handle's eye"
+        return f"the {threaded[0]} handle lies through the {threaded[1]} handle's eye"
     penetration = handle_penetration(model, data)
     if penetration > start.max_penetration:
         return f"handles interpenetrate by {penetration * 1000:.1f} mm > {start.max_penetration * 1000:.1f} mm"
