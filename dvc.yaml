@@ -658,7 +658,9 @@ stages:
       - cloud
       - demos.image_size
       - demos.robot_self_filter_margin_m
+      - demos.robot_self_filter_stride_px
       - demos.identify_min_component_px
+      - demos.guard
       - robot
       - track.tracker
       - track.keypoints

@@ -443,6 +443,16 @@ encoder:
   figures_dir: reports/figures
   metrics: reports/metrics/encoder.json
 
+# The encoder's data-scaling curve (`dexknot encoder-scaling`, no stage; docs/results.md): one encoder per
+# pair rate on the same videos, held-out error and the robot's first frames (and 8 episodes along).
+encoder_scaling:
+  p_m: [0.001, 0.004, 0.016]
+  demos_dir: data/raw/demos
+  along_episodes: 8
+  work_dir: data/encoder_scaling
+  metrics: reports/metrics/encoder_scaling.json
+  figure: reports/figures/encoder_scaling.png
+
 # Demonstration preprocessing (stage `demos`). Tracking and 3-D lifting use track.tracker and
 # track.keypoints, as the correspondence videos and the robot at run time; weak identifications,
 # encoder.similarity_threshold.
@@ -453,8 +463,9 @@ demos:
   keypoint_source: track          # track | reidentify (w/o TAP ablation) | ground_truth (oracle, diagnosis only)
   identify_cloud: {}                 # as `cloud`; point count, FPS, outliers must be the encoder bundle's training cloud (its box is the scene's)
   robot_self_filter_margin_m: 0.02   # arms and hands out of the identification cloud (the encoder saw bags only)
+  robot_self_filter_stride_px: 3     # the robot model tests every 3rd pixel: 11 instead of 55 ms a frame
   guard:                             # tracked keypoints checked every step; lost ones re-identified
-    enabled: false                   # opt-in: a re-identification costs 350-540 ms (runtime p99 21 -> 193 ms, docs/results.md)
+    enabled: true                    # stale keypoints 58 -> 18 %, error 15.2 -> 10.0 cm along the demos (docs/results.md)
     max_step_m: 0.05
     neighbour_stretch: 0.5
     local_radius_m: 0.1

@@ -188,6 +188,32 @@ def test_repro_trains_the_encoder_and_reports_identification(pipeline_repo: Path
     assert {"train_loss_step", "val_id_error_m", "held_out.all.learned.mean_error_cm"} <= curves
 
 
+def test_encoder_scaling_trains_one_encoder_per_rate_and_measures_the_robot_scenes(pipeline_repo: Path,
+                                                                                   tmp_path: Path) -> None:
+    """`dexknot encoder-scaling` on the pipeline's own track store and demonstrations: more pairs at
+    the higher rate, the stage's held-out error for each, and the robot's first frames and one
+    episode along its length identified as the demos stage does."""
+    out = tmp_path / "scaling"
+    stage_outputs = [pipeline_repo / "reports" / "metrics" / "encoder.json", pipeline_repo / "data" / "pairs" / "pairs.npz",
+                     pipeline_repo / "models" / "encoder" / "encoder.safetensors"]
+    before = [path.read_bytes() for path in stage_outputs]
+    run(pipeline_repo, "dexknot", "encoder-scaling", "--set", "encoder_scaling.p_m=[0.2,0.6]",
+        "--set", f"encoder_scaling.work_dir={out}", "--set", f"encoder_scaling.metrics={out}/metrics.json",
+        "--set", f"encoder_scaling.figure={out}/scaling.png", "--set", "encoder_scaling.along_episodes=1")
+    result = json.loads((out / "metrics.json").read_text())
+    low, high = result["rates"]
+    assert (low["p_m"], high["p_m"]) == (0.2, 0.6) and 0 < low["training_pairs"] < high["training_pairs"]
+    demos = json.loads((pipeline_repo / "reports" / "metrics" / "demos.json").read_text())
+    for row in (low, high):
+        assert row["held_out_mean_cm"] > 0 and len(row["history"]) == row["epochs_run"]
+        robot = row["robot"]
+        assert robot["first_frame_episodes"] == demos["episodes"] and robot["first_frame_mean_m"] > 0
+        assert robot["along_episodes"] == 1 and 0 <= robot["along_stale_share"] <= 1 and robot["along_median_m"] > 0
+        assert (out / f"p_m_{row['p_m']:g}" / "encoder" / "encoder.safetensors").is_file()
+    assert (out / "scaling.png").stat().st_size > 10_000
+    assert [path.read_bytes() for path in stage_outputs] == before  # the pipeline's own outputs are untouched
+
+
 def test_repro_preprocesses_demonstrations_and_trains_every_method(pipeline_repo: Path) -> None:
     demos = json.loads((pipeline_repo / "reports" / "metrics" / "demos.json").read_text())
     assert demos["episodes"] == 4 and demos["val_episodes"] == 2 and demos["steps"] == 320

@@ -221,6 +221,22 @@ def _check_knots(args: argparse.Namespace) -> int:
     return 1 if summary["false_positives"] else 0
 
 
+def _encoder_scaling(args: argparse.Namespace) -> int:
+    from dexknot.config import load_params
+    from dexknot.training.encoder_scaling import run_encoder_scaling
+
+    params = load_params(args.params, args.set)
+    result = run_encoder_scaling(params)
+    for row in result["rates"]:
+        robot = row["robot"]
+        first = "-" if robot["first_frame_mean_m"] is None else f"{100 * robot['first_frame_mean_m']:.2f}"
+        along = "-" if robot.get("along_median_m") is None else f"{100 * robot['along_median_m']:.2f}"
+        print(f"p_m {row['p_m']:<8g} {row['training_pairs']:6d} training pairs  {row['train_seconds']:7.1f} s  "
+              f"held-out {row['held_out_mean_cm']:5.2f} cm  robot first frames {first} cm  along (median) {along} cm")
+    print(f"wrote {params.encoder_scaling.metrics}, {params.encoder_scaling.figure}")
+    return 0
+
+
 def _server_params(path: str):
     """``deploy.server`` of the params file, or its defaults where there is none (on the robot)."""
     from dexknot.config import load_params
@@ -391,6 +407,12 @@ def build_parser() -> argparse.ArgumentParser:
                                                     "params; the same as the check_knots stage, without MLflow)")
     check.add_argument("--families", help="comma-separated case families (default: check_knots.families)")
     check.set_defaults(func=_check_knots)
+
+    scaling = commands.add_parser("encoder-scaling", help="the correspondence encoder's data-scaling curve "
+                                                          "(encoder_scaling params; reads the track store)")
+    scaling.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                         help="override a param for this run (repeatable), e.g. --set 'encoder_scaling.p_m=[0.001]'")
+    scaling.set_defaults(func=_encoder_scaling)
 
     doctor = commands.add_parser("doctor", help="check this machine: packages, EGL, open3d, MLflow, disk")
     doctor.set_defaults(func=_doctor)

@@ -56,8 +56,9 @@ def _frames(episode: Any, scale: int) -> tuple[np.ndarray, np.ndarray, np.ndarra
 def make_bundle(root: Path, seed: int = 0, policy_config: DiffusionPolicyConfig = TINY_POLICY,
                 safety: dict[str, Any] | None = None, encoder_config: PointNet2Config = TINY_ENCODER,
                 identify_cloud: CloudParams = SMALL_IDENTIFY_CLOUD, scale: int = 1,
-                reference_cloud: np.ndarray | None = None) -> Path:
-    """Export a keypoint (DexKnot) bundle into ``root/bundle``; ``seed`` changes the weights (and the version).
+                reference_cloud: np.ndarray | None = None, guard: dict[str, Any] | None = None) -> Path:
+    """Export a keypoint (DexKnot) bundle into ``root/bundle``; ``seed`` changes the weights (and the version);
+    ``guard`` overrides fields of the runtime's keypoint guard (``demos.guard``).
 
     The reference observation is ``reference_cloud`` ((n, 3) metres, base frame) or else frame 0 of the small
     scene upscaled ``scale`` times (see :func:`observations`). The policy and encoder exports stay in
@@ -80,6 +81,7 @@ def make_bundle(root: Path, seed: int = 0, policy_config: DiffusionPolicyConfig 
     runtime = runtime_settings(load_params(REPO / "params.yaml"), "dexknot")
     runtime["identify_cloud"] = dataclasses.asdict(identify_cloud)
     runtime["safety"].update(safety or {})
+    runtime["guard"].update(guard or {})
     export_bundle(root / "bundle", root / "policy_export", root / "encoder", runtime,
                   {"git_commit": None, "dvc_exp_name": None, "mlflow_run_ids": {}})
     return root / "bundle"

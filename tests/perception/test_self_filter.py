@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 
@@ -95,3 +96,27 @@ def test_the_kd_tree_search_gives_the_plain_distances_below_the_cutoff(self_filt
     assert close.sum() > 1000 and (~close).sum() > 1000
     np.testing.assert_allclose(cut[close], plain[close], atol=1e-12)
     assert (cut[~close] >= 0.03).all()
+
+
+def test_the_strided_mask_keeps_the_bag_and_no_more_of_the_robot(self_filter, robot_over_bag) -> None:
+    """Testing every 3rd pixel against the model: at most a few robot pixels kept (what the
+    exact test calls robot), and the bag lost only within a few pixels of the robot's silhouette."""
+    synth, world, camera = robot_over_bag.synth, robot_over_bag.world, robot_over_bag.camera
+    frame = camera.render(world.data)
+    depth = np.round(frame.depth * 1000.0).astype(np.uint16)
+    to_base = camera_to_base(world.data, "head")
+    state = world.robot.qpos(world.data)
+    box_min, box_max = np.array([0.15, -0.6, synth.world.table_height + 0.005]), np.array([1.05, 0.6, 1.5])
+    exact = self_filter.background_mask(depth, camera.intrinsics, 0.001, to_base, state, box_min, box_max)
+    strided = RobotSelfFilter(RobotParams(), margin_m=0.02, stride_px=3).background_mask(
+        depth, camera.intrinsics, 0.001, to_base, state, box_min, box_max)
+    robot = (exact == 0) & (strided != 0)
+    lost = (exact != 0) & (strided == 0)
+    assert exact.sum() > 1000
+    assert robot.sum() <= 0.002 * exact.sum()
+    assert lost.sum() <= 0.05 * exact.sum()
+    # What the strided mask drops lies next to what the exact test calls robot (its margin band).
+    near_robot = cv2.dilate((exact == 0).astype(np.uint8), np.ones((7, 7), np.uint8))
+    assert near_robot[lost].all()
+    with pytest.raises(ValueError, match="stride_px"):
+        RobotSelfFilter(RobotParams(), margin_m=0.02, stride_px=0)

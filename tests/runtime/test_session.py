@@ -131,14 +131,19 @@ def test_the_watchdog_counts_to_the_frame_arrival_not_to_its_processing(active: 
     assert session.step(_obs(episode[2]), clock.now)["hold"] is True
 
 
-def test_the_policy_gets_the_evaluations_observation_with_the_validity_of_each_keypoint(active: ActiveBundle) -> None:
+@pytest.mark.parametrize("guard", [False, True], ids=["identify_then_track", "guard"])
+def test_the_policy_gets_the_evaluations_observation_with_the_validity_of_each_keypoint(tmp_path, guard) -> None:
     """The session's observation is ``policy_field``'s, bit for bit, as the in-process evaluation's
-    ``PolicyCommander`` builds it: positions and the online provider's own valid flags as 0/1."""
+    ``PolicyCommander`` builds it: positions and the online provider's own valid flags as 0/1.
+    Without the guard a keypoint that cannot be lifted holds its last value, flagged 0; the guard
+    re-identifies it on the current cloud instead."""
     from dexknot.deploy.settings import keypoint_settings
     from dexknot.perception.online_keypoints import OnlineKeypoints
     from dexknot.policy.closed_loop_inputs import policy_field
 
-    bundle = active.bundle
+    bundle = load_bundle(make_bundle(tmp_path, guard={"enabled": guard}))
+    active = ActiveBundle(bundle, PolicyPool(bundle.policy, 1))
+    assert bundle.runtime["guard"]["enabled"] is guard
     assert bundle.policy.config.keypoint_validity
     seen: list[dict] = []
     session = PolicySession(lambda: active, seed=5)
@@ -162,6 +167,9 @@ def test_the_policy_gets_the_evaluations_observation_with_the_validity_of_each_k
         # since_valid is 0 exactly where the provider found the keypoint this step
         np.testing.assert_array_equal(seen[step]["keypoints_valid"], (online.since_valid == 0).astype(np.float32))
         flags.append(seen[step]["keypoints_valid"])
+    if guard:
+        assert online.n_reidentifications > 0
+        return
     assert set(np.unique(np.concatenate(flags)).tolist()) == {0.0, 1.0}
     stale = flags[3] == 0
     assert flags[2].all() and stale.any()

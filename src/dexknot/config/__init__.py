@@ -22,7 +22,7 @@ from omegaconf import DictConfig, OmegaConf
 from omegaconf.errors import OmegaConfBaseException
 
 from dexknot.config.deploy import DeployParams
-from dexknot.config.encoder import EncoderParams, PairsParams
+from dexknot.config.encoder import EncoderParams, EncoderScalingParams, PairsParams
 from dexknot.config.evaluation import (EVALUATION_METHODS, CheckKnotsParams, EvaluateParams, LearningCurveParams,
                                       RobotClientParams)
 from dexknot.config.ingest import AnnotateParams, IngestParams
@@ -37,7 +37,7 @@ from dexknot.core.labels import DEFORMATION_LABELS
 # One module per group of sections (config/sim.py, evaluation.py, ingest.py, perception.py, encoder.py,
 # policy.py, deploy.py); the names are re-exported so that `from dexknot.config import X` works.
 __all__ = ["CLOUD_USES", "DEFORMATION_LABELS", "EVALUATION_METHODS", "AnnotateParams", "CheckKnotsParams",
-           "CloudParams", "DemosParams", "DeployParams", "EncoderParams", "EvaluateParams", "ExpertParams",
+           "CloudParams", "DemosParams", "DeployParams", "EncoderParams", "EncoderScalingParams", "EvaluateParams", "ExpertParams",
            "ExpertScriptParams", "IngestParams", "KnotParams", "LearningCurveParams", "MlflowParams", "PairsParams", "Params",
            "ParamsError", "PolicyParams", "RobotClientParams", "RobotParams", "SynthDeformationParams",
            "SynthDepthNoiseParams", "SynthFamilyParams", "SynthHandParams", "SynthParams", "SynthPhysicsParams",
@@ -76,6 +76,7 @@ class Params:
     track: TrackParams = field(default_factory=TrackParams)
     pairs: PairsParams = field(default_factory=PairsParams)
     encoder: EncoderParams = field(default_factory=EncoderParams)
+    encoder_scaling: EncoderScalingParams = field(default_factory=EncoderScalingParams)
     demos: DemosParams = field(default_factory=DemosParams)
     policy: PolicyParams = field(default_factory=PolicyParams)
     annotate: AnnotateParams = field(default_factory=AnnotateParams)

@@ -170,3 +170,24 @@ class PairsParams:
     out_dir: str = param("data/pairs", help="pairs.npz (see dexknot.correspondence.pairs_stage)")
     metrics: str = param("reports/metrics/pairs.json", help="DVC metrics: pair count and mix")
 
+
+
+@dataclass(frozen=True)
+class EncoderScalingParams:
+    """The encoder's data-scaling curve (``dexknot encoder-scaling``, no stage: about 20 min on 2 cores).
+
+    Trains the ``train_encoder`` stage's encoder once per pair-sampling rate, on pairs drawn from the
+    same track store, and measures each on the stage's held-out videos and on the robot's first frames.
+    """
+
+    p_m: list[float] = param([0.001, 0.004, 0.016], min=1e-12, max=1.0,
+                             help="pair keep probabilities, one trained encoder each (pairs.p_m is the default "
+                                  "run's; the training pairs grow in proportion)")
+    demos_dir: str = param("data/raw/demos", help="robot episodes with /ground_truth/keypoints_3d: each encoder "
+                                                  "identifies their first frames as the demos stage does; '' = none")
+    along_episodes: int = param(8, min=0, max=100000,
+                                help="of these episodes, this many evenly chosen are also followed along their "
+                                     "length with demos.keypoint_source and demos.guard (the demos stage's error)")
+    work_dir: str = param("data/encoder_scaling", help="one folder per rate: pairs, encoder bundle, checkpoints")
+    metrics: str = param("reports/metrics/encoder_scaling.json", help="held-out and robot-scene error per rate")
+    figure: str = param("reports/figures/encoder_scaling.png", help="the curve: error against training pairs")

@@ -242,10 +242,10 @@ class KeypointGuardParams:
     evaluation and runtime): every tracked keypoint is checked each step, a lost or implausible
     one is re-identified by the encoder (:class:`dexknot.perception.online_keypoints.OnlineKeypoints`)."""
 
-    enabled: bool = param(False, help="check tracked keypoints every step and re-identify lost ones; false (the "
-                                      "default until a re-identification fits the control step's budget: 350-540 "
-                                      "ms each, runtime p99 21 -> 193 ms): the paper's identify-then-track, a lost "
-                                      "keypoint holds its last value")
+    enabled: bool = param(True, help="check tracked keypoints every step and re-identify lost ones (along the "
+                                     "demonstrations stale entries 58 -> 18 %, mean error 15.2 -> 10.0 cm; "
+                                     "docs/results.md); false: the paper's identify-then-track, a lost keypoint "
+                                     "holds its last value")
     max_step_m: float = param(0.05, min=0.0, max=1.0,
                               help="a tracked keypoint that moved farther than this per step since it was last "
                                    "valid is implausible (m; the handles move a few cm per control step)")

@@ -48,6 +48,10 @@ class DemosParams:
     robot_self_filter_margin_m: float = param(
         0.02, min=0.0, max=0.5, help="identification cloud: drop points this close to the robot model posed at the "
                                      "frame's joint state (m; covers depth noise); 0 = no self-filter")
+    robot_self_filter_stride_px: int = param(
+        3, min=1, max=16, help="self-filter: test every n-th pixel of each row and column against the robot model "
+                               "and give the pixels between them their verdict (3: 11 instead of 55 ms a frame, "
+                               "<= 5 robot pixels kept; docs/results.md); 1 = every pixel")
     guard: KeypointGuardParams = field(default_factory=KeypointGuardParams)
     identify_min_component_px: int = param(
         100, min=0, max=1000000, help="identification cloud: drop connected pixel areas smaller than this "

@@ -41,6 +41,7 @@ def runtime_settings(params: Any, method: str) -> dict[str, Any]:
         "tracker": dataclasses.asdict(track.tracker), "keypoints": dataclasses.asdict(track.keypoints),
         "segmentation": dataclasses.asdict(track.segmentation),
         "robot": dataclasses.asdict(params.robot), "robot_self_filter_margin_m": demos.robot_self_filter_margin_m,
+        "robot_self_filter_stride_px": demos.robot_self_filter_stride_px,
         "identify_min_component_px": demos.identify_min_component_px,
         "guard": dataclasses.asdict(demos.guard),
         "joint_names": list(JOINT_NAMES), "joint_limits": JOINT_LIMITS.tolist(),
@@ -69,7 +70,9 @@ def keypoint_settings(runtime: dict[str, Any], where: str = "runtime.json") -> K
                             typed(KeypointParams, runtime["keypoints"], where), float(runtime["similarity_threshold"]),
                             robot, margin, int(runtime.get("identify_min_component_px", 0)),
                             # Bundles written before the guard have no key: identify-then-track as then.
-                            typed(KeypointGuardParams, runtime.get("guard", {"enabled": False}), where))
+                            typed(KeypointGuardParams, runtime.get("guard", {"enabled": False}), where),
+                            # Bundles written before the strided self-filter test every pixel.
+                            int(runtime.get("robot_self_filter_stride_px", 1)))
 
 
 def cloud_settings(runtime: dict[str, Any], where: str = "runtime.json") -> CloudParams:

@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from dexknot.io.atomic import atomic_write_bytes
+from dexknot.io.atomic import atomic_write_bytes, atomic_write_figure
 from dexknot.sim.knot_check import STAGES
 
 Z_95 = 1.959963984540054  # standard normal quantile of 0.975 (two-sided 95%)
@@ -140,13 +140,8 @@ def plot_rows(metrics: Mapping[str, Any]) -> tuple[list[dict[str, Any]], list[di
 
 
 def save_figure(fig, path: str | Path) -> None:
-    """Write a matplotlib figure as PNG atomically (no software tag: the bytes depend only on the picture)."""
-    import matplotlib.pyplot as plt
-
-    buffer = io.BytesIO()
-    fig.savefig(buffer, format="png", metadata={"Software": None})
-    plt.close(fig)
-    atomic_write_bytes(path, buffer.getvalue())
+    """Write a matplotlib figure as PNG atomically (:func:`dexknot.io.atomic.atomic_write_figure`)."""
+    atomic_write_figure(fig, path)
 
 
 def plot_success(metrics: Mapping[str, Any], deformations: Sequence[str], path: str | Path) -> None:

@@ -56,8 +56,9 @@ class Camera:
 @dataclass(frozen=True)
 class KeypointSettings:
     """How keypoints are found: source, identification cloud, tracker, lifting, similarity threshold,
-    the robot model of the self-filter with its margin (m; ``None`` or 0: no self-filter), and the
-    smallest connected pixel area kept in the identification cloud (0: all)."""
+    the robot model of the self-filter with its margin (m; ``None`` or 0: no self-filter), the
+    smallest connected pixel area kept in the identification cloud (0: all), the keypoint guard
+    and the self-filter's pixel stride (:class:`~dexknot.perception.self_filter.RobotSelfFilter`)."""
 
     source: str
     identify_cloud: CloudParams
@@ -68,6 +69,7 @@ class KeypointSettings:
     self_filter_margin_m: float = 0.0
     min_component_px: int = 0
     guard: KeypointGuardParams = field(default_factory=KeypointGuardParams)
+    self_filter_stride_px: int = 1
 
 
 @dataclass
@@ -115,7 +117,8 @@ class OnlineKeypoints:
         self.tracker = make_point_tracker(settings.tracker, camera.depth_scale) if settings.source == "track" else None
         self.self_filter = None
         if settings.robot is not None and settings.self_filter_margin_m > 0:
-            self.self_filter = RobotSelfFilter(settings.robot, settings.self_filter_margin_m)
+            self.self_filter = RobotSelfFilter(settings.robot, settings.self_filter_margin_m,
+                                               settings.self_filter_stride_px)
         self.last = np.full((N_KEYPOINTS, 3), np.nan)
         self.started = False
         self.since_valid = np.zeros(N_KEYPOINTS, np.int64)  # steps since each keypoint was last valid

@@ -12,6 +12,7 @@ On a real robot the same model and the calibrated ``camera_to_base`` are all it 
 
 from __future__ import annotations
 
+import cv2
 import mujoco
 import numpy as np
 from scipy.spatial import cKDTree
@@ -52,11 +53,17 @@ class RobotSelfFilter:
         params: the ``robot`` params (mount poses, link radius, distal coupling).
         margin_m: points closer than this to a robot geom are on the robot (m, >= 0);
             covers depth noise and the hand stand-in's difference from the real hand.
+        stride_px: :meth:`background_mask` tests every ``stride_px``-th pixel of each row and
+            column against the model and gives the others the verdict of the tested pixels
+            around them (1: every pixel).
     """
 
-    def __init__(self, params: RobotParams, margin_m: float):
+    def __init__(self, params: RobotParams, margin_m: float, stride_px: int = 1):
         if margin_m < 0:
             raise ValueError(f"robot self-filter margin_m: expected >= 0 m, got {margin_m}")
+        if stride_px < 1:
+            raise ValueError(f"robot self-filter stride_px: expected >= 1 px, got {stride_px}")
+        self.stride_px = int(stride_px)
         spec = mujoco.MjSpec()
         attach_arms(spec, params)
         self.model = spec.compile()
@@ -133,6 +140,21 @@ class RobotSelfFilter:
         """(H, W) uint8 mask, 1 where a depth pixel lies inside the base-frame box and off the robot.
 
         Only the pixels inside the box are tested against the robot (the box bounds the cost).
+        With ``stride_px`` s > 1 only the box pixels on the s-pixel grid are tested (the arms
+        and hands cover most of the box, about 100 k pixels of a 640 x 480 frame, so the test
+        costs ~s^2 times less), and a pixel is on the robot when a tested pixel within s - 1
+        pixels of it is: the robot's silhouette grows by under s pixels (millimetres at the
+        table, well inside ``margin_m``), and no robot part wider than s pixels leaks through.
         """
         points, pixel_index = box_pixels(depth, intrinsics, depth_scale, camera_to_base, box_min, box_max)
-        return pixel_mask(pixel_index[~self.on_robot(points, state)], depth.shape)
+        in_box = pixel_mask(pixel_index, depth.shape)
+        s = self.stride_px
+        if s == 1:
+            return pixel_mask(pixel_index[~self.on_robot(points, state)], depth.shape)
+        width, near = depth.shape[1], np.ones((2 * s - 1, 2 * s - 1), np.uint8)
+        on_grid = ((pixel_index % width) % s == 0) & ((pixel_index // width) % s == 0)
+        # Box pixels with no grid pixel of the box near them (along the box's edges) are tested too.
+        covered = cv2.dilate(pixel_mask(pixel_index[on_grid], depth.shape), near).reshape(-1)[pixel_index]
+        tested = np.flatnonzero(on_grid | (covered == 0))
+        robot = pixel_mask(pixel_index[tested[self.on_robot(points[tested], state)]], depth.shape)
+        return in_box & (1 - cv2.dilate(robot, near))

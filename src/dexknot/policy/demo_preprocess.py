@@ -77,12 +77,13 @@ class EpisodeInputs:
     self_filter_margin_m: float = 0.0
     min_component_px: int = 0
     guard: KeypointGuardParams = field(default_factory=KeypointGuardParams)
+    self_filter_stride_px: int = 1
 
     def keypoint_settings(self) -> KeypointSettings:
         """The online keypoint settings of these inputs."""
         return KeypointSettings(self.keypoint_source, self.identify_cloud, self.tracker, self.keypoints,
                                 self.similarity_threshold, self.robot, self.self_filter_margin_m, self.min_component_px,
-                                self.guard)
+                                self.guard, self.self_filter_stride_px)
 
 
 @dataclass
@@ -313,7 +314,8 @@ def episode_inputs(params: DemosParams, tracker: TrackerParams, keypoints: Keypo
                          keypoints=keypoints, image_size=(int(params.image_size[0]), int(params.image_size[1])),
                          limit_tolerance=params.limit_tolerance, skip_failed=params.skip_failed, seed=seed,
                          robot=robot, self_filter_margin_m=params.robot_self_filter_margin_m,
-                         min_component_px=params.identify_min_component_px, guard=params.guard)
+                         min_component_px=params.identify_min_component_px, guard=params.guard,
+                         self_filter_stride_px=params.robot_self_filter_stride_px)
 
 
 def discover_episodes(demos_dir: str | Path) -> list[Path]:
