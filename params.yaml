@@ -379,7 +379,7 @@ track:
     max_attach_distance_m: 0.015
 
 pairs:
-  p_m: 0.001
+  p_m: 0.004              # the paper's 0.001 on 30 short videos: 114 pairs; 441 cut the held-out error 4.5 -> 3.0 cm
   exclude_deformations: []
   min_valid_keypoints: 6
   out_dir: data/pairs

@@ -1,8 +1,12 @@
 """Perception speed at 640x480: ms/frame for LK tracking of 10 points (with depth and mask
 checks), bag cloud construction to 4096 points, and classical mask propagation; frames/s of
 the whole ``track`` stage's work (segment, track, clouds, 3-D keypoints, store, quality) on
-simulated videos, with one worker and with all cores.
-Goals (issue 4): tracking <= 3 ms/frame, cloud <= 25 ms/frame. Writes reports/bench/perception.json.
+simulated videos, with one worker and with all cores; and, on rendered frames of the simulated
+robot reaching over a bag, the online keypoints' costs on one thread: the robot self-filter's
+mask (every pixel, and the default stride), one re-identification (mask, identification cloud,
+encoder, match) at 1024 and 4096 points, and a control step of track + guard without one.
+Goals (issues 4, 19): tracking <= 3 ms/frame, cloud <= 25 ms/frame, track + guard <= 15 ms a
+step. Writes reports/bench/perception.json. Usage: python bench/bench_perception.py [--robot-frames N]
 
 The knobs are the params.yaml schema defaults (track.tracker.lk, track.cloud,
 track.segmentation.classical); the synthetic scene is a textured bag 5 cm above a tilted table.
@@ -10,6 +14,7 @@ track.segmentation.classical); the synthetic scene is a textured bag 5 cm above 
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import os
 import sys
@@ -105,7 +110,104 @@ def track_stage_speed() -> dict[str, dict[str, float]]:
     return out
 
 
+def robot_scene_keypoints(n_frames: int) -> dict:
+    """Online keypoint costs on ``n_frames`` rendered frames of the robot's right hand sweeping over a bag."""
+    import mujoco
+    import torch
+
+    import dexknot.sim  # noqa: F401  (MUJOCO_GL before mujoco renders)
+    from dexknot.config import KnotParams, RobotParams
+    from dexknot.config.policy import DemosParams
+    from dexknot.core.joints import joint_slice
+    from dexknot.correspondence.bundle import EncoderBundle, TrainingCloud
+    from dexknot.correspondence.identification import ReferenceObservation
+    from dexknot.correspondence.pointnet2 import PointNet2Config, PointNet2Encoder
+    from dexknot.perception.identification_cloud import identification_cloud
+    from dexknot.perception.online_keypoints import Camera, KeypointSettings, OnlineKeypoints
+    from dexknot.perception.self_filter import RobotSelfFilter
+    from dexknot.robot.model import home_posture
+    from dexknot.sim.camera import HeadCamera
+    from dexknot.sim.camera import camera_to_base as head_to_base
+    from dexknot.sim.catalog import load_catalog
+    from dexknot.sim.robot_world import build_robot_world
+
+    torch.set_num_threads(1)
+    cv2.setNumThreads(1)
+    synth, robot, demos, track = SynthParams(catalog=str(REPO / "configs" / "bags.yaml")), RobotParams(), \
+        DemosParams(), TrackParams()
+    world = build_robot_world(load_catalog(synth.catalog).bags["bag01"], "VC", synth, robot, KnotParams(),
+                              np.random.default_rng(5))
+    camera = HeadCamera(world.model, "head", synth.world.zfar)
+    frames, start = [], home_posture(robot)
+    pitch = joint_slice("right", "arm").start + 1
+    try:
+        for t in range(n_frames):  # the shoulder pitch brings the right hand over the bag and back
+            state = start.copy()
+            state[pitch] += 0.6 * np.sin(np.pi * t / max(n_frames - 1, 1))
+            world.robot.set_qpos(world.data, state)
+            mujoco.mj_forward(world.model, world.data)
+            frame = camera.render(world.data, labels=False)
+            frames.append((frame.rgb, np.round(frame.depth * 1000.0).astype(np.uint16), state))
+        cam = Camera(camera.intrinsics, 0.001, head_to_base(world.data, "head"))
+    finally:
+        camera.close()
+    box = demos.identify_cloud
+    lo, hi = np.asarray(box.workspace_min), np.asarray(box.workspace_max)
+    out: dict = {"frames": n_frames, "threads": 1}
+    masks = {}
+    for stride in (1, demos.robot_self_filter_stride_px):
+        robot_filter = RobotSelfFilter(robot, demos.robot_self_filter_margin_m, stride)
+        ms = []
+        for _, depth, state in frames:
+            t0 = time.perf_counter()
+            robot_filter.background_mask(depth, cam.intrinsics, cam.depth_scale, cam.camera_to_base, state, lo, hi)
+            ms.append((time.perf_counter() - t0) * 1e3)
+        masks[stride] = stats(ms)
+    out["self_filter_mask"] = {f"stride_{k}": v for k, v in masks.items()}
+
+    def online(n_points: int, guard: bool) -> OnlineKeypoints:
+        record = TrainingCloud(track.cloud, n_points)
+        torch.manual_seed(0)
+        encoder = PointNet2Encoder(PointNet2Config()).eval()  # point-count agnostic: the record sets the count
+        settings = KeypointSettings("track", box, track.tracker, track.keypoints, 0.0, robot,
+                                    demos.robot_self_filter_margin_m, demos.identify_min_component_px,
+                                    dataclasses.replace(demos.guard, enabled=guard),
+                                    demos.robot_self_filter_stride_px)
+        rgb, depth, state = frames[0]
+        probe = OnlineKeypoints(EncoderBundle(encoder, ReferenceObservation(
+            np.zeros((n_points, 3), np.float32), np.zeros(10, np.int64), np.zeros((10, 512), np.float32)),
+            record, {}), cam, settings)
+        cloud = identification_cloud(record, depth, probe.identification_mask(depth, state), cam.intrinsics,
+                                     cam.depth_scale, cam.camera_to_base, np.random.default_rng(0), lo, hi)
+        reference = ReferenceObservation.from_encoder(encoder, cloud.points,
+                                                      np.linspace(0, n_points - 1, 10).astype(np.int64))
+        return OnlineKeypoints(EncoderBundle(encoder, reference, record, {}), cam, settings)
+
+    for n_points in (1024, 4096):
+        keypoints, ms = online(n_points, True), []
+        for t, (rgb, depth, state) in enumerate(frames):
+            t0 = time.perf_counter()
+            keypoints.identify(rgb, depth, np.random.default_rng(t), state, keypoints.last, 0.1)
+            ms.append((time.perf_counter() - t0) * 1e3)
+        out[f"reidentification_{n_points}"] = stats(ms)
+    for guard in (False, True):
+        keypoints, ms, reidentified = online(1024, guard), [], 0
+        for t, (rgb, depth, state) in enumerate(frames):
+            before = keypoints.n_reidentifications
+            t0 = time.perf_counter()
+            keypoints.step(rgb, depth, np.random.default_rng(t), state)
+            if t > 0 and keypoints.n_reidentifications == before:
+                ms.append((time.perf_counter() - t0) * 1e3)
+            reidentified += keypoints.n_reidentifications - before
+        out["track_and_guard" if guard else "track_only"] = {**(stats(ms) if ms else {}), "goal_ms": 15.0,
+                                                             "steps_with_reidentification": reidentified}
+    return out
+
+
 def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--robot-frames", type=int, default=30, help="rendered robot frames (default 30)")
+    args = parser.parse_args()
     T = camera_to_base(0.6, 20.0)
     table_tex, bag_tex = texture(0), texture(1)
     frames = [scene(t, T, table_tex, bag_tex) for t in range(N_FRAMES)]
@@ -148,6 +250,7 @@ def main() -> None:
                        "max_points_before_filter": CLOUD.max_points_before_filter},
         "segmentation_propagation": {**stats(seg_ms), "iou_min": float(min(iou))},
         "track_stage": track_stage_speed(),
+        "robot_scene_keypoints": robot_scene_keypoints(args.robot_frames),
         "versions": {"opencv": cv2.__version__, "fpsample": getattr(fpsample, "__version__", "unknown")},
     })
 

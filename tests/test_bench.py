@@ -20,6 +20,7 @@ BENCH = REPO / "bench"
 TINY_ARGS = {
     "bench_demos": ["--episodes", "1"],
     "bench_encoder": ["--repeats", "2", "--steps", "1"],
+    "bench_perception": ["--robot-frames", "3"],
     "bench_eval": ["--steps", "5", "--trial-steps", "5", "--throughput-trials", "2", "--frame-repeats", "2"],
     "bench_runtime": ["--episodes", "1", "--steps", "12", "--robots", "2", "--plan-ahead", "1"],
     "bench_policy": ["--train-batch", "2", "--train-steps", "1"],

@@ -3,6 +3,8 @@
 synth:
   videos_per_bag_deformation: 4    # 4 x 6 bags x 5 states = 120 videos
   frames_per_video: 46
+pairs:
+  p_m: 0.001                        # the paper's rate (5520 frames: about 15 k pairs)
 encoder:
   model:
     n_points: 4096                  # n_pc = 4096 (the track clouds' size)

@@ -225,6 +225,7 @@ def _encoder_scaling(args: argparse.Namespace) -> int:
     from dexknot.config import load_params
     from dexknot.training.encoder_scaling import run_encoder_scaling
 
+    configure_logging(logging.INFO)  # each rate's line: pairs, seconds, errors
     params = load_params(args.params, args.set)
     result = run_encoder_scaling(params)
     for row in result["rates"]:

@@ -162,7 +162,10 @@ class EncoderParams(DataParallelParams):
 class PairsParams:
     """Frame pairs for the correspondence encoder (``pairs`` stage); reads the store at ``track.out_dir``."""
 
-    p_m: float = param(0.001, min=1e-12, max=1.0, help="keep probability of each pair of valid frames (paper: 0.001)")
+    p_m: float = param(0.004, min=1e-12, max=1.0,
+                       help="keep probability of each pair of valid frames (paper: 0.001 on 120 videos of up to "
+                            "46 frames; 0.004 at the default scale of 30 videos of 20 frames: 441 training pairs, "
+                            "held-out error 3.0 cm against 4.5 at 0.001; `dexknot encoder-scaling`)")
     exclude_deformations: list[str] = param([], choices=DEFORMATION_LABELS,
                                             help="videos of these deformations are left out (ablation w/o TF/IF)")
     min_valid_keypoints: int = param(6, min=0, max=10,
