@@ -147,10 +147,10 @@ class RobotSelfFilter:
         table, well inside ``margin_m``), and no robot part wider than s pixels leaks through.
         """
         points, pixel_index = box_pixels(depth, intrinsics, depth_scale, camera_to_base, box_min, box_max)
-        in_box = pixel_mask(pixel_index, depth.shape)
         s = self.stride_px
         if s == 1:
             return pixel_mask(pixel_index[~self.on_robot(points, state)], depth.shape)
+        in_box = pixel_mask(pixel_index, depth.shape)
         width, near = depth.shape[1], np.ones((2 * s - 1, 2 * s - 1), np.uint8)
         on_grid = ((pixel_index % width) % s == 0) & ((pixel_index // width) % s == 0)
         # Box pixels with no grid pixel of the box near them (along the box's edges) are tested too.
