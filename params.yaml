@@ -272,6 +272,12 @@ check_knots:             # the knot check's labelled validation suite (dexknot.e
     wrap_radius: 0.03
     clasp_left_finger: 0.46           # the vertices the expert's clasp pinches weld (bag04 VC seed 0: 11 and 14 of 24)
     clasp_right_finger: 0.58
+  label_pulls:            # verify a positive's label by 7 other pulls (docs/knot_check.md, "The positives' labels"): vouched cases held 0-1 or 4-7
+    force_n: [0.5, 0.5, 1.0, 0.3, 0.5, 0.5, 0.5]
+    seconds: [1.0, 1.0, 1.0, 3.0, 3.0, 1.0, 1.0]
+    elevation_deg: [30.0, 60.0, 45.0, 45.0, 45.0, 45.0, 45.0]
+    fraction: [0.5, 0.5, 0.5, 0.5, 0.5, 0.4, 0.6]
+    quorum: 0.5           # a knot when more than half hold
   sheet_cases: 12
   workers: 0
   ray_address: ""       # "" = local processes; local = a Ray cluster for this run; auto / HOST:PORT = a running cluster

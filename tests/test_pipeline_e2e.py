@@ -14,6 +14,7 @@ import pytest
 import yaml
 from omegaconf import OmegaConf
 
+from dexknot.config import load_params
 from dexknot.evaluation.knot_validation import UNTHREADING_FAMILIES
 from tests.pipeline_repo import make_pipeline_repo, run
 
@@ -83,6 +84,12 @@ def test_repro_writes_every_stage_output(pipeline_repo: Path) -> None:
     assert all("through_eye" in c for c in cases)
     assert all(c["family"] in UNTHREADING_FAMILIES and c["through_eye"] for c in cases if c["label"] is None)
     assert knot_check["families"]["expert"]["tp"] == 1, knot_check["families"]["expert"]
+    # A positive family's word is verified by the label pulls: every vouched case carries all of them.
+    pulls = len(load_params(pipeline_repo / "params.yaml").check_knots.label_pulls.force_n)
+    vouched = [c for c in cases if c["vouched"]]
+    assert vouched and all(len(c["label_pulls"]) == pulls for c in vouched), vouched
+    assert all(c["label_pulls"] is None for c in cases if not c["vouched"])
+    assert knot_check["vouched_positives"] == len(vouched) and "label_rejected" in knot_check["overall"]
     assert set(knot_check["families"]) == {"still", "random", "threaded_released", "threaded_pulled_back",
                                            "hooks_without_threading", "own_handle_holds", "expert",
                                            "constructed", "constructed_unwrapped"}

@@ -7,11 +7,13 @@ import dataclasses
 import numpy as np
 import pytest
 
-from dexknot.config import CheckKnotsParams, ExpertScriptParams, KnotParams, RobotParams, SynthParams, load_params
-from dexknot.config.evaluation import KNOT_CASE_FAMILIES
+from dexknot.config import (CheckKnotsParams, ExpertScriptParams, KnotParams, ParamsError, RobotParams, SynthParams,
+                            load_params)
+from dexknot.config.evaluation import KNOT_CASE_FAMILIES, LabelPullsParams
 from dexknot.core.seeds import stage_seed
 from dexknot.evaluation.knot_validation import (UNTHREADING_FAMILIES, Case, _factory, case_label, confusion, expert_stages,
-                                               plan_cases, run_case)
+                                               plan_cases, pulls_verdict, run_case, verify_knot)
+from dexknot.sim.knot_tug import TugResult
 from dexknot.sim.catalog import load_catalog
 from dexknot.sim.episode import simulate_episode
 from tests.conftest import CATALOG
@@ -75,7 +77,8 @@ def test_confusion_counts_each_cell_of_the_matrix() -> None:
             _row("expert", True, False), _row("random", False, False, "NaN in the state")]
     summary = confusion(rows)
     assert summary["overall"] == {"cases": 5, "tp": 1, "fp": 1, "tn": 2, "fn": 1, "unlabelled": 0,
-                                  "unlabelled_counted": 0, "unstable": 1, "passages": 0, "start_rejections": 5}
+                                  "unlabelled_counted": 0, "label_rejected": 0, "unstable": 1, "passages": 0,
+                                  "start_rejections": 5}
     assert summary["false_positives"] == 1 and summary["negatives"] == 3 and summary["positives"] == 2
     assert summary["true_positive_rate"] == pytest.approx(0.5)
     assert summary["families"]["still"]["fp"] == 1 and summary["families"]["expert"]["by_deformation"]["VC"]["tp"] == 1
@@ -102,6 +105,46 @@ def test_a_positive_needs_its_plan_run_and_a_handle_through_the_eye_at_the_end()
     assert case_label("expert", ran_to_end=False, staged=True, through_eye="right") is False
     assert case_label("constructed", ran_to_end=True, staged=False, through_eye="right") is True
     assert case_label("still", ran_to_end=True, staged=False, through_eye="right") is False  # never unlabelled
+
+
+def test_a_vouched_positive_is_a_knot_only_if_the_label_pulls_hold() -> None:
+    assert case_label("expert", ran_to_end=True, staged=True, through_eye="left", pulls_hold=False) is False
+    assert case_label("constructed", ran_to_end=True, staged=False, through_eye="right", pulls_hold=False) is False
+    assert case_label("expert", ran_to_end=True, staged=True, through_eye=None, pulls_hold=True) is False
+    # The pulls verify positives only: a negative family's truth is its construction.
+    assert case_label("still", ran_to_end=True, staged=False, through_eye=None, pulls_hold=True) is False
+    assert case_label("threaded_released", ran_to_end=True, staged=True, through_eye="right", pulls_hold=False) is None
+
+
+def test_the_label_pulls_need_a_strict_majority() -> None:
+    held, free = TugResult(True, 0.02, 0.1, 0.03, True), TugResult(False, 0.12, 0.3, 0.01, True)
+    assert pulls_verdict([held] * 4 + [free] * 3, 0.5)
+    assert not pulls_verdict([held] * 3 + [free] * 4, 0.5)
+    assert not pulls_verdict([held, free], 0.5)  # a tie is no majority
+    assert pulls_verdict([], 0.5)  # no pulls configured: the family's word stands
+
+
+def test_confusion_counts_rejected_labels_and_the_rate_over_every_vouched_case() -> None:
+    rejected = {**_row("expert", False, False), "vouched": True}
+    rows = [{**_row("expert", True, True), "vouched": True}, rejected, _row("still", False, False)]
+    summary = confusion(rows)
+    assert summary["label_rejected"] == 1 and summary["families"]["expert"]["label_rejected"] == 1
+    assert summary["true_positive_rate"] == pytest.approx(1.0)
+    assert summary["true_positive_rate_vouched"] == pytest.approx(0.5) and summary["vouched_positives"] == 2
+
+
+def test_free_handles_hold_none_of_the_label_pulls() -> None:
+    # A still robot's settled start: nothing interlocks, so every pull must separate the handles.
+    _, world = _run("still", steps=5)
+    pulls = verify_knot(world, KnotParams(), LabelPullsParams())
+    assert len(pulls) == len(LabelPullsParams().force_n)
+    assert not any(p.holds for p in pulls), [p.to_dict() for p in pulls]
+    assert all(p.min_distance > 2 * KnotParams().tug_contact_distance for p in pulls)
+
+
+def test_label_pulls_with_unequal_lists_are_refused() -> None:
+    with pytest.raises(ParamsError, match="check_knots.label_pulls: .* one entry per pull"):
+        load_params("params.yaml", ["check_knots.label_pulls.seconds=[1.0]"])
 
 
 def test_a_snag_that_jams_the_first_tug_is_freed_by_the_confirming_tug() -> None:
@@ -145,3 +188,22 @@ def test_a_pull_back_that_left_the_bight_through_the_eye_is_unlabelled_not_a_fal
                       stage_seed(params.seed, "check_knots"), False)
     assert result["unstable"] is None and result["through_eye"] == "right"
     assert result["counted"] and result["label"] is None
+
+
+@pytest.mark.slow
+def test_a_constructed_bight_through_the_eye_that_every_pull_frees_is_not_a_knot() -> None:
+    # Measured 2026-12-24 (default suite): the ideal hands left the right bight through the left eye
+    # of bag06 HC (case 4), yet the check's tug and 6 of the 7 label pulls separate the handles
+    # (8.8-15 cm); the same family's bag04 HC case 3 holds all 7 (1.6-2.0 cm).
+    params = load_params("params.yaml")
+    seed = stage_seed(params.seed, "check_knots")
+    results = {}
+    for bag, index in (("bag06", 4), ("bag04", 3)):
+        case = Case("constructed", bag, "HC", index, params.expert.script.plan_steps)
+        results[bag] = run_case(case, params.synth, params.expert.script, params.robot, params.knot,
+                                params.check_knots, seed, False)
+    rejected, verified = results["bag06"], results["bag04"]
+    assert rejected["vouched"] and rejected["label"] is False and not rejected["counted"], rejected["label_pulls"]
+    assert rejected["label_pulls_held"] <= 1
+    assert verified["vouched"] and verified["label"] and verified["counted"]
+    assert verified["label_pulls_held"] == len(params.check_knots.label_pulls.force_n)

@@ -76,6 +76,35 @@ class ConstructedKnotParams:
 
 
 @dataclass(frozen=True)
+class LabelPullsParams:
+    """The pulls that verify a positive case's label (``dexknot.evaluation.knot_validation.verify_knot``).
+
+    Pull ``i`` is ``force_n[i]`` on each handle for ``seconds[i]``, ``elevation_deg[i]`` up from the
+    outward direction, at ``fraction[i]`` of the handle's arc, on a copy of the case's last state.
+    Each differs from the check's own tug (``knot.tug_*``) in one thing: the direction, the force, the
+    duration or where it pulls, so the label does not repeat the check it grades. Measured
+    (docs/knot_check.md, "The positives' labels"): the cases that family vouches for held 0-1 or
+    4-7 of these 7 pulls, nothing between.
+    """
+
+    force_n: list[float] = param([0.5, 0.5, 1.0, 0.3, 0.5, 0.5, 0.5], min=0.0, help="force (N) on each handle")
+    seconds: list[float] = param([1.0, 1.0, 1.0, 3.0, 3.0, 1.0, 1.0], min=0.0, help="duration of each pull (s)")
+    elevation_deg: list[float] = param([30.0, 60.0, 45.0, 45.0, 45.0, 45.0, 45.0], min=-90.0, max=90.0,
+                                       help="elevation of each pull above the outward direction (deg)")
+    fraction: list[float] = param([0.5, 0.5, 0.5, 0.5, 0.5, 0.4, 0.6], min=0.0, max=1.0,
+                                  help="arc fraction of the vertex each pull takes (0.5 = the apex)")
+    quorum: float = param(0.5, min=0.0, max=1.0, help="a vouched positive is a knot when more than this fraction of "
+                                                      "the pulls hold (0.5: a majority)")
+
+    def __post_init__(self):
+        lengths = {len(self.force_n), len(self.seconds), len(self.elevation_deg), len(self.fraction)}
+        if len(lengths) != 1:
+            raise ValueError("check_knots.label_pulls: force_n, seconds, elevation_deg and fraction must have one "
+                             f"entry per pull (got lengths {len(self.force_n)}, {len(self.seconds)}, "
+                             f"{len(self.elevation_deg)}, {len(self.fraction)})")
+
+
+@dataclass(frozen=True)
 class CheckKnotsParams:
     """The knot check's labelled validation suite (``check_knots`` stage, ``dexknot.evaluation.knot_validation``)."""
 
@@ -97,6 +126,7 @@ class CheckKnotsParams:
                                                 help="states of the constructed and constructed_unwrapped cases")
     constructed_per_deformation: int = param(6, min=0, help="constructed (and constructed_unwrapped) cases per state")
     constructed: ConstructedKnotParams = field(default_factory=ConstructedKnotParams)
+    label_pulls: LabelPullsParams = field(default_factory=LabelPullsParams)
     sheet_cases: int = param(12, min=0, help="cases pictured on the contact sheet besides one per family")
     workers: int = param(0, min=0, help="parallel processes; 0 = one per core")
     ray_address: str = param("", help="where the independent episodes run: \"\" = workers local processes; "

@@ -34,7 +34,12 @@ plan reached (:func:`expert_stages`: S1-S3 for ``thread_hook``, S1 for ``clasp``
 it tied one) and a handle still through the other's eye at the end (a plan that ran but left the
 handles apart tied nothing); ``constructed``, the robot holds still while ideal hands tie the
 two handles in a clasp and let go (:mod:`dexknot.evaluation.constructed_knot`), labelled a knot when
-it ran to the end with stable physics and a handle through the other's eye. The report gives the
+it ran to the end with stable physics and a handle through the other's eye. What a positive family
+vouches for is then verified by other pulls than the check's own tug (:func:`verify_knot`,
+``check_knots.label_pulls``: other directions, forces, durations and pulled vertices): the case is a
+knot only if a majority of them hold, because a bight lying through an eye is not yet a knot (it may
+come apart under every pull). A vouched case the pulls reject is a negative, counted as
+``label_rejected`` and always pictured. The report gives the
 confusion matrix per family and a contact sheet of final frames, each beside the state after its tug,
 with the verdict written on it; every case the check and the label disagree on, every unlabelled
 one and the first knot of each positive family are on it.
@@ -42,6 +47,7 @@ one and the first knot of each positive family are on it.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import os
 import time
@@ -55,7 +61,7 @@ import mujoco
 import numpy as np
 
 from dexknot.config import CheckKnotsParams, ExpertParams, ExpertScriptParams, KnotParams, RobotParams, SynthParams
-from dexknot.config.evaluation import KNOT_CONSTRUCTED_FAMILIES, KNOT_POSITIVE_FAMILIES
+from dexknot.config.evaluation import KNOT_CONSTRUCTED_FAMILIES, KNOT_POSITIVE_FAMILIES, LabelPullsParams
 from dexknot.core.joints import JOINT_LIMITS, SIDES, joint_slice
 from dexknot.core.parallel import run_tasks
 from dexknot.evaluation.constructed_knot import ConstructedKnot
@@ -65,7 +71,7 @@ from dexknot.sim.episode import ExpertCommander, StepObservation, simulate_episo
 from dexknot.sim.expert import PLAN_STAGES, ScriptedExpert, Segment
 from dexknot.sim.grasp import hand_command
 from dexknot.sim.keypoints import point_at_fraction
-from dexknot.sim.knot_tug import handle_through_eye
+from dexknot.sim.knot_tug import TugResult, handle_through_eye, pull_apart
 from dexknot.sim.robot_world import RobotWorld
 
 log = logging.getLogger(__name__)
@@ -252,11 +258,11 @@ def expert_stages(plan: str) -> tuple[str, ...]:
     return PLAN_STAGES[plan]
 
 
-def case_label(family: str, ran_to_end: bool, staged: bool, through_eye: str | None) -> bool | None:
-    """The truth of a case (None: unlabelled, see the module docstring).
+def vouched_for(family: str, ran_to_end: bool, staged: bool, through_eye: str | None) -> bool:
+    """Whether a positive family vouches for a knot: what its construction promises happened.
 
     Args:
-        family: the case family.
+        family: the case family (False for every negative family).
         ran_to_end: the episode ran all its steps with stable physics.
         staged: the staged predicates of the expert's plan were reached (:func:`expert_stages`).
         through_eye: the handle lying through the other's eye in the last state, or None.
@@ -266,9 +272,38 @@ def case_label(family: str, ran_to_end: bool, staged: bool, through_eye: str | N
         return bool(ran_to_end and through_eye)
     if family in KNOT_POSITIVE_FAMILIES:
         return bool(ran_to_end and staged and through_eye)
+    return False
+
+
+def case_label(family: str, ran_to_end: bool, staged: bool, through_eye: str | None,
+               pulls_hold: bool = True) -> bool | None:
+    """The truth of a case (None: unlabelled, see the module docstring).
+
+    Arguments as :func:`vouched_for`; ``pulls_hold``: whether the label pulls (:func:`verify_knot`) found
+    a knot, read only for a case its positive family vouches for.
+    """
+    if family == "constructed" or family in KNOT_POSITIVE_FAMILIES:
+        return vouched_for(family, ran_to_end, staged, through_eye) and pulls_hold
     if family in UNTHREADING_FAMILIES and through_eye is not None:
         return None
     return False
+
+
+def verify_knot(world: RobotWorld, knot: KnotParams, pulls: LabelPullsParams) -> list[TugResult]:
+    """The label pulls on copies of the world's state: each as the check's tug (hands released, handles
+    pulled apart, the same hold test) with its own force, duration, elevation and pulled vertex."""
+    hands = [int(world.grasps.eq[side]) for side in SIDES]
+    results = []
+    for force, seconds, elevation, fraction in zip(pulls.force_n, pulls.seconds, pulls.elevation_deg, pulls.fraction):
+        pull = dataclasses.replace(knot, tug_elevation_deg=elevation, tug_fraction=fraction)
+        results.append(pull_apart(world.model, world.data, world.rest_length, world.pose.rotation(), hands, pull,
+                                  force, seconds))
+    return results
+
+
+def pulls_verdict(results: list[TugResult], quorum: float) -> bool:
+    """True when more than ``quorum`` of the label pulls held (no pulls configured: True, the family's word)."""
+    return not results or sum(r.holds for r in results) > quorum * len(results)
 
 
 def run_case(case: Case, synth: SynthParams, script: ExpertScriptParams, robot: RobotParams, knot: KnotParams,
@@ -285,10 +320,14 @@ def run_case(case: Case, synth: SynthParams, script: ExpertScriptParams, robot: 
     staged = all(knot_result.reached[s] is not None for s in expert_stages(script.plan))
     ran_to_end = episode.unstable is None and len(episode.action) == case.steps
     through_eye = handle_through_eye(world.model, world.data, knot) if episode.unstable is None else None
-    label = case_label(case.family, ran_to_end, staged, through_eye)
+    vouched = vouched_for(case.family, ran_to_end, staged, through_eye)
+    pulls = verify_knot(world, knot, check.label_pulls) if vouched else []
+    label = case_label(case.family, ran_to_end, staged, through_eye, pulls_verdict(pulls, check.label_pulls.quorum))
     result = {"case": case.name, "family": case.family, "bag_id": case.bag_id, "deformation": case.deformation,
               "label": label, "counted": counted, "unstable": episode.unstable, "ran_to_end": ran_to_end,
-              "staged": staged, "through_eye": through_eye, "knot": knot_result.to_dict(),
+              "staged": staged, "through_eye": through_eye, "vouched": vouched,
+              "label_pulls": [p.to_dict() for p in pulls] if vouched else None,
+              "label_pulls_held": sum(p.holds for p in pulls) if vouched else None, "knot": knot_result.to_dict(),
               "start_rejections": episode.start_rejections,
               "steps": len(episode.action), "seconds": round(time.perf_counter() - start, 3)}
     if picture:
@@ -320,7 +359,7 @@ def run_suite(check: CheckKnotsParams, synth: SynthParams, expert: ExpertParams,
         if r["label"] and r["counted"]:
             first_knots.setdefault(r["family"], index)
     again = [i for i, r in enumerate(results) if "frames" not in r and (
-        r["label"] is None or r["label"] != r["counted"] or i in first_knots.values())]
+        r["label"] is None or r["label"] != r["counted"] or _rejected(r) or i in first_knots.values())]
     if again:
         pictures = run_tasks(run_case, [jobs[i][:-1] + (True,) for i in again], workers=check.workers,
                              ray_address=check.ray_address, desc="check-knots pictures", unit="case", progress=progress)
@@ -329,8 +368,17 @@ def run_suite(check: CheckKnotsParams, synth: SynthParams, expert: ExpertParams,
     return results
 
 
+def _rejected(row: dict[str, Any]) -> bool:
+    """A case its positive family vouched for and the label pulls found no knot in."""
+    return bool(row.get("vouched")) and row["label"] is False
+
+
 def confusion(results: list[dict[str, Any]]) -> dict[str, Any]:
-    """Confusion matrix (tp, fp, tn, fn) per family and over all cases, with rates and the bar's verdict."""
+    """Confusion matrix (tp, fp, tn, fn) per family and over all cases, with rates and the bar's verdict.
+
+    ``label_rejected`` counts the vouched positives the label pulls turned into negatives;
+    ``true_positive_rate_vouched`` is the rate over every vouched case, as if no pull had verified them.
+    """
 
     def matrix(rows: list[dict[str, Any]]) -> dict[str, Any]:
         labelled = [r for r in rows if r["label"] is not None]
@@ -341,6 +389,7 @@ def confusion(results: list[dict[str, Any]]) -> dict[str, Any]:
         unlabelled = [r for r in rows if r["label"] is None]
         return {"cases": len(rows), "tp": tp, "fp": fp, "tn": tn, "fn": fn,
                 "unlabelled": len(unlabelled), "unlabelled_counted": sum(r["counted"] for r in unlabelled),
+                "label_rejected": sum(_rejected(r) for r in rows),
                 "unstable": sum(r["unstable"] is not None for r in rows),
                 "passages": sum(r["knot"]["passage"] is not None for r in rows),
                 "start_rejections": sum(r["start_rejections"] for r in rows)}
@@ -357,7 +406,11 @@ def confusion(results: list[dict[str, Any]]) -> dict[str, Any]:
     positives = overall["tp"] + overall["fn"]
     expert = [r for r in results if r["family"] == "expert"]
     rate = {"true_positive_rate": round(overall["tp"] / positives, 4)} if positives else {}
+    vouched = [r for r in results if r.get("vouched")]
+    if vouched:
+        rate["true_positive_rate_vouched"] = round(sum(r["counted"] for r in vouched) / len(vouched), 4)
     return {"overall": overall, "negatives": negatives, "false_positives": overall["fp"], "positives": positives, **rate,
+            "vouched_positives": len(vouched), "label_rejected": overall["label_rejected"],
             "expert_episodes": len(expert),
             "expert_knots": sum(r["counted"] for r in expert),
             "expert_full_plan": sum(r["ran_to_end"] and r["staged"] for r in expert),
@@ -382,6 +435,8 @@ def contact_sheet(results: list[dict[str, Any]], path: str | Path, columns: int 
         cv2.putText(banner, f"{r['family']} {r['bag_id']} {r['deformation']}", (4, 16), cv2.FONT_HERSHEY_SIMPLEX,
                     0.42, (0, 0, 0), 1, cv2.LINE_AA)
         truth = "unlabelled" if r["label"] is None else "knot" if r["label"] else "not a knot"
+        if r.get("label_pulls_held") is not None:
+            truth += f" (pulls {r['label_pulls_held']}/{len(r['label_pulls'])})"
         tug = r["knot"]["tug"] or {}
         tug = tug.get("confirm") or tug  # the confirming tug decides when the first one held
         extra = f" gap {tug['min_distance'] * 100:.1f} cm" if tug.get("min_distance") is not None else ""
