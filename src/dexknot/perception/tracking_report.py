@@ -13,7 +13,6 @@ metrics, because DVC metrics and MLflow take finite numbers only.
 
 from __future__ import annotations
 
-import io
 import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
@@ -21,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from dexknot.io.atomic import atomic_write_bytes
+from dexknot.io.atomic import atomic_write_figure
 from dexknot.perception.tracking_metrics import average_over_videos, keypoint_error_mm, tapvid_metrics
 
 BAG_LABELS = (1, 2, 3)  # ground-truth mask labels of the bag: body, left handle, right handle
@@ -129,7 +128,5 @@ def plot_error_over_time(videos: Sequence[Mapping[str, Any]], path: str | Path) 
         ax.set_axis_off()
     ax.set_title("Keypoint tracking error over time (ground-truth-visible points)")
     fig.tight_layout()
-    buffer = io.BytesIO()
-    fig.savefig(buffer, format="png", metadata={"Software": None})
-    atomic_write_bytes(path, buffer.getvalue())
+    atomic_write_figure(fig, path)
     return fig

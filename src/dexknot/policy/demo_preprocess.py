@@ -274,14 +274,13 @@ def keypoint_error_report(results: Sequence[EpisodeResult], thresholds_m: Sequen
 
 def plot_keypoint_error(report: dict[str, Any], keypoint_source: str, path: str | Path) -> None:
     """PNG of the mean keypoint error over episode progress (or a note without ground truth)."""
-    import io
 
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from dexknot.io.atomic import atomic_write_bytes
+    from dexknot.io.atomic import atomic_write_figure
 
     fig, ax = plt.subplots(figsize=(6.4, 4.0), dpi=100)
     if report.get("n_episodes", 0):
@@ -297,10 +296,7 @@ def plot_keypoint_error(report: dict[str, Any], keypoint_source: str, path: str 
         ax.set_axis_off()
     ax.set_title(f"Demonstration keypoints vs ground truth (keypoint_source={keypoint_source})")
     fig.tight_layout()
-    buffer = io.BytesIO()
-    fig.savefig(buffer, format="png", metadata={"Software": None})
-    plt.close(fig)
-    atomic_write_bytes(path, buffer.getvalue())
+    atomic_write_figure(fig, path)
 
 
 def episode_inputs(params: DemosParams, tracker: TrackerParams, keypoints: KeypointParams, seed: int,

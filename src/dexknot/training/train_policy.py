@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
-import io
 import json
 import logging
 import shutil
@@ -34,7 +33,7 @@ from dexknot.config.policy import METHODS, PolicyParams
 from dexknot.core.errors import DexKnotError
 from dexknot.core.parallel import ReplicaDone
 from dexknot.core.joints import JOINT_LIMITS, JOINT_NAMES
-from dexknot.io.atomic import atomic_directory, atomic_write_bytes, atomic_write_json
+from dexknot.io.atomic import atomic_directory, atomic_write_figure, atomic_write_json
 from dexknot.io.demo_store import DemoStore
 from dexknot.policy.diffusion_policy import DiffusionPolicy, DiffusionPolicyConfig
 from dexknot.policy.windows import WindowDataset
@@ -204,10 +203,7 @@ def plot_samples(policy: DiffusionPolicy, dataset: WindowDataset, n_windows: int
     fig.supxlabel("step in chunk", fontsize=8)
     fig.supylabel("joint angle (rad)", fontsize=8)
     fig.tight_layout()
-    buffer = io.BytesIO()
-    fig.savefig(buffer, format="png", metadata={"Software": None})
-    plt.close(fig)
-    atomic_write_bytes(path, buffer.getvalue())
+    atomic_write_figure(fig, path)
     return float(np.mean((sampled - truth) ** 2))
 
 
