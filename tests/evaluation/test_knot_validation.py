@@ -13,9 +13,9 @@ from dexknot.config.evaluation import KNOT_CASE_FAMILIES, LabelPullsParams
 from dexknot.core.seeds import stage_seed
 from dexknot.evaluation.knot_validation import (UNTHREADING_FAMILIES, Case, _factory, case_label, confusion, expert_stages,
                                                plan_cases, pulls_verdict, run_case, verify_knot)
-from dexknot.sim.knot_tug import TugResult
 from dexknot.sim.catalog import load_catalog
 from dexknot.sim.episode import simulate_episode
+from dexknot.sim.knot_tug import TugResult
 from tests.conftest import CATALOG
 
 SYNTH = SynthParams(catalog=str(CATALOG))
