@@ -595,6 +595,20 @@ learning_curve:
   metrics: reports/metrics/learning_curve.json
   figure: reports/figures/policy_learning_curve.png
 
+# Success against the number of demonstrations (`dexknot data-scaling`, no stage: hours at this scale;
+# docs/results.md): one expert run at the largest level, the levels nested in it; each level through the
+# demos and train_policy code, scored on the learning curve's trials (set its `trials` to 20 for a reading).
+data_scaling:
+  method: dexknot
+  episodes_per_cell: [9, 25, 50]   # 3 seen bags x VC/HC: up to 54 (the paper), 150, 300 demonstrations
+  attempts_per_episode: 3.0        # expert's 27 attempts for 9 kept
+  equal_steps: false               # true: fewer epochs for more data (the smallest level's step count)
+  workers: 0
+  work_dir: data/data_scaling
+  metrics: reports/metrics/data_scaling.json
+  table: reports/tables/data_scaling.md
+  figure: reports/figures/data_scaling.png
+
 deploy:
   method: dexknot
   policy_dir: models/policy

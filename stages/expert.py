@@ -14,15 +14,10 @@ from dexknot.core.seeds import stage_seed
 from dexknot.pipeline import UserFacingError, run_stage
 from dexknot.sim.catalog import load_catalog
 from dexknot.sim.episode import run_expert_episode
-from dexknot.sim.expert_demos import attempt_seed, plan_cells, run_demos, success_table
+from dexknot.sim.expert_demos import EXPERT_SEED_NAME, attempt_seed, plan_cells, run_demos, success_table
 from dexknot.sim.preview import make_episode_gif, write_episode_gif, write_notice
 
 log = logging.getLogger(__name__)
-
-# The expert's seed name predates the split of `synth` into `synth` and `expert`; it is kept so
-# that the same root seed gives byte-identical demonstrations.
-SEED_NAME = "synth.demos"
-
 
 def expert_gif(params: Params, demos: dict, demo_seed: int) -> Path:
     """The GIF of the first kept episode; without one, of the first (failed) attempt, re-simulated."""
@@ -46,7 +41,7 @@ def expert_gif(params: Params, demos: dict, demo_seed: int) -> Path:
 
 def expert_stage(params: Params, run) -> dict:
     expert = params.expert
-    demo_seed = stage_seed(params.seed, SEED_NAME)
+    demo_seed = stage_seed(params.seed, EXPERT_SEED_NAME)
     demos = run_demos(params.synth, expert, params.robot, params.knot, seed=demo_seed)
     if expert.enabled and not demos["episodes"]:
         log.warning("the scripted expert kept no episode; see %s", expert.metrics)

@@ -241,6 +241,37 @@ def test_repro_preprocesses_demonstrations_and_trains_every_method(pipeline_repo
     assert names == {"train_policy@dexknot", "train_policy@dp3", "train_policy@dp"}
 
 
+def test_data_scaling_trains_one_policy_per_level_on_nested_demonstrations(pipeline_repo: Path,
+                                                                            tmp_path: Path) -> None:
+    """`dexknot data-scaling` on the pipeline's own world: one expert run serves both levels, the level
+    with the expert stage's budget is the pipeline's demonstration set byte for byte, each level's
+    policy runs the learning curve's trial, and the pipeline's own outputs are untouched."""
+    out = tmp_path / "data_scaling"
+    stage_outputs = [pipeline_repo / "models" / "policy" / "dexknot" / "model.safetensors",
+                     pipeline_repo / "reports" / "metrics" / "train_policy_dexknot.json",
+                     pipeline_repo / "data" / "raw" / "demos_summary.json"]
+    before = [path.read_bytes() for path in stage_outputs]
+    run(pipeline_repo, "dexknot", "data-scaling", "--set", "data_scaling.episodes_per_cell=[1,2]",
+        "--set", "data_scaling.attempts_per_episode=3", "--set", "data_scaling.workers=2",
+        "--set", f"data_scaling.work_dir={out}", "--set", f"data_scaling.metrics={out}/metrics.json",
+        "--set", f"data_scaling.table={out}/table.md", "--set", f"data_scaling.figure={out}/scaling.png")
+    result = json.loads((out / "metrics.json").read_text())
+    small, large = result["levels"]
+    own = json.loads((pipeline_repo / "data" / "raw" / "demos_summary.json").read_text())["episodes"]
+    assert small["demonstrations"] == len(own) == 4 < large["demonstrations"]
+    for name in own:
+        assert (out / "dexknot_4" / "episodes" / name).read_bytes() == \
+            (pipeline_repo / "data" / "raw" / "demos" / name).read_bytes()
+    for row in (small, large):
+        assert row["trials"] == result["trials_per_level"] == 1 and row["steps"] > 0 and row["epochs"] == 1
+        assert (out / f"dexknot_{row['demonstrations']}" / "policy" / "dexknot" / "model.safetensors").is_file()
+    assert result["reference"]["trials"] == 1
+    table = (out / "table.md").read_text()
+    assert "| 4 | 1 | 1 |" in table and "| expert (ceiling) |" in table
+    assert (out / "scaling.png").stat().st_size > 10_000
+    assert [path.read_bytes() for path in stage_outputs] == before
+
+
 def test_repro_evaluates_every_method_closed_loop(pipeline_repo: Path) -> None:
     metrics = json.loads((pipeline_repo / "reports" / "metrics" / "eval.json").read_text())
     assert metrics["trials"] == 10  # three policies and the expert and random reference rows, 2 bags

@@ -16,6 +16,12 @@ log = logging.getLogger("dexknot")
 DEFAULT_PARAMS = "params.yaml"
 
 
+def _log_info() -> None:
+    """Log at INFO from here on: main() configured the root logger at WARNING, and a second
+    ``logging.basicConfig`` does not reconfigure it (the encoder-scaling lines were lost so)."""
+    logging.getLogger().setLevel(logging.INFO)
+
+
 def _field_help(obj, prefix: str = ""):
     """(dotted key, field metadata) for every leaf of a params dataclass."""
     for f in dataclasses.fields(obj):
@@ -225,7 +231,7 @@ def _encoder_scaling(args: argparse.Namespace) -> int:
     from dexknot.config import load_params
     from dexknot.training.encoder_scaling import run_encoder_scaling
 
-    configure_logging(logging.INFO)  # each rate's line: pairs, seconds, errors
+    _log_info()  # each rate's line: pairs, seconds, errors
     params = load_params(args.params, args.set)
     result = run_encoder_scaling(params)
     for row in result["rates"]:
@@ -235,6 +241,23 @@ def _encoder_scaling(args: argparse.Namespace) -> int:
         print(f"p_m {row['p_m']:<8g} {row['training_pairs']:6d} training pairs  {row['train_seconds']:7.1f} s  "
               f"held-out {row['held_out_mean_cm']:5.2f} cm  robot first frames {first} cm  along (median) {along} cm")
     print(f"wrote {params.encoder_scaling.metrics}, {params.encoder_scaling.figure}")
+    return 0
+
+
+def _data_scaling(args: argparse.Namespace) -> int:
+    from dexknot.config import load_params
+    from dexknot.evaluation.data_scaling import run_data_scaling
+
+    _log_info()  # each level's lines: demonstrations, training, success
+    params = load_params(args.params, args.set)
+    result = run_data_scaling(params)
+    reference = result["reference"]
+    for row in result["levels"]:
+        print(f"{row['demonstrations']:4d} demonstrations  {row['epochs']:3d} epochs  {row['steps']:6d} steps  "
+              f"{row['train_seconds']:7.1f} s  success {row['successes']}/{row['trials']}  "
+              f"(expert {reference['successes']}/{reference['trials']})")
+    cfg = params.data_scaling
+    print(f"wrote {cfg.metrics}, {cfg.table}, {cfg.figure}")
     return 0
 
 
@@ -250,10 +273,7 @@ def _serve(args: argparse.Namespace) -> int:
     from dexknot.deploy.targets import read_token
     from dexknot.runtime.server import RuntimeStartError, ServerConfig, run_server
 
-    configure_logging(logging.INFO)
-    # main() configured the root logger at WARNING first and basicConfig does not reconfigure:
-    # without this, deploys, rollbacks and refused tokens were never logged.
-    logging.getLogger().setLevel(logging.INFO)
+    _log_info()  # deploys, rollbacks and refused tokens
     deploy = _server_params(args.params)
     server = deploy.server
     token = read_token(server.token_env, server.token_file_env)
@@ -294,7 +314,7 @@ def _robot_client(args: argparse.Namespace) -> int:
     from dexknot.io.atomic import atomic_write_json
     from dexknot.runtime.robot_client import RobotClientError, compare_in_process, run_sim_episode
 
-    configure_logging(logging.INFO)
+    _log_info()
     flags = {"host": args.host, "steps": args.steps, "bag_id": args.bag, "deformation": args.deformation,
              "trial": args.trial, "result": args.out}
     params = load_params(args.params, [f"robot_client.{k}={v}" for k, v in flags.items() if v is not None])
@@ -414,6 +434,14 @@ def build_parser() -> argparse.ArgumentParser:
     scaling.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                          help="override a param for this run (repeatable), e.g. --set 'encoder_scaling.p_m=[0.001]'")
     scaling.set_defaults(func=_encoder_scaling)
+
+    data_scaling = commands.add_parser("data-scaling", help="a policy's success against the number of expert "
+                                                            "demonstrations (data_scaling params; hours at default "
+                                                            "scale)")
+    data_scaling.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                              help="override a param for this run (repeatable), e.g. "
+                                   "--set 'data_scaling.episodes_per_cell=[9,25]'")
+    data_scaling.set_defaults(func=_data_scaling)
 
     doctor = commands.add_parser("doctor", help="check this machine: packages, EGL, open3d, MLflow, disk")
     doctor.set_defaults(func=_doctor)

@@ -23,8 +23,8 @@ from omegaconf.errors import OmegaConfBaseException
 
 from dexknot.config.deploy import DeployParams
 from dexknot.config.encoder import EncoderParams, EncoderScalingParams, PairsParams
-from dexknot.config.evaluation import (EVALUATION_METHODS, CheckKnotsParams, EvaluateParams, LearningCurveParams,
-                                      RobotClientParams)
+from dexknot.config.evaluation import (EVALUATION_METHODS, CheckKnotsParams, DataScalingParams, EvaluateParams,
+                                      LearningCurveParams, RobotClientParams)
 from dexknot.config.ingest import AnnotateParams, IngestParams
 from dexknot.config.perception import CloudParams, TrackParams
 from dexknot.config.policy import METHODS, DemosParams, PolicyParams
@@ -37,7 +37,7 @@ from dexknot.core.labels import DEFORMATION_LABELS
 # One module per group of sections (config/sim.py, evaluation.py, ingest.py, perception.py, encoder.py,
 # policy.py, deploy.py); the names are re-exported so that `from dexknot.config import X` works.
 __all__ = ["CLOUD_USES", "DEFORMATION_LABELS", "EVALUATION_METHODS", "AnnotateParams", "CheckKnotsParams",
-           "CloudParams", "DemosParams", "DeployParams", "EncoderParams", "EncoderScalingParams", "EvaluateParams", "ExpertParams",
+           "CloudParams", "DataScalingParams", "DemosParams", "DeployParams", "EncoderParams", "EncoderScalingParams", "EvaluateParams", "ExpertParams",
            "ExpertScriptParams", "IngestParams", "KnotParams", "LearningCurveParams", "MlflowParams", "PairsParams", "Params",
            "ParamsError", "PolicyParams", "RobotClientParams", "RobotParams", "SynthDeformationParams",
            "SynthDepthNoiseParams", "SynthFamilyParams", "SynthHandParams", "SynthParams", "SynthPhysicsParams",
@@ -82,6 +82,7 @@ class Params:
     annotate: AnnotateParams = field(default_factory=AnnotateParams)
     evaluate: EvaluateParams = field(default_factory=EvaluateParams)
     learning_curve: LearningCurveParams = field(default_factory=LearningCurveParams)
+    data_scaling: DataScalingParams = field(default_factory=DataScalingParams)
     deploy: DeployParams = field(default_factory=DeployParams)
     robot_client: RobotClientParams = field(default_factory=RobotClientParams)
 

@@ -208,6 +208,42 @@ class LearningCurveParams:
 
 
 @dataclass(frozen=True)
+class DataScalingParams:
+    """One policy's success against the number of demonstrations (``dexknot data-scaling``, no stage; issue 18).
+
+    The expert demonstrates once, in ``expert``'s cells with the largest ``episodes_per_cell``; each
+    level's demonstrations are what the ``expert`` stage would keep with ``episodes_per_bag_deformation``
+    = that level and ``max_attempts_per_bag_deformation`` = ``ceil(attempts_per_episode x`` level``)``
+    (attempts are seeded per cell and index, so the levels nest and the one matching ``expert`` is the
+    pipeline's own set). Each level is preprocessed as ``demos``, trained as ``train_policy@<method>``
+    and run on the learning curve's trials (seen bags, its deformations and trials), the expert on the
+    same starts as the ceiling.
+    """
+
+    method: str = param("dexknot", choices=METHODS, help="the policy trained at every level")
+    episodes_per_cell: list[int] = param([9, 25, 50], min=1,
+                                         help="demonstrations kept per (bag, deformation) at each level, ascending "
+                                              "(3 bags x VC/HC: 54 the paper's count, 150, 300)")
+    attempts_per_episode: float = param(3.0, min=1.0, max=1000.0,
+                                        help="expert attempts per kept demonstration at most (expert's 27 / 9)")
+    equal_steps: bool = param(False, help="false: every level trains policy.train.epochs (compute grows with the "
+                                          "data); true: epochs scaled down by demonstrations so every level "
+                                          "trains about the smallest level's gradient steps")
+    workers: int = param(0, min=0, help="parallel expert cells and trial processes; 0 = one per core")
+    work_dir: str = param("data/data_scaling", help="the expert's episodes and one folder per level: its "
+                                                    "demonstrations (links), replay store, policy")
+    metrics: str = param("reports/metrics/data_scaling.json", help="demonstrations, training and success per level")
+    table: str = param("reports/tables/data_scaling.md", help="the data-scaling table (Markdown)")
+    figure: str = param("reports/figures/data_scaling.png", help="success against demonstrations, the expert's line")
+
+    def __post_init__(self) -> None:
+        levels = list(self.episodes_per_cell)
+        if not levels or levels != sorted(set(levels)):
+            raise ValueError(f"data_scaling.episodes_per_cell: expected distinct levels in ascending order, got "
+                             f"{levels}")
+
+
+@dataclass(frozen=True)
 class RobotClientParams:
     """The robot client example: one simulated episode driven through a running ``dexknot serve``.
 

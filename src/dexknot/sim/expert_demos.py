@@ -40,6 +40,9 @@ log = logging.getLogger(__name__)
 
 # What success means in the summaries: the knot holds under the tug (dexknot.sim.knot_tug).
 KNOT_CHECK = "tug"
+# The expert's seed name, stage_seed(root seed, EXPERT_SEED_NAME): it predates the split of `synth` into
+# `synth` and `expert` and is kept so that the same root seed gives byte-identical demonstrations.
+EXPERT_SEED_NAME = "synth.demos"
 
 
 @dataclass(frozen=True)
@@ -76,6 +79,15 @@ def keep_attempt(result: ExpertEpisode, keep: str, plan: str) -> bool:
     if keep == "completed":
         return expert_completed(result, plan)
     return result.unstable is None
+
+
+def logged_keep(attempt: dict[str, Any], keep: str) -> bool:
+    """:func:`keep_attempt` read back from one entry of a cell's ``attempt_log`` (the summary)."""
+    if keep == "knot":
+        return bool(attempt["success"])
+    if keep == "completed":
+        return bool(attempt["completed"])
+    return attempt["unstable"] is None
 
 
 def plan_cells(expert: ExpertParams, catalog: Catalog) -> list[DemoCell]:
