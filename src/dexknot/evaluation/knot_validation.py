@@ -67,11 +67,11 @@ from dexknot.core.parallel import run_tasks
 from dexknot.evaluation.constructed_knot import ConstructedKnot
 from dexknot.sim.camera import HeadCamera
 from dexknot.sim.catalog import load_catalog
-from dexknot.sim.episode import ExpertCommander, StepObservation, simulate_episode, tug_world
+from dexknot.sim.episode import ExpertCommander, StepObservation, pull_world, simulate_episode, tug_world
 from dexknot.sim.expert import PLAN_STAGES, ScriptedExpert, Segment
 from dexknot.sim.grasp import hand_command
 from dexknot.sim.keypoints import point_at_fraction
-from dexknot.sim.knot_tug import TugResult, handle_through_eye, pull_apart
+from dexknot.sim.knot_tug import TugResult, handle_through_eye
 from dexknot.sim.robot_world import RobotWorld
 
 log = logging.getLogger(__name__)
@@ -292,13 +292,10 @@ def case_label(family: str, ran_to_end: bool, staged: bool, through_eye: str | N
 def verify_knot(world: RobotWorld, knot: KnotParams, pulls: LabelPullsParams) -> list[TugResult]:
     """The label pulls on copies of the world's state: each as the check's tug (hands released, handles
     pulled apart, the same hold test) with its own force, duration, elevation and pulled vertex."""
-    hands = [int(world.grasps.eq[side]) for side in SIDES]
-    results = []
-    for force, seconds, elevation, fraction in zip(pulls.force_n, pulls.seconds, pulls.elevation_deg, pulls.fraction):
-        pull = dataclasses.replace(knot, tug_elevation_deg=elevation, tug_fraction=fraction)
-        results.append(pull_apart(world.model, world.data, world.rest_length, world.pose.rotation(), hands, pull,
-                                  force, seconds))
-    return results
+    return [pull_world(world, dataclasses.replace(knot, tug_elevation_deg=elevation, tug_fraction=fraction), force,
+                       seconds)
+            for force, seconds, elevation, fraction in zip(pulls.force_n, pulls.seconds, pulls.elevation_deg,
+                                                           pulls.fraction)]
 
 
 def pulls_verdict(results: list[TugResult], quorum: float) -> bool:

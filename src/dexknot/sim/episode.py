@@ -30,7 +30,7 @@ from dexknot.sim.depth_noise import apply_depth_noise, to_depth_units
 from dexknot.sim.expert import ScriptedExpert
 from dexknot.sim.keypoints import keypoints_from_handles
 from dexknot.sim.knot_check import KnotObservation, KnotResult, StagedKnotCheck
-from dexknot.sim.knot_tug import TugResult, flex_vertex_rows, tug_test
+from dexknot.sim.knot_tug import TugResult, flex_vertex_rows, pull_apart, tug_test
 from dexknot.sim.manual_video import DEPTH_SCALE
 from dexknot.sim.robot_world import RobotWorld, build_robot_world
 
@@ -69,11 +69,23 @@ def handle_vertex_index(world: RobotWorld) -> np.ndarray:
     return np.stack([np.arange(r.start, r.stop) for r in rows])
 
 
+def _hand_equalities(world: RobotWorld) -> list[int]:
+    """The equality ids by which the hands hold the handles (a tug turns them off on its copy)."""
+    return [int(world.grasps.eq[side]) for side in SIDES]
+
+
 def tug_world(world: RobotWorld, knot: KnotParams, out: mujoco.MjData | None = None) -> TugResult:
     """The knot check's tug (:func:`dexknot.sim.knot_tug.tug_test`) on a copy of the world's current state
     (into ``out`` if given)."""
-    hands = [int(world.grasps.eq[side]) for side in SIDES]
-    return tug_test(world.model, world.data, world.rest_length, world.pose.rotation(), hands, knot, out)
+    return tug_test(world.model, world.data, world.rest_length, world.pose.rotation(), _hand_equalities(world),
+                    knot, out)
+
+
+def pull_world(world: RobotWorld, knot: KnotParams, force: float, seconds: float) -> TugResult:
+    """One pull (:func:`dexknot.sim.knot_tug.pull_apart`: hands released, handles pulled apart with ``force`` N
+    for ``seconds``, in ``knot``'s direction and at its vertex) on a copy of the world's current state."""
+    return pull_apart(world.model, world.data, world.rest_length, world.pose.rotation(), _hand_equalities(world),
+                      knot, force, seconds)
 
 
 @dataclass(frozen=True)
