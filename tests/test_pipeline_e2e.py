@@ -251,10 +251,12 @@ def test_data_scaling_trains_one_policy_per_level_on_nested_demonstrations(pipel
                      pipeline_repo / "reports" / "metrics" / "train_policy_dexknot.json",
                      pipeline_repo / "data" / "raw" / "demos_summary.json"]
     before = [path.read_bytes() for path in stage_outputs]
-    run(pipeline_repo, "dexknot", "data-scaling", "--set", "data_scaling.episodes_per_cell=[1,2]",
+    done = run(pipeline_repo, "dexknot", "data-scaling", "--set", "data_scaling.episodes_per_cell=[1,2]",
         "--set", "data_scaling.attempts_per_episode=3", "--set", "data_scaling.workers=2",
         "--set", f"data_scaling.work_dir={out}", "--set", f"data_scaling.metrics={out}/metrics.json",
         "--set", f"data_scaling.table={out}/table.md", "--set", f"data_scaling.figure={out}/scaling.png")
+    # The progress lines of each level reach the user (the CLI's root logger starts at WARNING).
+    assert "data scaling: 4 demonstrations (1 per cell)" in done.stderr
     result = json.loads((out / "metrics.json").read_text())
     small, large = result["levels"]
     own = json.loads((pipeline_repo / "data" / "raw" / "demos_summary.json").read_text())["episodes"]
