@@ -19,6 +19,7 @@ from dexknot.sim.preview import make_episode_gif, write_episode_gif, write_notic
 
 log = logging.getLogger(__name__)
 
+
 def expert_gif(params: Params, demos: dict, demo_seed: int) -> Path:
     """The GIF of the first kept episode; without one, of the first (failed) attempt, re-simulated."""
     expert = params.expert

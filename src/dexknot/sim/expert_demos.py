@@ -73,16 +73,15 @@ def expert_completed(result: ExpertEpisode, plan: str) -> bool:
 
 
 def keep_attempt(result: ExpertEpisode, keep: str, plan: str) -> bool:
-    """Whether an attempt is kept under ``expert.keep`` (knot, completed or stable)."""
-    if keep == "knot":
-        return bool(result.episode.meta.success)
-    if keep == "completed":
-        return expert_completed(result, plan)
-    return result.unstable is None
+    """Whether an attempt is kept under ``expert.keep`` (knot, completed or stable): :func:`logged_keep`
+    on the attempt's verdicts, so the summary's ``attempt_log`` says the same."""
+    return logged_keep({"success": result.episode.meta.success, "completed": expert_completed(result, plan),
+                        "unstable": result.unstable}, keep)
 
 
 def logged_keep(attempt: dict[str, Any], keep: str) -> bool:
-    """:func:`keep_attempt` read back from one entry of a cell's ``attempt_log`` (the summary)."""
+    """Whether an attempt with these verdicts (an entry of a cell's ``attempt_log``: ``success``,
+    ``completed``, ``unstable``) is kept under ``expert.keep``."""
     if keep == "knot":
         return bool(attempt["success"])
     if keep == "completed":
