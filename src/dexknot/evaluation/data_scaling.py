@@ -74,13 +74,12 @@ def _expert_fingerprint(params: Params, expert: ExpertParams, seed: int) -> str:
     return hashlib.sha256(json.dumps(content, sort_keys=True, default=str).encode()).hexdigest()
 
 
-def expert_demonstrations(params: Params, progress: bool = True) -> dict[str, Any]:
-    """The expert's summary at the largest level (:func:`scaled_expert`), run or reused.
+def expert_demonstrations(params: Params, expert: ExpertParams, progress: bool = True) -> dict[str, Any]:
+    """The summary of ``expert`` (:func:`scaled_expert`), run or reused.
 
     Reused when ``work_dir/expert/fingerprint.json`` matches this world, robot, knot check, expert
     and seed and every kept episode is on disk; otherwise run (``expert``'s code and seed).
     """
-    expert = scaled_expert(params)
     seed = stage_seed(params.seed, EXPERT_SEED_NAME)
     fingerprint_path = Path(expert.out_dir).parent / FINGERPRINT
     fingerprint = _expert_fingerprint(params, expert, seed)
@@ -146,19 +145,20 @@ def level_epochs(params: Params, demonstrations: int, smallest: int) -> int:
     return max(1, round(epochs * smallest / demonstrations))
 
 
-def train_level(params: Params, summary: Mapping[str, Any], level: int, smallest: int,
+def train_level(params: Params, expert: ExpertParams, summary: Mapping[str, Any], level: int, smallest: int,
                 progress: bool = True) -> tuple[Params, dict[str, Any]]:
-    """Link, preprocess and train one level; returns its params and its row (without success)."""
+    """Link ``expert``'s episodes of one level, preprocess and train them; returns the level's params and its
+    row (without success)."""
     cfg = params.data_scaling
     attempts = level_attempts(cfg, level)
     names = level_episodes(summary, level, attempts)
     if not names:
         raise EvaluationError(f"data_scaling: the expert kept no demonstration at {level} per cell in "
-                              f"{attempts} attempts; see {scaled_expert(params).summary}")
+                              f"{attempts} attempts; see {expert.summary}")
     folder = Path(cfg.work_dir) / f"{cfg.method}_{len(names)}"
     epochs = level_epochs(params, len(names), smallest)
     run = level_params(params, folder, epochs)
-    link_episodes(names, Path(scaled_expert(params).out_dir), Path(run.demos.demos_dir))
+    link_episodes(names, Path(expert.out_dir), Path(run.demos.demos_dir))
     start = time.perf_counter()
     report = preprocess_demos(run.demos, params.track.tracker, params.track.keypoints, stage_seed(params.seed, "demos"),
                               params.robot, progress, similarity_threshold=params.encoder.similarity_threshold)
@@ -185,7 +185,8 @@ def run_data_scaling(params: Params, progress: bool = True) -> dict[str, Any]:
     if method not in params.trained_methods:
         raise EvaluationError(f"data_scaling.method: {method!r} is not in trained_methods {params.trained_methods}")
     start = time.perf_counter()
-    summary = expert_demonstrations(params, progress)
+    expert = scaled_expert(params)
+    summary = expert_demonstrations(params, expert, progress)
     expert_seconds = time.perf_counter() - start
     ctx = params_context(params, record_rollouts=False)
     reference_specs = curve_trials(params, REFERENCE)
@@ -197,7 +198,7 @@ def run_data_scaling(params: Params, progress: bool = True) -> dict[str, Any]:
     smallest = len(level_episodes(summary, cfg.episodes_per_cell[0], level_attempts(cfg, cfg.episodes_per_cell[0])))
     rows = []
     for level in cfg.episodes_per_cell:
-        run, row = train_level(params, summary, level, smallest, progress)
+        run, row = train_level(params, expert, summary, level, smallest, progress)
         policy = str(Path(run.policy.out_dir) / method)
         results = run_trials(specs, dataclasses.replace(ctx, policy_paths=((method, policy),)), cfg.workers,
                              progress=progress)
