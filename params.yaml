@@ -511,6 +511,7 @@ policy:
     image_base_width: 64
     image_crop_fraction: 0.9   # DP's random crop in training, centre crop at inference
     num_train_timesteps: 100
+    prediction_type: epsilon    # sample: the head regresses the clean chunk (DP3), docs/results.md
     num_inference_steps: 10
   train:
     epochs: 4

@@ -79,12 +79,12 @@ def test_policy_shapes_through_each_encoder(obs_type: str, head: str) -> None:
 
 
 # training ----------------------------------------------------------------------------
-def _memorise(steps: int, width: int, batch_size: int
+def _memorise(steps: int, width: int, batch_size: int, prediction_type: str = "epsilon"
               ) -> tuple[DiffusionPolicy, list[float], dict[str, torch.Tensor], torch.Tensor]:
     """Train a small keypoint policy on one (observation, chunk) pair; returns policy, losses, obs, chunk."""
     torch.manual_seed(0)
     config = tiny_config(d_model=width, keypoint_hidden=(width,), state_hidden=(width,), dropout=0.0,
-                         attn_dropout=0.0)
+                         attn_dropout=0.0, prediction_type=prediction_type)
     policy = DiffusionPolicy(config, LIMITS)
     generator = torch.Generator().manual_seed(0)
     chunk = torch.sin(torch.linspace(0, 3, 16)[:, None] + 0.3 * torch.arange(26)[None])
@@ -108,6 +108,24 @@ def _memorise(steps: int, width: int, batch_size: int
 def test_ddpm_loss_decreases_in_a_short_run() -> None:
     _, losses, _, _ = _memorise(40, width=32, batch_size=8)
     assert np.mean(losses[-10:]) < 0.5 * np.mean(losses[:10])
+
+
+def test_sample_prediction_regresses_the_clean_chunk() -> None:
+    _, losses, _, _ = _memorise(40, width=32, batch_size=8, prediction_type="sample")
+    assert np.mean(losses[-10:]) < 0.5 * np.mean(losses[:10])
+    # The loss is the head's output against the clean normalised chunk, not the noise (hand-computed, same draws).
+    policy = fitted_policy(tiny_config(prediction_type="sample")).eval()
+    obs = make_obs(policy.config, 4, seed=1)
+    batch = {"obs": obs, "action": torch.randn(4, 16, 26, generator=torch.Generator().manual_seed(2))}
+    loss = policy.compute_loss(batch, generator=torch.Generator().manual_seed(3))
+    generator = torch.Generator().manual_seed(3)
+    clean = policy.normalizer["action"].normalize(batch["action"])
+    noise = torch.randn(clean.shape, generator=generator)
+    timesteps = torch.randint(0, policy.config.num_train_timesteps, (4,), generator=generator)
+    output = policy.predict_noise(policy.noise_scheduler.add_noise(clean, noise, timesteps), timesteps,
+                                  policy.encoder(policy.normalize_obs(obs)))
+    assert loss.item() == pytest.approx(torch.mean((output - clean) ** 2).item(), rel=1e-5)
+    assert loss.item() != pytest.approx(torch.mean((output - noise) ** 2).item(), rel=1e-2)
 
 
 @pytest.mark.slow

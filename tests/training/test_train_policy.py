@@ -104,6 +104,16 @@ def test_the_validity_knob_reaches_the_exported_policy(store_dir: Path, tmp_path
     assert load_policy(tmp_path / "dp3" / "policy" / "dp3").config.keypoint_validity is False
 
 
+def test_the_prediction_type_reaches_the_exported_policy(store_dir: Path, tmp_path: Path) -> None:
+    params = tiny_policy_params(tmp_path, epochs=1)
+    params = replace(params, network=replace(params.network, prediction_type="sample"))
+    train_policy(params, "dexknot", store_dir, seed=0, progress=False)
+    exported = load_policy(tmp_path / "policy" / "dexknot")
+    assert exported.config.prediction_type == "sample"
+    assert exported.noise_scheduler.config.prediction_type == "sample"
+    assert exported.inference_scheduler.config.prediction_type == "sample"
+
+
 @pytest.mark.parametrize("method", ["dexknot", "dp3", "dp"])
 def test_each_method_trains_validates_and_exports(store_dir: Path, tmp_path: Path, method: str) -> None:
     params = tiny_policy_params(tmp_path)
@@ -133,6 +143,10 @@ def test_resume_continues_the_same_run_only(store_dir: Path, tmp_path: Path) -> 
     assert not first["resumed"] and first["global_step"] == 1
     longer = train_policy(tiny_policy_params(tmp_path, epochs=2), "dexknot", store_dir, seed=0, progress=False)
     assert longer["resumed"] and longer["global_step"] == 2
+    # A rerun of the finished run trains nothing and still reports the same validation error.
+    again = train_policy(tiny_policy_params(tmp_path, epochs=2), "dexknot", store_dir, seed=0, progress=False)
+    assert again["resumed"] and again["global_step"] == 2
+    assert again["val_action_mse"] == pytest.approx(longer["val_action_mse"], rel=1e-4)
     changed = train_policy(tiny_policy_params(tmp_path, epochs=2, lr=5e-4), "dexknot", store_dir, seed=0,
                            progress=False)
     assert not changed["resumed"] and changed["global_step"] == 2

@@ -100,6 +100,9 @@ class PolicyNetworkParams:
                                             "offset in training and centred at inference (Diffusion Policy's "
                                             "real-robot configs: 216x288 of 240x320 = 0.9; 1: no crop)")
     num_train_timesteps: int = param(100, min=1, max=10000, help="DDPM training steps (squared-cosine schedule)")
+    prediction_type: str = param("epsilon", choices=("epsilon", "sample"),
+                                 help="what the head regresses: the added noise (Diffusion Policy's epsilon) or "
+                                      "the clean chunk (DP3's sample; docs/results.md, the closure probe)")
     num_inference_steps: int = param(10, min=1, max=10000,
                                      help="DDIM denoising steps per action chunk at inference: stored with the "
                                           "policy, run by the evaluation and by the robot runtime (10: about "

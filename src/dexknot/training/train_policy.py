@@ -68,7 +68,8 @@ def policy_config(params: PolicyParams, method: str, store: DemoStore) -> Diffus
         n_action_steps=net.n_action_steps, d_model=net.d_model, n_layers=net.n_layers, n_heads=net.n_heads,
         mlp_ratio=net.mlp_ratio, dropout=net.dropout, attn_dropout=net.attn_dropout,
         unet_down_dims=tuple(net.unet_down_dims), image_base_width=net.image_base_width,
-        image_crop_fraction=net.image_crop_fraction, num_train_timesteps=net.num_train_timesteps, num_inference_steps=net.num_inference_steps,
+        image_crop_fraction=net.image_crop_fraction, num_train_timesteps=net.num_train_timesteps,
+        num_inference_steps=net.num_inference_steps, prediction_type=net.prediction_type,
         normalizer_eps=float(store.normalizer["eps"]))
 
 
@@ -263,6 +264,10 @@ def train_policy(params: PolicyParams, method: str, store_dir: str | Path, seed:
     train_loader = _loader(windows["train"], train_cfg.batch_size, True, train_cfg.num_workers, seed)
     val_loader = _loader(windows["val"], train_cfg.batch_size, False, train_cfg.num_workers, seed) if has_val else None
     trainer.fit(module, train_loader, val_loader, ckpt_path=resume_from)
+    if has_val and "val/action_mse" not in trainer.callback_metrics:
+        # A resumed run that had already finished trains and so validates nothing: its metrics would lack
+        # the validation error (a rerun's table showed "-"). Validate the restored weights instead.
+        trainer.validate(module, val_loader, verbose=False)
     if not trainer.is_global_zero:
         raise ReplicaDone(f"train_policy@{method}: rank {trainer.global_rank} done")
 
