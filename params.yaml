@@ -511,7 +511,6 @@ policy:
     image_base_width: 64
     image_crop_fraction: 0.9   # DP's random crop in training, centre crop at inference
     num_train_timesteps: 100
-    prediction_type: epsilon    # sample: the head regresses the clean chunk (DP3), docs/results.md
     num_inference_steps: 10
   train:
     epochs: 4
@@ -541,9 +540,11 @@ policy:
     plan_ahead_steps: 2   # a step never waits for a plan: 1 robot p99 21 ms, 112 ms at 0 (bench/bench_runtime.py)
   obs:
     keypoint_validity: true   # keypoints (n_obs, 10, 3) + a 0/1 validity channel: the DexKnot policy sees stale keypoints
-  dexknot: {obs_type: keypoints, head: dit}
-  dp3: {obs_type: pointcloud, head: dit}
-  dp: {obs_type: image, head: dit}
+  # prediction_type: what the head regresses. sample (the clean chunk) is DP3's and, by measurement,
+  # DexKnot's (docs/results.md, 'Sample prediction'); epsilon (the noise) is Diffusion Policy's.
+  dexknot: {obs_type: keypoints, head: dit, prediction_type: sample}
+  dp3: {obs_type: pointcloud, head: dit, prediction_type: sample}
+  dp: {obs_type: image, head: dit, prediction_type: epsilon}
   out_dir: models/policy
   snapshot_dir: models/policy_snapshots
   metrics_dir: reports/metrics

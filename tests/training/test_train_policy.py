@@ -105,13 +105,14 @@ def test_the_validity_knob_reaches_the_exported_policy(store_dir: Path, tmp_path
 
 
 def test_the_prediction_type_reaches_the_exported_policy(store_dir: Path, tmp_path: Path) -> None:
-    params = tiny_policy_params(tmp_path, epochs=1)
-    params = replace(params, network=replace(params.network, prediction_type="sample"))
-    train_policy(params, "dexknot", store_dir, seed=0, progress=False)
-    exported = load_policy(tmp_path / "policy" / "dexknot")
-    assert exported.config.prediction_type == "sample"
-    assert exported.noise_scheduler.config.prediction_type == "sample"
-    assert exported.inference_scheduler.config.prediction_type == "sample"
+    for kind in ("sample", "epsilon"):
+        params = replace(tiny_policy_params(tmp_path / kind, epochs=1),
+                         dexknot=PolicyMethodParams("keypoints", "dit", kind))
+        train_policy(params, "dexknot", store_dir, seed=0, progress=False)
+        exported = load_policy(tmp_path / kind / "policy" / "dexknot")
+        assert exported.config.prediction_type == kind
+        assert exported.noise_scheduler.config.prediction_type == kind
+        assert exported.inference_scheduler.config.prediction_type == kind
 
 
 @pytest.mark.parametrize("method", ["dexknot", "dp3", "dp"])

@@ -15,6 +15,7 @@ KEYPOINT_SOURCES = ("track", "reidentify", "ground_truth")
 METHODS = ("dexknot", "dp3", "dp")
 OBS_TYPES = ("keypoints", "pointcloud", "image")
 HEADS = ("dit", "unet")
+PREDICTION_TYPES = ("epsilon", "sample")
 
 
 def _policy_cloud() -> CloudParams:
@@ -100,9 +101,6 @@ class PolicyNetworkParams:
                                             "offset in training and centred at inference (Diffusion Policy's "
                                             "real-robot configs: 216x288 of 240x320 = 0.9; 1: no crop)")
     num_train_timesteps: int = param(100, min=1, max=10000, help="DDPM training steps (squared-cosine schedule)")
-    prediction_type: str = param("epsilon", choices=("epsilon", "sample"),
-                                 help="what the head regresses: the added noise (Diffusion Policy's epsilon) or "
-                                      "the clean chunk (DP3's sample; docs/results.md, the closure probe)")
     num_inference_steps: int = param(10, min=1, max=10000,
                                      help="DDIM denoising steps per action chunk at inference: stored with the "
                                           "policy, run by the evaluation and by the robot runtime (10: about "
@@ -178,6 +176,10 @@ class PolicyMethodParams:
 
     obs_type: str = param("keypoints", choices=OBS_TYPES, help="keypoints (DexKnot), pointcloud (DP3), image (DP)")
     head: str = param("dit", choices=HEADS, help="action head: dit (diffusion transformer) or unet (1-D FiLM U-Net)")
+    prediction_type: str = param("epsilon", choices=PREDICTION_TYPES,
+                                 help="what the head regresses: the added noise (epsilon, Diffusion Policy's code) "
+                                      "or the clean chunk (sample, DP3's code; DexKnot's by measurement, "
+                                      "docs/results.md 'Sample prediction')")
 
 
 @dataclass(frozen=True)
@@ -188,8 +190,8 @@ class PolicyParams:
     train: PolicyTrainParams = field(default_factory=PolicyTrainParams)
     control: PolicyControlParams = field(default_factory=PolicyControlParams)
     obs: PolicyObsParams = field(default_factory=PolicyObsParams)
-    dexknot: PolicyMethodParams = field(default_factory=lambda: PolicyMethodParams("keypoints", "dit"))
-    dp3: PolicyMethodParams = field(default_factory=lambda: PolicyMethodParams("pointcloud", "dit"))
+    dexknot: PolicyMethodParams = field(default_factory=lambda: PolicyMethodParams("keypoints", "dit", "sample"))
+    dp3: PolicyMethodParams = field(default_factory=lambda: PolicyMethodParams("pointcloud", "dit", "sample"))
     dp: PolicyMethodParams = field(default_factory=lambda: PolicyMethodParams("image", "dit"))
     out_dir: str = param("models/policy", help="one folder per method: EMA weights, normaliser, resolved config")
     snapshot_dir: str = param("models/policy_snapshots",

@@ -69,7 +69,7 @@ def policy_config(params: PolicyParams, method: str, store: DemoStore) -> Diffus
         mlp_ratio=net.mlp_ratio, dropout=net.dropout, attn_dropout=net.attn_dropout,
         unet_down_dims=tuple(net.unet_down_dims), image_base_width=net.image_base_width,
         image_crop_fraction=net.image_crop_fraction, num_train_timesteps=net.num_train_timesteps,
-        num_inference_steps=net.num_inference_steps, prediction_type=net.prediction_type,
+        num_inference_steps=net.num_inference_steps, prediction_type=choice.prediction_type,
         normalizer_eps=float(store.normalizer["eps"]))
 
 
