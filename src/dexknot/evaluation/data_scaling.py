@@ -24,7 +24,6 @@ same world and expert reuses ``work_dir/expert/``; an interrupted training resum
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import logging
 import math
@@ -36,6 +35,7 @@ from pathlib import Path
 from typing import Any
 
 from dexknot.config import DataScalingParams, ExpertParams, Params, to_container
+from dexknot.core.fingerprint import content_fingerprint
 from dexknot.core.seeds import stage_seed
 from dexknot.evaluation.closed_loop import EvaluationError, params_context, run_trials
 from dexknot.evaluation.eval_report import METHOD_LABELS, save_figure, success_cell
@@ -71,7 +71,7 @@ def _expert_fingerprint(params: Params, expert: ExpertParams, seed: int) -> str:
                "robot": to_container(params.robot), "knot": to_container(params.knot), "seed": seed}
     for key in ("workers", "ray_address"):  # how the attempts are spread, not what they are
         content["expert"].pop(key)
-    return hashlib.sha256(json.dumps(content, sort_keys=True, default=str).encode()).hexdigest()
+    return content_fingerprint(content)
 
 
 def expert_demonstrations(params: Params, expert: ExpertParams, progress: bool = True) -> dict[str, Any]:

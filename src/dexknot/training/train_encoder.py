@@ -14,7 +14,6 @@ completed run starts afresh, so a rerun always gives the same model.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import logging
 import shutil
@@ -23,7 +22,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 import pytorch_lightning as pl
 import torch
 from pytorch_lightning.callbacks import Callback, EarlyStopping, ModelCheckpoint
@@ -31,6 +29,7 @@ from pytorch_lightning.callbacks import Callback, EarlyStopping, ModelCheckpoint
 from dexknot.config.encoder import AugmentationConfig, EncoderParams
 from dexknot.correspondence.dataset import CorrespondencePair, PairDataset
 from dexknot.correspondence.pointnet2 import PointNet2Config, PointNet2Encoder
+from dexknot.core.fingerprint import content_fingerprint
 from dexknot.core.parallel import ReplicaDone
 from dexknot.io.atomic import atomic_write_json
 from dexknot.training.encoder_module import EncoderModule, EncoderTrainConfig, make_dataloader
@@ -99,12 +98,9 @@ class FitResult:
 def fingerprint(params: EncoderParams, seed: int, train_pairs: Sequence[CorrespondencePair],
                 val_pairs: Sequence[CorrespondencePair]) -> str:
     """sha256 of the training params, the seed and the pair data (clouds and labels)."""
-    digest = hashlib.sha256(json.dumps({"params": dataclasses.asdict(params), "seed": seed}, sort_keys=True,
-                                       default=str).encode())
-    for pair in (*train_pairs, *val_pairs):
-        for name in ("cloud1", "kp_idx1", "valid1", "cloud2", "kp_idx2", "valid2"):
-            digest.update(np.ascontiguousarray(getattr(pair, name)).tobytes())
-    return digest.hexdigest()
+    return content_fingerprint({"params": dataclasses.asdict(params), "seed": seed},
+                               (getattr(pair, name) for pair in (*train_pairs, *val_pairs)
+                                for name in ("cloud1", "kp_idx1", "valid1", "cloud2", "kp_idx2", "valid2")))
 
 
 def _prepare_checkpoint_dir(checkpoint_dir: Path, print_: str) -> bool:

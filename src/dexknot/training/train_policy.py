@@ -16,7 +16,6 @@ cleared and training starts afresh.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
 import json
 import logging
 import shutil
@@ -31,6 +30,7 @@ from torch.utils.data import DataLoader
 
 from dexknot.config.policy import METHODS, PolicyParams
 from dexknot.core.errors import DexKnotError
+from dexknot.core.fingerprint import content_fingerprint
 from dexknot.core.parallel import ReplicaDone
 from dexknot.core.joints import JOINT_LIMITS, JOINT_NAMES
 from dexknot.io.atomic import atomic_directory, atomic_write_figure, atomic_write_json
@@ -86,7 +86,7 @@ def _fingerprint(config: DiffusionPolicyConfig, params: PolicyParams, method: st
                "seed": seed, "episodes": store.episodes, "normalizer": store.normalizer}
     for knob in RESUMABLE_CHANGES:
         content["train"].pop(knob)
-    return hashlib.sha256(json.dumps(content, sort_keys=True).encode()).hexdigest()
+    return content_fingerprint(content)
 
 
 def _resume_checkpoint(checkpoint_dir: Path, fingerprint: str, resume: bool) -> Path | None:
