@@ -8,7 +8,14 @@ stages:
       - stages/synth.py
       - src/dexknot/__init__.py
       - src/dexknot/config
-      - src/dexknot/core
+      - src/dexknot/core/__init__.py
+      - src/dexknot/core/camera.py
+      - src/dexknot/core/errors.py
+      - src/dexknot/core/joints.py
+      - src/dexknot/core/keypoints.py
+      - src/dexknot/core/labels.py
+      - src/dexknot/core/parallel.py
+      - src/dexknot/core/seeds.py
       - src/dexknot/experiment_tracking.py
       - src/dexknot/io/__init__.py
       - src/dexknot/io/atomic.py
@@ -46,7 +53,14 @@ stages:
       - stages/expert.py
       - src/dexknot/__init__.py
       - src/dexknot/config
-      - src/dexknot/core
+      - src/dexknot/core/__init__.py
+      - src/dexknot/core/camera.py
+      - src/dexknot/core/errors.py
+      - src/dexknot/core/joints.py
+      - src/dexknot/core/keypoints.py
+      - src/dexknot/core/labels.py
+      - src/dexknot/core/parallel.py
+      - src/dexknot/core/seeds.py
       - src/dexknot/experiment_tracking.py
       - src/dexknot/io/__init__.py
       - src/dexknot/io/atomic.py
@@ -99,7 +113,14 @@ stages:
       - stages/check_knots.py
       - src/dexknot/__init__.py
       - src/dexknot/config
-      - src/dexknot/core
+      - src/dexknot/core/__init__.py
+      - src/dexknot/core/camera.py
+      - src/dexknot/core/errors.py
+      - src/dexknot/core/joints.py
+      - src/dexknot/core/keypoints.py
+      - src/dexknot/core/labels.py
+      - src/dexknot/core/parallel.py
+      - src/dexknot/core/seeds.py
       - src/dexknot/evaluation/__init__.py
       - src/dexknot/evaluation/constructed_knot.py
       - src/dexknot/evaluation/knot_validation.py
@@ -259,6 +280,7 @@ stages:
       - src/dexknot/config
       - src/dexknot/core/__init__.py
       - src/dexknot/core/errors.py
+      - src/dexknot/core/fingerprint.py
       - src/dexknot/core/labels.py
       - src/dexknot/core/parallel.py
       - src/dexknot/core/seeds.py
@@ -298,7 +320,14 @@ stages:
       - stages/demos.py
       - src/dexknot/__init__.py
       - src/dexknot/config
-      - src/dexknot/core
+      - src/dexknot/core/__init__.py
+      - src/dexknot/core/camera.py
+      - src/dexknot/core/errors.py
+      - src/dexknot/core/joints.py
+      - src/dexknot/core/keypoints.py
+      - src/dexknot/core/labels.py
+      - src/dexknot/core/parallel.py
+      - src/dexknot/core/seeds.py
       - src/dexknot/correspondence/__init__.py
       - src/dexknot/correspondence/bundle.py
       - src/dexknot/correspondence/dataset.py
@@ -354,6 +383,7 @@ stages:
         - src/dexknot/config
         - src/dexknot/core/__init__.py
         - src/dexknot/core/errors.py
+        - src/dexknot/core/fingerprint.py
         - src/dexknot/core/joints.py
         - src/dexknot/core/labels.py
         - src/dexknot/core/parallel.py
@@ -399,7 +429,14 @@ stages:
       - stages/evaluate.py
       - src/dexknot/__init__.py
       - src/dexknot/config
-      - src/dexknot/core
+      - src/dexknot/core/__init__.py
+      - src/dexknot/core/camera.py
+      - src/dexknot/core/errors.py
+      - src/dexknot/core/joints.py
+      - src/dexknot/core/keypoints.py
+      - src/dexknot/core/labels.py
+      - src/dexknot/core/parallel.py
+      - src/dexknot/core/seeds.py
       - src/dexknot/correspondence/__init__.py
       - src/dexknot/correspondence/bundle.py
       - src/dexknot/correspondence/dataset.py
