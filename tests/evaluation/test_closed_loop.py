@@ -43,6 +43,12 @@ def test_oracle_gets_further_than_random_and_the_tug_decides_both(context) -> No
         if trial["unstable"] is None and not trial["success"]:
             assert trial["tug"] is not None and not trial["tug"]["holds"]
     assert random["controller"]["policy_calls"] >= 1
+    # The oracle's log: both hands on their own handles at step 16; the left lets go and regrasps the right one.
+    assert [(e["step"], e["side"], e["kind"], e["handle"]) for e in oracle["grasps"]] == [
+        (16, "left", "grasp", "left"), (16, "right", "grasp", "right"), (47, "left", "release", "left"),
+        (59, "left", "grasp", "right")], oracle["grasps"]
+    # Random commands pinch at nothing: misses, never a weld.
+    assert random["grasps"] and {e["kind"] for e in random["grasps"]} == {"miss"}
 
 
 def test_trials_are_reproducible(context) -> None:

@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 
 from dexknot.evaluation.eval_report import render_table, summarise, wilson_interval
+from dexknot.sim.grasp import GraspEvent
 
 # Newcombe (1998), Statistics in Medicine 17:857, Table I, method 3 (Wilson score, no continuity correction).
 NEWCOMBE = [((81, 263), (0.2553, 0.3662)), ((15, 148), (0.0624, 0.1605)), ((0, 20), (0.0, 0.1611)),
@@ -69,12 +72,16 @@ def test_reference_rows_are_shown_but_never_bold() -> None:
 
 
 def test_summary_counts_successes_stages_and_keypoint_error() -> None:
-    def trial(method, split, label, success, stages, error=None):
+    def trial(method, split, label, success, stages, error=None, grasps=()):
         return {"method": method, "split": split, "deformation": label, "success": success, "unstable": None,
                 "reached": {s: i < stages for i, s in enumerate(("S1", "S2", "S3", "S4"))},
-                "keypoint_error_m": error}
+                "keypoint_error_m": error,
+                "grasps": [dataclasses.asdict(GraspEvent(step, side, "grasp", handle, 3, 0.01))
+                           for step, side, handle in grasps]}
 
-    results = [trial("dexknot", "seen", "VC", True, 4, 0.01), trial("dexknot", "seen", "VC", False, 1, 0.03),
+    # The expert's own log: each hand first on its own handle, the left hand regrasping the right one later.
+    own, crossed = [(20, "left", "left"), (21, "right", "right"), (59, "left", "right")], [(20, "left", "right")]
+    results = [trial("dexknot", "seen", "VC", True, 4, 0.01, own), trial("dexknot", "seen", "VC", False, 1, 0.03, crossed),
                trial("dexknot", "seen", "TF", False, 2, 0.02), trial("dp", "seen", "VC", False, 0)]
     metrics = summarise(results, ["dexknot", "dp"], ["VC", "HC", "TF"])
     seen = metrics["methods"]["dexknot"]["seen"]
@@ -82,5 +89,6 @@ def test_summary_counts_successes_stages_and_keypoint_error() -> None:
     assert seen["VC"]["successes"] == 1 and seen["VC"]["trials"] == 2 and seen["VC"]["success_rate"] == 0.5
     assert seen["all"]["stage_reach"] == {"S1": 1.0, "S2": 0.6667, "S3": 0.3333, "S4": 0.3333}
     assert seen["all"]["keypoint_error_m"] == pytest.approx(0.02)
+    assert seen["VC"]["crossed_first_grasps"] == 1 and seen["TF"]["crossed_first_grasps"] == 0
     assert "keypoint_error_m" not in metrics["methods"]["dp"]["seen"]["VC"]
     assert "unseen" not in metrics["methods"]["dp"]

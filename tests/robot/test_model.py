@@ -11,7 +11,7 @@ import pytest
 from dexknot.config import KnotParams, RobotParams, SynthParams
 from dexknot.core.joints import ARM_JOINTS, ARM_LIMITS, JOINT_NAMES, N_JOINTS, joint_slice
 from dexknot.robot.model import dh_forward, home_posture
-from dexknot.sim.grasp import Grasp, GraspController, hand_command, pinch_closure
+from dexknot.sim.grasp import Grasp, GraspController, GraspEvent, hand_command, pinch_closure
 from dexknot.sim.robot_world import build_robot_world
 from tests.conftest import CATALOG
 
@@ -133,14 +133,35 @@ def test_intended_handle_grasp_takes_that_handle_even_when_the_other_is_nearer(w
     command = np.zeros(N_JOINTS)
     command[joint_slice(side, "hand")] = hand_command(1.0)
     plain = GraspController(m, params)
-    plain.update(d, command)
+    plain.update(d, command, 0)
     assert plain.held[side] == nearest
     plain.release(d, side)
     # ...with one, the closing pinch takes the nearest vertex of the intended handle.
     chooser = GraspController(m, params)
     chooser.intend(side, other)
-    chooser.update(d, command)
+    chooser.update(d, command, 0)
     assert chooser.held[side] == intended
     chooser.release(d, side)
     with pytest.raises(ValueError, match="unknown handle"):
         chooser.intend(side, "middle")
+
+
+def test_the_grasp_log_names_each_weld_release_and_empty_pinch_once(world) -> None:
+    m, d = world.model, world.data
+    mujoco.mj_forward(m, d)
+    side = "left"
+    nearest, nearest_dist = world.grasps.nearest_vertex(d, side)
+    closed, opened = np.zeros(N_JOINTS), np.zeros(N_JOINTS)
+    closed[joint_slice(side, "hand")] = hand_command(1.0)
+    reaching = GraspController(m, dataclasses.replace(RobotParams(), grasp_radius=nearest_dist + 0.01))
+    for step, command in enumerate((closed, closed, opened)):
+        reaching.update(d, command, step)
+    assert reaching.events == [GraspEvent(0, side, "grasp", nearest.handle, nearest.vertex, round(nearest_dist, 4)),
+                               GraspEvent(2, side, "release", nearest.handle, nearest.vertex, None)]
+    assert reaching.events[0].crossed == (nearest.handle != side)
+    # A pinch that closes on nothing is one miss per closing, however long it stays closed.
+    short = GraspController(m, dataclasses.replace(RobotParams(), grasp_radius=nearest_dist / 2))
+    for step, command in enumerate((closed, closed, opened, closed)):
+        short.update(d, command, step)
+    assert [(e.step, e.kind, e.handle) for e in short.events] == [(0, "miss", nearest.handle), (3, "miss", nearest.handle)]
+    assert short.held[side] is None and not any(e.crossed for e in short.events)

@@ -294,7 +294,8 @@ def simulate_trial(spec: TrialSpec, ctx: EvalContext, make_commander: CommanderF
 def trial_result(spec: TrialSpec, episode: SimulatedEpisode, keypoint_errors: Sequence[float],
                  seconds: float) -> dict[str, Any]:
     """A trial's result: ``success`` (the knot held the tug, stable physics), ``stage_reached``, ``reached`` per
-    stage, ``unstable``, ``steps``, ``tug`` (the last tug's measurements), ``start_rejections``,
+    stage, ``unstable``, ``steps``, ``tug`` (the last tug's measurements), ``start_rejections``, ``grasps`` (the
+    hands' welds, releases and misses in order: :class:`dexknot.sim.grasp.GraspEvent` as dicts),
     ``keypoint_error_m`` (mean, or None), ``seconds``, ``phase_seconds`` and ``phase_cpu_seconds`` (where the wall
     and CPU time went: :data:`dexknot.sim.episode.PHASES`)."""
     knot = episode.knot
@@ -303,6 +304,7 @@ def trial_result(spec: TrialSpec, episode: SimulatedEpisode, keypoint_errors: Se
             "success": bool(episode.unstable is None and knot.success), "stage_reached": knot.stage_reached,
             "reached": {s: knot.reached[s] is not None for s in STAGES}, "unstable": episode.unstable,
             "steps": len(episode.action), "tug": knot.tug, "start_rejections": episode.start_rejections,
+            "grasps": [dataclasses.asdict(event) for event in episode.grasp_events],
             "keypoint_error_m": error, "seconds": seconds, "phase_seconds": episode.phase_seconds,
             "phase_cpu_seconds": episode.phase_cpu_seconds}
 

@@ -4,8 +4,13 @@
 metrics of ``reports/metrics/eval.json``::
 
     {"methods": {method: {split: {state | "all": {"successes", "trials", "success_rate",
-      "ci95_low", "ci95_high", "stage_reach": {"S1".."S4": rate}, "unstable",
+      "ci95_low", "ci95_high", "stage_reach": {"S1".."S4": rate}, "unstable", "crossed_first_grasps",
       "keypoint_error_m" (DexKnot only)}}}}}
+
+``crossed_first_grasps`` counts the trials in which a hand's first weld took the other side's handle
+(the trials' ``grasps`` logs, :func:`dexknot.sim.grasp.first_grasps`): every demonstrated plan opens
+with each hand on its own handle, so it tells a policy that took the wrong rope from one that
+mishandled the right one.
 
 :func:`render_table` writes the paper's layout (methods as rows, states as columns,
 ``successes/trials`` with the Wilson 95% interval, the best rate of each column in bold).
@@ -22,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from dexknot.io.atomic import atomic_write_bytes, atomic_write_figure
+from dexknot.sim.grasp import GraspEvent, first_grasps
 from dexknot.sim.knot_check import STAGES
 
 Z_95 = 1.959963984540054  # standard normal quantile of 0.975 (two-sided 95%)
@@ -45,8 +51,13 @@ def wilson_interval(successes: int, trials: int, z: float = Z_95) -> tuple[float
     return max(0.0, centre - half), min(1.0, centre + half)
 
 
+def _crossed_first_grasp(events: Sequence[Mapping[str, Any]]) -> bool:
+    return any(g.crossed for g in first_grasps([GraspEvent(**e) for e in events]).values())
+
+
 def success_cell(results: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
-    """Successes, rate, Wilson 95 % interval, per-stage reach, unstable count (and keypoint error) of trials."""
+    """Successes, rate, Wilson 95 % interval, per-stage reach, unstable and crossed-first-grasp counts (and keypoint
+    error) of trials."""
     n = len(results)
     k = sum(bool(r["success"]) for r in results)
     low, high = wilson_interval(k, n)
@@ -54,7 +65,8 @@ def success_cell(results: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
                             "ci95_low": round(low, 4), "ci95_high": round(high, 4),
                             "stage_reach": {s: round(sum(bool(r["reached"][s]) for r in results) / n, 4) if n else 0.0
                                             for s in STAGES},
-                            "unstable": sum(r["unstable"] is not None for r in results)}
+                            "unstable": sum(r["unstable"] is not None for r in results),
+                            "crossed_first_grasps": sum(_crossed_first_grasp(r["grasps"]) for r in results)}
     errors = [r["keypoint_error_m"] for r in results if r.get("keypoint_error_m") is not None]
     if errors:
         cell["keypoint_error_m"] = round(float(np.mean(errors)), 5)

@@ -28,6 +28,7 @@ from dexknot.sim.camera import HeadCamera, camera_to_base, intrinsics_of
 from dexknot.sim.catalog import BagSpec
 from dexknot.sim.depth_noise import apply_depth_noise, to_depth_units
 from dexknot.sim.expert import ScriptedExpert
+from dexknot.sim.grasp import GraspEvent
 from dexknot.sim.keypoints import keypoints_from_handles
 from dexknot.sim.knot_check import KnotObservation, KnotResult, StagedKnotCheck
 from dexknot.sim.knot_tug import TugResult, flex_vertex_rows, pull_apart, tug_test
@@ -145,6 +146,7 @@ class SimulatedEpisode:
     unstable: str | None
     commander: Commander
     start_rejections: int = 0
+    grasp_events: list[GraspEvent] = field(default_factory=list)  # the hands' welds, releases and misses, in order
     phase_seconds: dict[str, float] = field(default_factory=dict)  # wall seconds per PHASES entry
     phase_cpu_seconds: dict[str, float] = field(default_factory=dict)  # CPU seconds (all threads) per entry
 
@@ -223,7 +225,7 @@ def simulate_episode(bag: BagSpec, deformation: str, synth: SynthParams, robot: 
             mujoco.mj_forward(m, d)
             motion[substeps] = d.flexvert_xpos[vertex_rows]
             commander.after_step(world)
-            world.grasps.update(d, command)
+            world.grasps.update(d, command, step)
             unstable = _instability(world, synth, previous_vertices, substeps * synth.physics.timestep)
             lap("physics")
             if unstable is not None:
@@ -247,6 +249,7 @@ def simulate_episode(bag: BagSpec, deformation: str, synth: SynthParams, robot: 
     return SimulatedEpisode(qpos=np.asarray(qpos[:n]), action=np.asarray(actions), rgb=rgbs[:n], depth=depths[:n],
                             keypoints_gt=np.asarray(keypoints[:n]), camera=camera_info, knot=check.result,
                             unstable=unstable, commander=commander, start_rejections=world.start_rejections,
+                            grasp_events=list(world.grasps.events),
                             phase_seconds={k: round(v, 4) for k, v in seconds.items()},
                             phase_cpu_seconds={k: round(v, 4) for k, v in cpu_seconds.items()})
 

@@ -14,10 +14,15 @@ the closing pinch then takes the nearest vertex *of that handle* within the same
 as a person pinching one rope of two that both lie between the fingers (the scripted
 expert does; without an intent, e.g. a learned policy, the nearest vertex of either
 handle is taken). Neither the radius nor the closure threshold changes.
+
+The controller keeps a log of what the hands did (:class:`GraspEvent`: each weld, release and
+pinch that closed on nothing), which the evaluation reports per trial: which handle each hand
+took, and when, is the first thing to read when a learned policy fails where the expert knots.
 """
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import mujoco
@@ -56,6 +61,39 @@ class Grasp:
     vertex: int
 
 
+GRASP_EVENT_KINDS = ("grasp", "release", "miss")
+
+
+@dataclass(frozen=True)
+class GraspEvent:
+    """One thing a hand did at control step ``step``: ``grasp`` (welded ``handle``'s ``vertex``, the vertex
+    ``distance_m`` from the pinch site), ``release`` (let go of it), or ``miss`` (the pinch closed with no vertex
+    within ``robot.grasp_radius``: ``handle``/``vertex``/``distance_m`` name the nearest one it could take)."""
+
+    step: int
+    side: str
+    kind: str
+    handle: str | None
+    vertex: int | None
+    distance_m: float | None
+
+    @property
+    def crossed(self) -> bool:
+        """A grasp of the other side's handle (the left hand on the right handle)."""
+        return self.kind == "grasp" and self.handle != self.side
+
+
+def first_grasps(events: Sequence[GraspEvent]) -> dict[str, GraspEvent]:
+    """Each hand's first weld of an episode (sides that never grasped are left out). The expert's plans open
+    with each hand on its own side's handle (the left hand takes the right handle only in a later regrasp), so a
+    crossed first grasp is a departure from every demonstration."""
+    out: dict[str, GraspEvent] = {}
+    for event in events:
+        if event.kind == "grasp":
+            out.setdefault(event.side, event)
+    return out
+
+
 class GraspController:
     """Activates and releases the two grasp welds from the hands' closure commands.
 
@@ -78,6 +116,9 @@ class GraspController:
             self.vertex_bodies[handle] = np.array([model.body(f"handle_{handle}_{i}").id for i in range(1, n - 1)])
         self.held: dict[str, Grasp | None] = {side: None for side in SIDES}
         self.intent: dict[str, str | None] = {side: None for side in SIDES}
+        self.events: list[GraspEvent] = []
+        # A miss is logged once per closing, not every step the empty pinch stays closed.
+        self._closed_empty: dict[str, bool] = {side: False for side in SIDES}
         # Finger geoms of each hand (the only robot geoms that collide) and their collision bits.
         self.finger_geoms = {side: np.array([g for g in range(model.ngeom) if model.geom_contype[g]
                                              and model.body(int(model.geom_bodyid[g])).name.startswith(f"{side}_")])
@@ -132,13 +173,25 @@ class GraspController:
         self.model.geom_contype[self.finger_geoms[side]] = self._contype[side]
         self.held[side] = None
 
-    def update(self, data: mujoco.MjData, command: np.ndarray) -> None:
-        """Apply the closure thresholds of both hands for this control step (call after ``mj_forward``)."""
+    def update(self, data: mujoco.MjData, command: np.ndarray, step: int) -> None:
+        """Apply the closure thresholds of both hands at control step ``step`` (call after ``mj_forward``);
+        what changed is appended to :attr:`events`."""
         for side in SIDES:
             closure = pinch_closure(command, side)
             if self.held[side] is None and closure >= self.params.grasp_close:
                 grasp, dist = self.nearest_vertex(data, side, self.intent[side])
                 if grasp is not None and dist <= self.params.grasp_radius:
                     self.attach(data, side, grasp)
+                    self.events.append(GraspEvent(step, side, "grasp", grasp.handle, grasp.vertex, round(dist, 4)))
+                    self._closed_empty[side] = False
+                elif not self._closed_empty[side]:
+                    self.events.append(GraspEvent(step, side, "miss", grasp.handle if grasp else None,
+                                                  grasp.vertex if grasp else None,
+                                                  round(dist, 4) if grasp else None))
+                    self._closed_empty[side] = True
             elif self.held[side] is not None and closure < self.params.grasp_open:
+                held = self.held[side]
                 self.release(data, side)
+                self.events.append(GraspEvent(step, side, "release", held.handle, held.vertex, None))
+            elif closure < self.params.grasp_close:
+                self._closed_empty[side] = False
