@@ -181,9 +181,7 @@ def train_level(params: Params, expert: ExpertParams, summary: Mapping[str, Any]
 def run_data_scaling(params: Params, progress: bool = True) -> dict[str, Any]:
     """Every level of ``data_scaling.episodes_per_cell`` (see the module docstring); returns the metrics."""
     cfg = params.data_scaling
-    method = cfg.method
-    if method not in params.trained_methods:
-        raise EvaluationError(f"data_scaling.method: {method!r} is not in trained_methods {params.trained_methods}")
+    method = cfg.method  # trained here at every level: the pipeline's own trained_methods need not name it
     start = time.perf_counter()
     expert = scaled_expert(params)
     summary = expert_demonstrations(params, expert, progress)
