@@ -61,9 +61,6 @@ class Grasp:
     vertex: int
 
 
-GRASP_EVENT_KINDS = ("grasp", "release", "miss")
-
-
 @dataclass(frozen=True)
 class GraspEvent:
     """One thing a hand did at control step ``step``: ``grasp`` (welded ``handle``'s ``vertex``, the vertex
