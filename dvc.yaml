@@ -14,6 +14,7 @@ stages:
       - src/dexknot/core/joints.py
       - src/dexknot/core/keypoints.py
       - src/dexknot/core/labels.py
+      - src/dexknot/core/logs.py
       - src/dexknot/core/parallel.py
       - src/dexknot/core/seeds.py
       - src/dexknot/experiment_tracking.py
@@ -59,6 +60,7 @@ stages:
       - src/dexknot/core/joints.py
       - src/dexknot/core/keypoints.py
       - src/dexknot/core/labels.py
+      - src/dexknot/core/logs.py
       - src/dexknot/core/parallel.py
       - src/dexknot/core/seeds.py
       - src/dexknot/experiment_tracking.py
@@ -119,6 +121,7 @@ stages:
       - src/dexknot/core/joints.py
       - src/dexknot/core/keypoints.py
       - src/dexknot/core/labels.py
+      - src/dexknot/core/logs.py
       - src/dexknot/core/parallel.py
       - src/dexknot/core/seeds.py
       - src/dexknot/evaluation/__init__.py
@@ -182,6 +185,7 @@ stages:
       - src/dexknot/core/errors.py
       - src/dexknot/core/keypoints.py
       - src/dexknot/core/labels.py
+      - src/dexknot/core/logs.py
       - src/dexknot/core/parallel.py
       - src/dexknot/experiment_tracking.py
       - src/dexknot/io/__init__.py
@@ -212,6 +216,7 @@ stages:
       - src/dexknot/core/errors.py
       - src/dexknot/core/keypoints.py
       - src/dexknot/core/labels.py
+      - src/dexknot/core/logs.py
       - src/dexknot/core/parallel.py
       - src/dexknot/core/seeds.py
       - src/dexknot/experiment_tracking.py
@@ -252,6 +257,7 @@ stages:
       - src/dexknot/core/__init__.py
       - src/dexknot/core/errors.py
       - src/dexknot/core/labels.py
+      - src/dexknot/core/logs.py
       - src/dexknot/core/parallel.py
       - src/dexknot/core/seeds.py
       - src/dexknot/correspondence/__init__.py
@@ -282,6 +288,7 @@ stages:
       - src/dexknot/core/errors.py
       - src/dexknot/core/fingerprint.py
       - src/dexknot/core/labels.py
+      - src/dexknot/core/logs.py
       - src/dexknot/core/parallel.py
       - src/dexknot/core/seeds.py
       - src/dexknot/correspondence
@@ -326,6 +333,7 @@ stages:
       - src/dexknot/core/joints.py
       - src/dexknot/core/keypoints.py
       - src/dexknot/core/labels.py
+      - src/dexknot/core/logs.py
       - src/dexknot/core/parallel.py
       - src/dexknot/core/seeds.py
       - src/dexknot/correspondence/__init__.py
@@ -386,6 +394,7 @@ stages:
         - src/dexknot/core/fingerprint.py
         - src/dexknot/core/joints.py
         - src/dexknot/core/labels.py
+        - src/dexknot/core/logs.py
         - src/dexknot/core/parallel.py
         - src/dexknot/core/seeds.py
         - src/dexknot/experiment_tracking.py
@@ -435,6 +444,7 @@ stages:
       - src/dexknot/core/joints.py
       - src/dexknot/core/keypoints.py
       - src/dexknot/core/labels.py
+      - src/dexknot/core/logs.py
       - src/dexknot/core/parallel.py
       - src/dexknot/core/seeds.py
       - src/dexknot/correspondence/__init__.py
@@ -647,6 +657,7 @@ stages:
       - src/dexknot/core/joints.py
       - src/dexknot/core/keypoints.py
       - src/dexknot/core/labels.py
+      - src/dexknot/core/logs.py
       - src/dexknot/core/parallel.py
       - src/dexknot/correspondence/__init__.py
       - src/dexknot/correspondence/bundle.py

@@ -10,7 +10,7 @@ import logging
 import sys
 from pathlib import Path
 
-from dexknot.pipeline import configure_logging
+from dexknot.core.logs import configure_logging
 
 log = logging.getLogger("dexknot")
 DEFAULT_PARAMS = "params.yaml"

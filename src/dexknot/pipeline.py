@@ -21,6 +21,7 @@ from typing import Any
 
 from dexknot.config import Params, load_params, to_container
 from dexknot.core.errors import DexKnotError
+from dexknot.core.logs import configure_logging
 from dexknot.core.parallel import ReplicaDone, is_training_replica
 from dexknot.io.atomic import atomic_write_json
 
@@ -31,11 +32,6 @@ StageBody = Callable[[Params, Any], dict[str, Any]]
 
 class UserFacingError(DexKnotError, RuntimeError):
     """An error about the user's data or setup found by a stage script: shown as one message, exit code 1."""
-
-
-def configure_logging(level: int = logging.INFO) -> None:
-    logging.basicConfig(level=level, format="%(asctime)s %(levelname)s %(name)s: %(message)s",
-                        datefmt="%H:%M:%S", stream=sys.stderr)
 
 
 def run_stage(stage: str, body: StageBody, params_file: str | Path = "params.yaml",

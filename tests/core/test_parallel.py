@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import os
 import threading
 
@@ -18,6 +19,12 @@ def square_with_pid(x: int) -> tuple[int, int, str | None]:
 
 def mark_initialized() -> None:
     os.environ[THREADS_ENV] = "yes"
+
+
+def log_task(x: int) -> int:
+    logging.getLogger("dexknot.test_worker").info("task %d done in pid %d", x, os.getpid())
+    logging.getLogger("dexknot.test_worker").debug("task %d debug", x)
+    return x
 
 
 def fail_on_three(x: int) -> int:
@@ -40,6 +47,21 @@ def test_in_process_and_process_pool_agree_and_run_the_initializer_in_each_worke
     assert {r[1] for r in local} == {os.getpid()}
     assert os.getpid() not in {r[1] for r in pool}
     assert all(r[2] == "yes" for r in local + pool)
+
+
+def test_spawned_workers_log_to_stderr_at_the_callers_level(capfd) -> None:
+    root = logging.getLogger()
+    level = root.level
+    root.setLevel(logging.INFO)
+    try:
+        run_tasks(log_task, [(i,) for i in range(4)], workers=2, progress=False)
+    finally:
+        root.setLevel(level)
+    err = capfd.readouterr().err
+    lines = [line for line in err.splitlines() if "dexknot.test_worker" in line]
+    assert sorted(int(line.split("task ")[1].split()[0]) for line in lines) == [0, 1, 2, 3]
+    assert all(" INFO " in line and str(os.getpid()) not in line.split("pid ")[1] for line in lines)
+    assert "debug" not in err
 
 
 def test_a_failing_task_raises_its_own_exception_from_the_pool() -> None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import logging
 
 import numpy as np
 import pytest
@@ -62,12 +63,17 @@ def test_cells_cover_bags_and_deformations_then_probes(catalog) -> None:
     assert {c.deformation for c in probes} == {"DC", "TF", "IF"} and all(not c.render for c in probes)
 
 
-def test_run_demos_counts_rejected_attempts_and_tables_them(tmp_path) -> None:
+def test_run_demos_counts_rejected_attempts_and_tables_them(tmp_path, caplog) -> None:
     expert = _short(steps=12, bags=["bag07"], deformations=["VC"], episodes_per_bag_deformation=1,
                     max_attempts_per_bag_deformation=2, probe_episodes=1, probe_deformations=["TF"],
                     out_dir=str(tmp_path / "demos"), summary=str(tmp_path / "demos_summary.json"))
-    summary = run_demos(WORLD, expert, RobotParams(), KnotParams(), seed=5, progress=False)
+    with caplog.at_level(logging.INFO, logger="dexknot.sim.expert_demos"):
+        summary = run_demos(WORLD, expert, RobotParams(), KnotParams(), seed=5, progress=False)
     on_disk = json.loads((tmp_path / "demos_summary.json").read_text())
+    progress = [r.getMessage() for r in caplog.records if "s per attempt" in r.getMessage()]
+    assert len(progress) == sum(c["attempts"] for c in on_disk["cells"])  # one line per attempt, rate and bound
+    assert progress[0].startswith("expert bag07_VC: attempt 1 of at most 2, kept ") and "min left" in progress[0]
+    assert any(line.startswith("expert bag07_TF: attempt 1 of at most 1, probe") for line in progress)
     assert on_disk["n_episodes"] == len(on_disk["episodes"]) == len(list((tmp_path / "demos").glob("*.hdf5")))
     vc = next(c for c in on_disk["cells"] if c["cell"] == "bag07_VC")
     assert vc["attempts"] == vc["rejected"] + len(vc["kept"]) and vc["attempts"] >= 1

@@ -14,7 +14,9 @@ returns the results in argument order (:func:`iter_tasks` yields them as they fi
   system): workers read the catalog and the policies from it.
 
 Workers are fresh interpreters (spawn, or Ray's worker processes): no GL or MuJoCo state is
-inherited. ``initializer`` runs once per process before its first task (thread pinning).
+inherited. ``initializer`` runs once per process before its first task (thread pinning). A spawned
+worker logs to stderr at the caller's level (a fresh interpreter has no handler: its INFO lines,
+the expert's per-attempt progress among them, would be lost).
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ from typing import Any, TypeVar
 from tqdm import tqdm
 
 from dexknot.core.errors import DexKnotError
+from dexknot.core.logs import configure_logging
 
 log = logging.getLogger(__name__)
 
@@ -115,6 +118,11 @@ def _once(initializer: Callable[[], None] | None) -> None:
         _initialized.add(initializer)
 
 
+def _start_worker(level: int, initializer: Callable[[], None] | None) -> None:
+    configure_logging(level)
+    _once(initializer)
+
+
 def _call(fn: Callable[..., T], args: tuple, initializer: Callable[[], None] | None) -> T:
     _once(initializer)
     return fn(*args)
@@ -155,7 +163,8 @@ def iter_tasks(fn: Callable[..., T], args: Sequence[tuple], *, workers: int = 0,
             context = multiprocessing.get_context("spawn")
             with (_environment(environment or {}),
                   ProcessPoolExecutor(max_workers=n_workers(workers, len(args)), mp_context=context,
-                                      initializer=initializer) as pool):
+                                      initializer=_start_worker,
+                                      initargs=(logging.getLogger().getEffectiveLevel(), initializer)) as pool):
                 futures = {pool.submit(fn, *task_args): index for index, task_args in enumerate(args)}
                 try:
                     for future in as_completed(futures):

@@ -151,6 +151,7 @@ def run_cell(cell: DemoCell, synth: SynthParams, expert: ExpertParams, robot: Ro
             name = f"{cell.name}_{len(kept):03d}.hdf5"
             write_demo_episode(demos_dir / name, result.episode)
             kept.append(name)
+        _log_attempt(cell, len(attempts), len(kept), time.perf_counter() - start)
     n = len(attempts)
     successes = sum(a["success"] for a in attempts)
     return {"cell": cell.name, "bag_id": cell.bag_id, "deformation": cell.deformation, "kept": kept,
@@ -159,6 +160,14 @@ def run_cell(cell: DemoCell, synth: SynthParams, expert: ExpertParams, robot: Ro
             "start_rejections": start_rejections, "completed": completions,
             "stage_reached": {s: stage_counts[s] for s in STAGES}, "attempt_log": attempts,
             "seconds": time.perf_counter() - start}
+
+
+def _log_attempt(cell: DemoCell, done: int, kept: int, seconds: float) -> None:
+    """One progress line per attempt: a cell of the data-scaling expert runs for half an hour."""
+    rate = seconds / done
+    wanted = f"kept {kept} of {cell.keep}" if cell.keep else "probe"
+    log.info("expert %s: attempt %d of at most %d, %s, %.1f s per attempt, at most %.1f min left",
+             cell.name, done, cell.attempts, wanted, rate, rate * (cell.attempts - done) / 60)
 
 
 def run_cell_files(cell: DemoCell, synth: SynthParams, expert: ExpertParams, robot: RobotParams, knot: KnotParams,
