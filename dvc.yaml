@@ -410,10 +410,16 @@ stages:
         - src/dexknot/policy/obs_encoders.py
         - src/dexknot/policy/unet1d.py
         - src/dexknot/policy/windows.py
+        - src/dexknot/robot
+        - src/dexknot/sim/__init__.py
+        - src/dexknot/sim/bag_model.py
+        - src/dexknot/sim/catalog.py
+        - src/dexknot/sim/grasp.py
         - src/dexknot/training/__init__.py
         - src/dexknot/training/checkpoint.py
         - src/dexknot/training/ema.py
         - src/dexknot/training/optim.py
+        - src/dexknot/training/pinch_reading.py
         - src/dexknot/training/policy_module.py
         - src/dexknot/training/train_policy.py
         - ${demos.out_dir}
@@ -425,6 +431,7 @@ stages:
         - policy.obs
         - policy.${item}
         - learning_curve.methods
+        - robot
       outs:
         - ${policy.out_dir}/${item}
         - ${policy.snapshot_dir}/${item}
@@ -609,6 +616,7 @@ stages:
       - src/dexknot/training/checkpoint.py
       - src/dexknot/training/ema.py
       - src/dexknot/training/optim.py
+      - src/dexknot/training/pinch_reading.py
       - src/dexknot/training/policy_module.py
       - src/dexknot/training/train_policy.py
       - ${evaluate.catalog}

@@ -27,7 +27,7 @@ def train_policy_stage(params: Params, run, method: str) -> dict:
     try:
         metrics = train_policy(cfg, method, params.demos.out_dir, stage_seed(params.seed, f"train_policy@{method}"),
                                logger=lightning_logger(run), resolved=resolved,
-                               snapshots=method in params.learning_curve.methods)
+                               snapshots=method in params.learning_curve.methods, robot=params.robot)
     except (PolicyTrainingError, DemoStoreError) as exc:
         raise UserFacingError(str(exc)) from exc
     run.log_artifact(Path(cfg.figures_dir) / f"policy_{method}_samples.png", "figures")
@@ -40,7 +40,7 @@ def main(argv: list[str]) -> None:
         sys.exit(f"usage: python stages/train_policy.py {{{','.join(METHODS)}}}")
     method = argv[1]
     run_stage(f"train_policy@{method}", partial(train_policy_stage, method=method), section="policy",
-              sections=("demos", "learning_curve"), metrics_path=lambda params: metrics_file(params, method),
+              sections=("demos", "learning_curve", "robot"), metrics_path=lambda params: metrics_file(params, method),
               datasets=lambda params: {"replay": params.demos.out_dir}, system_metrics=True)
 
 

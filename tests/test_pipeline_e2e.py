@@ -230,6 +230,8 @@ def test_repro_preprocesses_demonstrations_and_trains_every_method(pipeline_repo
     for method in ("dexknot", "dp3", "dp"):
         metrics = json.loads((pipeline_repo / "reports" / "metrics" / f"train_policy_{method}.json").read_text())
         assert metrics["val_action_mse"] > 0 and metrics["global_step"] > 0
+        # Where the hands close, open loop: every kept demonstration knots, so its hands close.
+        assert metrics["pinch_train"]["hands"] >= 2 and metrics["pinch_val"]["mean_m"] > 0
         assert (pipeline_repo / "models" / "policy" / method / "model.safetensors").is_file()
         runs[metrics["mlflow_run_id"]] = method
         config = json.loads((pipeline_repo / "models" / "policy" / method / "config.json").read_text())["policy"]
@@ -266,6 +268,7 @@ def test_data_scaling_trains_one_policy_per_level_on_nested_demonstrations(pipel
             (pipeline_repo / "data" / "raw" / "demos" / name).read_bytes()
     for row in (small, large):
         assert row["trials"] == result["trials_per_level"] == 1 and row["steps"] > 0 and row["epochs"] == 1
+        assert row["val_pinch_error_m"] is None or row["val_pinch_error_m"] > 0
         assert (out / f"dexknot_{row['demonstrations']}" / "policy" / "dexknot" / "model.safetensors").is_file()
     assert result["reference"]["trials"] == 1
     table = (out / "table.md").read_text()

@@ -94,15 +94,16 @@ def _cell(successes: int, trials: int, s1: float) -> dict:
 
 def test_the_table_and_figure_show_every_level_against_the_expert(tmp_path) -> None:
     rows = [{"demonstrations": n, "episodes_per_cell": k, "epochs": 4, "steps": steps, "val_action_mse": mse,
-             "of_expert": share, **_cell(s, 20, 0.5)}
-            for n, k, steps, mse, s, share in ((41, 9, 892, 0.022, 2, 0.2), (120, 25, 2600, None, 6, 0.6))]
+             "val_pinch_error_m": pinch, "of_expert": share, **_cell(s, 20, 0.5)}
+            for n, k, steps, mse, pinch, s, share in ((41, 9, 892, 0.022, 0.0634, 2, 0.2),
+                                                       (120, 25, 2600, None, None, 6, 0.6))]
     result = {"method": "dexknot", "keypoint_source": {"demos": "ground_truth", "evaluate": "ground_truth"},
               "equal_steps": False, "trials_per_level": 20, "levels": rows,
               "reference": {"method": "oracle", **_cell(10, 20, 0.9)}}
     table = render_scaling_table(result).splitlines()
     assert table[0] == "# DexKnot: success against the number of demonstrations"
-    assert "| 41 | 9 | 4 | 892 | 0.0220 | 2/20 (10 %, 0-50) | 20 % | 50 % | 1 |" in table
-    assert "| 120 | 25 | 4 | 2600 | - | 6/20 (30 %, 0-50) | 60 % | 50 % | 1 |" in table
-    assert table[-1] == "| expert (ceiling) | | | | | 10/20 (50 %, 0-50) | | 90 % | 1 |"
+    assert "| 41 | 9 | 4 | 892 | 0.0220 | 6.3 cm | 2/20 (10 %, 0-50) | 20 % | 50 % | 1 |" in table
+    assert "| 120 | 25 | 4 | 2600 | - | - | 6/20 (30 %, 0-50) | 60 % | 50 % | 1 |" in table
+    assert table[-1] == "| expert (ceiling) | | | | | | 10/20 (50 %, 0-50) | | 90 % | 1 |"
     plot_data_scaling(result, tmp_path / "scaling.png")
     assert (tmp_path / "scaling.png").stat().st_size > 10_000

@@ -36,6 +36,9 @@ def test_train_policy_stage_logs_to_mlflow_and_writes_outputs(tmp_path: Path,
     assert run.data.params["policy.dp3.obs_type"] == "pointcloud"
     assert len(client.get_metric_history(run.info.run_id, "train/loss")) == 2
     assert "val/action_mse" in run.data.metrics
+    # The pinch reading (robot params from the stage's params: logged with it) is in the file and in MLflow.
+    assert metrics["pinch_val"]["hands"] >= 1 and run.data.metrics["pinch_val.mean_m"] == metrics["pinch_val"]["mean_m"]
+    assert run.data.params["robot.grasp_close"] == "0.6"
     # The training stage samples the machine's load and logs the replay store it read as a dataset.
     assert "system/cpu_utilization_percentage" in run.data.metrics
     (replay,) = [d for d in run.inputs.dataset_inputs if d.dataset.name == "replay"]

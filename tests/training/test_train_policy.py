@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 import torch
 
+from dexknot.config import RobotParams
 from dexknot.config.encoder import EncoderParams
 from dexknot.config.perception import KeypointParams, TrackerParams
 from dexknot.config.policy import (PolicyMethodParams, PolicyNetworkParams, PolicyObsParams, PolicyParams,
@@ -118,8 +119,12 @@ def test_the_prediction_type_reaches_the_exported_policy(store_dir: Path, tmp_pa
 @pytest.mark.parametrize("method", ["dexknot", "dp3", "dp"])
 def test_each_method_trains_validates_and_exports(store_dir: Path, tmp_path: Path, method: str) -> None:
     params = tiny_policy_params(tmp_path)
-    metrics = train_policy(params, method, store_dir, seed=0, resolved={"note": "test"}, progress=False)
+    metrics = train_policy(params, method, store_dir, seed=0, resolved={"note": "test"}, progress=False,
+                           robot=RobotParams())
     assert metrics["global_step"] == 2 * 1 and metrics["train_windows"] == 8 and metrics["val_windows"] == 16
+    for split in ("train", "val"):  # the synthetic hands close somewhere in every episode
+        reading = metrics[f"pinch_{split}"]
+        assert reading["hands"] >= 1 and 0 < reading["mean_m"] <= reading["max_m"] < 2.0, reading
     assert np.isfinite(metrics["val_action_mse"]) and np.isfinite(metrics["train_loss"])
     assert metrics["train_samples_per_s"] > 0
     assert (tmp_path / "figures" / f"policy_{method}_samples.png").stat().st_size > 5000

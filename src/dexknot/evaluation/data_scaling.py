@@ -166,13 +166,15 @@ def train_level(params: Params, expert: ExpertParams, summary: Mapping[str, Any]
     preprocess_seconds = time.perf_counter() - start
     metrics = train_policy(run.policy, cfg.method, run.demos.out_dir,
                            stage_seed(params.seed, f"train_policy@{cfg.method}"), progress=progress,
-                           resolved={"policy": to_container(run.policy), "data_scaling.level": level})
+                           resolved={"policy": to_container(run.policy), "data_scaling.level": level},
+                           robot=params.robot)
     error = report["keypoint_error"].get("mean_m")
     row = {"episodes_per_cell": level, "max_attempts_per_cell": attempts, "demonstrations": len(names),
            "val_episodes": report["stats"]["val_episodes"], "epochs": epochs, "steps": metrics["global_step"],
            "train_windows": metrics["train_windows"], "train_seconds": round(metrics["train_seconds"], 1),
            "preprocess_seconds": round(preprocess_seconds, 1), "val_action_mse": metrics.get("val_action_mse"),
-           "demo_keypoint_error_m": error}
+           "demo_keypoint_error_m": error,
+           "val_pinch_error_m": metrics.get("pinch_val", {}).get("mean_m")}
     log.info("data scaling: %d demonstrations (%d per cell), %d epochs, %d steps, %.0f s training, val MSE %s",
              len(names), level, epochs, metrics["global_step"], metrics["train_seconds"], metrics.get("val_action_mse"))
     return run, row
@@ -231,16 +233,20 @@ def render_scaling_table(result: Mapping[str, Any]) -> str:
              f"{result['trials_per_level']} trials per level on the seen bags (the learning curve's starts); "
              f"keypoints: demonstrations `{sources['demos']}`, trials `{sources['evaluate']}`; "
              f"{'about equal gradient steps' if result['equal_steps'] else 'equal epochs'} per level. "
-             "Success: the knot holds the tug (Wilson 95 % interval).", "",
-             "| demonstrations | per cell | epochs | steps | val action MSE | success | of the expert | S1 reached "
-             "| unstable |", "|---|---|---|---|---|---|---|---|---|"]
+             "Success: the knot holds the tug (Wilson 95 % interval). Val pinch error: open loop on the held-out "
+             "demonstrations, the policy's pinch against the demonstrated one where the hand closes "
+             "(`dexknot.training.pinch_reading`).", "",
+             "| demonstrations | per cell | epochs | steps | val action MSE | val pinch error | success | of the expert "
+             "| S1 reached | unstable |", "|---|---|---|---|---|---|---|---|---|---|"]
     for row in result["levels"]:
         mse = "-" if row["val_action_mse"] is None else f"{row['val_action_mse']:.4f}"
+        pinch = "-" if row.get("val_pinch_error_m") is None else f"{100 * row['val_pinch_error_m']:.1f} cm"
         share = "-" if row["of_expert"] is None else f"{100 * row['of_expert']:.0f} %"
         lines.append(f"| {row['demonstrations']} | {row['episodes_per_cell']} | {row['epochs']} | {row['steps']} | "
-                     f"{mse} | {_rate(row)} | {share} | {100 * row['stage_reach']['S1']:.0f} % | {row['unstable']} |")
+                     f"{mse} | {pinch} | {_rate(row)} | {share} | {100 * row['stage_reach']['S1']:.0f} % | "
+                     f"{row['unstable']} |")
     reference = result["reference"]
-    lines.append(f"| expert (ceiling) | | | | | {_rate(reference)} | | {100 * reference['stage_reach']['S1']:.0f} % | "
+    lines.append(f"| expert (ceiling) | | | | | | {_rate(reference)} | | {100 * reference['stage_reach']['S1']:.0f} % | "
                  f"{reference['unstable']} |")
     return "\n".join(lines) + "\n"
 

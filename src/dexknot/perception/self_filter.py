@@ -19,9 +19,8 @@ from scipy.spatial import cKDTree
 
 from dexknot.config import RobotParams
 from dexknot.core.camera import Intrinsics
-from dexknot.core.joints import HAND_JOINTS, JOINT_NAMES, N_JOINTS, SIDES
 from dexknot.perception.geometry import box_pixels, pixel_mask
-from dexknot.robot.model import attach_arms, distal_joint
+from dexknot.robot.model import PosedArms
 
 _SPHERE, _CAPSULE, _CYLINDER, _BOX = (int(t) for t in (mujoco.mjtGeom.mjGEOM_SPHERE, mujoco.mjtGeom.mjGEOM_CAPSULE,
                                                          mujoco.mjtGeom.mjGEOM_CYLINDER, mujoco.mjtGeom.mjGEOM_BOX))
@@ -64,18 +63,10 @@ class RobotSelfFilter:
         if stride_px < 1:
             raise ValueError(f"robot self-filter stride_px: expected >= 1 px, got {stride_px}")
         self.stride_px = int(stride_px)
-        spec = mujoco.MjSpec()
-        attach_arms(spec, params)
-        self.model = spec.compile()
-        self.data = mujoco.MjData(self.model)
+        self.arms = PosedArms(params)
+        self.model, self.data = self.arms.model, self.arms.data
         self.margin_m = float(margin_m)
-        self.coupling = float(params.distal_coupling)
         model = self.model
-        self.qpos_adr = np.array([model.jnt_qposadr[model.joint(n).id] for n in JOINT_NAMES])
-        # Distal finger joints are not in the 26-D state: they follow their driver by the coupling.
-        self.distal = [(model.jnt_qposadr[model.joint(f"{side}_{distal_joint(j)}").id],
-                        JOINT_NAMES.index(f"{side}_hand_{j}"))
-                       for side in SIDES for j in HAND_JOINTS if distal_joint(j)]
         kinds = {_SPHERE, _CAPSULE, _CYLINDER, _BOX}
         unsupported = sorted({int(t) for t in model.geom_type} - kinds)
         if unsupported:
@@ -84,15 +75,8 @@ class RobotSelfFilter:
         self.geoms = list(range(model.ngeom))
 
     def pose(self, state: np.ndarray) -> None:
-        """Place the model at ``state`` (26,) rad in the documented joint order."""
-        state = np.asarray(state, float)
-        if state.shape != (N_JOINTS,) or not np.isfinite(state).all():
-            raise ValueError(f"robot self-filter: joint state must be finite ({N_JOINTS},) rad, got shape "
-                             f"{state.shape}")
-        self.data.qpos[self.qpos_adr] = state
-        for adr, driver in self.distal:
-            self.data.qpos[adr] = self.coupling * state[driver]
-        mujoco.mj_kinematics(self.model, self.data)
+        """Place the model at ``state`` (26,) rad in the documented joint order (:meth:`PosedArms.pose`)."""
+        self.arms.pose(state)
 
     def signed_distance(self, points: np.ndarray, cutoff: float = np.inf) -> np.ndarray:
         """(N,) signed distance (m; < 0 inside) of base-frame points (N, 3) to the posed robot.

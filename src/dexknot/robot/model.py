@@ -284,3 +284,43 @@ def calibrate_pinch(model: mujoco.MjModel, params: RobotParams) -> np.ndarray:
     for s in SIDES:
         model.site(f"{s}_pinch").pos[:] = local
     return local
+
+
+class PosedArms:
+    """The two arms alone (no world, no bag) posed at a 26-D joint state: forward kinematics.
+
+    The robot's self-filter tests points against its geoms; the policy's pinch reading
+    (:mod:`dexknot.training.pinch_reading`) reads its ``pinch`` sites, calibrated as in the world
+    (:func:`calibrate_pinch`). Positions are in the base frame the keypoints use (the world frame of
+    the simulation, where the arms are mounted by :func:`mount_pose`).
+    """
+
+    def __init__(self, params: RobotParams):
+        spec = mujoco.MjSpec()
+        attach_arms(spec, params)
+        self.model = spec.compile()
+        calibrate_pinch(self.model, params)
+        self.data = mujoco.MjData(self.model)
+        self.coupling = float(params.distal_coupling)
+        model = self.model
+        self.qpos_adr = np.array([model.jnt_qposadr[model.joint(n).id] for n in JOINT_NAMES])
+        # Distal finger joints are not in the 26-D state: they follow their driver by the coupling.
+        self.distal = [(model.jnt_qposadr[model.joint(f"{side}_{distal_joint(j)}").id],
+                        JOINT_NAMES.index(f"{side}_hand_{j}"))
+                       for side in SIDES for j in HAND_JOINTS if distal_joint(j)]
+        self.pinch_site = {side: model.site(f"{side}_pinch").id for side in SIDES}
+
+    def pose(self, state: np.ndarray) -> None:
+        """Place the arms at ``state`` (26,) rad in the documented joint order."""
+        state = np.asarray(state, float)
+        if state.shape != (N_JOINTS,) or not np.isfinite(state).all():
+            raise ValueError(f"posed arms: joint state must be finite ({N_JOINTS},) rad, got shape {state.shape}")
+        self.data.qpos[self.qpos_adr] = state
+        for adr, driver in self.distal:
+            self.data.qpos[adr] = self.coupling * state[driver]
+        mujoco.mj_kinematics(self.model, self.data)
+
+    def pinch(self, state: np.ndarray) -> dict[str, np.ndarray]:
+        """``{side: (3,) m}``: each hand's pinch point at ``state`` (26,) rad, base frame."""
+        self.pose(state)
+        return {side: self.data.site_xpos[site].copy() for side, site in self.pinch_site.items()}

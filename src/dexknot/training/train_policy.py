@@ -28,6 +28,7 @@ import pytorch_lightning as pl
 import torch
 from torch.utils.data import DataLoader
 
+from dexknot.config import RobotParams
 from dexknot.config.policy import METHODS, PolicyParams
 from dexknot.core.errors import DexKnotError
 from dexknot.core.fingerprint import content_fingerprint
@@ -38,6 +39,7 @@ from dexknot.io.demo_store import DemoStore
 from dexknot.policy.diffusion_policy import DiffusionPolicy, DiffusionPolicyConfig
 from dexknot.policy.windows import WindowDataset
 from dexknot.training.ema import EmaConfig
+from dexknot.training.pinch_reading import pinch_reading
 from dexknot.training.policy_module import PolicyModule, TrainConfig
 
 log = logging.getLogger(__name__)
@@ -210,7 +212,7 @@ def plot_samples(policy: DiffusionPolicy, dataset: WindowDataset, n_windows: int
 
 def train_policy(params: PolicyParams, method: str, store_dir: str | Path, seed: int, logger: Any | None = None,
                  resolved: dict[str, Any] | None = None, progress: bool = True,
-                 snapshots: bool = False) -> dict[str, Any]:
+                 snapshots: bool = False, robot: RobotParams | None = None) -> dict[str, Any]:
     """Train ``method`` on the store at ``store_dir``; write ``params.out_dir/<method>/``.
 
     Args:
@@ -218,6 +220,8 @@ def train_policy(params: PolicyParams, method: str, store_dir: str | Path, seed:
         resolved: JSON-ready resolved params stored with the exported checkpoint.
         snapshots: export EMA snapshots to ``params.snapshot_dir/<method>/`` every
             ``train.snapshot_every_n_epochs`` (when that is > 0); the folder is always (re)made, empty otherwise.
+        robot: the ``robot`` params; given, the metrics carry ``pinch_train`` and ``pinch_val``, where the
+            policy's hands close against the demonstrated pinch (:mod:`dexknot.training.pinch_reading`).
     Returns:
         metrics: validation action MSE and loss (when there are val episodes), final train
         loss, steps, windows, throughput (samples/s) and the sample plot's MSE; the plot is
@@ -284,6 +288,11 @@ def train_policy(params: PolicyParams, method: str, store_dir: str | Path, seed:
     for key, name in (("train/loss", "train_loss"), ("val/action_mse", "val_action_mse"), ("val/loss", "val_loss")):
         if key in logged:
             metrics[name] = float(logged[key])
+    if robot is not None:
+        for split, dataset in windows.items():
+            if len(dataset):
+                metrics[f"pinch_{split}"] = pinch_reading(module.eval_policy, store, store.split_indices(split), dataset,
+                                                          robot, seed, train_cfg.val_num_inference_steps)
     figure = Path(params.figures_dir) / f"policy_{method}_samples.png"
     plot_data = windows["val"] if has_val else windows["train"]
     metrics["plot_action_mse"] = plot_samples(module.eval_policy, plot_data, train_cfg.plot_windows, seed,
