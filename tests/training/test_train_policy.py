@@ -19,6 +19,7 @@ from dexknot.io.demo_store import DemoStore
 from dexknot.policy.demo_preprocess import preprocess_demos
 from dexknot.policy.windows import WindowDataset, window_indices
 from dexknot.training.checkpoint import load_policy
+from dexknot.training.policy_module import PolicyModule
 from dexknot.training.train_policy import SNAPSHOT_INDEX, PolicyTrainingError, train_policy
 from tests.policy.demo_data import demos_params, write_episodes
 
@@ -142,6 +143,27 @@ def test_each_method_trains_validates_and_exports(store_dir: Path, tmp_path: Pat
     second = exported.predict_action_chunk(obs, generator=torch.Generator().manual_seed(3))
     torch.testing.assert_close(first, second)
     assert first.shape == (1, 8, 26)
+
+
+def test_a_run_interrupted_mid_way_resumes_from_its_last_finished_epoch(store_dir: Path, tmp_path: Path,
+                                                                        monkeypatch: pytest.MonkeyPatch) -> None:
+    """One step per epoch: the fit dies in its third epoch; the rerun continues from the second, not from 0."""
+    step = PolicyModule.training_step
+
+    def dies_in_the_third_epoch(self, batch, batch_idx):
+        if self.trainer.current_epoch == 2:
+            raise RuntimeError("machine lost")
+        return step(self, batch, batch_idx)
+
+    monkeypatch.setattr(PolicyModule, "training_step", dies_in_the_third_epoch)
+    with pytest.raises(RuntimeError, match="machine lost"):
+        train_policy(tiny_policy_params(tmp_path, epochs=4), "dexknot", store_dir, seed=0, progress=False)
+    saved = torch.load(tmp_path / "checkpoints" / "dexknot" / "last.ckpt", weights_only=False)
+    assert saved["global_step"] == 2 and saved["epoch"] == 1, "every finished epoch leaves a resumable checkpoint"
+    monkeypatch.setattr(PolicyModule, "training_step", step)
+    resumed = train_policy(tiny_policy_params(tmp_path, epochs=4), "dexknot", store_dir, seed=0, progress=False)
+    assert resumed["resumed"] and resumed["global_step"] == 4
+    assert len(list((tmp_path / "checkpoints" / "dexknot").glob("*.ckpt"))) == 1, "one checkpoint kept, not one per epoch"
 
 
 def test_resume_continues_the_same_run_only(store_dir: Path, tmp_path: Path) -> None:

@@ -247,8 +247,10 @@ def train_policy(params: PolicyParams, method: str, store_dir: str | Path, seed:
     resume_from = _resume_checkpoint(checkpoint_dir, _fingerprint(config, params, method, seed, store),
                                      train_cfg.resume)
     has_val = len(windows["val"]) > 0
-    checkpoint = pl.callbacks.ModelCheckpoint(dirpath=checkpoint_dir, save_last=True, save_top_k=0,
-                                              every_n_epochs=1)
+    # One checkpoint, rewritten after every epoch. save_last with save_top_k=0 wrote it only when the fit
+    # ended, so a run killed after hours resumed from nothing; with no monitor, top-1 is the latest epoch.
+    checkpoint = pl.callbacks.ModelCheckpoint(dirpath=checkpoint_dir, filename=Path(LAST_CHECKPOINT).stem,
+                                              save_top_k=1, every_n_epochs=1, enable_version_counter=False)
     throughput = _Throughput()
     callbacks: list[pl.Callback] = [checkpoint, throughput]
     # Snapshots are written beside the resumable checkpoints (a resumed run keeps the earlier ones, a new run
