@@ -163,7 +163,8 @@ def test_a_run_interrupted_mid_way_resumes_from_its_last_finished_epoch(store_di
     monkeypatch.setattr(PolicyModule, "training_step", step)
     resumed = train_policy(tiny_policy_params(tmp_path, epochs=4), "dexknot", store_dir, seed=0, progress=False)
     assert resumed["resumed"] and resumed["global_step"] == 4
-    assert len(list((tmp_path / "checkpoints" / "dexknot").glob("*.ckpt"))) == 1, "one checkpoint kept, not one per epoch"
+    checkpoints = list((tmp_path / "checkpoints" / "dexknot").glob("*.ckpt"))
+    assert len(checkpoints) == 1, "one checkpoint kept, not one per epoch"
 
 
 def test_resume_continues_the_same_run_only(store_dir: Path, tmp_path: Path) -> None:

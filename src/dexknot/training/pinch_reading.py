@@ -50,8 +50,9 @@ def _summary(errors: Sequence[float]) -> dict[str, Any]:
     values = np.asarray(errors, float)
     if not len(values):
         return {"hands": 0}
-    return {"hands": len(values), "mean_m": round(float(values.mean()), 5), "median_m": round(float(np.median(values)), 5),
-            "max_m": round(float(values.max()), 5), f"within_{round(WITHIN_M * 100)}cm": round(float(np.mean(values <= WITHIN_M)), 4)}
+    return {"hands": len(values), "mean_m": round(float(values.mean()), 5),
+            "median_m": round(float(np.median(values)), 5), "max_m": round(float(values.max()), 5),
+            f"within_{round(WITHIN_M * 100)}cm": round(float(np.mean(values <= WITHIN_M)), 4)}
 
 
 @torch.no_grad()
@@ -82,7 +83,8 @@ def pinch_reading(policy: DiffusionPolicy, store: DemoStore, episodes: Sequence[
             chunk = policy.predict_action_chunk(obs, generator=generator, num_inference_steps=num_inference_steps)
             planned = chunk[0, step - plan_step].double().numpy()
             error = np.linalg.norm(arms.pinch(planned)[side] - arms.pinch(actions[step])[side])
-            rows.append({"deformation": str(store.episodes[episode].get("deformation")), "side": side, "error_m": float(error)})
+            rows.append({"deformation": str(store.episodes[episode].get("deformation")), "side": side,
+                         "error_m": float(error)})
     result = _summary([r["error_m"] for r in rows])
     if rows:
         for key, group in (("deformation", "by_deformation"), ("side", "by_side")):
