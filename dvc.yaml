@@ -353,6 +353,7 @@ stages:
       - src/dexknot/perception/__init__.py
       - src/dexknot/perception/backends.py
       - src/dexknot/perception/geometry.py
+      - src/dexknot/perception/hand_motion.py
       - src/dexknot/perception/identification_cloud.py
       - src/dexknot/perception/online_keypoints.py
       - src/dexknot/perception/point_tracking.py
@@ -411,10 +412,6 @@ stages:
         - src/dexknot/policy/unet1d.py
         - src/dexknot/policy/windows.py
         - src/dexknot/robot
-        - src/dexknot/sim/__init__.py
-        - src/dexknot/sim/bag_model.py
-        - src/dexknot/sim/catalog.py
-        - src/dexknot/sim/grasp.py
         - src/dexknot/training/__init__.py
         - src/dexknot/training/checkpoint.py
         - src/dexknot/training/ema.py
@@ -474,6 +471,7 @@ stages:
       - src/dexknot/perception/__init__.py
       - src/dexknot/perception/backends.py
       - src/dexknot/perception/geometry.py
+      - src/dexknot/perception/hand_motion.py
       - src/dexknot/perception/identification_cloud.py
       - src/dexknot/perception/online_keypoints.py
       - src/dexknot/perception/point_tracking.py
@@ -588,6 +586,7 @@ stages:
       - src/dexknot/perception/__init__.py
       - src/dexknot/perception/backends.py
       - src/dexknot/perception/geometry.py
+      - src/dexknot/perception/hand_motion.py
       - src/dexknot/perception/identification_cloud.py
       - src/dexknot/perception/online_keypoints.py
       - src/dexknot/perception/point_tracking.py
@@ -682,6 +681,7 @@ stages:
       - src/dexknot/perception/__init__.py
       - src/dexknot/perception/backends.py
       - src/dexknot/perception/geometry.py
+      - src/dexknot/perception/hand_motion.py
       - src/dexknot/perception/identification_cloud.py
       - src/dexknot/perception/online_keypoints.py
       - src/dexknot/perception/point_tracking.py

@@ -472,10 +472,13 @@ demos:
   robot_self_filter_stride_px: 3     # the robot model tests every 3rd pixel: 11 instead of 55 ms a frame
   guard:                             # tracked keypoints checked every step; lost ones re-identified
     enabled: true                    # stale keypoints 58 -> 18 %, error 15.2 -> 10.0 cm along the demos (docs/results.md)
-    max_step_m: 0.05
+    max_step_m: 0.02                 # from where the hands carried it (5 cm before the hand motion prior)
     neighbour_stretch: 0.5
-    local_radius_m: 0.1
+    local_radius_m: 0.05
     reidentify_every: 3
+    occlusion_step_m: 0.01           # behind the arms or hands (robot model): hidden, not valid (valid when hidden 72 -> 30 %)
+    occlusion_skip_m: 0.02
+    hand_motion_sigma_m: 0.08        # keypoints move with the closed hand that holds them (dexknot.perception.hand_motion)
   identify_min_component_px: 100     # depth speckle on the table top out of it too
   policy_cloud:                      # DP3's observation: a workspace crop of 1024 points (as in the DP3 paper)
     n_points: 1024
@@ -486,6 +489,7 @@ demos:
   skip_failed: false     # expert.keep: knot keeps only episodes whose knot held; a lab's failed demos can be dropped here
   limit_tolerance: 0.001
   error_thresholds_m: [0.02, 0.05]
+  visibility_tolerance_m: 0.015      # a true keypoint is seen when depth at its pixel agrees this well (error reported seen vs hidden)
   workers: 0
   compression_level: 3
   chunk_steps: 64

@@ -4,7 +4,8 @@ the whole ``track`` stage's work (segment, track, clouds, 3-D keypoints, store, 
 simulated videos, with one worker and with all cores; and, on rendered frames of the simulated
 robot reaching over a bag, the online keypoints' costs on one thread: the robot self-filter's
 mask (every pixel, and the default stride), one re-identification (mask, identification cloud,
-encoder, match) at 1024 and 4096 points, and a control step of track + guard without one.
+encoder, match) at 1024 and 4096 points, and a control step of track + guard without one (with and without
+the guard's robot checks: the hand motion prior and the robot occlusion test).
 Goals (issues 4, 19): tracking <= 3 ms/frame, cloud <= 25 ms/frame, track + guard <= 15 ms a
 step. Writes reports/bench/perception.json. Usage: python bench/bench_perception.py [--robot-frames N]
 
@@ -165,13 +166,15 @@ def robot_scene_keypoints(n_frames: int) -> dict:
         masks[stride] = stats(ms)
     out["self_filter_mask"] = {f"stride_{k}": v for k, v in masks.items()}
 
-    def online(n_points: int, guard: bool) -> OnlineKeypoints:
+    def online(n_points: int, guard: bool, robot_checks: bool = True) -> OnlineKeypoints:
         record = TrainingCloud(track.cloud, n_points)
         torch.manual_seed(0)
         encoder = PointNet2Encoder(PointNet2Config()).eval()  # point-count agnostic: the record sets the count
         settings = KeypointSettings("track", box, track.tracker, track.keypoints, 0.0, robot,
                                     demos.robot_self_filter_margin_m, demos.identify_min_component_px,
-                                    dataclasses.replace(demos.guard, enabled=guard),
+                                    dataclasses.replace(demos.guard, enabled=guard) if robot_checks else
+                                    dataclasses.replace(demos.guard, enabled=guard, occlusion_step_m=0.0,
+                                                        hand_motion_sigma_m=0.0),
                                     demos.robot_self_filter_stride_px)
         rgb, depth, state = frames[0]
         probe = OnlineKeypoints(EncoderBundle(encoder, ReferenceObservation(
@@ -190,8 +193,11 @@ def robot_scene_keypoints(n_frames: int) -> dict:
             keypoints.identify(rgb, depth, np.random.default_rng(t), state, keypoints.last, 0.1)
             ms.append((time.perf_counter() - t0) * 1e3)
         out[f"reidentification_{n_points}"] = stats(ms)
-    for guard in (False, True):
-        keypoints, ms, reidentified = online(1024, guard), [], 0
+    # The guard without and with what it knows of the robot (hand motion prior, robot occlusion).
+    variants = {"track_only": (False, True), "track_and_guard_without_robot_checks": (True, False),
+                "track_and_guard": (True, True)}
+    for name, (guard, robot_checks) in variants.items():
+        keypoints, ms, reidentified = online(1024, guard, robot_checks), [], 0
         for t, (rgb, depth, state) in enumerate(frames):
             before = keypoints.n_reidentifications
             t0 = time.perf_counter()
@@ -199,8 +205,7 @@ def robot_scene_keypoints(n_frames: int) -> dict:
             if t > 0 and keypoints.n_reidentifications == before:
                 ms.append((time.perf_counter() - t0) * 1e3)
             reidentified += keypoints.n_reidentifications - before
-        out["track_and_guard" if guard else "track_only"] = {**(stats(ms) if ms else {}), "goal_ms": 15.0,
-                                                             "steps_with_reidentification": reidentified}
+        out[name] = {**(stats(ms) if ms else {}), "goal_ms": 15.0, "steps_with_reidentification": reidentified}
     return out
 
 

@@ -225,6 +225,8 @@ def test_repro_preprocesses_demonstrations_and_trains_every_method(pipeline_repo
     demos = json.loads((pipeline_repo / "reports" / "metrics" / "demos.json").read_text())
     assert demos["episodes"] == 4 and demos["val_episodes"] == 2 and demos["steps"] == 320
     assert demos["keypoint_error_mean_m"] > 0
+    # Error and validity apart for the true keypoints the camera sees and those the hands hide.
+    assert 0 < demos["keypoint_error_visible_share"] <= 1 and 0 <= demos["keypoint_error_valid_when_visible"] <= 1
     assert (pipeline_repo / "reports" / "figures" / "demos_keypoint_error.png").stat().st_size > 1000
     runs = {}
     for method in ("dexknot", "dp3", "dp"):
@@ -285,6 +287,7 @@ def test_repro_evaluates_every_method_closed_loop(pipeline_repo: Path) -> None:
             cell = metrics["methods"][method][split]["HC"]
             assert cell["trials"] == 1 and cell["ci95_low"] <= cell["success_rate"] <= cell["ci95_high"]
     assert metrics["methods"]["dexknot"]["seen"]["all"]["keypoint_error_m"] > 0
+    assert 0 < metrics["methods"]["dexknot"]["seen"]["all"]["keypoint_seen_share"] <= 1
     trials = json.loads((pipeline_repo / "reports" / "eval.json").read_text())["trials"]
     assert {(t["bag_id"], t["split"]) for t in trials} == {("bag04", "seen"), ("bag08", "unseen")}
     for split in ("seen", "unseen"):

@@ -75,7 +75,8 @@ def test_summary_counts_successes_stages_and_keypoint_error() -> None:
     def trial(method, split, label, success, stages, error=None, grasps=()):
         return {"method": method, "split": split, "deformation": label, "success": success, "unstable": None,
                 "reached": {s: i < stages for i, s in enumerate(("S1", "S2", "S3", "S4"))},
-                "keypoint_error_m": error,
+                "keypoint_error_m": error, "keypoint_error_seen_m": None if error is None else error / 2,
+                "keypoint_seen_share": None if error is None else 0.5,
                 "grasps": [dataclasses.asdict(GraspEvent(step, side, "grasp", handle, 3, 0.01))
                            for step, side, handle in grasps]}
 
@@ -89,6 +90,7 @@ def test_summary_counts_successes_stages_and_keypoint_error() -> None:
     assert seen["VC"]["successes"] == 1 and seen["VC"]["trials"] == 2 and seen["VC"]["success_rate"] == 0.5
     assert seen["all"]["stage_reach"] == {"S1": 1.0, "S2": 0.6667, "S3": 0.3333, "S4": 0.3333}
     assert seen["all"]["keypoint_error_m"] == pytest.approx(0.02)
+    assert seen["all"]["keypoint_error_seen_m"] == pytest.approx(0.01) and seen["all"]["keypoint_seen_share"] == 0.5
     assert seen["VC"]["crossed_first_grasps"] == 1 and seen["TF"]["crossed_first_grasps"] == 0
     assert "keypoint_error_m" not in metrics["methods"]["dp"]["seen"]["VC"]
     assert "unseen" not in metrics["methods"]["dp"]

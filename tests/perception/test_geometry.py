@@ -19,6 +19,7 @@ from dexknot.perception.geometry import (
     drop_small_components,
     farthest_point_sample,
     image_statistical_outliers,
+    keypoint_visibility,
     lift_keypoints,
     lookup_depth,
     transform_points,
@@ -181,6 +182,23 @@ def test_lift_keypoints_and_attach_to_cloud():
     assert index[3] == -1
     far = attach_to_cloud(kp, ok, cloud[2:], max_distance=0.01)[0]
     assert np.all(far == -1)
+
+
+
+def test_keypoint_visibility_sees_the_surface_and_not_what_lies_behind_or_outside() -> None:
+    T = looking_down_camera(0.6, 15.0)
+    depth = render_plane_depth(T, 0.0, SCALE)
+    on_table, _ = lift_keypoints(np.array([[320.0, 240.0], [100.0, 400.0]]), np.ones(2, bool), depth, K, SCALE, T, 2, 3)
+    under_table = on_table[0] - [0.0, 0.0, 0.05]  # 5 cm under the table top: the table hides it
+    above_table = on_table[1] + [0.0, 0.0, 0.05]  # floating in front of the table: nothing returns its depth
+    out_of_view = np.array([5.0, 0.0, 0.0])
+    points = np.stack([on_table[0], on_table[1], under_table, above_table, out_of_view, np.full(3, np.nan)])
+    seen = keypoint_visibility(points, depth, K, SCALE, T, window_radius=2, tolerance_m=0.015)
+    assert seen.tolist() == [True, True, False, False, False, False]
+    # The tolerance is what separates a seen point from a hidden one.
+    assert keypoint_visibility(under_table[None], depth, K, SCALE, T, window_radius=2, tolerance_m=0.1).all()
+    # A hole in the depth image sees nothing.
+    assert not keypoint_visibility(on_table[:1], np.zeros_like(depth), K, SCALE, T, 2, 0.015).any()
 
 
 def test_drop_small_components_keeps_large_areas_and_thin_long_ones() -> None:

@@ -152,3 +152,45 @@ def test_a_keypoint_off_its_handle_is_rejected_by_its_neighbours(tmp_path: Path)
     n_far, n_valid = online.stretched(positions, valid)
     np.testing.assert_array_equal(np.flatnonzero(n_far), [1, 2, 3])
     assert n_far[2] == n_valid[2] == 2, "both neighbours disagree with 2: it is the wrong one"
+
+
+def test_a_keypoint_behind_the_robot_is_invalid_carried_and_not_reidentified(tmp_path: Path) -> None:
+    online = guarded(tmp_path, True, RobotParams())
+    episode = make_episode(2, seed=0)
+    state = np.zeros(26)
+    online.step(episode.head_rgb[0], episode.head_depth[0], np.random.default_rng(0), state)
+    online.self_filter.pose(state)
+    box_min, box_max = np.asarray(SMALL_IDENTIFY_CLOUD.workspace_min), np.asarray(SMALL_IDENTIFY_CLOUD.workspace_max)
+    centres = online.self_filter.data.geom_xpos[online.self_filter.geoms]
+    centre = centres[np.flatnonzero(np.all((centres >= box_min) & (centres <= box_max), axis=1))[0]]
+    origin = np.asarray(CAMERA_TO_BASE, np.float64)[:3, 3]
+    behind = centre + 0.1 * (centre - origin) / np.linalg.norm(centre - origin)  # 10 cm past a robot geom
+    online.last[0] = behind
+    found = online.step(episode.head_rgb[1], episode.head_depth[1], np.random.default_rng(0), state)
+    assert online.hidden[0], "the sight line to where keypoint 0 should be passes through the robot"
+    assert not found.valid[0] and found.confidence[0] == 0.0 and not found.reidentified[0]
+    np.testing.assert_allclose(found.positions[0], behind)
+    assert found.valid[~online.hidden].all(), "the others are tracked as before"
+
+
+def test_a_lost_keypoint_moves_with_the_closed_hand_that_holds_it(tmp_path: Path) -> None:
+    from dexknot.core.joints import joint_slice
+    from dexknot.sim.grasp import hand_command
+
+    online = guarded(tmp_path, True, RobotParams())
+    episode = make_episode(1, seed=0)
+    state = np.zeros(26)
+    for side in ("left", "right"):
+        state[joint_slice(side, "hand")] = hand_command(1.0)
+    online.step(episode.head_rgb[0], episode.head_depth[0], np.random.default_rng(0), state)
+    held_at = online.self_filter.arms.pinch(state)["right"]
+    online.last[0] = held_at
+    online.hand_motion.predict(online.last, state)  # the hands' positions at this keypoint state
+    moved = state.copy()
+    moved[joint_slice("right", "arm").start] += 0.3
+    no_depth = np.zeros_like(episode.head_depth[0])
+    found = online.step(episode.head_rgb[0], no_depth, np.random.default_rng(0), moved)
+    assert not found.valid.any(), "no depth: nothing is seen"
+    carried_to = online.self_filter.arms.pinch(moved)["right"]
+    assert np.linalg.norm(carried_to - held_at) > 0.01
+    np.testing.assert_allclose(found.positions[0], carried_to, atol=1e-9)

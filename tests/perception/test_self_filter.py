@@ -120,3 +120,26 @@ def test_the_strided_mask_keeps_the_bag_and_no_more_of_the_robot(self_filter, ro
     assert near_robot[lost].all()
     with pytest.raises(ValueError, match="stride_px"):
         RobotSelfFilter(RobotParams(), margin_m=0.02, stride_px=0)
+
+
+def test_the_robot_hides_what_lies_behind_it_from_the_camera(self_filter) -> None:
+    state = home_posture(RobotParams())
+    self_filter.pose(state)
+    palm = self_filter.data.body("right_palm").xpos.copy()
+    camera = palm + [0.0, 0.0, 0.6]  # straight above the right palm
+    below_palm = palm - [0.0, 0.0, 0.1]
+    beside = palm + [0.3, 0.3, -0.1]
+    hidden = self_filter.hides(np.stack([below_palm, beside, np.full(3, np.nan)]), state, camera, 0.01, 0.02)
+    assert hidden.tolist() == [True, False, False]
+    # A point 1 cm under the palm's surface as the camera sees it (a handle the fingers touch) is hidden only
+    # when the last skip_m of its sight line are tested too.
+    height = np.linspace(0.1, 0.0, 201)
+    line = palm + height[:, None] * [0.0, 0.0, 1.0]
+    surface = height[np.flatnonzero(self_filter.signed_distance(line) < 0)[0]]
+    held = palm + [0.0, 0.0, surface - 0.01]
+    assert self_filter.hides(held[None], state, camera, 0.005, 0.0).all()
+    assert not self_filter.hides(held[None], state, camera, 0.005, 0.02).any()
+    # Swinging the arm away clears the sight line.
+    moved = state.copy()
+    moved[joint_slice("right", "arm").start] += 0.8
+    assert not self_filter.hides(below_palm[None], moved, camera, 0.01, 0.02).any()

@@ -78,7 +78,12 @@ def test_ground_truth_source_is_exact_and_error_report_sees_it(demo_root: Path,
     truth = np.concatenate([make_episode(N_STEPS, seed=i).keypoints_3d_gt for i in range(N_EPISODES)])
     np.testing.assert_allclose(store.data["keypoints"][:], truth, atol=1e-6)
     assert report["keypoint_error"]["mean_m"] < 1e-6
+    # The camera looks down on the blob's top, where its keypoints lie: it sees them, and all are valid.
+    assert report["keypoint_error"]["visible_share"] > 0.9
+    assert report["keypoint_error"]["valid_when_visible"] == 1.0 and report["keypoint_error"]["visible_mean_m"] < 1e-6
     tracked_error = tracked[0]["keypoint_error"]
+    assert tracked_error["visible_share"] == report["keypoint_error"]["visible_share"], "visibility is the truth's"
+    assert len(tracked_error["visible_curve"]) == 20
     assert tracked_error["n_episodes"] == N_EPISODES and len(tracked_error["curve_m"]) == 20
     assert tracked_error["mean_m"] > 0.001, "an untrained encoder does not find the true keypoints"
 

@@ -246,20 +246,37 @@ class KeypointGuardParams:
                                      "demonstrations stale entries 58 -> 18 %, mean error 15.2 -> 10.0 cm; "
                                      "docs/results.md); false: the paper's identify-then-track, a lost keypoint "
                                      "holds its last value")
-    max_step_m: float = param(0.05, min=0.0, max=1.0,
-                              help="a tracked keypoint that moved farther than this per step since it was last "
-                                   "valid is implausible (m; the handles move a few cm per control step)")
+    max_step_m: float = param(0.02, min=0.0, max=1.0,
+                              help="a tracked keypoint farther than this per step since it was last valid from "
+                                   "where the closed hands carried it is implausible (m; 2 instead of 5 cm, with "
+                                   "local_radius_m 5 instead of 10 cm and hand_motion_sigma_m 8 instead of 6 cm: "
+                                   "9.2 -> 8.7 cm mean error along the demonstrations, docs/results.md)")
     neighbour_stretch: float = param(0.5, min=0.0, max=100.0,
                                      help="a keypoint farther from a valid neighbour on its handle than (1 + this) "
                                           "times their distance in the reference is implausible (handles bend but "
                                           "do not stretch); tracked: when it fails every valid neighbour (>= 2), "
                                           "re-identified: when it fails any")
-    local_radius_m: float = param(0.1, min=0.0, max=10.0,
+    local_radius_m: float = param(0.05, min=0.0, max=10.0,
                                   help="a lost keypoint is re-identified among the cloud points this close to where "
-                                       "it was last valid (m; none there: the whole cloud); 0 = the whole cloud")
+                                       "the hands carried it since it was last valid (m; none there: the whole "
+                                       "cloud); 0 = the whole cloud")
     reidentify_every: int = param(3, min=1, max=10000,
                                   help="least steps between two re-identifications while a keypoint is lost "
                                        "(amortises the encoder's cost over the control steps)")
+    occlusion_step_m: float = param(0.01, min=0.0, max=1.0,
+                                    help="a keypoint whose sight line from the camera passes through the robot "
+                                         "model (sampled every this many m) is hidden: not valid, carried by the "
+                                         "hands, not re-identified, and the tracker drops what it followed there "
+                                         "(needs the robot self-filter); 0 = off")
+    occlusion_skip_m: float = param(0.02, min=0.0, max=1.0,
+                                    help="the last stretch of the sight line before the keypoint that is not tested "
+                                         "(m): a hand holding a handle touches it without hiding it")
+    hand_motion_sigma_m: float = param(0.08, min=0.0, max=10.0,
+                                       help="reach of a closed hand's motion along the handle it holds (m): between "
+                                            "steps each keypoint moves with the closed pinches by a Gaussian weight "
+                                            "of its distance to them, so a lost keypoint is carried, not held, and "
+                                            "the step check starts from there (needs the robot model; "
+                                            "dexknot.perception.hand_motion); 0 = off, hold the last value")
 
 
 def _track_cloud() -> CloudParams:

@@ -68,6 +68,11 @@ class DemosParams:
                                    help="joint values this far beyond the limits are still accepted (rad)")
     error_thresholds_m: list[float] = param([0.02, 0.05], min=0.0, max=1.0,
                                             help="keypoint errors reported as shares within these (m)")
+    visibility_tolerance_m: float = param(0.015, min=0.0, max=1.0,
+                                          help="a true keypoint counts as seen by the camera when a depth return "
+                                               "within the lifting window of its pixel lies this close to its depth "
+                                               "(m; the error and the validity signal are reported for seen and "
+                                               "hidden keypoints apart; synthetic episodes only)")
     workers: int = param(0, min=0, help="parallel processes; 0 = all cores")
     compression_level: int = param(3, min=1, max=22, help="zstd level of the replay store")
     chunk_steps: int = param(64, min=1, max=100000, help="steps per zarr chunk of the replay store")

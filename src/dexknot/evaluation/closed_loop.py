@@ -42,8 +42,10 @@ from dexknot.config import EvaluateParams, ExpertScriptParams, KnotParams, Param
 from dexknot.config.policy import METHODS
 from dexknot.core.errors import DexKnotError
 from dexknot.core.joints import JOINT_LIMITS
+from dexknot.core.keypoints import N_KEYPOINTS
 from dexknot.core.parallel import n_workers, run_tasks
 from dexknot.core.seeds import stage_seed
+from dexknot.perception.geometry import keypoint_visibility
 from dexknot.perception.online_keypoints import Camera, KeypointPerceptionError, OnlineKeypoints
 from dexknot.policy.closed_loop_inputs import diffusion_generator, limit_actions, policy_field
 from dexknot.policy.diffusion_policy import VALIDITY_FIELD
@@ -185,6 +187,8 @@ class PolicyCommander:
             self.online = OnlineKeypoints(load_identifier(perception.encoder_checkpoint, perception.reference),
                                           self.camera, perception.keypoint_settings())
         self.keypoint_errors: list[float] = []
+        self.seen_keypoint_errors: list[float] = []  # (m) of each true keypoint the camera saw, all steps
+        self.keypoints_seen: list[int] = []  # how many true keypoints the camera saw, per step
         self._observation: dict[str, np.ndarray] = {}
         self.controller = RecedingHorizonController(chunk_policy, lambda step: self._observation, horizon=horizon,
                                                     n_action_steps=n_action_steps, n_obs_steps=n_obs_steps,
@@ -209,8 +213,16 @@ class PolicyCommander:
             except KeypointPerceptionError as exc:
                 raise EvaluationError(f"{self.trial_id}: {exc} (demos.identify_cloud)") from exc
         if "keypoints" in obs:
-            self.keypoint_errors.append(float(np.linalg.norm(obs["keypoints"] - observation.keypoints_gt,
-                                                             axis=1).mean()))
+            errors = np.linalg.norm(obs["keypoints"] - observation.keypoints_gt, axis=1)
+            self.keypoint_errors.append(float(errors.mean()))
+            if self.camera is not None and perception is not None:
+                # What the camera sees of the true keypoints: the error there is what perception can be held to.
+                seen = keypoint_visibility(observation.keypoints_gt, observation.depth, self.camera.intrinsics,
+                                           self.camera.depth_scale, self.camera.camera_to_base,
+                                           perception.keypoints.depth_window_radius, perception.visibility_tolerance_m)
+                self.keypoints_seen.append(int(seen.sum()))
+                if seen.any():
+                    self.seen_keypoint_errors.extend(errors[seen].tolist())
         return obs
 
     def command(self, observation: StepObservation) -> np.ndarray:
@@ -322,6 +334,10 @@ def run_trial(spec: TrialSpec, ctx: EvalContext, record: bool | None = None) -> 
                              render=spec.method in TRAINED_METHODS or record)
     commander = episode.commander
     result = trial_result(spec, episode, commander.keypoint_errors, time.perf_counter() - start)
+    if isinstance(commander, PolicyCommander) and commander.keypoints_seen:
+        seen = commander.seen_keypoint_errors
+        result["keypoint_error_seen_m"] = float(np.mean(seen)) if seen else None
+        result["keypoint_seen_share"] = float(np.mean(commander.keypoints_seen)) / N_KEYPOINTS
     if isinstance(commander, PolicyCommander):
         result["controller"] = {k: v for k, v in commander.controller.report.summary().items()
                                 if k != "over_budget_steps"}

@@ -5,7 +5,11 @@ metrics of ``reports/metrics/eval.json``::
 
     {"methods": {method: {split: {state | "all": {"successes", "trials", "success_rate",
       "ci95_low", "ci95_high", "stage_reach": {"S1".."S4": rate}, "unstable", "crossed_first_grasps",
-      "keypoint_error_m" (DexKnot only)}}}}}
+      "keypoint_error_m", "keypoint_error_seen_m", "keypoint_seen_share" (DexKnot only)}}}}}
+
+``keypoint_error_seen_m`` is the mean error of the true keypoints the head camera saw
+(:func:`dexknot.perception.geometry.keypoint_visibility`) and ``keypoint_seen_share`` the share
+of them it saw: the arms and hands hide about half of them along an episode.
 
 ``crossed_first_grasps`` counts the trials in which a hand's first weld took the other side's handle
 (the trials' ``grasps`` logs, :func:`dexknot.sim.grasp.first_grasps`): every demonstrated plan opens
@@ -67,9 +71,10 @@ def success_cell(results: Sequence[Mapping[str, Any]]) -> dict[str, Any]:
                                             for s in STAGES},
                             "unstable": sum(r["unstable"] is not None for r in results),
                             "crossed_first_grasps": sum(_crossed_first_grasp(r["grasps"]) for r in results)}
-    errors = [r["keypoint_error_m"] for r in results if r.get("keypoint_error_m") is not None]
-    if errors:
-        cell["keypoint_error_m"] = round(float(np.mean(errors)), 5)
+    for key in ("keypoint_error_m", "keypoint_error_seen_m", "keypoint_seen_share"):
+        values = [r[key] for r in results if r.get(key) is not None]
+        if values:
+            cell[key] = round(float(np.mean(values)), 5)
     return cell
 
 

@@ -484,6 +484,45 @@ def lift_keypoints(
     return out, ok
 
 
+def keypoint_visibility(
+    keypoints: np.ndarray,
+    depth: np.ndarray,
+    intrinsics: Intrinsics,
+    depth_scale: float,
+    camera_to_base: np.ndarray,
+    window_radius: int,
+    tolerance_m: float,
+) -> np.ndarray:
+    """Which known 3-D keypoints the camera sees: the ground truth of a validity signal.
+
+    A keypoint is seen when it projects into the image and some depth return within
+    ``window_radius`` pixels of its projection lies within ``tolerance_m`` of its own depth;
+    otherwise something is in front of it (an arm, a hand, the bag) or it is out of view.
+
+    Args:
+        keypoints: (N, 3) base-frame metres (e.g. the simulator's true keypoints; NaN: not seen).
+        depth, intrinsics, depth_scale, camera_to_base: as in :func:`build_cloud`.
+
+    Returns:
+        (N,) bool.
+    """
+    pts = np.asarray(keypoints, dtype=np.float64).reshape(-1, 3)
+    finite = np.isfinite(pts).all(axis=1)
+    cam = transform_points(np.linalg.inv(_check_transform(camera_to_base)), np.where(finite[:, None], pts, 0.0))
+    z = cam[:, 2]
+    ahead = finite & (z > 0)
+    safe_z = np.where(ahead, z, 1.0)
+    u = np.round(intrinsics.fx * cam[:, 0] / safe_z + intrinsics.cx).astype(np.int64)
+    v = np.round(intrinsics.fy * cam[:, 1] / safe_z + intrinsics.cy).astype(np.int64)
+    height, width = depth.shape
+    seen = np.zeros(len(pts), bool)
+    for k in np.flatnonzero(ahead & (u >= 0) & (u < width) & (v >= 0) & (v < height)):
+        window = depth[max(v[k] - window_radius, 0):v[k] + window_radius + 1,
+                       max(u[k] - window_radius, 0):u[k] + window_radius + 1].astype(np.float64) * depth_scale
+        seen[k] = bool(np.any((window > 0) & (np.abs(window - z[k]) <= tolerance_m)))
+    return seen
+
+
 def attach_to_cloud(
     keypoints: np.ndarray, valid: np.ndarray, cloud_points: np.ndarray, max_distance: float
 ) -> tuple[np.ndarray, np.ndarray]:

@@ -10,9 +10,14 @@ forward-backward and appearance checks, then in 3-D the identification box, the 
 arms and hands (the robot model at the step's joint state), the step length and the distance
 to its neighbours on the handle (against the reference; handles bend, they do not stretch); a lost or
 implausible keypoint is re-identified by the encoder on the current cloud (amortised: at most
-every ``reidentify_every`` steps) and the tracker restarts it there. A keypoint that cannot be
-found at a step keeps its last value and is marked invalid (confidence 0), so the policy
-always gets finite input; every keypoint carries a confidence in [0, 1] (:class:`KeypointStep`).
+every ``reidentify_every`` steps) and the tracker restarts it there. With the robot model, two
+more checks use what the robot knows of itself: between steps every keypoint is carried by the
+closed hands that hold it (:mod:`dexknot.perception.hand_motion`), and a keypoint whose sight
+line from the camera to where it was carried passes through the arms or hands is hidden
+(:meth:`~dexknot.perception.self_filter.RobotSelfFilter.hides`): whatever the tracker follows
+there is the hand, so it is not valid and not re-identified until it comes out. A keypoint that
+cannot be found at a step keeps its carried value and is marked invalid (confidence 0), so the
+policy always gets finite input; every keypoint carries a confidence in [0, 1] (:class:`KeypointStep`).
 With ``robot`` settings the identification cloud leaves out the robot's own arms and hands
 (:class:`dexknot.perception.self_filter.RobotSelfFilter` at the step's joint state): the
 encoder only ever saw bags.
@@ -31,11 +36,13 @@ from dexknot.core.keypoints import KEYPOINTS_PER_HANDLE, N_KEYPOINTS
 from dexknot.correspondence.bundle import EncoderBundle
 from dexknot.perception.backends import make_point_tracker
 from dexknot.perception.geometry import box_pixels, drop_small_components, lift_keypoints, pixel_mask
+from dexknot.perception.hand_motion import HandMotionPrior
 from dexknot.perception.identification_cloud import check_cloud_settings, identification_cloud
 # Imported with this module, not at the first episode start: mujoco imports PyOpenGL (MUJOCO_GL=egl), which keeps
 # the traceback of an optional import that failed; its frames reach, through f_back, whatever ran the import:
 # in the runtime, the first session's episode start, so that session outlived its connection.
 from dexknot.perception.self_filter import RobotSelfFilter
+from dexknot.robot.model import PosedArms
 
 ONLINE_SOURCES = ("track", "reidentify")
 
@@ -77,7 +84,7 @@ class KeypointStep:
     """One step of keypoints.
 
     Attributes:
-        positions: (10, 3) float64 metres, base frame (the last value held where invalid).
+        positions: (10, 3) float64 metres, base frame (where invalid: the last value, carried by the closed hands).
         valid: (10,) bool, found at this step (tracked and passing the guard, or identified reliably).
         reliable: (10,) bool similarity-above-threshold flags of the first identification (on that
             step and in ``reidentify`` mode; else None).
@@ -119,12 +126,19 @@ class OnlineKeypoints:
         if settings.robot is not None and settings.self_filter_margin_m > 0:
             self.self_filter = RobotSelfFilter(settings.robot, settings.self_filter_margin_m,
                                                settings.self_filter_stride_px)
+        self.hand_motion = None
+        guard = settings.guard
+        if (settings.robot is not None and settings.source == "track" and guard.enabled
+                and guard.hand_motion_sigma_m > 0):
+            arms = self.self_filter.arms if self.self_filter is not None else PosedArms(settings.robot)
+            self.hand_motion = HandMotionPrior(arms, settings.robot.grasp_close, guard.hand_motion_sigma_m)
         self.last = np.full((N_KEYPOINTS, 3), np.nan)
         self.started = False
         self.since_valid = np.zeros(N_KEYPOINTS, np.int64)  # steps since each keypoint was last valid
         self.since_reidentify = 0
         self.n_reidentifications = 0
         self.tracker_pixels = np.zeros((N_KEYPOINTS, 2), np.float32)  # the tracker's latest (10, 2) pixels
+        self.hidden = np.zeros(N_KEYPOINTS, bool)  # (10,) behind the robot at this step (guard.occlusion_step_m)
 
     def identification_mask(self, depth: np.ndarray, state: np.ndarray | None) -> np.ndarray | None:
         """(H, W) uint8 mask of the workspace-box pixels off the robot, in components of at least
@@ -241,7 +255,8 @@ class OnlineKeypoints:
         self.since_reidentify = 0
         lost = ~valid
         # No step limit for a re-identification: the keypoint may have moved while it was hidden.
-        take = lost & reliable & self.plausible(found, np.isfinite(found).all(axis=1), state, check_step=False)
+        take = lost & ~self.hidden & reliable & self.plausible(found, np.isfinite(found).all(axis=1), state,
+                                                               check_step=False)
         # A re-identified keypoint must sit on its handle next to the keypoints found valid (tracked).
         for i in np.flatnonzero(take):
             trial = valid.copy()
@@ -276,16 +291,29 @@ class OnlineKeypoints:
         """
         reliable = None
         reidentified = np.zeros(N_KEYPOINTS, bool)
+        if self.hand_motion is not None:
+            if state is None:
+                raise ValueError("OnlineKeypoints: the hand motion prior needs the joint state (26,) of the frame")
+            # From here on "last" is where the hands carried each keypoint: the step check, the held value of a
+            # lost keypoint and the centre of its re-identification.
+            self.last = self.hand_motion.predict(self.last, state)
+        guard = self.settings.guard
+        self.hidden = np.zeros(N_KEYPOINTS, bool)
+        if self.started and self.tracker is not None and guard.enabled and guard.occlusion_step_m > 0 \
+                and self.self_filter is not None and state is not None:
+            # Where the keypoint should be is behind the robot: what the tracker follows there is the hand.
+            self.hidden = self.self_filter.hides(self.last, state, self.camera.camera_to_base[:3, 3],
+                                                 guard.occlusion_step_m, guard.occlusion_skip_m)
         if self.settings.source == "reidentify" or not self.started:
             positions, valid, reliable, confidence = self._first_step(rgb, depth, rng, state)
         else:
             pixels, visible = self.tracker.step(rgb, depth, None)
             self.tracker_pixels = pixels
-            kp, cam, guard = self.settings.keypoints, self.camera, self.settings.guard
+            kp, cam = self.settings.keypoints, self.camera
             positions, valid = lift_keypoints(pixels, visible, depth, cam.intrinsics, cam.depth_scale,
                                               cam.camera_to_base, kp.depth_window_radius, kp.depth_min_valid)
             if guard.enabled:
-                checked = self.plausible(positions, valid, state)
+                checked = self.plausible(positions, valid, state) & ~self.hidden
                 # A tracked keypoint off its handle: far from every valid neighbour (two needed to tell
                 # which of a stretched pair is wrong).
                 n_far, n_valid = self.stretched(positions, checked)

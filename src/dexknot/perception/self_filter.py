@@ -118,6 +118,33 @@ class RobotSelfFilter:
         self.pose(state)
         return self.signed_distance(points, cutoff=self.margin_m) < self.margin_m
 
+    def hides(self, points: np.ndarray, state: np.ndarray, camera_origin: np.ndarray, step_m: float,
+              skip_m: float) -> np.ndarray:
+        """(N,) bool: the robot at ``state`` (26,) lies between the camera at ``camera_origin`` (3,) and
+        each base-frame point (N, 3) (NaN rows: False).
+
+        The sight line is sampled every ``step_m`` (m) and a sample inside a robot geom hides the
+        point; the last ``skip_m`` (m) before the point are not tested, since a hand that holds a
+        handle touches it there without hiding it. With the true keypoints of the simulated
+        demonstrations this finds 92 % of the hidden ones and 93 % of those it flags are hidden
+        (docs/results.md, "Demonstration keypoints")."""
+        points = np.asarray(points, float).reshape(-1, 3)
+        finite = np.isfinite(points).all(axis=1)
+        hidden = np.zeros(len(points), bool)
+        if not finite.any():
+            return hidden
+        self.pose(state)
+        origin = np.asarray(camera_origin, float)
+        ray = points[finite] - origin
+        length = np.linalg.norm(ray, axis=1)
+        n_samples = max(2, int(np.ceil(length.max() / step_m)))
+        fraction = np.linspace(0.0, 1.0, n_samples)
+        samples = origin + fraction[None, :, None] * ray[:, None, :]
+        tested = (1.0 - fraction[None]) * length[:, None] > skip_m
+        inside = self.signed_distance(samples.reshape(-1, 3), cutoff=0.0).reshape(samples.shape[:2]) < 0.0
+        hidden[finite] = (inside & tested).any(axis=1)
+        return hidden
+
     def background_mask(self, depth: np.ndarray, intrinsics: Intrinsics, depth_scale: float,
                         camera_to_base: np.ndarray, state: np.ndarray, box_min: np.ndarray,
                         box_max: np.ndarray) -> np.ndarray:

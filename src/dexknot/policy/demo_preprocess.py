@@ -43,7 +43,7 @@ from dexknot.core.errors import DexKnotError
 from dexknot.core.keypoints import N_KEYPOINTS
 from dexknot.io.demo_episode import DemoEpisodeFile
 from dexknot.io.demo_store import normalizer_stats, write_demo_store
-from dexknot.perception.geometry import build_cloud
+from dexknot.perception.geometry import build_cloud, keypoint_visibility
 from dexknot.perception.identification_cloud import IdentificationCloudError
 from dexknot.perception.online_keypoints import Camera, KeypointPerceptionError, KeypointSettings, OnlineKeypoints
 
@@ -78,6 +78,7 @@ class EpisodeInputs:
     min_component_px: int = 0
     guard: KeypointGuardParams = field(default_factory=KeypointGuardParams)
     self_filter_stride_px: int = 1
+    visibility_tolerance_m: float = 0.015
 
     def keypoint_settings(self) -> KeypointSettings:
         """The online keypoint settings of these inputs."""
@@ -96,6 +97,7 @@ class EpisodeResult:
     keypoint_error: np.ndarray | None
     warnings: list[str] = field(default_factory=list)
     seconds: float = 0.0
+    visible: np.ndarray | None = None  # (T, 10) bool: the true keypoint seen by the camera (with ground truth)
 
 
 def load_identifier(encoder_checkpoint: str, reference: str) -> Any:
@@ -206,16 +208,21 @@ def preprocess_episode(path: str | Path, inputs: EpisodeInputs) -> EpisodeResult
                   "pointcloud": np.zeros((n, inputs.policy_cloud.n_points, 3), np.float32),
                   "image": np.zeros((n, height, width, 3), np.uint8)}
         source = _KeypointSource(episode, inputs, episode_id)
+        truth = episode.keypoints_3d_gt
+        visible = None if truth is None else np.zeros((n, N_KEYPOINTS), bool)
         bad_clouds = []
         for t in range(n):
             rgb, depth = episode.rgb(t), episode.depth(t)
             arrays["keypoints"][t], arrays["keypoints_valid"][t] = source.step(t, rgb, depth)
+            if visible is not None:
+                visible[t] = keypoint_visibility(truth[t], depth, meta.intrinsics, meta.depth_scale,
+                                                 meta.camera_to_base, inputs.keypoints.depth_window_radius,
+                                                 inputs.visibility_tolerance_m)
             cloud = policy_cloud(depth, meta.intrinsics, meta.depth_scale, meta.camera_to_base, inputs, episode_id, t)
             arrays["pointcloud"][t] = cloud.points
             if not cloud.valid:
                 bad_clouds.append(t)
             arrays["image"][t] = policy_image(rgb, inputs)
-        truth = episode.keypoints_3d_gt
     warnings = list(source.warnings)
     if bad_clouds:
         warnings.append(f"DP3 cloud below demos.policy_cloud.min_points in {len(bad_clouds)} of {n} steps "
@@ -225,7 +232,7 @@ def preprocess_episode(path: str | Path, inputs: EpisodeInputs) -> EpisodeResult
     info = {"episode_id": episode_id, "bag_id": meta.bag_id, "deformation": meta.deformation,
             "success": meta.success, "n_steps": n, "source_file": path.name,
             "keypoint_invalid_share": round(invalid_share, 4)}
-    return EpisodeResult(episode_id, info, arrays, error, warnings, time.perf_counter() - start)
+    return EpisodeResult(episode_id, info, arrays, error, warnings, time.perf_counter() - start, visible)
 
 
 def _init_worker() -> None:
@@ -250,7 +257,11 @@ def keypoint_error_report(results: Sequence[EpisodeResult], thresholds_m: Sequen
 
     Returns ``{"n_episodes", "mean_m", "median_m", "first_frame_mean_m", "within_<t>cm",
     "per_deformation": {label: mean_m}, "curve_m": [mean error per progress bin]}``, or
-    ``{"n_episodes": 0}`` without ground truth.
+    ``{"n_episodes": 0}`` without ground truth. With the true keypoints' visibility
+    (:attr:`EpisodeResult.visible`) also ``"visible_share"`` and, for the ``visible`` and the
+    ``hidden`` keypoints apart, ``"<part>_mean_m"``, ``"<part>_median_m"``, ``"<part>_within_<t>cm"``
+    and ``"valid_when_<part>"``: how often the validity signal the policy gets says valid (it should
+    for a seen keypoint, and cannot be trusted where it does for a hidden one).
     """
     with_truth = [r for r in results if r.keypoint_error is not None]
     if not with_truth:
@@ -261,6 +272,17 @@ def keypoint_error_report(results: Sequence[EpisodeResult], thresholds_m: Sequen
         "first_frame_mean_m": float(np.mean([r.keypoint_error[0].mean() for r in with_truth]))}
     for threshold in thresholds_m:
         out[f"within_{threshold * 100:g}cm"] = float((errors <= threshold).mean())
+    if all(r.visible is not None for r in with_truth):
+        visible = np.concatenate([r.visible.ravel() for r in with_truth])
+        valid = np.concatenate([r.arrays["keypoints_valid"].ravel() for r in with_truth])
+        out["visible_share"] = float(visible.mean())
+        for part, where in (("visible", visible), ("hidden", ~visible)):
+            if where.any():
+                out[f"{part}_mean_m"] = float(errors[where].mean())
+                out[f"{part}_median_m"] = float(np.median(errors[where]))
+                for threshold in thresholds_m:
+                    out[f"{part}_within_{threshold * 100:g}cm"] = float((errors[where] <= threshold).mean())
+                out[f"valid_when_{part}"] = float(valid[where].mean())
     labels = sorted({r.info["deformation"] for r in with_truth})
     out["per_deformation"] = {label: float(np.mean([r.keypoint_error.mean() for r in with_truth
                                                     if r.info["deformation"] == label])) for label in labels}
@@ -269,6 +291,10 @@ def keypoint_error_report(results: Sequence[EpisodeResult], thresholds_m: Sequen
     curves = [np.interp(centres, (np.arange(len(r.keypoint_error)) + 0.5) / len(r.keypoint_error),
                         r.keypoint_error.mean(axis=1)) for r in with_truth]
     out["curve_m"] = [float(v) for v in np.mean(curves, axis=0)]
+    if "visible_share" in out:
+        seen = [np.interp(centres, (np.arange(len(r.visible)) + 0.5) / len(r.visible), r.visible.mean(axis=1))
+                for r in with_truth]
+        out["visible_curve"] = [float(v) for v in np.mean(seen, axis=0)]
     return out
 
 
@@ -286,11 +312,20 @@ def plot_keypoint_error(report: dict[str, Any], keypoint_source: str, path: str 
     if report.get("n_episodes", 0):
         curve = np.asarray(report["curve_m"]) * 100
         progress = (np.arange(CURVE_BINS) + 0.5) / CURVE_BINS
-        ax.plot(progress, curve, marker=".")
+        ax.plot(progress, curve, marker=".", label="mean keypoint error")
         ax.set_xlabel("episode progress")
         ax.set_ylabel("mean keypoint error (cm)")
         ax.set_ylim(bottom=0)
         ax.grid(alpha=0.3)
+        if "visible_curve" in report:
+            # What the camera can still see bounds what any perception can get right: drawn beside the error.
+            share = ax.twinx()
+            share.plot(progress, 100 * np.asarray(report["visible_curve"]), color="tab:orange", marker=".",
+                       label="true keypoints seen by the camera")
+            share.set_ylabel("true keypoints seen by the camera (%)")
+            share.set_ylim(0, 100)
+            lines = ax.get_lines() + share.get_lines()
+            ax.legend(lines, [line.get_label() for line in lines], loc="upper left", fontsize=8)
     else:
         ax.text(0.5, 0.5, "no ground truth in the demonstrations", ha="center", va="center")
         ax.set_axis_off()
@@ -311,7 +346,8 @@ def episode_inputs(params: DemosParams, tracker: TrackerParams, keypoints: Keypo
                          limit_tolerance=params.limit_tolerance, skip_failed=params.skip_failed, seed=seed,
                          robot=robot, self_filter_margin_m=params.robot_self_filter_margin_m,
                          min_component_px=params.identify_min_component_px, guard=params.guard,
-                         self_filter_stride_px=params.robot_self_filter_stride_px)
+                         self_filter_stride_px=params.robot_self_filter_stride_px,
+                         visibility_tolerance_m=params.visibility_tolerance_m)
 
 
 def discover_episodes(demos_dir: str | Path) -> list[Path]:

@@ -50,6 +50,16 @@ FINGER_RADIUS = 0.008
 COLLIDING_FINGERS = ("index", "thumb")
 # Full pinch posture (rad) of thumb yaw, thumb flex, index: where the IK pinch point is defined.
 PINCH_POSTURE = {"thumb_yaw": 0.4, "thumb_flex": 0.3, "index": 1.0}
+_PINCH_INDEX = HAND_JOINTS.index("index")
+_PINCH_THUMB_FLEX = HAND_JOINTS.index("thumb_flex")
+
+
+def pinch_closure(command: np.ndarray, side: str) -> float:
+    """Pinch closure of one hand from a (26,) joint command or state (rad): 0 open, 1 = tips meet (can exceed 1)."""
+    hand = np.asarray(command)[joint_slice(side, "hand")]
+    index, thumb = hand[_PINCH_INDEX] / PINCH_POSTURE["index"], hand[_PINCH_THUMB_FLEX] / PINCH_POSTURE["thumb_flex"]
+    return float(min(index, thumb))
+
 
 
 def dh_transform(theta: float, d: float, a: float, alpha: float) -> np.ndarray:

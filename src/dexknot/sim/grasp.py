@@ -29,18 +29,12 @@ import mujoco
 import numpy as np
 
 from dexknot.config import RobotParams
-from dexknot.core.joints import HAND_JOINTS, SIDES, joint_slice
-from dexknot.robot.model import PINCH_POSTURE
+from dexknot.core.joints import HAND_JOINTS, SIDES
+from dexknot.robot.model import PINCH_POSTURE, pinch_closure
 from dexknot.sim.bag_model import HANDLES
 
 _INDEX = HAND_JOINTS.index("index")
 _THUMB_FLEX = HAND_JOINTS.index("thumb_flex")
-
-
-def pinch_closure(command: np.ndarray, side: str) -> float:
-    """Pinch closure of one hand from a (26,) joint command (rad): 0 open, 1 = tips meet (can exceed 1)."""
-    hand = np.asarray(command)[joint_slice(side, "hand")]
-    return float(min(hand[_INDEX] / PINCH_POSTURE["index"], hand[_THUMB_FLEX] / PINCH_POSTURE["thumb_flex"]))
 
 
 def hand_command(closure: float) -> np.ndarray:

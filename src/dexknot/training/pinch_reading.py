@@ -5,7 +5,7 @@ reaches the rope it must pinch, and in this task a pinch 3 cm off takes the othe
 (docs/results.md, "Sample prediction"). This reading does, for every demonstration and hand:
 
 1. ``t``: the first step whose demonstrated joint command closes the pinch to ``robot.grasp_close``
-   (the grasp rule's threshold, :func:`dexknot.sim.grasp.pinch_closure`); a hand that never
+   (the grasp rule's threshold, :func:`dexknot.robot.model.pinch_closure`); a hand that never
    closes is skipped.
 2. The policy plans from the demonstration's own observations at the step where the receding-
    horizon controller last replanned before ``t`` (``n_action_steps * floor(t / n_action_steps)``),
@@ -32,8 +32,7 @@ from dexknot.core.joints import SIDES
 from dexknot.io.demo_store import DemoStore
 from dexknot.policy.diffusion_policy import DiffusionPolicy
 from dexknot.policy.windows import WindowDataset
-from dexknot.robot.model import PosedArms
-from dexknot.sim.grasp import pinch_closure
+from dexknot.robot.model import PosedArms, pinch_closure
 
 __all__ = ["closing_step", "pinch_reading"]
 
