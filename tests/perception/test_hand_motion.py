@@ -9,8 +9,7 @@ import dexknot.sim  # noqa: F401  (selects MUJOCO_GL=egl before mujoco is import
 from dexknot.config import RobotParams
 from dexknot.core.joints import joint_slice
 from dexknot.perception.hand_motion import HandMotionPrior
-from dexknot.robot.model import PosedArms, home_posture
-from dexknot.sim.grasp import hand_command
+from dexknot.robot.model import PosedArms, hand_command, home_posture
 
 PARAMS = RobotParams()
 

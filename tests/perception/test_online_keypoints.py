@@ -175,7 +175,7 @@ def test_a_keypoint_behind_the_robot_is_invalid_carried_and_not_reidentified(tmp
 
 def test_a_lost_keypoint_moves_with_the_closed_hand_that_holds_it(tmp_path: Path) -> None:
     from dexknot.core.joints import joint_slice
-    from dexknot.sim.grasp import hand_command
+    from dexknot.robot.model import hand_command
 
     online = guarded(tmp_path, True, RobotParams())
     episode = make_episode(1, seed=0)

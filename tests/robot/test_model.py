@@ -10,8 +10,8 @@ import pytest
 
 from dexknot.config import KnotParams, RobotParams, SynthParams
 from dexknot.core.joints import ARM_JOINTS, ARM_LIMITS, JOINT_NAMES, N_JOINTS, joint_slice
-from dexknot.robot.model import dh_forward, home_posture, pinch_closure
-from dexknot.sim.grasp import Grasp, GraspController, GraspEvent, hand_command
+from dexknot.robot.model import dh_forward, hand_command, home_posture, pinch_closure
+from dexknot.sim.grasp import Grasp, GraspController, GraspEvent
 from dexknot.sim.robot_world import build_robot_world
 from tests.conftest import CATALOG
 

@@ -16,8 +16,7 @@ from dexknot.io.demo_episode import write_demo_episode
 from dexknot.io.demo_store import DemoStore
 from dexknot.policy.demo_preprocess import preprocess_demos
 from dexknot.policy.windows import WindowDataset
-from dexknot.robot.model import PosedArms
-from dexknot.sim.grasp import hand_command
+from dexknot.robot.model import PosedArms, hand_command
 from dexknot.training.pinch_reading import closing_step, pinch_reading
 from tests.policy.demo_data import demos_params, make_episode
 

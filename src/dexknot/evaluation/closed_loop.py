@@ -334,11 +334,11 @@ def run_trial(spec: TrialSpec, ctx: EvalContext, record: bool | None = None) -> 
                              render=spec.method in TRAINED_METHODS or record)
     commander = episode.commander
     result = trial_result(spec, episode, commander.keypoint_errors, time.perf_counter() - start)
-    if isinstance(commander, PolicyCommander) and commander.keypoints_seen:
-        seen = commander.seen_keypoint_errors
-        result["keypoint_error_seen_m"] = float(np.mean(seen)) if seen else None
-        result["keypoint_seen_share"] = float(np.mean(commander.keypoints_seen)) / N_KEYPOINTS
     if isinstance(commander, PolicyCommander):
+        if commander.keypoints_seen:
+            seen = commander.seen_keypoint_errors
+            result["keypoint_error_seen_m"] = float(np.mean(seen)) if seen else None
+            result["keypoint_seen_share"] = float(np.mean(commander.keypoints_seen)) / N_KEYPOINTS
         result["controller"] = {k: v for k, v in commander.controller.report.summary().items()
                                 if k != "over_budget_steps"}
     result["frames"] = recorder.frames if recorder is not None else []

@@ -65,11 +65,11 @@ from dexknot.config.evaluation import KNOT_CONSTRUCTED_FAMILIES, KNOT_POSITIVE_F
 from dexknot.core.joints import JOINT_LIMITS, SIDES, joint_slice
 from dexknot.core.parallel import run_tasks
 from dexknot.evaluation.constructed_knot import ConstructedKnot
+from dexknot.robot.model import hand_command
 from dexknot.sim.camera import HeadCamera
 from dexknot.sim.catalog import load_catalog
 from dexknot.sim.episode import ExpertCommander, StepObservation, pull_world, simulate_episode, tug_world
 from dexknot.sim.expert import PLAN_STAGES, ScriptedExpert, Segment
-from dexknot.sim.grasp import hand_command
 from dexknot.sim.keypoints import point_at_fraction
 from dexknot.sim.knot_tug import TugResult, handle_through_eye
 from dexknot.sim.robot_world import RobotWorld

@@ -252,6 +252,14 @@ def split_episodes(episode_ids: Sequence[str], val_fraction: float, seed: int) -
     return {episode_id: "val" if i in val else "train" for i, episode_id in enumerate(ids)}
 
 
+def _error_summary(errors: np.ndarray, thresholds_m: Sequence[float], prefix: str = "") -> dict[str, float]:
+    """``<prefix>mean_m``, ``<prefix>median_m`` and ``<prefix>within_<t>cm`` of keypoint errors (m)."""
+    out = {f"{prefix}mean_m": float(errors.mean()), f"{prefix}median_m": float(np.median(errors))}
+    for threshold in thresholds_m:
+        out[f"{prefix}within_{threshold * 100:g}cm"] = float((errors <= threshold).mean())
+    return out
+
+
 def keypoint_error_report(results: Sequence[EpisodeResult], thresholds_m: Sequence[float]) -> dict[str, Any]:
     """Keypoint error against ground truth over the episodes that have it.
 
@@ -267,21 +275,15 @@ def keypoint_error_report(results: Sequence[EpisodeResult], thresholds_m: Sequen
     if not with_truth:
         return {"n_episodes": 0}
     errors = np.concatenate([r.keypoint_error.ravel() for r in with_truth])
-    out: dict[str, Any] = {
-        "n_episodes": len(with_truth), "mean_m": float(errors.mean()), "median_m": float(np.median(errors)),
-        "first_frame_mean_m": float(np.mean([r.keypoint_error[0].mean() for r in with_truth]))}
-    for threshold in thresholds_m:
-        out[f"within_{threshold * 100:g}cm"] = float((errors <= threshold).mean())
+    out: dict[str, Any] = {"n_episodes": len(with_truth), **_error_summary(errors, thresholds_m),
+                           "first_frame_mean_m": float(np.mean([r.keypoint_error[0].mean() for r in with_truth]))}
     if all(r.visible is not None for r in with_truth):
         visible = np.concatenate([r.visible.ravel() for r in with_truth])
         valid = np.concatenate([r.arrays["keypoints_valid"].ravel() for r in with_truth])
         out["visible_share"] = float(visible.mean())
         for part, where in (("visible", visible), ("hidden", ~visible)):
             if where.any():
-                out[f"{part}_mean_m"] = float(errors[where].mean())
-                out[f"{part}_median_m"] = float(np.median(errors[where]))
-                for threshold in thresholds_m:
-                    out[f"{part}_within_{threshold * 100:g}cm"] = float((errors[where] <= threshold).mean())
+                out.update(_error_summary(errors[where], thresholds_m, f"{part}_"))
                 out[f"valid_when_{part}"] = float(valid[where].mean())
     labels = sorted({r.info["deformation"] for r in with_truth})
     out["per_deformation"] = {label: float(np.mean([r.keypoint_error.mean() for r in with_truth

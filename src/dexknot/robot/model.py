@@ -61,6 +61,15 @@ def pinch_closure(command: np.ndarray, side: str) -> float:
     return float(min(index, thumb))
 
 
+def hand_command(closure: float) -> np.ndarray:
+    """(6,) hand joint command (rad) for a pinch closure in 0..1: thumb opposed, fingers curl with the index."""
+    out = np.zeros(len(HAND_JOINTS))
+    out[HAND_JOINTS.index("thumb_yaw")] = PINCH_POSTURE["thumb_yaw"]
+    out[_PINCH_THUMB_FLEX] = closure * PINCH_POSTURE["thumb_flex"]
+    for finger in ("index", "middle", "ring", "little"):
+        out[HAND_JOINTS.index(finger)] = closure * PINCH_POSTURE["index"]
+    return out
+
 
 def dh_transform(theta: float, d: float, a: float, alpha: float) -> np.ndarray:
     """(4, 4) standard DH link transform ``Rz(theta) Tz(d) Tx(a) Rx(alpha)``."""

@@ -56,7 +56,7 @@ import numpy as np
 
 from dexknot.config import ExpertScriptParams
 from dexknot.core.joints import N_JOINTS, SIDES, joint_slice
-from dexknot.sim.grasp import hand_command
+from dexknot.robot.model import hand_command
 from dexknot.sim.keypoints import keypoints_from_handles, point_at_fraction
 from dexknot.sim.robot_world import RobotWorld
 

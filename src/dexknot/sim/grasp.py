@@ -29,23 +29,9 @@ import mujoco
 import numpy as np
 
 from dexknot.config import RobotParams
-from dexknot.core.joints import HAND_JOINTS, SIDES
-from dexknot.robot.model import PINCH_POSTURE, pinch_closure
+from dexknot.core.joints import SIDES
+from dexknot.robot.model import pinch_closure
 from dexknot.sim.bag_model import HANDLES
-
-_INDEX = HAND_JOINTS.index("index")
-_THUMB_FLEX = HAND_JOINTS.index("thumb_flex")
-
-
-def hand_command(closure: float) -> np.ndarray:
-    """(6,) hand joint command (rad) for a pinch closure in 0..1: thumb opposed, fingers curl with the index."""
-    out = np.zeros(len(HAND_JOINTS))
-    out[HAND_JOINTS.index("thumb_yaw")] = PINCH_POSTURE["thumb_yaw"]
-    out[_THUMB_FLEX] = closure * PINCH_POSTURE["thumb_flex"]
-    for finger in ("index", "middle", "ring", "little"):
-        out[HAND_JOINTS.index(finger)] = closure * PINCH_POSTURE["index"]
-    return out
-
 
 @dataclass(frozen=True)
 class Grasp:
