@@ -104,6 +104,20 @@ def test_interrupted_run_resumes_and_changed_params_start_afresh(trained, tmp_pa
         assert (root / "models/encoder" / name).read_bytes() == data, name
 
 
+def test_the_resume_checkpoint_is_the_last_epoch_not_the_best(trained, tmp_path):
+    """An epoch that does not improve the held-out error still moves last.ckpt forward: a resume continues
+    from where training stopped, not from the best epoch."""
+    import torch
+
+    root = trained[0]
+    params = tiny_params(tmp_path, f"track.out_dir={root / 'tracks'}", f"pairs.out_dir={root / 'pairs'}",
+                         "encoder.optim.lr=1e-7", "encoder.max_epochs=3")  # too small a step to improve
+    report = run_train_encoder(params, seed=3, progress=False)
+    last = torch.load(tmp_path / "ckpt" / "last.ckpt", map_location="cpu", weights_only=False)
+    assert report["best_epoch"] < 2, "the probe needs an epoch after the best"
+    assert last["epoch"] == 2
+
+
 def test_no_valid_pair_fails_with_a_clear_message(tmp_path):
     write_track_store(tmp_path / "tracks", bags=("b1", "b2"))
     write_pair_list(tmp_path / "tracks", tmp_path / "pairs", p_m=1.0)

@@ -53,8 +53,8 @@ class ConstantChunk:
         return self.posture.expand(1, 8, -1).clone()
 
 
-def _windows(store: DemoStore, episodes: list[int]) -> WindowDataset:
-    return WindowDataset(store, episodes, "keypoints", 1, 8, N_ACTION_STEPS)
+def _windows(store: DemoStore, episodes: list[int], horizon: int = 8) -> WindowDataset:
+    return WindowDataset(store, episodes, "keypoints", 1, horizon, N_ACTION_STEPS)
 
 
 def test_the_closing_step_is_the_first_command_at_the_grasp_threshold(store: DemoStore) -> None:
@@ -70,7 +70,8 @@ def test_planning_the_demonstrated_posture_scores_zero_and_a_wrong_reach_its_dis
     exact = ConstantChunk(demonstrated)
     reading = pinch_reading(exact, store, episode, _windows(store, episode), robot, seed=0)
     assert exact.plans == 1, "one plan per closing hand; the left hand never closes"
-    assert reading["hands"] == 1 and reading["mean_m"] == pytest.approx(0.0, abs=1e-6)
+    assert reading["hands"] == 1 and reading["unread_hands"] == 0
+    assert reading["mean_m"] == pytest.approx(0.0, abs=1e-6)
     assert set(reading["by_side"]) == {"right"} and set(reading["by_deformation"]) == {"VC"}
 
     wrong = demonstrated.copy()
@@ -86,7 +87,14 @@ def test_planning_the_demonstrated_posture_scores_zero_and_a_wrong_reach_its_dis
 def test_a_store_whose_hands_never_close_reads_no_hands(store: DemoStore) -> None:
     robot = RobotParams(grasp_close=1.0 + 1e-6)  # no demonstrated closure reaches it
     reading = pinch_reading(ConstantChunk(np.zeros(26)), store, [0, 1], _windows(store, [0, 1]), robot, seed=0)
-    assert reading == {"hands": 0}
+    assert reading == {"hands": 0, "unread_hands": 0}
+
+
+def test_a_hand_closing_after_the_last_window_is_counted_unread_not_dropped(store: DemoStore) -> None:
+    # horizon 14 of 14 steps: windows start at 0..3, the hand closing at 6 replans at 4, which has none
+    chunk = ConstantChunk(np.zeros(26))
+    reading = pinch_reading(chunk, store, [0], _windows(store, [0], horizon=N_STEPS), RobotParams(), seed=0)
+    assert reading == {"hands": 0, "unread_hands": 1} and chunk.plans == 0
 
 
 def test_the_pinch_site_is_where_the_tips_meet_in_the_full_pinch(store: DemoStore) -> None:

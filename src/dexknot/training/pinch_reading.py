@@ -9,7 +9,9 @@ reaches the rope it must pinch, and in this task a pinch 3 cm off takes the othe
    closes is skipped.
 2. The policy plans from the demonstration's own observations at the step where the receding-
    horizon controller last replanned before ``t`` (``n_action_steps * floor(t / n_action_steps)``),
-   one sample from a seeded generator.
+   one sample from a seeded generator. A hand that closes after the last window's start (the
+   final ``horizon - n_action_steps`` steps of an episode) has no observation window there: it is
+   counted in ``unread_hands``, not read.
 3. The forward kinematics of its planned joint angles for step ``t`` and of the demonstrated
    ones (:class:`dexknot.robot.model.PosedArms`) give the two pinch points; the error is their
    distance (metres, base frame).
@@ -60,12 +62,14 @@ def pinch_reading(policy: DiffusionPolicy, store: DemoStore, episodes: Sequence[
     """The reading (module docstring) over ``episodes`` of ``store``, whose windows are ``windows``.
 
     Returns ``{"hands", "mean_m", "median_m", "max_m", "within_2cm", "by_deformation": {state: summary},
-    "by_side": {side: summary}}`` (``{"hands": 0}`` when no hand closes).
+    "by_side": {side: summary}, "unread_hands"}`` (``{"hands": 0, "unread_hands": n}`` when no closing
+    hand is read); ``unread_hands`` counts closing hands with no window at their replanning step.
     """
     arms = PosedArms(robot)
     n_action_steps = policy.config.n_action_steps
     plan_steps = windows.obs_index[:, -1]
     rows = []
+    unread = 0
     for episode in episodes:
         span = store.episode_slice(episode)
         actions = np.asarray(store.data["action"][span], np.float64)
@@ -76,6 +80,7 @@ def pinch_reading(policy: DiffusionPolicy, store: DemoStore, episodes: Sequence[
             plan_step = n_action_steps * (step // n_action_steps)
             window = np.flatnonzero(plan_steps == span.start + plan_step)
             if not len(window):
+                unread += 1
                 continue
             obs = {key: value[None] for key, value in windows[int(window[0])]["obs"].items()}
             generator = torch.Generator().manual_seed(int(seed) + 1000 * episode + side_index)
@@ -89,4 +94,5 @@ def pinch_reading(policy: DiffusionPolicy, store: DemoStore, episodes: Sequence[
         for key, group in (("deformation", "by_deformation"), ("side", "by_side")):
             result[group] = {value: _summary([r["error_m"] for r in rows if r[key] == value])
                              for value in sorted({r[key] for r in rows})}
+    result["unread_hands"] = unread
     return result

@@ -39,7 +39,8 @@ log = logging.getLogger(__name__)
 MONITOR = "val_id_error_m"
 RUN_FILE = "run.json"
 BEST_FILE = "best.ckpt"
-# Lightning's ModelCheckpoint writes this name when save_last=True; ckpt_path="last" finds it.
+# Rewritten after every validation by its own callback: save_last=True beside a monitored top-1 wrote it
+# only in epochs that improved the monitor (Lightning 2.6), so a resume redid every epoch since the best.
 LAST_FILE = "last.ckpt"
 
 
@@ -147,16 +148,20 @@ def fit_encoder(params: EncoderParams, seed: int, train_pairs: Sequence[Correspo
     val_loader = make_dataloader(PairDataset(val_pairs, AugmentationConfig(enabled=False), seed, "validation pairs"),
                                  cfg.batch_size, False, 0, seed)
     checkpoint = ModelCheckpoint(dirpath=checkpoint_dir, filename=Path(BEST_FILE).stem, monitor=MONITOR, mode="min",
-                                 save_last=True, save_top_k=1, enable_version_counter=False)
+                                 save_top_k=1, enable_version_counter=False)
+    # Saved at the train epoch's end, which Lightning runs after that epoch's validation, and listed after the
+    # best one: its state holds this epoch's validation, the best checkpoint and the early-stopping counter.
+    latest = ModelCheckpoint(dirpath=checkpoint_dir, filename=Path(LAST_FILE).stem, save_top_k=1, every_n_epochs=1,
+                             enable_version_counter=False)
     history = HistoryCallback()
     trainer = pl.Trainer(
         accelerator=params.accelerator, devices=params.devices, num_nodes=params.num_nodes,
         strategy=params.strategy, max_epochs=cfg.max_epochs, deterministic=True, logger=logger,
-        callbacks=[checkpoint, EarlyStopping(monitor=MONITOR, mode="min", patience=params.early_stopping_patience),
-                   history],
+        callbacks=[checkpoint, latest,
+                   EarlyStopping(monitor=MONITOR, mode="min", patience=params.early_stopping_patience), history],
         enable_progress_bar=progress, enable_model_summary=False, num_sanity_val_steps=0, log_every_n_steps=1,
         default_root_dir=str(checkpoint_dir))
-    trainer.fit(module, train_loader, val_loader, ckpt_path="last" if resumed else None)
+    trainer.fit(module, train_loader, val_loader, ckpt_path=str(checkpoint_dir / LAST_FILE) if resumed else None)
     if not trainer.is_global_zero:
         raise ReplicaDone(f"train_encoder: rank {trainer.global_rank} done")
     best_path = Path(checkpoint.best_model_path) if checkpoint.best_model_path else checkpoint_dir / LAST_FILE
