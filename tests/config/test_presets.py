@@ -25,8 +25,8 @@ def workspace(tmp_path: Path) -> Path:
     return tmp_path / "params.yaml"
 
 
-def test_paper_and_gpu_presets_ship() -> None:
-    assert {"paper", "gpu"} <= set(SHIPPED)
+def test_paper_gpu_and_reading_presets_ship() -> None:
+    assert {"paper", "gpu", "reading"} <= set(SHIPPED)
 
 
 @pytest.mark.parametrize("name", SHIPPED)
@@ -65,7 +65,8 @@ def test_invalid_preset_names_the_key_and_leaves_the_file(workspace: Path) -> No
     original = workspace.read_bytes()
     with pytest.raises(ParamsError, match=r"encoder.max_epochs.*below the minimum"):
         apply_presets(workspace, ["paper", "broken"])
-    with pytest.raises(ParamsError, match=r"unknown preset 'nope'; expected one of \['broken', 'gpu', 'paper'\]"):
+    shipped = r"\['broken', 'gpu', 'paper', 'reading'\]"
+    with pytest.raises(ParamsError, match=rf"unknown preset 'nope'; expected one of {shipped}"):
         apply_presets(workspace, ["nope"])
     assert workspace.read_bytes() == original
     assert [p.name for p in workspace.parent.iterdir() if p.is_file()] == ["params.yaml"]  # no temp file left
