@@ -21,6 +21,10 @@ from dexknot.perception.online_keypoints import ONLINE_SOURCES, KeypointSettings
 
 T = TypeVar("T")
 
+# A guard recorded before the hand motion prior and the occlusion test has neither key: the robot runs
+# the guard its policy was trained with (the schema's defaults would switch both on).
+PRE_ROBOT_CHECKS = {"hand_motion_sigma_m": 0.0, "occlusion_step_m": 0.0}
+
 
 class SettingsError(DexKnotError, ValueError):
     """A ``runtime.json`` section that does not match its schema."""
@@ -70,7 +74,8 @@ def keypoint_settings(runtime: dict[str, Any], where: str = "runtime.json") -> K
                             typed(KeypointParams, runtime["keypoints"], where), float(runtime["similarity_threshold"]),
                             robot, margin, int(runtime.get("identify_min_component_px", 0)),
                             # Bundles written before the guard have no key: identify-then-track as then.
-                            typed(KeypointGuardParams, runtime.get("guard", {"enabled": False}), where),
+                            typed(KeypointGuardParams, {**PRE_ROBOT_CHECKS, **runtime.get("guard", {"enabled": False})},
+                                  where),
                             # Bundles written before the strided self-filter test every pixel.
                             int(runtime.get("robot_self_filter_stride_px", 1)))
 
