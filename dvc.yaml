@@ -301,6 +301,7 @@ stages:
       - src/dexknot/training/encoder_module.py
       - src/dexknot/training/encoder_stage.py
       - src/dexknot/training/optim.py
+      - src/dexknot/training/progress.py
       - src/dexknot/training/train_encoder.py
       - ${track.out_dir}
       - ${pairs.out_dir}
@@ -418,6 +419,7 @@ stages:
         - src/dexknot/training/optim.py
         - src/dexknot/training/pinch_reading.py
         - src/dexknot/training/policy_module.py
+        - src/dexknot/training/progress.py
         - src/dexknot/training/train_policy.py
         - ${demos.out_dir}
       params:
@@ -617,6 +619,7 @@ stages:
       - src/dexknot/training/optim.py
       - src/dexknot/training/pinch_reading.py
       - src/dexknot/training/policy_module.py
+      - src/dexknot/training/progress.py
       - src/dexknot/training/train_policy.py
       - ${evaluate.catalog}
       - ${policy.snapshot_dir}

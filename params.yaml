@@ -439,6 +439,7 @@ encoder:
   id_thresholds_cm: [2.0, 5.0]
   novel_tracks_dir: ''
   threads: 0
+  progress_every_s: 60   # a log line with step, rate and ETA while training
   accelerator: cpu
   devices: 1
   num_nodes: 1
@@ -538,6 +539,7 @@ policy:
     num_workers: 0
     torch_threads: 0
     resume: true
+    progress_every_s: 60    # a log line with step, rate and ETA (a log file shows the bar as nothing)
     checkpoint_dir: models/policy_checkpoints
     snapshot_every_n_epochs: 1   # EMA snapshots for the closed-loop learning curve (stage learning_curve)
   control:

@@ -144,6 +144,8 @@ class EncoderParams(DataParallelParams):
     novel_tracks_dir: str = param("", help="optional track store of novel bags (e.g. bag08-10) to report on; "
                                            "empty = none")
     threads: int = param(0, min=0, max=1024, help="torch CPU threads; 0 = all cores")
+    progress_every_s: float = param(60.0, min=0.0, max=86400.0,
+                                    help="log a line with step, rate and ETA this often while training (s); 0 = none")
     accelerator: str = param("cpu", choices=("cpu", "gpu", "auto"), help="Lightning accelerator")
     out_dir: str = param("models/encoder", help="encoder.safetensors, config.json, reference.npz")
     checkpoint_dir: str = param("data/encoder_checkpoints",

@@ -144,6 +144,9 @@ class PolicyTrainParams(DataParallelParams):
     num_workers: int = param(0, min=0, max=256, help="DataLoader worker processes")
     torch_threads: int = param(0, min=0, max=1024, help="intra-op CPU threads; 0 = torch default")
     resume: bool = param(True, help="resume an interrupted run of the same config from its last checkpoint")
+    progress_every_s: float = param(60.0, min=0.0, max=86400.0,
+                                    help="log a line with step, rate and ETA this often while training (s; a log "
+                                         "file shows the progress bar as nothing until the end); 0 = none")
     checkpoint_dir: str = param("models/policy_checkpoints",
                                 help="Lightning checkpoints per method (persistent, for resume)")
     snapshot_every_n_epochs: int = param(1, min=0, max=100000,

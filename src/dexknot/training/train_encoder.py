@@ -33,6 +33,7 @@ from dexknot.core.fingerprint import content_fingerprint
 from dexknot.core.parallel import ReplicaDone
 from dexknot.io.atomic import atomic_write_json
 from dexknot.training.encoder_module import EncoderModule, EncoderTrainConfig, make_dataloader
+from dexknot.training.progress import ProgressLines
 
 log = logging.getLogger(__name__)
 
@@ -99,7 +100,9 @@ class FitResult:
 def fingerprint(params: EncoderParams, seed: int, train_pairs: Sequence[CorrespondencePair],
                 val_pairs: Sequence[CorrespondencePair]) -> str:
     """sha256 of the training params, the seed and the pair data (clouds and labels)."""
-    return content_fingerprint({"params": dataclasses.asdict(params), "seed": seed},
+    settings = dataclasses.asdict(params)
+    settings.pop("progress_every_s")  # how often it reports, not what it trains
+    return content_fingerprint({"params": settings, "seed": seed},
                                (getattr(pair, name) for pair in (*train_pairs, *val_pairs)
                                 for name in ("cloud1", "kp_idx1", "valid1", "cloud2", "kp_idx2", "valid2")))
 
@@ -158,7 +161,8 @@ def fit_encoder(params: EncoderParams, seed: int, train_pairs: Sequence[Correspo
         accelerator=params.accelerator, devices=params.devices, num_nodes=params.num_nodes,
         strategy=params.strategy, max_epochs=cfg.max_epochs, deterministic=True, logger=logger,
         callbacks=[checkpoint, latest,
-                   EarlyStopping(monitor=MONITOR, mode="min", patience=params.early_stopping_patience), history],
+                   EarlyStopping(monitor=MONITOR, mode="min", patience=params.early_stopping_patience), history,
+                   ProgressLines("train_encoder", params.progress_every_s if progress else 0)],
         enable_progress_bar=progress, enable_model_summary=False, num_sanity_val_steps=0, log_every_n_steps=1,
         default_root_dir=str(checkpoint_dir))
     trainer.fit(module, train_loader, val_loader, ckpt_path=str(checkpoint_dir / LAST_FILE) if resumed else None)

@@ -41,13 +41,14 @@ from dexknot.policy.windows import WindowDataset
 from dexknot.training.ema import EmaConfig
 from dexknot.training.pinch_reading import pinch_reading
 from dexknot.training.policy_module import PolicyModule, TrainConfig
+from dexknot.training.progress import ProgressLines
 
 log = logging.getLogger(__name__)
 
 FINGERPRINT_FILE = "fingerprint.json"
 # Knobs that may differ between an interrupted run and its resumption (more epochs, other reporting).
 RESUMABLE_CHANGES = ("epochs", "resume", "val_every_n_epochs", "max_val_batches", "plot_windows", "num_workers",
-                     "snapshot_every_n_epochs")
+                     "snapshot_every_n_epochs", "progress_every_s")
 LAST_CHECKPOINT = "last.ckpt"
 PLOTTED_JOINTS = (0, 3, 9, 13, 16, 22)  # a shoulder, elbow and finger of each arm: enough to judge a sample
 
@@ -252,7 +253,8 @@ def train_policy(params: PolicyParams, method: str, store_dir: str | Path, seed:
     checkpoint = pl.callbacks.ModelCheckpoint(dirpath=checkpoint_dir, filename=Path(LAST_CHECKPOINT).stem,
                                               save_top_k=1, every_n_epochs=1, enable_version_counter=False)
     throughput = _Throughput()
-    callbacks: list[pl.Callback] = [checkpoint, throughput]
+    callbacks: list[pl.Callback] = [checkpoint, throughput,
+                                    ProgressLines(f"train_policy@{method}", train_cfg.progress_every_s if progress else 0)]
     # Snapshots are written beside the resumable checkpoints (a resumed run keeps the earlier ones, a new run
     # clears them with the folder) and copied to the stage's output after the fit.
     snapshot_work = checkpoint_dir / "snapshots"
