@@ -40,7 +40,7 @@ log = logging.getLogger(__name__)
 MONITOR = "val_id_error_m"
 RUN_FILE = "run.json"
 BEST_FILE = "best.ckpt"
-# Rewritten after every validation by its own callback: save_last=True beside a monitored top-1 wrote it
+# Rewritten after every epoch by its own callback: save_last=True beside a monitored top-1 wrote it
 # only in epochs that improved the monitor (Lightning 2.6), so a resume redid every epoch since the best.
 LAST_FILE = "last.ckpt"
 
